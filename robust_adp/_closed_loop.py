@@ -1,0 +1,136 @@
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._custom_types import Array, PyTree, ScalarLike
+from .controllers import AbstractRobustController
+from .disturbances import AbstractDisturbance
+from .error_systems import AbstractErrorSystem
+from .learning import AbstractLearner
+from .observers import AbstractObserver
+from .plants import AbstractPlant
+from .probing import AbstractProbingSignal
+from .references import AbstractReference
+
+
+class ClosedLoopState(eqx.Module):
+    """The whole evolving state: one entry per component (None where it has none)."""
+
+    plant: PyTree
+    reference: Array
+    controller: PyTree
+    learner: PyTree
+    observer: PyTree
+
+
+class Signals(eqx.Module):
+    """Algebraic signals of the loop at one instant (for metrics, figures and checks)."""
+
+    tracking_error: Array
+    plant_input: Array
+    robust_term: Array
+    lumped_uncertainty: Array
+    control: Array
+    disturbance_estimate: Array
+    disturbance: Array
+    bellman_error: Array
+    state: Array
+
+
+class ClosedLoop(eqx.Module):
+    """A closed loop composed from components, with no model-specific maths.
+
+    At each instant: the error system maps plant and reference states to the learner's
+    model `X' = A(X) + B(X) u + G_d(X) Delta`; the learner gives `u_r`; the observer adds its
+    compensation `d(X) Delta_hat`, so `u = u_r + d(X) Delta_hat`; the plant receives
+    `tau = robust + feedforward + input_map u + n(t)`. For the arm that is `tau = eps - u + n`
+    (3.29); for the vessel `tau = tau_ff + u` (4.11), (4.17).
+
+    **Arguments:**
+
+    - `plant`: the true plant.
+    - `model`: the nominal plant the error system builds `A`, `B` from (usually `plant`).
+    - `reference`, `disturbance`, `error_system`, `controller`, `learner`, `observer`,
+      `probing`: the components.
+    - `initial_plant_state`: the plant's initial state (a parameter, so it can be swept).
+    """
+
+    plant: AbstractPlant
+    model: AbstractPlant
+    reference: AbstractReference
+    disturbance: AbstractDisturbance
+    error_system: AbstractErrorSystem
+    controller: AbstractRobustController
+    learner: AbstractLearner
+    observer: AbstractObserver
+    probing: AbstractProbingSignal
+    initial_plant_state: PyTree
+
+    def __check_init__(self):
+        self.plant.check_state(self.initial_plant_state)
+
+    def init(self) -> ClosedLoopState:
+        reference_state = self.reference.init()
+        signals = self.error_system(
+            self.model, self.initial_plant_state, self.reference, reference_state
+        )
+        return ClosedLoopState(
+            plant=self.initial_plant_state,
+            reference=reference_state,
+            controller=self.controller.init(signals.feedback),
+            learner=self.learner.init(),
+            observer=self.observer.init(signals),
+        )
+
+    def _evaluate(self, t: ScalarLike, state: ClosedLoopState):
+        errors = self.error_system(self.model, state.plant, self.reference, state.reference)
+        robust, d_controller = self.controller(t, errors.feedback, state.controller)
+        learned = self.learner(errors, state.learner)
+        estimate = self.observer.estimate(errors, state.observer)
+        control = learned.control + self.observer.compensation(errors, estimate)
+        d_observer = self.observer.vector_field(errors, control, state.observer)
+        plant_input = robust + errors.feedforward + errors.input_map @ control + self.probing(t)
+        disturbance = self.disturbance(t, state.plant)
+        derivative = ClosedLoopState(
+            plant=self.plant.vector_field(state.plant, plant_input, disturbance),
+            reference=self.reference.vector_field(state.reference),
+            controller=d_controller,
+            learner=learned.state_derivative,
+            observer=d_observer,
+        )
+        signals = Signals(
+            tracking_error=errors.tracking_error,
+            plant_input=plant_input,
+            robust_term=robust,
+            lumped_uncertainty=jnp.zeros(()),
+            control=control,
+            disturbance_estimate=estimate,
+            disturbance=disturbance,
+            bellman_error=learned.bellman_error,
+            state=errors.state,
+        )
+        return derivative, signals
+
+    def vector_field(self, t: ScalarLike, state: ClosedLoopState, args=None) -> ClosedLoopState:
+        """The closed-loop right-hand side, in diffrax's `(t, y, args)` convention."""
+        return self._evaluate(t, state)[0]
+
+    def signals(self, t: ScalarLike, state: ClosedLoopState) -> Signals:
+        """All algebraic signals at `(t, state)`, with the true lumped uncertainty."""
+        signals = self._evaluate(t, state)[1]
+        lumped = self.error_system.lumped_uncertainty(
+            self.plant, state.plant, self.reference, state.reference, signals.disturbance
+        )
+        return eqx.tree_at(lambda s: s.lumped_uncertainty, signals, lumped)
+
+    @property
+    def has_events(self) -> bool:
+        return self.learner.has_events
+
+    def event_condition(self, state: ClosedLoopState) -> Array:
+        return self.learner.event_condition(state.learner)
+
+    def apply_event(self, state: ClosedLoopState) -> ClosedLoopState:
+        return eqx.tree_at(lambda s: s.learner, state, self.learner.apply_event(state.learner))
+
+    def jump_times(self) -> Array:
+        return self.probing.jump_times()

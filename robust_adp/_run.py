@@ -1,0 +1,153 @@
+"""One study run: simulate a config, compute its metrics, write the run directory."""
+
+import json
+import time
+from pathlib import Path
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tomli_w
+import xarray as xr
+
+from . import metrics
+from ._closed_loop import ClosedLoop
+from ._simulate import Trajectory, simulate
+from .config import StudyConfig, build_loop, build_settings, ideal_weights
+
+
+class RunResult(eqx.Module):
+    """A finished run: its config, loop, trajectory, metrics and timings."""
+
+    config: StudyConfig = eqx.field(static=True)
+    loop: ClosedLoop
+    trajectory: Trajectory
+    metrics: dict = eqx.field(static=True)
+
+
+def status_of(trajectory: Trajectory) -> str:
+    """`ok`, `non_finite` or `step_limit` (or diffrax's message for other failures)."""
+    finite = all(
+        bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(trajectory.final_state)
+    )
+    if trajectory.result == dfx.RESULTS.successful:
+        return "ok" if finite else "non_finite"
+    if trajectory.result == dfx.RESULTS.max_steps_reached:
+        return "step_limit"
+    if not finite or trajectory.result == dfx.RESULTS.dt_min_reached:
+        return "non_finite"
+    return "failed"
+
+
+@eqx.filter_jit
+def _simulate_jit(loop, t0, t1, settings, sample_dt, output_dt, progress):
+    return simulate(
+        loop,
+        t1,
+        t0=t0,
+        settings=settings,
+        sample_dt=sample_dt,
+        output_dt=output_dt,
+        progress=progress,
+    )
+
+
+def compute_metrics(config: StudyConfig, trajectory: Trajectory) -> dict:
+    """The metrics of `metrics.json` (plain Python values)."""
+    ideal = ideal_weights(config)
+    learner_state = trajectory.final_state.learner
+    out = {
+        "rmse": float(metrics.rmse(trajectory.tracking_error)),
+        "energy": float(metrics.energy(trajectory.plant_input)),
+        "t_final": float(config.sim.t1),
+        "solver": build_settings(config.sim).describe(),
+        "num_steps": int(trajectory.num_steps),
+        "num_rejected_steps": int(trajectory.num_rejected_steps),
+        "num_events": int(trajectory.num_events),
+        "status": status_of(trajectory),
+        "sample_dt": config.sim.sample_dt,
+        "num_samples": int(trajectory.sample_ts.shape[0]),
+    }
+    if learner_state is not None:
+        wc = np.asarray(learner_state.critic_weights)
+        wa = np.asarray(learner_state.actor_weights)
+        out["final_critic_weights"] = wc.tolist()
+        out["final_actor_weights"] = wa.tolist()
+        if ideal is not None:
+            out["ideal_weights"] = ideal.tolist()
+            out["critic_weight_error"] = float(metrics.weight_error(wc, ideal))
+            out["actor_weight_error"] = float(metrics.weight_error(wa, ideal))
+    events = np.asarray(trajectory.event_times)
+    out["event_times"] = events[np.isfinite(events)].tolist()
+    return out
+
+
+def run_config(config: StudyConfig, *, progress: bool = False) -> RunResult:
+    """Simulate a validated config (jitted) and compute its metrics, with timings."""
+    loop = build_loop(config)
+    settings = build_settings(config.sim)
+    args = (config.sim.t0, config.sim.t1, settings, config.sim.sample_dt, config.sim.output_dt)
+    start = time.perf_counter()
+    trajectory = _simulate_jit(loop, *args, progress)
+    jax.block_until_ready(trajectory)
+    wall = time.perf_counter() - start
+    result = compute_metrics(config, trajectory)
+    result["wall_time_s"] = wall
+    return RunResult(config=config, loop=loop, trajectory=trajectory, metrics=result)
+
+
+def _named_leaves(tree, prefix: str):
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        name = jax.tree_util.keystr(path, simple=True, separator=".")
+        yield f"{prefix}.{name}", np.asarray(leaf)
+
+
+def trajectory_dataset(run: RunResult) -> xr.Dataset:
+    """The trajectory as a self-describing xarray Dataset (written as netCDF).
+
+    Variables on `time` (the output grid): every state leaf (`plant.q`, `learner.critic_weights`,
+    ...) and every algebraic signal (`signals.plant_input`, `signals.robust_term`, ...); on
+    `sample_time` (the metric grid): the sampled tracking error and plant input.
+    """
+    traj = run.trajectory
+    signals = jax.vmap(run.loop.signals)(traj.ts, traj.states)
+    data = {}
+    for prefix, tree in (("state", traj.states), ("signals", signals)):
+        for name, value in _named_leaves(tree, prefix):
+            if value.ndim == 0 or value.shape[0] != traj.ts.shape[0]:
+                continue
+            dims = ["time"] + [f"{name}_dim{k}" for k in range(1, value.ndim)]
+            data[name] = (dims, value)
+    data["sample.tracking_error"] = (["sample_time", "error_dim"], np.asarray(traj.tracking_error))
+    data["sample.plant_input"] = (["sample_time", "input_dim"], np.asarray(traj.plant_input))
+    attrs = {
+        "title": run.config.description,
+        "source": "robust-adp",
+        "config": json.dumps(run.config.model_dump()),
+        "metrics": json.dumps(run.metrics),
+    }
+    return xr.Dataset(
+        data,
+        coords={"time": np.asarray(traj.ts), "sample_time": np.asarray(traj.sample_ts)},
+        attrs=attrs,
+    )
+
+
+def write_run(run: RunResult, out_dir: Path, *, figures: bool = True) -> Path:
+    """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures to `out_dir`."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    resolved = run.config.model_dump(exclude_none=True)
+    (out_dir / "config.toml").write_text(tomli_w.dumps(resolved))
+    (out_dir / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
+    dataset = trajectory_dataset(run)
+    tmp = out_dir / "trajectory.nc.partial"
+    dataset.to_netcdf(tmp, engine="h5netcdf")
+    tmp.replace(out_dir / "trajectory.nc")
+    if figures:
+        from ._figures import plot_run
+
+        plot_run(dataset, run.metrics, out_dir)
+    return out_dir

@@ -1,0 +1,278 @@
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._closed_loop import ClosedLoop, ClosedLoopState
+from ._custom_types import Array
+from ._rk4 import RK4
+
+SOLVERS = {
+    "euler": dfx.Euler,
+    "heun": dfx.Heun,
+    "midpoint": dfx.Midpoint,
+    "ralston": dfx.Ralston,
+    "bosh3": dfx.Bosh3,
+    "rk4": RK4,
+    "tsit5": dfx.Tsit5,
+    "dopri5": dfx.Dopri5,
+    "dopri8": dfx.Dopri8,
+    "kvaerno3": dfx.Kvaerno3,
+    "kvaerno5": dfx.Kvaerno5,
+}
+
+
+class SolverSettings(eqx.Module):
+    """How to integrate: solver name, adaptive or fixed step, tolerances, limits.
+
+    **Arguments:**
+
+    - `solver`: a key of `SOLVERS` (`tsit5` default; `kvaerno5` for stiff loops).
+    - `adaptive`: PID step-size control with `rtol`/`atol` (default), or fixed steps of `dt`.
+    - `rtol`, `atol`: tolerances of the adaptive controller.
+    - `dt`: the fixed step, or the initial step of an adaptive solve (None: diffrax's guess).
+    - `max_steps`: step limit of one solve (a solve that hits it is reported, not raised).
+    - `max_events`: the most discrete events (covariance resets) one run may apply.
+    """
+
+    solver: str = eqx.field(static=True, default="tsit5")
+    adaptive: bool = eqx.field(static=True, default=True)
+    rtol: float = eqx.field(static=True, default=1e-6)
+    atol: float = eqx.field(static=True, default=1e-6)
+    dt: float | None = eqx.field(static=True, default=None)
+    max_steps: int = eqx.field(static=True, default=2_000_000)
+    max_events: int = eqx.field(static=True, default=256)
+
+    def __check_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(
+                f"sim.solver: unknown solver {self.solver!r}; one of {sorted(SOLVERS)}"
+            )
+        if not self.adaptive and (self.dt is None or not self.dt > 0):
+            raise ValueError("sim.dt: a fixed-step solve needs a positive dt")
+
+    def describe(self) -> str:
+        if self.adaptive:
+            return f"{self.solver} adaptive (PID, rtol={self.rtol:g}, atol={self.atol:g})"
+        return f"{self.solver} fixed step dt={self.dt:g}"
+
+
+class Trajectory(eqx.Module):
+    """What `simulate` returns.
+
+    - `ts`, `states`: the state on the output grid (every `output_dt`).
+    - `sample_ts`, `tracking_error`, `plant_input`: the metric samples (every `sample_dt`).
+    - `final_state`: the state at `t1`.
+    - `event_times`: times of the applied events, padded with `inf`; `num_events`.
+    - `num_steps`, `num_accepted_steps`, `num_rejected_steps`: solver statistics.
+    - `result`: diffrax's result code of the last solve (`dfx.RESULTS.successful` if fine).
+    """
+
+    ts: Array
+    states: ClosedLoopState
+    sample_ts: Array
+    tracking_error: Array
+    plant_input: Array
+    final_state: ClosedLoopState
+    event_times: Array
+    num_events: Array
+    num_steps: Array
+    num_accepted_steps: Array
+    num_rejected_steps: Array
+    result: dfx.RESULTS
+
+    @property
+    def ok(self) -> Array:
+        return self.result == dfx.RESULTS.successful
+
+
+def _grid(t0: float, t1: float, dt: float) -> np.ndarray:
+    count = int(round((t1 - t0) / dt))
+    if not np.isclose(t0 + count * dt, t1, rtol=0, atol=1e-9 * max(1.0, abs(t1))):
+        raise ValueError(f"the run length {t1 - t0:g} is not a whole number of steps {dt:g}")
+    return t0 + dt * np.arange(count + 1)
+
+
+def _stepsize_controller(loop: ClosedLoop, settings: SolverSettings):
+    if not settings.adaptive:
+        return dfx.ConstantStepSize()
+    pid = dfx.PIDController(rtol=settings.rtol, atol=settings.atol)
+    jumps = loop.jump_times()
+    if jumps.shape[0] == 0:
+        return pid
+    return dfx.ClipStepSizeController(pid, jump_ts=jumps)
+
+
+def _sample(t, y, loop):
+    signals = loop._evaluate(t, y)[1]
+    return signals.tracking_error, signals.plant_input
+
+
+def _save_state(t, y, loop):
+    return y
+
+
+def simulate(
+    loop: ClosedLoop,
+    t1: float,
+    *,
+    t0: float = 0.0,
+    settings: SolverSettings = SolverSettings(),
+    sample_dt: float = 1e-3,
+    output_dt: float = 1e-2,
+    progress: bool = False,
+) -> Trajectory:
+    """Integrate a closed loop from `t0` to `t1` with diffrax.
+
+    Metrics are sampled exactly on the grid `t0, t0 + sample_dt, ..., t1` (the thesis's
+    sums over samples every 1 ms, (3.44)-(3.45)); the full state is kept every `output_dt`.
+    Discrete events declared by the loop (covariance resets, (3.25)) are located by root
+    finding; the solve stops there, the jump is applied, and the solve restarts, so the reset is
+    exact. Failures (step limit, non-finite values) are reported in `result`, never raised, so
+    one diverging variant in a `vmap` leaves the others intact.
+
+    Pure and traceable: wrap in `eqx.filter_jit`, `jax.vmap` over loops, differentiate.
+    """
+    sample_ts = jnp.asarray(_grid(t0, t1, sample_dt))
+    output_ts = jnp.asarray(_grid(t0, t1, output_dt))
+    term = dfx.ODETerm(loop.vector_field)
+    solver = SOLVERS[settings.solver]()
+    controller = _stepsize_controller(loop, settings)
+    y0 = loop.init()
+    meter = dfx.TqdmProgressMeter() if progress else dfx.NoProgressMeter()
+
+    def solve(t_start, y_start, event):
+        saveat = dfx.SaveAt(
+            subs=[
+                dfx.SubSaveAt(ts=jnp.maximum(sample_ts, t_start), fn=_sample),
+                dfx.SubSaveAt(ts=jnp.maximum(output_ts, t_start), fn=_save_state),
+                dfx.SubSaveAt(t1=True),
+            ]
+        )
+        return dfx.diffeqsolve(
+            term,
+            solver,
+            t_start,
+            t1,
+            settings.dt,
+            y_start,
+            args=loop,
+            saveat=saveat,
+            stepsize_controller=controller,
+            event=event,
+            max_steps=settings.max_steps,
+            throw=False,
+            progress_meter=meter,
+        )
+
+    if not loop.has_events:
+        sol = solve(t0, y0, None)
+        (tracking_error, plant_input), states, final = sol.ys
+        return Trajectory(
+            ts=output_ts,
+            states=states,
+            sample_ts=sample_ts,
+            tracking_error=tracking_error,
+            plant_input=plant_input,
+            final_state=jax.tree.map(lambda x: x[-1], final),
+            event_times=jnp.full((settings.max_events,), jnp.inf),
+            num_events=jnp.zeros((), dtype=jnp.int32),
+            num_steps=sol.stats["num_steps"],
+            num_accepted_steps=sol.stats["num_accepted_steps"],
+            num_rejected_steps=sol.stats["num_rejected_steps"],
+            result=sol.result,
+        )
+
+    event = dfx.Event(
+        cond_fn=lambda t, y, args, **kwargs: args.event_condition(y),
+        root_finder=optx.Newton(rtol=1e-10, atol=1e-12),
+        direction=False,
+    )
+    # Shapes of the saved quantities, for the accumulators of the segment loop.
+    shapes = jax.eval_shape(lambda: solve(t0, y0, event).ys)
+    (err_shape, input_shape), state_shape, _ = shapes
+
+    def empty(shape_tree):
+        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shape_tree)
+
+    def merge(acc, new, ts, t_start):
+        keep = ts >= t_start
+
+        def pick(a, b):
+            mask = keep.reshape((-1,) + (1,) * (a.ndim - 1))
+            return jnp.where(mask, b, a)
+
+        return jax.tree.map(pick, acc, new)
+
+    def cond(carry):
+        t_start, _, _, _, _, num_events, _, result = carry
+        running = (t_start < t1) & (result == dfx.RESULTS.successful)
+        return running & (num_events < settings.max_events)
+
+    def body(carry):
+        t_start, y_start, samples, states, event_times, num_events, stats, _ = carry
+        sol = solve(t_start, y_start, event)
+        new_samples, new_states, final = sol.ys
+        samples = merge(samples, new_samples, sample_ts, t_start)
+        states = merge(states, new_states, output_ts, t_start)
+        t_end = sol.ts[2][-1]
+        y_end = jax.tree.map(lambda x: x[-1], final)
+        fired = sol.event_mask & (t_end < t1)
+        y_next = jax.lax.cond(fired, loop.apply_event, lambda y: y, y_end)
+        event_times = jnp.where(
+            fired & (jnp.arange(settings.max_events) == num_events), t_end, event_times
+        )
+        stats = stats + jnp.stack(
+            [
+                sol.stats["num_steps"],
+                sol.stats["num_accepted_steps"],
+                sol.stats["num_rejected_steps"],
+            ]
+        )
+        # An event is a successful end of this segment.
+        result = dfx.RESULTS.where(
+            sol.result == dfx.RESULTS.event_occurred, dfx.RESULTS.successful, sol.result
+        )
+        return (
+            jnp.where(fired, t_end, jnp.asarray(t1, t_end.dtype)),
+            y_next,
+            samples,
+            states,
+            event_times,
+            num_events + fired.astype(jnp.int32),
+            stats,
+            result,
+        )
+
+    init = (
+        jnp.asarray(t0, dtype=sample_ts.dtype),
+        y0,
+        empty((err_shape, input_shape)),
+        empty(state_shape),
+        jnp.full((settings.max_events,), jnp.inf, dtype=sample_ts.dtype),
+        jnp.zeros((), dtype=jnp.int32),
+        jnp.zeros((3,), dtype=jnp.int32),
+        dfx.RESULTS.successful,
+    )
+    t_reached, final_state, samples, states, event_times, num_events, stats, result = (
+        jax.lax.while_loop(cond, body, init)
+    )
+    # Stopping on the event limit short of t1 is a failure, reported like a step limit.
+    result = dfx.RESULTS.where(t_reached < t1, dfx.RESULTS.max_steps_reached, result)
+    tracking_error, plant_input = samples
+    return Trajectory(
+        ts=output_ts,
+        states=states,
+        sample_ts=sample_ts,
+        tracking_error=tracking_error,
+        plant_input=plant_input,
+        final_state=final_state,
+        event_times=event_times,
+        num_events=num_events,
+        num_steps=stats[0],
+        num_accepted_steps=stats[1],
+        num_rejected_steps=stats[2],
+        result=result,
+    )

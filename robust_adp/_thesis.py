@@ -1,0 +1,17 @@
+"""The thesis's published numbers, with where they are printed, for the reproduce table."""
+
+# Table 3.1: control performance of the two controllers (2-DOF arm, Chapter 3).
+TABLE_3_1 = {
+    "rise": {
+        "weights": [1.9550, -4.0293, 2.9487, 2.4950, 0.9946, 0.9915, 0.9828, 0.4999],
+        "ce": 0.0771,
+        "rmse": 0.2073,
+        "energy": 2.4767e6,
+    },
+    "tv_rise": {
+        "weights": [1.9687, -4.0166, 3.0277, 2.4987, 0.9996, 0.9998, 0.9996, 0.4991],
+        "ce": 0.0450,
+        "rmse": 0.2072,
+        "energy": 2.4637e6,
+    },
+}

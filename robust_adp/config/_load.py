@@ -1,0 +1,128 @@
+"""Reading TOML configs: `extends`, `--set` overrides, validation with one-line errors."""
+
+import copy
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pydantic
+
+from ._schema import StudyConfig
+
+
+class ConfigError(ValueError):
+    """A bad config; `str(error)` is one line naming the key and what is wrong."""
+
+
+def _merge(base: dict, update: dict) -> dict:
+    merged = copy.deepcopy(base)
+    for key, value in update.items():
+        same_kind = isinstance(value, dict) and value.get("kind", None) in (
+            None,
+            (merged.get(key) or {}).get("kind") if isinstance(merged.get(key), dict) else None,
+        )
+        if isinstance(value, dict) and isinstance(merged.get(key), dict) and same_kind:
+            # A table that changes its `kind` replaces the parent's table instead of merging.
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def read_raw(path: str | Path, _seen: tuple = ()) -> dict:
+    """Read a TOML file, resolving `extends = "other.toml"` (relative to the file)."""
+    path = Path(path)
+    if path.resolve() in _seen:
+        raise ConfigError(f"{path}: 'extends' forms a cycle")
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    parent = raw.pop("extends", None)
+    if parent is None:
+        return raw
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: extends must be a file name")
+    base = read_raw(path.parent / parent, _seen + (path.resolve(),))
+    return _merge(base, raw)
+
+
+def parse_value(text: str) -> Any:
+    """A `--set` value: TOML syntax (numbers, booleans, arrays, quoted strings), else a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        lowered = text.strip().lower()
+        if lowered in ("nan", "+nan", "-nan"):
+            return math.nan
+        return text
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Apply `dotted.key=value` overrides; indices into lists are allowed (`learner.Q.0.1=3`)."""
+    raw = copy.deepcopy(raw)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected dotted.key=value")
+        key, text = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = raw
+        for depth, part in enumerate(parts[:-1]):
+            here = ".".join(parts[: depth + 1])
+            if isinstance(node, list):
+                if not part.isdigit() or int(part) >= len(node):
+                    raise ConfigError(f"--set {key}: {here} is not a valid index")
+                node = node[int(part)]
+            elif isinstance(node, dict):
+                if part not in node:
+                    node[part] = {}
+                node = node[part]
+            else:
+                raise ConfigError(f"--set {key}: {here} is a value, not a table")
+        last = parts[-1]
+        if isinstance(node, list):
+            if not last.isdigit() or int(last) >= len(node):
+                raise ConfigError(f"--set {key}: {last} is not a valid index")
+            node[int(last)] = parse_value(text)
+        else:
+            node[last] = parse_value(text)
+    return raw
+
+
+def _format(error: pydantic.ValidationError, raw: dict) -> str:
+    first = error.errors()[0]
+    parts, node = [], raw
+    for part in first["loc"]:
+        # Discriminated unions add the tag to the location; drop it.
+        if isinstance(node, dict) and isinstance(part, str) and part not in node:
+            if node.get("kind") == part:
+                continue
+        parts.append(str(part))
+        if isinstance(node, dict):
+            node = node.get(part, {})
+        elif isinstance(node, list) and isinstance(part, int) and part < len(node):
+            node = node[part]
+    message = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        message = "unknown key"
+    elif first["type"] == "missing":
+        message = "missing required key"
+    where = ".".join(parts)
+    return f"{where}: {message}" if where else message
+
+
+def validate(raw: dict) -> StudyConfig:
+    try:
+        return StudyConfig.model_validate(raw)
+    except pydantic.ValidationError as error:
+        raise ConfigError(_format(error, raw)) from None
+
+
+def load_config(path: str | Path, overrides: list[str] = ()) -> StudyConfig:
+    """Read, override and validate a study config; raises `ConfigError` with one line."""
+    raw = apply_overrides(read_raw(path), list(overrides))
+    return validate(raw)

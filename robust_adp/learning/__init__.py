@@ -1,0 +1,31 @@
+"""Online learners: actor-critic with its bases and covariance policies."""
+
+from ._actor_critic import (
+    AbstractLearner,
+    ActorCritic,
+    ActorCriticState,
+    LearnerOutput,
+    NoLearner,
+)
+from ._basis import AbstractBasis, FunctionBasis, QuadraticBasis, ThesisArmBasis
+from ._covariance import AbstractCovariancePolicy, CovarianceReset, NoCovarianceReset
+
+BASES = {"thesis_arm": ThesisArmBasis, "quadratic": QuadraticBasis}
+COVARIANCE_POLICIES = {"none": NoCovarianceReset, "reset": CovarianceReset}
+
+__all__ = [
+    "BASES",
+    "COVARIANCE_POLICIES",
+    "AbstractBasis",
+    "AbstractCovariancePolicy",
+    "AbstractLearner",
+    "ActorCritic",
+    "ActorCriticState",
+    "CovarianceReset",
+    "FunctionBasis",
+    "LearnerOutput",
+    "NoCovarianceReset",
+    "NoLearner",
+    "QuadraticBasis",
+    "ThesisArmBasis",
+]

@@ -1,0 +1,79 @@
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._custom_types import Array
+
+
+class AbstractBasis(eqx.Module):
+    """Basis `psi(X)` of a linearly parametrised value function `V = W' psi(X)`.
+
+    The Jacobian `dpsi/dX` comes from forward-mode autodiff, so a basis is one function.
+
+    Thesis: eq. (2.11), (3.18), (3.20).
+    """
+
+    @abc.abstractmethod
+    def __call__(self, state: Array) -> Array:
+        """`psi(X)`, shape `(N,)`."""
+
+    @property
+    @abc.abstractmethod
+    def size(self) -> int:
+        """`N`, the number of basis functions."""
+
+    def jacobian(self, state: Array) -> Array:
+        """`dpsi/dX`, shape `(N, n)`."""
+        return jax.jacfwd(self.__call__)(state)
+
+
+class ThesisArmBasis(AbstractBasis):
+    """The arm study's eight terms in `x = [e1, s]` and `cos q2`, `q2 = q_ref2 - e1_2`.
+
+    `psi = [x1^2, x1 x2, x2^2, x3^2, x3^2 cos q2, x3 x4, x3 x4 cos q2, x4^2]` on
+    `X = [e1, s, q_ref]`; with it the value function `V = e1' P e1 + 1/2 s' M(q) s` is
+    `W = [2, -4, 3, 2.5, 1, 1, 1, 0.5]`.
+
+    Thesis: eq. (3.37)-(3.39).
+    """
+
+    @property
+    def size(self) -> int:
+        return 8
+
+    def __call__(self, state):
+        x1, x2, x3, x4 = state[0], state[1], state[2], state[3]
+        c2 = jnp.cos(state[5] - state[1])
+        return jnp.stack([x1**2, x1 * x2, x2**2, x3**2, x3**2 * c2, x3 * x4, x3 * x4 * c2, x4**2])
+
+
+class QuadraticBasis(AbstractBasis):
+    """All monomials `x_i x_j`, `i <= j`, of the first `dim` state components."""
+
+    dim: int = eqx.field(static=True)
+
+    @property
+    def size(self) -> int:
+        return self.dim * (self.dim + 1) // 2
+
+    def __call__(self, state):
+        x = state[: self.dim]
+        rows, cols = jnp.triu_indices(self.dim)
+        return x[rows] * x[cols]
+
+
+class FunctionBasis(AbstractBasis):
+    """A user's basis: any JAX function `psi(X) -> (N,)`."""
+
+    function: Callable[[Array], Array]
+    num_terms: int = eqx.field(static=True)
+
+    @property
+    def size(self) -> int:
+        return self.num_terms
+
+    def __call__(self, state):
+        return self.function(state)

@@ -1,0 +1,61 @@
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+
+class AbstractCovariancePolicy(eqx.Module):
+    """What happens to the critic covariance `lam` outside its continuous update.
+
+    A policy with `has_events` declares a continuous event condition (an event fires where it
+    crosses zero downwards) and the jump applied there; the simulation layer locates the event
+    by root finding and restarts the solve, so the jump is exact.
+
+    Thesis: eq. (3.25) (`phi1 I <= lam <= phi0 I`).
+    """
+
+    has_events: ClassVar[bool]
+
+    @abc.abstractmethod
+    def condition(self, covariance: Array) -> Array:
+        """Event function; the event fires when it crosses zero from above."""
+
+    @abc.abstractmethod
+    def reset(self, covariance: Array) -> Array:
+        """Covariance after the event."""
+
+
+class NoCovarianceReset(AbstractCovariancePolicy):
+    """The covariance evolves by (3.24) alone."""
+
+    has_events: ClassVar[bool] = False
+
+    def condition(self, covariance):
+        return jnp.ones(())
+
+    def reset(self, covariance):
+        return covariance
+
+
+class CovarianceReset(AbstractCovariancePolicy):
+    """Covariance resetting: `lam -> phi0 I` when `lambda_min(lam)` falls to `phi1`.
+
+    **Arguments:**
+
+    - `phi0`: the reset level (20 in the vessel study).
+    - `phi1`: the floor that triggers the reset (12 in the vessel study).
+
+    Thesis: eq. (3.25), (4.29).
+    """
+
+    has_events: ClassVar[bool] = True
+    phi0: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    phi1: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+
+    def condition(self, covariance):
+        return jnp.linalg.eigvalsh(covariance)[0] - self.phi1
+
+    def reset(self, covariance):
+        return self.phi0 * jnp.eye(covariance.shape[0], dtype=covariance.dtype)

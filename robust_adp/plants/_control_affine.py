@@ -1,0 +1,35 @@
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._custom_types import Array
+from ._base import AbstractPlant
+
+
+class ControlAffineSystem(AbstractPlant):
+    """A user's control-affine system `x' = f(x) + g(x) (u + d)`.
+
+    `drift` and `input_matrix` are plain JAX functions of the state; the disturbance enters
+    through the input channel.
+
+    **Arguments:**
+
+    - `drift`: `f(x) -> (n,)`.
+    - `input_matrix`: `g(x) -> (n, m)`.
+    - `state_dim`: `n`, used to check initial states.
+
+    Thesis: eq. (2.18).
+    """
+
+    drift: Callable[[Array], Array]
+    input_matrix: Callable[[Array], Array]
+    state_dim: int = eqx.field(static=True)
+
+    def vector_field(self, state: Array, control_input: Array, disturbance: Array) -> Array:
+        return self.drift(state) + self.input_matrix(state) @ (control_input + disturbance)
+
+    def check_state(self, state) -> None:
+        shape = jnp.shape(state)
+        if shape != (self.state_dim,):
+            raise ValueError(f"initial state must have shape ({self.state_dim},), got {shape}")
