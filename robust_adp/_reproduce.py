@@ -57,6 +57,10 @@ def format_table(rows: list[dict]) -> str:
 
 
 NOTES = """Notes:
+- RMSE comes out about 30 % below the thesis's for both controllers (0.140 / 0.146 against
+  0.207 / 0.207); an independent SciPy implementation in the tests gives the same values, so
+  the gap lies in something the thesis does not state (its RMSE window or error definition),
+  not in the integration. E_T reproduces within 1 % under the default readings.
 - The learned weights (CE) do not reproduce under any reading tried: in the first 0.1 s the
   large initial error (|s(0)| ~ 26) collapses the critic covariance in the s-directions by ~8
   orders of magnitude and the weights lock early (DESIGN.md section 1). We report what the

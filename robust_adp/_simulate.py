@@ -220,7 +220,7 @@ def simulate(
         t_end = sol.ts[2][-1]
         y_end = jax.tree.map(lambda x: x[-1], final)
         fired = sol.event_mask & (t_end < t1)
-        y_next = jax.lax.cond(fired, loop.apply_event, lambda y: y, y_end)
+        y_next = jax.tree.map(lambda a, b: jnp.where(fired, a, b), loop.apply_event(y_end), y_end)
         event_times = jnp.where(
             fired & (jnp.arange(settings.max_events) == num_events), t_end, event_times
         )

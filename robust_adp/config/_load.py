@@ -40,8 +40,10 @@ def read_raw(path: str | Path, _seen: tuple = ()) -> dict:
             raw = tomllib.load(f)
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
-    except tomllib.TOMLDecodeError as error:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read ({error.strerror})") from None
     parent = raw.pop("extends", None)
     if parent is None:
         return raw
@@ -70,6 +72,8 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             raise ConfigError(f"--set {item!r}: expected dotted.key=value")
         key, text = item.split("=", 1)
         parts = key.strip().split(".")
+        if not all(parts):
+            raise ConfigError(f"--set {item!r}: empty key")
         node = raw
         for depth, part in enumerate(parts[:-1]):
             here = ".".join(parts[: depth + 1])
@@ -84,6 +88,8 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             else:
                 raise ConfigError(f"--set {key}: {here} is a value, not a table")
         last = parts[-1]
+        if not isinstance(node, dict | list):
+            raise ConfigError(f"--set {key}: {'.'.join(parts[:-1])} is a value, not a table")
         if isinstance(node, list):
             if not last.isdigit() or int(last) >= len(node):
                 raise ConfigError(f"--set {key}: {last} is not a valid index")
@@ -97,10 +103,12 @@ def _format(error: pydantic.ValidationError, raw: dict) -> str:
     first = error.errors()[0]
     parts, node = [], raw
     for part in first["loc"]:
-        # Discriminated unions add the tag to the location; drop it.
+        # Unions add the tag or the member type to the location; drop them.
         if isinstance(node, dict) and isinstance(part, str) and part not in node:
             if node.get("kind") == part:
                 continue
+        if not isinstance(node, dict) and isinstance(part, str):
+            continue
         parts.append(str(part))
         if isinstance(node, dict):
             node = node.get(part, {})

@@ -43,6 +43,10 @@ def positive_vector(value: Vector) -> Vector:
     return value
 
 
+def positive_or_vector(value):
+    return positive_vector(value) if isinstance(value, list) else value
+
+
 # --- plants -------------------------------------------------------------------------------
 
 
@@ -150,6 +154,7 @@ class RISEConfig(Strict):
     sign_width: NonNegativeFloat = 0.0
 
     _positive = field_validator("ks", "alpha")(positive_vector)
+    _beta = field_validator("beta")(positive_or_vector)
 
 
 class TimeVaryingRISEConfig(Strict):
@@ -166,6 +171,7 @@ class TimeVaryingRISEConfig(Strict):
     sign_width: NonNegativeFloat = 0.0
 
     _positive = field_validator("ks0", "alpha0")(positive_vector)
+    _beta = field_validator("beta")(positive_or_vector)
 
 
 class NoControllerConfig(Strict):

@@ -20,7 +20,8 @@ class RegulationErrorSystem(AbstractErrorSystem):
             input_matrix=g,
             disturbance_matrix=g,
             tracking_error=plant_state,
-            feedback=plant_state,
+            # No robust term acts on a regulator: its channel is the input, kept at zero.
+            feedback=jnp.zeros(m),
             feedforward=jnp.zeros(m),
             input_map=jnp.eye(m),
         )

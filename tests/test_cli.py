@@ -1,0 +1,244 @@
+"""The `robust-adp` command line: one short end-to-end run, and every bad config exiting 2.
+
+The end-to-end run (0.5 s of the arm study, ~10 s with compilation) happens once per module;
+several tests assert on its run directory.
+"""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from robust_adp.cli import main
+from robust_adp.config import ConfigError, load_config
+
+from .test_config import BAD_FILES, BAD_OVERRIDE_PARAMS, write_bad_file
+
+T1 = 0.5
+FIGURES = ("tracking.png", "errors.png", "estimate.png", "actor_weights.png", "critic_weights.png")
+REQUIRED_METRICS = (
+    "rmse",
+    "energy",
+    "critic_weight_error",
+    "actor_weight_error",
+    "final_critic_weights",
+    "final_actor_weights",
+    "t_final",
+    "solver",
+    "status",
+)
+
+
+def invoke(args):
+    # The CLI points JAX's persistent compilation cache at ~/.cache unless told otherwise;
+    # keep the tests hermetic (and that global JAX setting unchanged) with an empty value.
+    return CliRunner().invoke(main, args, env={"ROBUST_ADP_CACHE": ""})
+
+
+@pytest.fixture(scope="module")
+def arm_run(configs_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    args = ["run", str(configs_dir / "arm_rise.toml"), "--set", f"sim.t1={T1}"]
+    result = invoke(args + ["--out", str(out), "--quiet"])
+    return result, out
+
+
+def test_run_exits_zero(arm_run):
+    result, _ = arm_run
+    assert result.exception is None, result.exc_info
+    assert result.exit_code == 0, result.output
+    assert result.stderr == ""
+    assert "status ok" in result.stdout
+    assert "wrote" in result.stdout
+
+
+def test_run_writes_every_file(arm_run):
+    _, out = arm_run
+    names = {p.name for p in out.iterdir()}
+    assert {"config.toml", "metrics.json", "trajectory.nc", *FIGURES} <= names
+    assert not any(name.endswith(".partial") for name in names)
+    for figure in FIGURES:
+        assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", figure
+
+
+def test_run_metrics(arm_run):
+    _, out = arm_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    missing = [key for key in REQUIRED_METRICS if key not in metrics]
+    assert not missing
+    assert metrics["status"] == "ok"
+    assert metrics["t_final"] == T1
+    assert "tsit5" in metrics["solver"]
+    for key in ("rmse", "energy", "critic_weight_error", "actor_weight_error"):
+        assert isinstance(metrics[key], float) and math.isfinite(metrics[key]), key
+        assert metrics[key] > 0, key
+    for key in ("final_critic_weights", "final_actor_weights"):
+        weights = np.asarray(metrics[key], dtype=float)
+        assert weights.shape == (8,) and np.all(np.isfinite(weights)), key
+    ideal = np.asarray(metrics["ideal_weights"])
+    np.testing.assert_allclose(
+        metrics["critic_weight_error"],
+        np.linalg.norm(np.asarray(metrics["final_critic_weights"]) - ideal),
+        rtol=1e-12,
+    )
+    assert metrics["num_samples"] == round(T1 / metrics["sample_dt"]) + 1
+
+
+NETCDF_CHECK = textwrap.dedent(
+    """
+    import json, sys
+    import numpy as np
+    import xarray as xr
+    with xr.open_dataset(sys.argv[1], engine="h5netcdf") as ds:
+        out = {
+            "variables": sorted(ds.data_vars),
+            "time": [float(ds.time[0]), float(ds.time[-1]), int(ds.time.size)],
+            "sample_time": [
+                float(ds.sample_time[0]), float(ds.sample_time[-1]), int(ds.sample_time.size)
+            ],
+            "q_shape": list(ds["state.plant.q"].shape),
+            "finite": bool(np.isfinite(ds["state.plant.q"]).all()),
+            "rmse": float(
+                np.sqrt((ds["sample.tracking_error"] ** 2).sum("error_dim").mean("sample_time"))
+            ),
+            "metrics": json.loads(ds.attrs["metrics"]),
+            "robust_adp_imported": any(m.startswith("robust_adp") for m in sys.modules),
+        }
+    print(json.dumps(out))
+    """
+)
+
+
+def test_run_netcdf_opens_without_robust_adp(arm_run):
+    _, out = arm_run
+    proc = subprocess.run(
+        [sys.executable, "-c", NETCDF_CHECK, str(out / "trajectory.nc")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=out,  # not the repository, so nothing there can be imported by accident
+    )
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    assert not info["robust_adp_imported"]
+    for name in ("state.plant.q", "signals.plant_input", "sample.tracking_error"):
+        assert name in info["variables"], name
+    t0, t1, n = info["time"]
+    assert (t0, n) == (0.0, 51) and t1 == pytest.approx(T1, abs=1e-12)
+    s0, s1, m = info["sample_time"]
+    assert (s0, m) == (0.0, 501) and s1 == pytest.approx(T1, abs=1e-12)
+    assert info["q_shape"] == [51, 2] and info["finite"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert info["rmse"] == pytest.approx(metrics["rmse"], rel=1e-12)
+    assert info["metrics"]["rmse"] == metrics["rmse"]
+
+
+def test_run_resolved_config_reloads(arm_run, configs_dir):
+    _, out = arm_run
+    text = (out / "config.toml").read_text()
+    assert "extends" not in text
+    resolved = load_config(out / "config.toml")
+    assert resolved == load_config(configs_dir / "arm_rise.toml", [f"sim.t1={T1}"])
+    assert resolved.sim.t1 == T1
+    assert resolved != load_config(configs_dir / "arm_rise.toml")
+
+
+def test_run_no_figures(configs_dir, tmp_path, arm_run):
+    # Same config and t1 as the module run (after it), so the jitted simulation is reused.
+    out = tmp_path / "bare"
+    args = ["run", str(configs_dir / "arm_rise.toml"), "--set", f"sim.t1={T1}"]
+    result = invoke(args + ["--out", str(out), "--quiet", "--no-figures"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "metrics.json", "trajectory.nc"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    first = json.loads((arm_run[1] / "metrics.json").read_text())
+    assert metrics["rmse"] == first["rmse"]  # deterministic
+    assert metrics["final_critic_weights"] == first["final_critic_weights"]
+
+
+# --- bad configs through the CLI ----------------------------------------------------------
+
+
+def assert_clean_failure(result, expected_message):
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exc_info)
+    assert isinstance(result.exception, SystemExit), result.exc_info
+    assert result.stdout == ""
+    assert "Traceback" not in result.output
+    assert result.stderr.endswith("\n")
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ")
+    assert lines[0] == f"error: {expected_message}"
+
+
+def expected_error(path, overrides=()):
+    with pytest.raises(ConfigError) as info:
+        load_config(path, list(overrides))
+    return str(info.value)
+
+
+@pytest.mark.parametrize("file, overrides, key, mentions", BAD_OVERRIDE_PARAMS)
+def test_cli_bad_override_exits_2(configs_dir, tmp_path, file, overrides, key, mentions):
+    path = configs_dir / file
+    args = ["run", str(path)]
+    for item in overrides:
+        args += ["--set", item]
+    result = invoke(args + ["--out", str(tmp_path / "out"), "--quiet"])
+    assert_clean_failure(result, expected_error(path, overrides))
+    assert result.stderr.startswith(f"error: {key}")
+    assert not (tmp_path / "out").exists()  # nothing written for a bad config
+
+
+@pytest.mark.parametrize("case", BAD_FILES)
+def test_cli_bad_file_exits_2(tmp_path, case):
+    path, key = write_bad_file(case, tmp_path)
+    result = invoke(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"])
+    assert_clean_failure(result, expected_error(path))
+    assert result.stderr.startswith(f"error: {key}")
+    assert not (tmp_path / "out").exists()
+
+
+def test_real_process_bad_config_exits_2(configs_dir, tmp_path):
+    """The real interpreter, not CliRunner: exit status 2 and no traceback on stderr."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "robust_adp.cli", "run", str(configs_dir / "arm_rise.toml")]
+        + ["--set", "learner.kc=-1", "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "ROBUST_ADP_CACHE": ""},
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == ""
+    assert proc.stderr == "error: learner.kc: Input should be greater than 0\n"
+
+
+def test_version():
+    result = invoke(["--version"])
+    assert result.exit_code == 0
+    assert "0.1.0" in result.output
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_reproduce(request, configs_dir, tmp_path):
+    """All four thesis configs, 35 s each (~1-2 min): only when slow tests are selected."""
+    out = tmp_path / "reproduce"
+    result = invoke(["reproduce", "--configs", str(configs_dir), "--out", str(out), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert (out / "table.txt").is_file() and (out / "table.json").is_file()
+    rows = json.loads((out / "table.json").read_text())
+    runs = ("rise", "tv_rise", "rise_printed", "tv_rise_printed")
+    assert {row["run"] for row in rows} == set(runs)
+    for run in runs:
+        metrics = json.loads((out / run / "metrics.json").read_text())
+        assert metrics["status"] == "ok" and metrics["t_final"] == 35.0
+        assert all(math.isfinite(metrics[k]) for k in ("rmse", "energy"))
+    for row in rows:
+        assert math.isfinite(row["ours"])

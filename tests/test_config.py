@@ -1,0 +1,525 @@
+"""The config layer: shipped configs, one-line validation errors, overrides, `extends`, builder.
+
+Nothing here simulates; every test runs in well under a second.
+"""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from robust_adp import controllers, learning
+from robust_adp._closed_loop import ClosedLoop
+from robust_adp.config import (
+    ConfigError,
+    StudyConfig,
+    apply_overrides,
+    build_loop,
+    load_config,
+    read_raw,
+    validate,
+)
+from robust_adp.config import _schema as schema
+
+SHIPPED = (
+    "arm_rise.toml",
+    "arm_tv_rise.toml",
+    "arm_rise_printed.toml",
+    "arm_tv_rise_printed.toml",
+)
+
+# The arm_rise.toml values the builder tests check against.
+ARM_Q = np.array(
+    [
+        [40.0, 2.0, -4.0, 4.0],
+        [2.0, 40.0, 4.0, -6.0],
+        [-4.0, 4.0, 4.0, 0.0],
+        [4.0, -6.0, 0.0, 4.0],
+    ]
+)
+ARM_COVARIANCE0 = [100.0, 300.0, 300.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+EYE3 = "[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]"
+
+
+def diff_paths(a, b, prefix=""):
+    """Dotted paths (list indices included) where two plain dump trees differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = set()
+        for key in a.keys() | b.keys():
+            out |= diff_paths(a.get(key), b.get(key), f"{prefix}{key}.")
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        out = set()
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            out |= diff_paths(x, y, f"{prefix}{i}.")
+        return out
+    return set() if a == b else {prefix.rstrip(".")}
+
+
+def assert_one_line_naming(error: ConfigError, key: str, mentions=()):
+    message = str(error)
+    assert message, "empty ConfigError message"
+    assert "\n" not in message and "\r" not in message, f"not one line: {message!r}"
+    assert "Traceback" not in message
+    assert message.startswith(key), f"{message!r} does not name {key!r} first"
+    for word in mentions:
+        assert word in message, f"{message!r} does not mention {word!r}"
+
+
+# --- shipped configs ----------------------------------------------------------------------
+
+
+def test_the_four_thesis_configs_are_shipped(configs_dir):
+    assert {p.name for p in configs_dir.glob("*.toml")} >= set(SHIPPED)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_config_loads_and_builds(configs_dir, name):
+    config = load_config(configs_dir / name)
+    assert isinstance(config, StudyConfig)
+    assert config.study == "arm"
+    assert config.description
+    assert (config.sim.t0, config.sim.t1) == (0.0, 35.0)
+    loop = build_loop(config)
+    assert isinstance(loop, ClosedLoop)
+    assert isinstance(loop.learner, learning.ActorCritic)
+    expected = controllers.TimeVaryingRISE if "tv_rise" in name else controllers.RISE
+    assert isinstance(loop.controller, expected)
+    # The raw file and the validated config agree: load_config is read_raw + validate.
+    assert validate(read_raw(configs_dir / name)) == config
+
+
+def test_tv_rise_inherits_learner_and_swaps_controller(configs_dir):
+    rise = load_config(configs_dir / "arm_rise.toml")
+    tv = load_config(configs_dir / "arm_tv_rise.toml")
+    assert tv.learner == rise.learner
+    assert isinstance(rise.controller, schema.RISEConfig)
+    assert isinstance(tv.controller, schema.TimeVaryingRISEConfig)
+    assert tv.controller.alpha_argument == "integral"
+    # Only the controller (replaced, not merged: its kind changed) and the description differ.
+    changed = {p.split(".")[0] for p in diff_paths(rise.model_dump(), tv.model_dump())}
+    assert changed == {"controller", "description"}
+    raw = read_raw(configs_dir / "arm_tv_rise.toml")
+    assert raw["controller"]["kind"] == "tv_rise"
+    assert "ks" not in raw["controller"] and "alpha" not in raw["controller"]
+    assert "extends" not in raw
+
+
+@pytest.mark.parametrize(
+    "default, printed, extra",
+    [
+        ("arm_rise.toml", "arm_rise_printed.toml", set()),
+        ("arm_tv_rise.toml", "arm_tv_rise_printed.toml", {"controller.alpha_argument"}),
+    ],
+)
+def test_printed_variants_differ_exactly_in_the_printed_readings(
+    configs_dir, default, printed, extra
+):
+    a = load_config(configs_dir / default)
+    b = load_config(configs_dir / printed)
+    expected = {"description", "error_system.a1.1.1", "learner.actor_factor"} | extra
+    assert diff_paths(a.model_dump(), b.model_dump()) == expected
+    assert a.error_system.a1[1][1] == 10.4 and b.error_system.a1[1][1] == 10.6
+    assert a.learner.actor_factor == 1.0 and b.learner.actor_factor == 0.5
+    if extra:
+        assert a.controller.alpha_argument == "integral"
+        assert b.controller.alpha_argument == "error"
+
+
+# --- bad configs --------------------------------------------------------------------------
+
+# (id, config file, overrides, key the message starts with, words it must also mention).
+# Shared with test_cli.py, which pushes the same cases through `robust-adp run`.
+# fmt: off
+BAD_OVERRIDES = [
+    ("unknown-top-level-key", "arm_rise.toml", ["bogus=1"], "bogus", ["unknown key"]),
+    ("unknown-key-in-table", "arm_rise.toml", ["controller.bogus=1"], "controller.bogus",
+     ["unknown key"]),
+    ("unknown-key-in-sim", "arm_rise.toml", ["sim.t2=1"], "sim.t2", ["unknown key"]),
+    ("unknown-learner-kind", "arm_rise.toml", ["learner.kind='bogus'"], "learner", ["bogus"]),
+    ("unknown-controller-kind", "arm_rise.toml", ["controller.kind='bogus'"], "controller",
+     ["bogus"]),
+    ("unknown-plant-kind", "arm_rise.toml", ["plant.kind='bogus'"], "plant.kind", []),
+    ("unknown-solver", "arm_rise.toml", ["sim.solver='bogus'"], "sim.solver", []),
+    ("unknown-alpha-argument", "arm_tv_rise.toml", ["controller.alpha_argument='s'"],
+     "controller.alpha_argument", []),
+    ("initial-q-length-3", "arm_rise.toml", ["initial.q=[0.5, 0.0, 0.0]"], "initial.q",
+     ["2 entries", "got 3"]),
+    ("Q-not-4x4", "arm_rise.toml", [f"learner.Q={EYE3}"], "learner.Q", ["4x4"]),
+    ("Q-ragged", "arm_rise.toml", ["learner.Q=[[1.0, 0.0], [0.0]]"], "learner.Q", []),
+    ("R-3x3", "arm_rise.toml", [f"learner.R={EYE3}"], "learner.R", ["2"]),
+    ("critic-weights0-length-7", "arm_rise.toml",
+     ["learner.critic_weights0=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"], "learner",
+     ["critic_weights0"]),
+    ("all-weights-length-7", "arm_rise.toml",
+     [f"learner.{k}=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"
+      for k in ("critic_weights0", "actor_weights0", "covariance0", "ideal_weights")],
+     "learner.critic_weights0", ["8 entries"]),
+    ("a1-not-square", "arm_rise.toml", ["error_system.a1=[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]"],
+     "error_system.a1", ["square"]),
+    ("a1-not-positive", "arm_rise.toml", ["error_system.a1=[[-1.0, 0.0], [0.0, 1.0]]"],
+     "error_system.a1", ["positive"]),
+    ("Q-not-symmetric", "arm_rise.toml", ["learner.Q.0.1=3"], "learner.Q", ["symmetric"]),
+    ("Q-not-positive-definite", "arm_rise.toml", ["learner.Q.0.0=-40"], "learner.Q",
+     ["positive definite"]),
+    ("R-not-positive-definite", "arm_rise.toml", ["learner.R.1.1=0"], "learner.R",
+     ["positive definite"]),
+    ("R-negative-definite", "arm_rise.toml", ["learner.R=[[-1.0, 0.0], [0.0, -1.0]]"],
+     "learner.R", ["positive definite"]),
+    ("covariance0-negative", "arm_rise.toml", ["learner.covariance0.0=-1"],
+     "learner.covariance0", ["positive"]),
+    ("kc-negative", "arm_rise.toml", ["learner.kc=-800"], "learner.kc", ["greater than 0"]),
+    ("kc-zero", "arm_rise.toml", ["learner.kc=0"], "learner.kc", ["greater than 0"]),
+    ("ks-entry-negative", "arm_rise.toml", ["controller.ks.1=-210"], "controller.ks",
+     ["positive"]),
+    ("alpha-entry-zero", "arm_rise.toml", ["controller.alpha.0=0"], "controller.alpha",
+     ["positive"]),
+    ("beta-negative", "arm_rise.toml", ["controller.beta=-5"], "controller.beta", []),
+    ("ka1-negative", "arm_rise.toml", ["learner.ka1=-0.02"], "learner.ka1", []),
+    ("tv-gamma1-negative", "arm_tv_rise.toml", ["controller.gamma1=-0.96"],
+     "controller.gamma1", []),
+    ("tv-ks0-entry-negative", "arm_tv_rise.toml", ["controller.ks0.0=-200"],
+     "controller.ks0", ["positive"]),
+    ("t1-nan", "arm_rise.toml", ["sim.t1=nan"], "sim.t1", ["finite"]),
+    ("t1-NaN-not-toml", "arm_rise.toml", ["sim.t1=NaN"], "sim.t1", ["finite"]),
+    ("kc-nan", "arm_rise.toml", ["learner.kc=nan"], "learner.kc", ["finite"]),
+    ("t1-inf", "arm_rise.toml", ["sim.t1=inf"], "sim.t1", ["finite"]),
+    ("kc-minus-inf", "arm_rise.toml", ["learner.kc=-inf"], "learner.kc", ["finite"]),
+    ("Q-entry-nan", "arm_rise.toml", ["learner.Q.0.0=nan"], "learner.Q", ["finite"]),
+    ("zeta-entry-inf", "arm_rise.toml", ["plant.zeta.0=inf"], "plant.zeta", ["finite"]),
+    ("t1-not-a-number", "arm_rise.toml", ["sim.t1='soon'"], "sim.t1", []),
+    ("t1-zero", "arm_rise.toml", ["sim.t1=0"], "sim.t1", []),
+    ("t1-before-t0", "arm_rise.toml", ["sim.t0=40"], "sim", ["t1 must be greater than t0"]),
+    ("t1-equals-t0", "arm_rise.toml", ["sim.t0=35"], "sim", ["t1 must be greater than t0"]),
+    ("sample-dt-not-dividing", "arm_rise.toml", ["sim.sample_dt=0.3"], "sim", ["sample_dt"]),
+    ("output-dt-not-dividing", "arm_rise.toml", ["sim.output_dt=0.3"], "sim", ["output_dt"]),
+    ("fixed-step-without-dt", "arm_rise.toml", ["sim.adaptive=false"], "sim", ["dt"]),
+    ("reset-without-phi", "arm_rise.toml", ["learner.covariance_policy='reset'"], "learner",
+     ["phi0", "phi1"]),
+    ("reset-without-phi1", "arm_rise.toml",
+     ["learner.covariance_policy='reset'", "learner.phi0=10"], "learner", ["phi1"]),
+    ("phi1-above-phi0", "arm_rise.toml",
+     ["learner.covariance_policy='reset'", "learner.phi0=1", "learner.phi1=2"], "learner",
+     ["phi1", "phi0"]),
+    ("phi1-equals-phi0", "arm_rise.toml",
+     ["learner.covariance_policy='reset'", "learner.phi0=1", "learner.phi1=1"], "learner",
+     ["phi1", "phi0"]),
+    ("Q-on-unknown-block", "arm_rise.toml", ["learner.Q_on=['e1', 'x']"], "learner.Q_on",
+     ["'x'"]),
+    ("zeta-not-positive-definite", "arm_rise.toml", ["plant.zeta.2=-1"], "plant.zeta", []),
+    ("set-without-equals", "arm_rise.toml", ["sim.t1"], "--set", ["sim.t1"]),
+    ("set-index-out-of-range", "arm_rise.toml", ["learner.Q.9.0=1"], "--set", ["learner.Q"]),
+    ("set-index-not-a-number", "arm_rise.toml", ["learner.Q.x.0=1"], "--set", ["learner.Q"]),
+]
+# fmt: on
+
+BAD_OVERRIDE_PARAMS = [pytest.param(*case[1:], id=case[0]) for case in BAD_OVERRIDES]
+
+
+def write_bad_file(case: str, directory):
+    """A bad config file for `case`; returns (path, key the message starts with)."""
+    if case == "nonexistent-file":
+        return directory / "missing.toml", str(directory / "missing.toml")
+    if case == "invalid-toml":
+        path = directory / "invalid.toml"
+        path.write_text('study = "arm"\nq = [1.0,\n')
+        return path, str(path)
+    if case == "extends-cycle":
+        a, b = directory / "a.toml", directory / "b.toml"
+        a.write_text('extends = "b.toml"\nstudy = "arm"\n')
+        b.write_text('extends = "a.toml"\n')
+        return a, str(a)
+    if case == "extends-itself":
+        path = directory / "self.toml"
+        path.write_text('extends = "self.toml"\n')
+        return path, str(path)
+    if case == "extends-missing-parent":
+        path = directory / "orphan.toml"
+        path.write_text('extends = "nowhere.toml"\n')
+        return path, str(directory / "nowhere.toml")
+    if case == "extends-not-a-string":
+        path = directory / "number.toml"
+        path.write_text("extends = 3\n")
+        return path, str(path)
+    if case == "missing-table":
+        path = directory / "empty.toml"
+        path.write_text('study = "arm"\n')
+        return path, "plant"
+    raise KeyError(case)
+
+
+BAD_FILES = [
+    "nonexistent-file",
+    "invalid-toml",
+    "extends-cycle",
+    "extends-itself",
+    "extends-missing-parent",
+    "extends-not-a-string",
+    "missing-table",
+]
+
+
+@pytest.mark.parametrize("file, overrides, key, mentions", BAD_OVERRIDE_PARAMS)
+def test_bad_override_raises_one_line_naming_the_key(configs_dir, file, overrides, key, mentions):
+    with pytest.raises(ConfigError) as info:
+        load_config(configs_dir / file, overrides)
+    assert_one_line_naming(info.value, key, mentions)
+
+
+@pytest.mark.parametrize("case", BAD_FILES)
+def test_bad_file_raises_one_line_naming_the_file(tmp_path, case):
+    path, key = write_bad_file(case, tmp_path)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert_one_line_naming(info.value, key)
+
+
+def test_cycle_message_says_cycle(tmp_path):
+    path, _ = write_bad_file("extends-cycle", tmp_path)
+    with pytest.raises(ConfigError, match="cycle"):
+        read_raw(path)
+
+
+def test_config_error_is_a_value_error():
+    assert issubclass(ConfigError, ValueError)
+
+
+def test_validation_error_is_not_chained(configs_dir):
+    """`from None`: the pydantic traceback stays out of the way."""
+    with pytest.raises(ConfigError) as info:
+        load_config(configs_dir / "arm_rise.toml", ["learner.kc=-1"])
+    assert info.value.__cause__ is None and info.value.__suppress_context__
+
+
+# Once-found bugs, kept as regression tests.
+
+
+@pytest.mark.parametrize("beta", ["[-5.0, 5.0]", "[0.0, 0.0]"])
+def test_beta_vector_must_be_positive(configs_dir, beta):
+    with pytest.raises(ConfigError) as info:
+        load_config(configs_dir / "arm_rise.toml", [f"controller.beta={beta}"])
+    assert_one_line_naming(info.value, "controller.beta")
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("controller.beta=-5", "controller.beta:"),
+        ("learner.covariance0.0=nan", "learner.covariance0"),
+    ],
+)
+def test_union_keys_are_clean(configs_dir, override, key):
+    with pytest.raises(ConfigError) as info:
+        load_config(configs_dir / "arm_rise.toml", [override])
+    message = str(info.value)
+    assert message.startswith(key)
+    assert "constrained-float" not in message and "list[" not in message
+
+
+def test_override_through_a_scalar_is_a_config_error(configs_dir):
+    with pytest.raises(ConfigError) as info:
+        load_config(configs_dir / "arm_rise.toml", ["sim.t1.x=1"])
+    assert_one_line_naming(info.value, "--set", ["sim.t1"])
+
+
+@pytest.mark.parametrize("case", ["not-utf8", "extends-a-directory"])
+def test_unreadable_file_is_a_config_error(tmp_path, case):
+    path = tmp_path / "bad.toml"
+    if case == "not-utf8":
+        path.write_bytes(b'study = "arm"\n# \xff\xfe\n')
+    else:
+        (tmp_path / "parent").mkdir()
+        path.write_text('extends = "parent"\n')
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert "\n" not in str(info.value)
+
+
+# --- overrides ----------------------------------------------------------------------------
+
+
+def test_override_sets_a_float(configs_dir):
+    config = load_config(configs_dir / "arm_rise.toml", ["sim.t1=60"])
+    assert config.sim.t1 == 60.0
+    assert isinstance(config.sim.t1, float)
+
+
+def test_override_list_index(configs_dir):
+    config = load_config(configs_dir / "arm_rise.toml", ["learner.Q.0.1=3", "learner.Q.1.0=3"])
+    expected = ARM_Q.copy()
+    expected[0, 1] = expected[1, 0] = 3.0
+    np.testing.assert_array_equal(config.learner.Q, expected)
+    config = load_config(configs_dir / "arm_rise.toml", ["initial.q.1=-0.25"])
+    assert config.initial.q == [0.5, -0.25]
+
+
+def test_override_whole_array_string_and_bool(configs_dir):
+    config = load_config(
+        configs_dir / "arm_rise.toml",
+        [
+            "controller.beta=[4.0, 6.0]",
+            "sim.solver=dopri5",  # not TOML: taken as a bare string
+            "sim.adaptive=false",
+            "sim.dt=1e-3",
+            'description="a b = c"',  # only the first '=' splits
+        ],
+    )
+    assert config.controller.beta == [4.0, 6.0]
+    assert config.sim.solver == "dopri5"
+    assert config.sim.adaptive is False and config.sim.dt == 1e-3
+    assert config.description == "a b = c"
+
+
+def test_override_later_wins_and_creates_tables(configs_dir):
+    config = load_config(
+        configs_dir / "arm_rise.toml",
+        [
+            "sim.t1=10",
+            "sim.t1=20",
+            "model.kind='two_link_arm'",
+            "model.zeta=[6.0, 1.0, 1.0, 1.2, 9.81]",
+        ],
+    )
+    assert config.sim.t1 == 20.0
+    assert config.model is not None and config.model.zeta[0] == 6.0
+    assert config.plant.zeta[0] == 5.0
+
+
+def test_override_does_not_mutate_raw(configs_dir):
+    raw = read_raw(configs_dir / "arm_rise.toml")
+    updated = apply_overrides(raw, ["sim.t1=60", "learner.Q.0.1=3"])
+    assert raw["sim"]["t1"] == 35.0 and raw["learner"]["Q"][0][1] == 2.0
+    assert updated["sim"]["t1"] == 60 and updated["learner"]["Q"][0][1] == 3
+
+
+def test_override_without_equals_errors(configs_dir):
+    with pytest.raises(ConfigError, match="expected dotted.key=value") as info:
+        apply_overrides(read_raw(configs_dir / "arm_rise.toml"), ["sim.t1"])
+    assert "\n" not in str(info.value)
+    with pytest.raises(ConfigError):
+        load_config(configs_dir / "arm_rise.toml", ["sim.t1=1", "learner"])
+
+
+def test_nan_override_parses_to_nan():
+    raw = apply_overrides({"a": {"b": 1.0}}, ["a.b=nan", "a.c=NaN", "a.d=inf"])
+    assert math.isnan(raw["a"]["b"]) and math.isnan(raw["a"]["c"])
+    assert raw["a"]["d"] == math.inf
+
+
+# --- extends ------------------------------------------------------------------------------
+
+
+def test_extends_merges_tables_and_resolves_absolute_parent(configs_dir, tmp_path):
+    child = tmp_path / "child.toml"
+    child.write_text(
+        f'extends = "{(configs_dir / "arm_rise.toml").as_posix()}"\n'
+        "[sim]\nt1 = 5.0\n"
+        "[learner]\nkc = 400.0\n"
+    )
+    config = load_config(child)
+    base = load_config(configs_dir / "arm_rise.toml")
+    assert config.sim.t1 == 5.0 and config.learner.kc == 400.0
+    assert diff_paths(base.model_dump(), config.model_dump()) == {"sim.t1", "learner.kc"}
+
+
+def test_extends_kind_change_replaces_table(configs_dir, tmp_path):
+    (tmp_path / "base.toml").write_text((configs_dir / "arm_rise.toml").read_text())
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "base.toml"\n[controller]\nkind = "none"\n')
+    config = load_config(child)
+    assert isinstance(config.controller, schema.NoControllerConfig)
+    # Same kind: merged, so the parent's other keys survive.
+    child.write_text('extends = "base.toml"\n[controller]\nkind = "rise"\nbeta = 7.0\n')
+    config = load_config(child)
+    assert config.controller.beta == 7.0 and config.controller.ks == [210.0, 210.0]
+
+
+def test_extends_chain_of_three(configs_dir, tmp_path):
+    child = tmp_path / "grandchild.toml"
+    child.write_text(
+        f'extends = "{(configs_dir / "arm_tv_rise_printed.toml").as_posix()}"\n'
+        "[controller]\ngamma1 = 0.5\n"
+    )
+    config = load_config(child)
+    assert config.controller.gamma1 == 0.5
+    assert config.controller.alpha_argument == "error"  # from the printed child
+    assert config.learner.actor_factor == 0.5
+    assert config.learner.kc == 800.0  # from arm_rise.toml
+
+
+# --- builder ------------------------------------------------------------------------------
+
+
+def test_builder_state_weight_and_covariance(configs_dir):
+    loop = build_loop(load_config(configs_dir / "arm_rise.toml"))
+    learner = loop.learner
+    expected = np.zeros((6, 6))
+    expected[:4, :4] = ARM_Q
+    assert learner.state_weight.shape == (6, 6)
+    np.testing.assert_array_equal(learner.state_weight, expected)
+    np.testing.assert_array_equal(learner.covariance0, np.diag(ARM_COVARIANCE0))
+    np.testing.assert_array_equal(learner.control_weight, 0.25 * np.eye(2))
+    assert learner.covariance0.shape == (8, 8)
+    assert isinstance(learner.covariance_policy, learning.NoCovarianceReset)
+
+
+def test_builder_arrays_are_float64(configs_dir):
+    loop = build_loop(load_config(configs_dir / "arm_tv_rise.toml"))
+    leaves = jax.tree.leaves(eqx.filter(loop, eqx.is_array))
+    assert leaves
+    for leaf in leaves:
+        assert isinstance(leaf, jax.Array)
+        if jnp.issubdtype(leaf.dtype, jnp.inexact):
+            assert leaf.dtype == jnp.float64, leaf
+    assert loop.learner.state_weight.dtype == jnp.float64
+    assert loop.learner.covariance0.dtype == jnp.float64
+    assert loop.initial_plant_state.q.dtype == jnp.float64
+
+
+def test_builder_controllers(configs_dir):
+    rise = build_loop(load_config(configs_dir / "arm_rise.toml")).controller
+    np.testing.assert_array_equal(rise.beta, [5.0, 5.0])  # scalar beta broadcast per joint
+    np.testing.assert_array_equal(rise.ks, [210.0, 210.0])
+    assert float(rise.subtract_initial) == 1.0
+    tv = build_loop(load_config(configs_dir / "arm_tv_rise.toml")).controller
+    tv_printed = build_loop(load_config(configs_dir / "arm_tv_rise_printed.toml")).controller
+    assert float(tv.alpha_on_integral) == 1.0
+    assert float(tv_printed.alpha_on_integral) == 0.0
+    printed = build_loop(load_config(configs_dir / "arm_rise_printed.toml"))
+    assert float(printed.learner.actor_factor) == 0.5
+    assert float(printed.error_system.a1[1, 1]) == 10.6
+
+
+def test_builder_options(configs_dir):
+    config = load_config(
+        configs_dir / "arm_rise.toml",
+        [
+            "learner.Q_on=['s']",
+            "learner.Q=[[2.0, 0.5], [0.5, 3.0]]",
+            f"learner.covariance0={np.diag(np.arange(1.0, 9.0)).tolist()}",
+            "learner.covariance_policy='reset'",
+            "learner.phi0=100",
+            "learner.phi1=1",
+        ],
+    )
+    learner = build_loop(config).learner
+    expected = np.zeros((6, 6))
+    expected[2:4, 2:4] = [[2.0, 0.5], [0.5, 3.0]]
+    np.testing.assert_array_equal(learner.state_weight, expected)
+    np.testing.assert_array_equal(learner.covariance0, np.diag(np.arange(1.0, 9.0)))
+    assert isinstance(learner.covariance_policy, learning.CovarianceReset)
+
+
+def test_no_learner_no_controller_builds(configs_dir, tmp_path):
+    child = tmp_path / "bare.toml"
+    child.write_text(
+        f'extends = "{(configs_dir / "arm_rise.toml").as_posix()}"\n'
+        '[learner]\nkind = "none"\n[controller]\nkind = "none"\n'
+        '[probing]\nkind = "none"\n[disturbance]\nkind = "zero"\n'
+    )
+    loop = build_loop(load_config(child))
+    assert isinstance(loop.learner, learning.NoLearner)
+    assert isinstance(loop.controller, controllers.NoRobustControl)

@@ -1,0 +1,73 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from robust_adp import controllers
+
+
+def piecewise(x, k0, gamma, delta):
+    """(2.30)/(2.31) written with the thesis's two branches."""
+    return np.where(np.abs(x) > delta, k0 * np.abs(x) ** (gamma - 1), k0 * delta ** (gamma - 1))
+
+
+TV = controllers.TimeVaryingRISE(
+    ks0=[200.0, 200.0], gamma1=0.96, delta1=0.05, alpha0=[5.0, 80.0], gamma2=1.6, delta2=2.81,
+    beta=[5.0, 5.0],
+)
+
+
+@pytest.mark.parametrize("x", [-3.0, -0.06, -0.05, -0.01, 0.0, 0.02, 0.05, 0.051, 2.0, 30.0])
+def test_proportional_gain_matches_2_30_on_both_sides_of_delta1(x):
+    ours = TV.proportional_gain(jnp.array([x, x]))
+    np.testing.assert_allclose(ours, piecewise(np.array([x, x]), 200.0, 0.96, 0.05), rtol=1e-14)
+
+
+@pytest.mark.parametrize("x", [-10.0, -2.82, -2.81, -1.0, 0.0, 1.0, 2.81, 2.82, 10.0])
+def test_integral_gain_matches_2_31_on_both_sides_of_delta2(x):
+    ours = TV.integral_gain(jnp.array([x, x]))
+    expected = piecewise(np.array([x, x]), np.array([5.0, 80.0]), 1.6, 2.81)
+    np.testing.assert_allclose(ours, expected, rtol=1e-14)
+
+
+def test_gains_are_continuous_at_the_thresholds():
+    for delta, fn in ((0.05, TV.proportional_gain), (2.81, TV.integral_gain)):
+        below, above = fn(jnp.full(2, delta * (1 - 1e-12))), fn(jnp.full(2, delta * (1 + 1e-12)))
+        np.testing.assert_allclose(below, above, rtol=1e-9)
+
+
+def test_rise_estimate_starts_at_zero_and_integrates_sign():
+    rise = controllers.RISE(ks=[210.0, 210.0], alpha=[9.3, 149.0], beta=[5.0, 5.0])
+    s0 = jnp.array([2.0, -1.0])
+    state = rise.init(s0)
+    estimate, derivative = rise(0.0, s0, state)
+    np.testing.assert_allclose(estimate, 0.0)
+    np.testing.assert_allclose(derivative.rho, 211 * jnp.array([9.3, 149.0]) * s0 + 5 * jnp.sign(s0))
+    without = controllers.RISE(ks=[210.0, 210.0], alpha=[9.3, 149.0], beta=[5.0, 5.0],
+                               subtract_initial=0.0)
+    np.testing.assert_allclose(without(0.0, s0, state)[0], 211 * s0)
+
+
+def test_time_varying_rise_estimate_and_alpha_argument():
+    s0 = jnp.array([0.5, -4.0])
+    state = TV.init(s0)
+    np.testing.assert_allclose(TV(0.0, s0, state)[0], 0.0, atol=1e-12)
+    s = jnp.array([3.0, 0.01])
+    state = controllers.TimeVaryingRISEState(
+        rho=jnp.zeros(2), feedback_integral=jnp.array([4.0, -0.5]), feedback0=s0
+    )
+    _, on_integral = TV(0.0, s, state)
+    printed = controllers.TimeVaryingRISE(**{**TV.__dict__, "alpha_on_integral": 0.0})
+    _, on_error = printed(0.0, s, state)
+    a_int = piecewise(np.array([4.0, -0.5]), np.array([5.0, 80.0]), 1.6, 2.81)
+    a_err = piecewise(np.asarray(s), np.array([5.0, 80.0]), 1.6, 2.81)
+    np.testing.assert_allclose(on_integral.rho, 201 * a_int * s + 5 * np.sign(s), rtol=1e-13)
+    np.testing.assert_allclose(on_error.rho, 201 * a_err * s + 5 * np.sign(s), rtol=1e-13)
+    np.testing.assert_array_equal(on_integral.feedback_integral, s)
+
+
+def test_smoothed_sign_has_gradient_and_exact_sign_does_not():
+    smooth = jax.grad(lambda x: controllers.sign(x, jnp.array(0.1)))(0.05)
+    exact = jax.grad(lambda x: controllers.sign(x, jnp.array(0.0)))(0.05)
+    assert float(smooth) == pytest.approx(10 * (1 - np.tanh(0.5) ** 2))
+    assert float(exact) == 0.0

@@ -1,0 +1,114 @@
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+import robust_adp as radp
+from robust_adp import learning, metrics
+
+from . import _arm
+from . import scipy_reference as ref
+
+
+def random_augmented_states(count: int, seed: int = 0):
+    keys = jr.split(jr.key(seed), 3)
+    e1 = jr.normal(keys[0], (count, 2))
+    s = jr.normal(keys[1], (count, 2)) * 3
+    q_ref = jr.uniform(keys[2], (count, 2), minval=-3, maxval=3)
+    return e1, s, q_ref
+
+
+def hjb_residuals(loop, weights, count=64):
+    e1, s, q_ref = random_augmented_states(count)
+
+    def one(e1, s, q_ref):
+        signals = _arm.signals_at(loop, e1, s, q_ref)
+        return loop.learner.bellman_error(signals, weights, weights)[0], e1, s
+
+    return jax.vmap(one)(e1, s, q_ref)
+
+
+def test_known_solution_solves_the_hjb_with_the_resolved_readings():
+    delta, _, _ = hjb_residuals(_arm.loop("arm_rise"), _arm.W_STAR)
+    assert float(jnp.max(jnp.abs(delta))) < 1e-8
+
+
+def test_printed_a1_leaves_the_residual_the_design_notes_derive():
+    loop = _arm.loop("arm_rise", "error_system.a1=[[15.6, 10.6], [10.6, 10.6]]")
+    delta, e1, _ = hjb_residuals(loop, _arm.W_STAR)
+    expected = 0.8 * e1[:, 0] * e1[:, 1] - 1.2 * e1[:, 1] ** 2
+    assert float(jnp.max(jnp.abs(delta))) > 1e-2
+    np.testing.assert_allclose(delta, expected, atol=1e-9)
+
+
+def test_printed_actor_factor_leaves_half_the_squared_sliding_variable():
+    loop = _arm.loop("arm_rise", "learner.actor_factor=0.5")
+    delta, _, s = hjb_residuals(loop, _arm.W_STAR)
+    np.testing.assert_allclose(delta, 0.5 * jnp.sum(s**2, axis=1), atol=1e-9)
+
+
+def test_bellman_error_matches_independent_implementation():
+    loop = _arm.loop("arm_rise")
+    e1, s, q_ref = random_augmented_states(8, seed=3)
+    weights = jnp.linspace(-1, 2, 8)
+    for i in range(8):
+        signals = _arm.signals_at(loop, e1[i], s[i], q_ref[i])
+        ours = loop.learner.bellman_error(signals, weights, weights)[0]
+        x = np.concatenate([e1[i], s[i], q_ref[i]])
+        theirs = ref.arm_hjb_residual(x, np.asarray(weights))
+        np.testing.assert_allclose(ours, theirs, rtol=1e-11, atol=1e-11)
+
+
+def test_basis_jacobian_against_finite_differences():
+    basis = learning.ThesisArmBasis()
+    x = jnp.array([0.3, -0.7, 1.1, 0.4, -2.0, 0.9])
+    h = 1e-6
+    columns = [
+        (basis(x + h * jnp.eye(6)[k]) - basis(x - h * jnp.eye(6)[k])) / (2 * h) for k in range(6)
+    ]
+    np.testing.assert_allclose(basis.jacobian(x), jnp.stack(columns, axis=1), atol=1e-8)
+    # The cos q2 terms make the e1_2 and q_ref2 columns non-zero for s-terms.
+    assert float(jnp.abs(basis.jacobian(x)[4, 5])) > 0.1
+
+
+def test_table_3_1_weights_give_the_printed_convergence_errors():
+    rise = jnp.array([1.9550, -4.0293, 2.9487, 2.4950, 0.9946, 0.9915, 0.9828, 0.4999])
+    tv_rise = jnp.array([1.9687, -4.0166, 3.0277, 2.4987, 0.9996, 0.9998, 0.9996, 0.4991])
+    assert float(metrics.weight_error(rise, _arm.W_STAR)) == pytest.approx(0.0771, abs=5e-5)
+    assert float(metrics.weight_error(tv_rise, _arm.W_STAR)) == pytest.approx(0.0450, abs=5e-5)
+
+
+@pytest.mark.parametrize("name", ["arm_rise", "arm_tv_rise"])
+def test_loop_started_at_the_ideal_weights_stays_there(name):
+    ideal = _arm.W_STAR
+    loop = eqx.tree_at(
+        lambda l: (l.learner.critic_weights0, l.learner.actor_weights0),
+        _arm.loop(name),
+        (ideal, ideal),
+    )
+    traj = _arm.simulate(loop, 3.0, settings=_arm.settings(name), output_dt=0.5)
+    weights = traj.states.learner
+    np.testing.assert_allclose(weights.critic_weights, np.broadcast_to(ideal, (7, 8)), atol=1e-8)
+    np.testing.assert_allclose(weights.actor_weights, np.broadcast_to(ideal, (7, 8)), atol=1e-8)
+
+
+def test_covariance_update_keeps_symmetry_and_decreases():
+    loop = _arm.loop("arm_rise")
+    e1, s, q_ref = random_augmented_states(1, seed=5)
+    signals = _arm.signals_at(loop, e1[0], s[0], q_ref[0])
+    out = loop.learner(signals, loop.learner.init())
+    d_lam = out.state_derivative.covariance
+    np.testing.assert_allclose(d_lam, d_lam.T, atol=0)
+    eigenvalues = jnp.linalg.eigvalsh(d_lam)
+    assert float(eigenvalues[-1]) <= 1e-12 * float(jnp.abs(eigenvalues[0]))
+    assert float(eigenvalues[0]) < 0
+
+
+def test_covariance_reset_policy():
+    policy = learning.CovarianceReset(phi0=20.0, phi1=12.0)
+    lam = jnp.diag(jnp.array([15.0, 13.0, 30.0]))
+    assert float(policy.condition(lam)) == pytest.approx(1.0)
+    np.testing.assert_array_equal(policy.reset(lam), 20.0 * jnp.eye(3))
+    assert radp.learning.NoCovarianceReset.has_events is False

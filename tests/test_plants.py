@@ -1,0 +1,62 @@
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+from robust_adp import plants
+
+from . import scipy_reference as ref
+
+ZETA = (5.0, 1.0, 1.0, 1.2, 9.81)
+ARM = plants.TwoLinkArm(zeta=ZETA)
+
+
+@pytest.fixture(scope="module")
+def random_states():
+    key_q, key_dq = jr.split(jr.key(0))
+    return jr.uniform(key_q, (50, 2), minval=-4, maxval=4), jr.normal(key_dq, (50, 2)) * 3
+
+
+def test_mass_matrix_symmetric_positive_definite(random_states):
+    q, _ = random_states
+    m = jax.vmap(ARM.mass_matrix)(q)
+    np.testing.assert_allclose(m, jnp.swapaxes(m, 1, 2), atol=0)
+    assert float(jnp.min(jnp.linalg.eigvalsh(m))) > 0
+
+
+def test_skew_symmetry_of_mdot_minus_2c(random_states):
+    """`s' (M' - 2C) s = 0` (3.2), with `M'` by a JVP along `q'`."""
+    q, dq = random_states
+    s = jr.normal(jr.key(1), q.shape)
+
+    def quadratic_form(q, dq, s):
+        m_dot = jax.jvp(ARM.mass_matrix, (q,), (dq,))[1]
+        return s @ (m_dot - 2 * ARM.coriolis_matrix(q, dq)) @ s
+
+    values = jax.vmap(quadratic_form)(q, dq, s)
+    np.testing.assert_allclose(values, 0, atol=1e-12)
+
+
+def test_matrices_match_independent_implementation(random_states):
+    q, dq = random_states
+    for qi, dqi in zip(np.asarray(q), np.asarray(dq), strict=True):
+        np.testing.assert_allclose(ARM.mass_matrix(qi), ref.arm_M(qi, ZETA), rtol=1e-14)
+        np.testing.assert_allclose(ARM.coriolis_matrix(qi, dqi), ref.arm_C(qi, dqi, ZETA), rtol=1e-14)
+        np.testing.assert_allclose(ARM.gravity(qi), ref.arm_G(qi, ZETA), rtol=1e-14)
+
+
+def test_vector_field_solves_euler_lagrange_equation(random_states):
+    q, dq = random_states
+    tau = jnp.array([3.0, -2.0])
+    d = jnp.array([0.5, 0.1])
+    out = ARM.vector_field(plants.MechanicalState(q[0], dq[0]), tau, d)
+    residual = (
+        ARM.mass_matrix(q[0]) @ out.dq
+        + ARM.coriolis_matrix(q[0], dq[0]) @ dq[0]
+        + ARM.gravity(q[0])
+        + d
+        - tau
+    )
+    np.testing.assert_allclose(residual, 0, atol=1e-12)
+    np.testing.assert_array_equal(out.q, dq[0])

@@ -1,0 +1,179 @@
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import robust_adp as radp
+from robust_adp import learning, metrics
+
+from . import _arm
+from . import scipy_reference as ref
+
+TIGHT = radp.SolverSettings(solver="tsit5", rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "name, options",
+    [
+        ("arm_rise", {"controller": "rise"}),
+        ("arm_tv_rise", {"controller": "tv_rise"}),
+        (
+            "arm_tv_rise_printed",
+            {"controller": "tv_rise", "a1_22": 10.6, "actor_factor": 0.5, "alpha_argument": "s"},
+        ),
+    ],
+)
+def test_agrees_with_independent_scipy_implementation(name, options):
+    """Two seconds of the full loop (the stiff start included) against solve_ivp(DOP853)."""
+    t_eval = np.linspace(0.0, 2.0, 21)
+    theirs = ref.arm_closed_loop(t_eval, **options)
+    traj = _arm.simulate(_arm.loop(name), 2.0, settings=TIGHT, output_dt=0.1)
+    ours = traj.states
+    np.testing.assert_allclose(ours.plant.q, theirs["q"], rtol=1e-6, atol=1e-7)
+    # sgn(s) chatters near s = 0; both integrators resolve it to about 1e-6.
+    np.testing.assert_allclose(ours.plant.dq, theirs["dq"], rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(ours.controller.rho, theirs["rho"], rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(ours.learner.critic_weights, theirs["Wc"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(ours.learner.actor_weights, theirs["Wa"], rtol=1e-5, atol=1e-5)
+    signals = jax.vmap(_arm.loop(name).signals)(traj.ts, ours)
+    np.testing.assert_allclose(signals.plant_input, theirs["tau"], rtol=1e-6, atol=1e-4)
+
+
+@pytest.fixture(scope="module", params=["arm_rise", "arm_tv_rise"])
+def default_and_tight(request):
+    """The shipped config at its tolerances and at tolerances ten times tighter (35 s)."""
+    name = request.param
+    base = _arm.settings(name)
+    tighter = radp.SolverSettings(solver=base.solver, rtol=base.rtol / 10, atol=base.atol / 10)
+    t1 = _arm.config(name).sim.t1
+    loop = _arm.loop(name)
+    return (
+        _arm.simulate(loop, t1, settings=base, output_dt=t1),
+        _arm.simulate(loop, t1, settings=tighter, output_dt=t1),
+    )
+
+
+def test_default_tolerances_are_converged(default_and_tight):
+    coarse, fine = default_and_tight
+    assert coarse.ok and fine.ok
+    for field in ("critic_weights", "actor_weights"):
+        a = getattr(coarse.final_state.learner, field)
+        b = getattr(fine.final_state.learner, field)
+        assert float(jnp.max(jnp.abs(a - b))) < 1e-3
+    for metric, samples in ((metrics.rmse, "tracking_error"), (metrics.energy, "plant_input")):
+        a, b = metric(getattr(coarse, samples)), metric(getattr(fine, samples))
+        assert abs(float(a - b)) < 1e-3 * abs(float(b))
+
+
+@pytest.mark.slow
+def test_fixed_step_rk4_converges_only_below_the_stability_limit():
+    """DESIGN.md: RK4 at 1 ms gets the learned weights wrong; at 0.125 ms it agrees."""
+    loop = _arm.loop("arm_rise")
+    reference = _arm.simulate(loop, 35.0, settings=_arm.settings("arm_rise"), output_dt=35.0)
+    w_ref = reference.final_state.learner.critic_weights
+    errors = {}
+    for dt in (1e-3, 1.25e-4):
+        settings = radp.SolverSettings(solver="rk4", adaptive=False, dt=dt)
+        traj = _arm.simulate(loop, 35.0, settings=settings, output_dt=35.0)
+        errors[dt] = float(jnp.max(jnp.abs(traj.final_state.learner.critic_weights - w_ref)))
+    assert errors[1.25e-4] < 1e-3
+    assert errors[1e-3] > 10 * errors[1.25e-4]
+
+
+def test_vmap_over_gains_equals_single_runs():
+    loops = [_arm.loop("arm_rise", f"controller.ks=[{k}, {k}]") for k in (150.0, 210.0, 260.0)]
+    batched = jax.tree.map(lambda *xs: jnp.stack(xs), *loops)
+    run = eqx.filter_jit(
+        eqx.filter_vmap(lambda l: radp.simulate(l, 1.0, settings=_arm.settings("arm_rise")))
+    )
+    out = run(batched)
+    for i, loop in enumerate(loops):
+        single = _arm.simulate(loop, 1.0, settings=_arm.settings("arm_rise"))
+        np.testing.assert_allclose(
+            out.final_state.learner.critic_weights[i],
+            single.final_state.learner.critic_weights,
+            rtol=1e-6,
+            atol=1e-8,
+        )
+
+
+def test_a_diverging_variant_is_reported_not_raised():
+    loop = _arm.loop("arm_rise")
+    bad = eqx.tree_at(lambda l: l.learner.kc, loop, jnp.asarray(jnp.nan))
+    batched = jax.tree.map(lambda a, b: jnp.stack([a, b]), loop, bad)
+    settings = radp.SolverSettings(rtol=1e-7, atol=1e-7, max_steps=20_000)
+    out = eqx.filter_jit(eqx.filter_vmap(lambda l: radp.simulate(l, 0.5, settings=settings)))(
+        batched
+    )
+    assert bool(out.ok[0])
+    assert not bool(out.ok[1])
+    single = _arm.simulate(loop, 0.5, settings=settings)
+    np.testing.assert_allclose(
+        out.final_state.learner.critic_weights[0], single.final_state.learner.critic_weights,
+        rtol=1e-6,
+    )
+
+
+def test_second_call_with_new_values_does_not_recompile():
+    settings = radp.SolverSettings(rtol=1e-6, atol=1e-6)
+    run = eqx.filter_jit(lambda l: radp.simulate(l, 0.2, settings=settings))
+    run(_arm.loop("arm_rise"))
+    size = run._cached._cache_size()
+    run(_arm.loop("arm_rise", "controller.beta=7.0", "initial.q=[0.1, 0.2]"))
+    assert run._cached._cache_size() == size
+
+
+def _reset_loop(phi1: float):
+    loop = _arm.loop("arm_rise")
+    policy = learning.CovarianceReset(phi0=jnp.asarray(300.0), phi1=jnp.asarray(phi1))
+    return eqx.tree_at(lambda l: l.learner.covariance_policy, loop, policy)
+
+
+def test_covariance_reset_fires_where_the_smallest_eigenvalue_crosses_phi1():
+    """The first reset time equals the crossing time of the loop without resets."""
+    phi1 = 0.5
+    settings = radp.SolverSettings(rtol=1e-9, atol=1e-9)
+    with_reset = _arm.simulate(_reset_loop(phi1), 0.2, settings=settings, output_dt=0.001)
+    assert int(with_reset.num_events) >= 2
+    t_first = float(with_reset.event_times[0])
+    plain = _arm.simulate(_arm.loop("arm_rise"), 0.002, settings=settings, output_dt=1e-6)
+    assert t_first < 0.002
+    smallest = jnp.linalg.eigvalsh(plain.states.learner.covariance)[:, 0]
+    k = int(jnp.argmax(smallest < phi1))
+    # Linear interpolation of the eigenvalue sampled every 1 us locates the crossing.
+    t_cross = float(
+        plain.ts[k - 1]
+        + (phi1 - smallest[k - 1]) / (smallest[k] - smallest[k - 1]) * (plain.ts[k] - plain.ts[k - 1])
+    )
+    assert t_first == pytest.approx(t_cross, abs=1e-8)
+    # After each reset the covariance restarts at phi0 I, and it never dips below phi1.
+    lam = with_reset.states.learner.covariance
+    assert float(jnp.min(jnp.linalg.eigvalsh(lam)[:, 0])) > phi1 - 1e-6
+    events = with_reset.event_times[: int(with_reset.num_events)]
+    assert bool(jnp.all(jnp.diff(events) > 0))
+
+
+def test_covariance_reset_under_vmap_matches_single_runs():
+    settings = radp.SolverSettings(rtol=1e-8, atol=1e-8)
+    loops = [_reset_loop(p) for p in (0.5, 2.0)]
+    batched = jax.tree.map(lambda *xs: jnp.stack(xs), *loops)
+    out = eqx.filter_jit(eqx.filter_vmap(lambda l: radp.simulate(l, 0.1, settings=settings)))(
+        batched
+    )
+    for i, loop in enumerate(loops):
+        single = _arm.simulate(loop, 0.1, settings=settings)
+        assert int(out.num_events[i]) == int(single.num_events)
+        np.testing.assert_allclose(out.event_times[i], single.event_times, rtol=1e-9)
+        np.testing.assert_allclose(
+            out.final_state.learner.critic_weights[i],
+            single.final_state.learner.critic_weights,
+            rtol=1e-7,
+        )
+
+
+def test_metric_grid_is_exact_and_includes_both_ends():
+    traj = _arm.simulate(_arm.loop("arm_rise"), 0.5, settings=_arm.settings("arm_rise"))
+    np.testing.assert_allclose(traj.sample_ts, np.arange(501) * 1e-3, atol=1e-15)
+    assert traj.result == dfx.RESULTS.successful
