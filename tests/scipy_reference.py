@@ -209,7 +209,7 @@ def arm_AB(X, a1, zeta):
 
 
 def arm_psi(X):
-    """Basis (3.38): [x1^2, x1x2, x2^2, x3^2, x3^2 cos q2, x3x4, x3x4 cos q2, x4^2], q2 = X6 - X2."""
+    """Basis (3.38): [x1^2, x1x2, x2^2, x3^2, x3^2 c, x3x4, x3x4 c, x4^2], c = cos(X6 - X2)."""
     x1, x2, x3, x4 = X[0], X[1], X[2], X[3]
     c = np.cos(X[5] - X[1])
     return np.array(
@@ -391,7 +391,7 @@ def _arm_signals(t, y, s0, a1, p):
 
 
 def arm_initial_state(p=None):
-    """Initial ODE state (90,) and s(0) for the arm loop with parameters ``p`` (defaults if None)."""
+    """Initial ODE state (90,) and s(0) of the arm loop with parameters ``p`` (None: defaults)."""
     p = dict(ARM_DEFAULTS, **(p or {}))
     a1 = _arm_a1(p)
     y0 = np.zeros(ARM_NSTATE)
@@ -452,7 +452,7 @@ def arm_closed_loop(t_eval, **overrides):
 
     out = {k: Y[:, sl] for k, sl in ARM_SLICES.items() if k != "lam"}
     out["lam"] = Y[:, ARM_SLICES["lam"]].reshape(-1, 8, 8)
-    sigs = [_arm_signals(t, y, s0, a1, p) for t, y in zip(t_eval, Y)]
+    sigs = [_arm_signals(t, y, s0, a1, p) for t, y in zip(t_eval, Y, strict=True)]
     for k in ("tau", "e1", "s", "u", "eps", "n"):
         out[k] = np.array([sg[k] for sg in sigs])
     out["delta"] = np.array([sg["delta"] for sg in sigs])
@@ -597,7 +597,8 @@ def vessel_Gu():
 
 def vessel_psi(X):
     """Basis (4.30) (1-based X1..X9):
-    [X1^2, X1X2, X1X3, X2^2, X2X3, X3^2, X1^2X7^2, X2^2X8^2, X3^2X9^2, X1^2X4^2, X2^2X5^2, X3^2X6^2].
+    [X1^2, X1X2, X1X3, X2^2, X2X3, X3^2,
+     X1^2X7^2, X2^2X8^2, X3^2X9^2, X1^2X4^2, X2^2X5^2, X3^2X6^2].
     """
     x = X
     return np.array(
@@ -817,7 +818,7 @@ def vessel_closed_loop(t_eval, **overrides):
 
     out = {k: Y[:, sl] for k, sl in VESSEL_SLICES.items() if k != "lam"}
     out["lam"] = Y[:, VESSEL_SLICES["lam"]].reshape(-1, 12, 12)
-    sigs = [_vessel_signals(t, y, p) for t, y in zip(t_eval, Y)]
+    sigs = [_vessel_signals(t, y, p) for t, y in zip(t_eval, Y, strict=True)]
     for k in (
         "delta_hat",
         "delta",
@@ -926,7 +927,8 @@ if __name__ == "__main__":
         print(f"  Wc(2)  = {r['Wc'][-1]}")
         print(f"  Wa(2)  = {r['Wa'][-1]}")
         print(
-            f"  RMSE e1 over [0,2] s = {_rmse(r['e1']):.6f}; |e1(2)| = {np.linalg.norm(r['e1'][-1]):.3e}"
+            f"  RMSE e1 over [0,2] s = {_rmse(r['e1']):.6f}; "
+            f"|e1(2)| = {np.linalg.norm(r['e1'][-1]):.3e}"
         )
         print(f"  min eig lam(2) = {np.linalg.eigvalsh(r['lam'][-1])[0]:.3e}")
 

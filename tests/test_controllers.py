@@ -8,11 +8,17 @@ from robust_adp import controllers
 
 def piecewise(x, k0, gamma, delta):
     """(2.30)/(2.31) written with the thesis's two branches."""
-    return np.where(np.abs(x) > delta, k0 * np.abs(x) ** (gamma - 1), k0 * delta ** (gamma - 1))
+    with np.errstate(divide="ignore"):
+        return np.where(np.abs(x) > delta, k0 * np.abs(x) ** (gamma - 1), k0 * delta ** (gamma - 1))
 
 
 TV = controllers.TimeVaryingRISE(
-    ks0=[200.0, 200.0], gamma1=0.96, delta1=0.05, alpha0=[5.0, 80.0], gamma2=1.6, delta2=2.81,
+    ks0=[200.0, 200.0],
+    gamma1=0.96,
+    delta1=0.05,
+    alpha0=[5.0, 80.0],
+    gamma2=1.6,
+    delta2=2.81,
     beta=[5.0, 5.0],
 )
 
@@ -42,9 +48,12 @@ def test_rise_estimate_starts_at_zero_and_integrates_sign():
     state = rise.init(s0)
     estimate, derivative = rise(0.0, s0, state)
     np.testing.assert_allclose(estimate, 0.0)
-    np.testing.assert_allclose(derivative.rho, 211 * jnp.array([9.3, 149.0]) * s0 + 5 * jnp.sign(s0))
-    without = controllers.RISE(ks=[210.0, 210.0], alpha=[9.3, 149.0], beta=[5.0, 5.0],
-                               subtract_initial=0.0)
+    np.testing.assert_allclose(
+        derivative.rho, 211 * jnp.array([9.3, 149.0]) * s0 + 5 * jnp.sign(s0)
+    )
+    without = controllers.RISE(
+        ks=[210.0, 210.0], alpha=[9.3, 149.0], beta=[5.0, 5.0], subtract_initial=0.0
+    )
     np.testing.assert_allclose(without(0.0, s0, state)[0], 211 * s0)
 
 

@@ -42,7 +42,9 @@ def test_matrices_match_independent_implementation(random_states):
     q, dq = random_states
     for qi, dqi in zip(np.asarray(q), np.asarray(dq), strict=True):
         np.testing.assert_allclose(ARM.mass_matrix(qi), ref.arm_M(qi, ZETA), rtol=1e-14)
-        np.testing.assert_allclose(ARM.coriolis_matrix(qi, dqi), ref.arm_C(qi, dqi, ZETA), rtol=1e-14)
+        np.testing.assert_allclose(
+            ARM.coriolis_matrix(qi, dqi), ref.arm_C(qi, dqi, ZETA), rtol=1e-14
+        )
         np.testing.assert_allclose(ARM.gravity(qi), ref.arm_G(qi, ZETA), rtol=1e-14)
 
 

@@ -38,7 +38,8 @@ def test_agrees_with_independent_scipy_implementation(name, options):
     np.testing.assert_allclose(ours.learner.critic_weights, theirs["Wc"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(ours.learner.actor_weights, theirs["Wa"], rtol=1e-5, atol=1e-5)
     signals = jax.vmap(_arm.loop(name).signals)(traj.ts, ours)
-    np.testing.assert_allclose(signals.plant_input, theirs["tau"], rtol=1e-6, atol=1e-4)
+    # tau carries (ks + 1) s: the 1e-6 state agreement is amplified about 200 times.
+    np.testing.assert_allclose(signals.plant_input, theirs["tau"], rtol=1e-5, atol=1e-3)
 
 
 @pytest.fixture(scope="module", params=["arm_rise", "arm_tv_rise"])
@@ -111,7 +112,8 @@ def test_a_diverging_variant_is_reported_not_raised():
     assert not bool(out.ok[1])
     single = _arm.simulate(loop, 0.5, settings=settings)
     np.testing.assert_allclose(
-        out.final_state.learner.critic_weights[0], single.final_state.learner.critic_weights,
+        out.final_state.learner.critic_weights[0],
+        single.final_state.learner.critic_weights,
         rtol=1e-6,
     )
 
@@ -145,7 +147,9 @@ def test_covariance_reset_fires_where_the_smallest_eigenvalue_crosses_phi1():
     # Linear interpolation of the eigenvalue sampled every 1 us locates the crossing.
     t_cross = float(
         plain.ts[k - 1]
-        + (phi1 - smallest[k - 1]) / (smallest[k] - smallest[k - 1]) * (plain.ts[k] - plain.ts[k - 1])
+        + (phi1 - smallest[k - 1])
+        / (smallest[k] - smallest[k - 1])
+        * (plain.ts[k] - plain.ts[k - 1])
     )
     assert t_first == pytest.approx(t_cross, abs=1e-8)
     # After each reset the covariance restarts at phi0 I, and it never dips below phi1.
