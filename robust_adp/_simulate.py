@@ -105,6 +105,29 @@ def _stepsize_controller(loop: ClosedLoop, settings: SolverSettings):
     return dfx.ClipStepSizeController(pid, jump_ts=jumps)
 
 
+_STAT_KEYS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
+
+
+def _trajectory(
+    output_ts, sample_ts, samples, states, final_state, event_times, num_events, stats, result
+) -> Trajectory:
+    tracking_error, plant_input = samples
+    return Trajectory(
+        ts=output_ts,
+        states=states,
+        sample_ts=sample_ts,
+        tracking_error=tracking_error,
+        plant_input=plant_input,
+        final_state=final_state,
+        event_times=event_times,
+        num_events=jnp.asarray(num_events, dtype=jnp.int32),
+        num_steps=stats[0],
+        num_accepted_steps=stats[1],
+        num_rejected_steps=stats[2],
+        result=result,
+    )
+
+
 def _sample(t, y, loop):
     signals = loop._evaluate(t, y)[1]
     return signals.tracking_error, signals.plant_input
@@ -169,20 +192,12 @@ def simulate(
 
     if not loop.has_events:
         sol = solve(t0, y0, None)
-        (tracking_error, plant_input), states, final = sol.ys
-        return Trajectory(
-            ts=output_ts,
-            states=states,
-            sample_ts=sample_ts,
-            tracking_error=tracking_error,
-            plant_input=plant_input,
-            final_state=jax.tree.map(lambda x: x[-1], final),
-            event_times=jnp.full((settings.max_events,), jnp.inf),
-            num_events=jnp.zeros((), dtype=jnp.int32),
-            num_steps=sol.stats["num_steps"],
-            num_accepted_steps=sol.stats["num_accepted_steps"],
-            num_rejected_steps=sol.stats["num_rejected_steps"],
-            result=sol.result,
+        samples, states, final = sol.ys
+        stats = jnp.stack([sol.stats[k] for k in _STAT_KEYS])
+        no_events = jnp.full((settings.max_events,), jnp.inf)
+        final_state = jax.tree.map(lambda x: x[-1], final)
+        return _trajectory(
+            output_ts, sample_ts, samples, states, final_state, no_events, 0, stats, sol.result
         )
 
     event = dfx.Event(
@@ -224,13 +239,7 @@ def simulate(
         event_times = jnp.where(
             fired & (jnp.arange(settings.max_events) == num_events), t_end, event_times
         )
-        stats = stats + jnp.stack(
-            [
-                sol.stats["num_steps"],
-                sol.stats["num_accepted_steps"],
-                sol.stats["num_rejected_steps"],
-            ]
-        )
+        stats = stats + jnp.stack([sol.stats[k] for k in _STAT_KEYS])
         # An event is a successful end of this segment.
         result = dfx.RESULTS.where(
             sol.result == dfx.RESULTS.event_occurred, dfx.RESULTS.successful, sol.result
@@ -261,18 +270,6 @@ def simulate(
     )
     # Stopping on the event limit short of t1 is a failure, reported like a step limit.
     result = dfx.RESULTS.where(t_reached < t1, dfx.RESULTS.max_steps_reached, result)
-    tracking_error, plant_input = samples
-    return Trajectory(
-        ts=output_ts,
-        states=states,
-        sample_ts=sample_ts,
-        tracking_error=tracking_error,
-        plant_input=plant_input,
-        final_state=final_state,
-        event_times=event_times,
-        num_events=num_events,
-        num_steps=stats[0],
-        num_accepted_steps=stats[1],
-        num_rejected_steps=stats[2],
-        result=result,
+    return _trajectory(
+        output_ts, sample_ts, samples, states, final_state, event_times, num_events, stats, result
     )
