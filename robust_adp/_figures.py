@@ -38,6 +38,119 @@ def _weights(ax, t, weights, ideal, title):
 
 def plot_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
     """Write the run's PNG figures to `out_dir`; returns their paths."""
+    if "state.plant.eta" in dataset:
+        return plot_vessel_run(dataset, metrics, out_dir)
+    return plot_arm_run(dataset, metrics, out_dir)
+
+
+def _weight_figures(dataset, t, ideal, figure_numbers, out_dir):
+    written = []
+    for key, title, name in (
+        ("state.learner.actor_weights", "Actor weights", "actor_weights.png"),
+        ("state.learner.critic_weights", "Critic weights", "critic_weights.png"),
+    ):
+        if key in dataset:
+            fig, ax = plt.subplots(figsize=(7, 3.6))
+            _weights(ax, t, dataset[key].values, ideal, f"{title} ({figure_numbers[name]})")
+            _save(fig, path := out_dir / name)
+            written.append(path)
+    return written
+
+
+def rmse_length_figure(curves: dict, path: Path, marks: dict | None = None) -> Path:
+    """RMSE (3.44) of the first T seconds against T, one curve per run."""
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    for label, (t, values) in curves.items():
+        ax.plot(t[1:], values[1:], lw=1.2, label=label)
+    for label, value in (marks or {}).items():
+        ax.axhline(value, ls=":", color="k", lw=0.8)
+        ax.annotate(label, (ax.get_xlim()[1], value), ha="right", va="bottom", fontsize=8)
+    ax.set_xlabel("run length T [s]")
+    ax.set_ylabel("RMSE over [0, T]")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title("RMSE depends on the run length")
+    _save(fig, path)
+    return path
+
+
+def plot_vessel_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
+    """Figures in the spirit of the thesis's Figures 4.2-4.6."""
+    out_dir = Path(out_dir)
+    t = dataset["time"].values
+    eta = dataset["state.plant.eta"].values
+    eta_d = dataset["state.reference"].values
+    written = []
+    labels = ["x [m]", "y [m]", "psi [rad]"]
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2))
+    for k, ax in enumerate(axes):
+        ax.plot(t, eta_d[:, k], "k--", lw=1, label="reference")
+        ax.plot(t, eta[:, k], "C0", lw=1, label="actual")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(labels[k])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Tracking per axis (cf. thesis Figs. 4.2-4.3)")
+    _save(fig, path := out_dir / "tracking.png")
+    written.append(path)
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    ax.plot(eta_d[:, 0], eta_d[:, 1], "k--", lw=1, label="reference")
+    ax.plot(eta[:, 0], eta[:, 1], "C0", lw=1, label="vessel")
+    ax.plot(eta[0, 0], eta[0, 1], "C0o", ms=4)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Planar path (cf. thesis Fig. 4.4)")
+    _save(fig, path := out_dir / "path.png")
+    written.append(path)
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2))
+    error = dataset["signals.tracking_error"].values
+    for k, ax in enumerate(axes):
+        ax.plot(t, error[:, k], "C3", lw=1)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("e " + labels[k])
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"Tracking errors e_eta (RMSE {metrics['rmse']:.4f})")
+    _save(fig, path := out_dir / "errors.png")
+    written.append(path)
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2))
+    delta = dataset["signals.disturbance"].values
+    estimate = dataset["signals.disturbance_estimate"].values
+    for k, ax in enumerate(axes):
+        ax.plot(t, delta[:, k], "k", lw=1, label="true Delta")
+        if "observer_convergence_time" in metrics:
+            ax.plot(t, estimate[:, k], "C1--", lw=1, label="NDO estimate")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(f"Delta {k + 1}")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Disturbance and its estimate (cf. thesis Fig. 4.5)")
+    _save(fig, path := out_dir / "disturbance.png")
+    written.append(path)
+
+    samples = dataset["sample.tracking_error"].values
+    components = metrics.get("rmse_error_components")
+    if components is not None:
+        samples = samples[:, components]
+    curve = np.sqrt(np.cumsum(np.sum(samples**2, axis=1)) / np.arange(1, samples.shape[0] + 1))
+    written.append(
+        rmse_length_figure(
+            {"this run": (dataset["sample_time"].values, curve)}, out_dir / "rmse_vs_length.png"
+        )
+    )
+    numbers = {"actor_weights.png": "cf. thesis Fig. 4.6", "critic_weights.png": "cf. Fig. 4.6"}
+    return written + _weight_figures(dataset, t, None, numbers, out_dir)
+
+
+def plot_arm_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
+    """Figures in the spirit of the thesis's Figures 3.1-3.5."""
     out_dir = Path(out_dir)
     t = dataset["time"].values
     written = []
@@ -79,17 +192,5 @@ def plot_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
     written.append(path)
 
     ideal = np.asarray(metrics["ideal_weights"]) if "ideal_weights" in metrics else None
-    for key, title, name in (
-        ("state.learner.actor_weights", "Actor weights (cf. thesis Fig. 3.4)", "actor_weights.png"),
-        (
-            "state.learner.critic_weights",
-            "Critic weights (cf. thesis Fig. 3.5)",
-            "critic_weights.png",
-        ),
-    ):
-        if key in dataset:
-            fig, ax = plt.subplots(figsize=(7, 3.6))
-            _weights(ax, t, dataset[key].values, ideal, title)
-            _save(fig, path := out_dir / name)
-            written.append(path)
-    return written
+    numbers = {"actor_weights.png": "cf. thesis Fig. 3.4", "critic_weights.png": "cf. Fig. 3.5"}
+    return written + _weight_figures(dataset, t, ideal, numbers, out_dir)

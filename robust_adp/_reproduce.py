@@ -3,7 +3,9 @@
 import json
 from pathlib import Path
 
-from . import _thesis
+import numpy as np
+
+from . import _thesis, metrics
 from ._run import run_config, write_run
 from .config import load_config
 
@@ -45,12 +47,64 @@ def arm_rows(label: str, metrics: dict, thesis: dict) -> list[dict]:
     ]
 
 
+VESSEL_RUNS = (("vessel_no_ndo", "vessel_no_ndo.toml"), ("vessel_ndo", "vessel_ndo.toml"))
+
+
+def _row(study, run, quantity, thesis, ours, rel_tol):
+    return {
+        "study": study,
+        "run": run,
+        "quantity": quantity,
+        "thesis": thesis,
+        "ours": ours,
+        "reproduces": _verdict(ours, thesis, rel_tol),
+    }
+
+
+def vessel_rows(no_ndo: dict, ndo: dict, definition: str) -> list[dict]:
+    """Rows of the Chapter 4 comparison. RMSE within 5 %, the reduction within 5 %, the observer's
+    convergence time within 50 % count as reproduced."""
+    thesis = _thesis.CHAPTER_4
+    reduction = 1 - ndo["rmse"] / no_ndo["rmse"]
+    return [
+        _row(
+            "ch4_vessel",
+            "vessel_no_ndo",
+            f"RMSE {definition}",
+            thesis["rmse_no_ndo"],
+            no_ndo["rmse"],
+            0.05,
+        ),
+        _row(
+            "ch4_vessel", "vessel_ndo", f"RMSE {definition}", thesis["rmse_ndo"], ndo["rmse"], 0.05
+        ),
+        _row(
+            "ch4_vessel",
+            "ndo vs no_ndo",
+            "RMSE reduction",
+            thesis["rmse_reduction"],
+            reduction,
+            0.05,
+        ),
+        _row(
+            "ch4_vessel",
+            "vessel_ndo",
+            "NDO conv. time [s]",
+            thesis["ndo_convergence_time"],
+            ndo["observer_convergence_time"],
+            0.5,
+        ),
+    ]
+
+
 def format_table(rows: list[dict]) -> str:
-    header = f"{'run':<18} {'quantity':<18} {'thesis':>12} {'ours':>12}  reproduces"
+    width = max(len(row["quantity"]) for row in rows)
+    header = f"{'run':<18} {'quantity':<{width}} {'thesis':>12} {'ours':>12}  reproduces"
     lines = [header, "-" * len(header)]
     for row in rows:
         lines.append(
-            f"{row['run']:<18} {row['quantity']:<18} {row['thesis']:>12.5g} {row['ours']:>12.5g}"
+            f"{row['run']:<18} {row['quantity']:<{width}} {row['thesis']:>12.5g} "
+            f"{row['ours']:>12.5g}"
             f"  {row['reproduces']}"
         )
     return "\n".join(lines)
@@ -66,7 +120,12 @@ NOTES = """Notes:
   orders of magnitude and the weights lock early (DESIGN.md section 1). We report what the
   printed description gives and do not tune unstated choices to hit Table 3.1.
 - '*_printed' runs use the thesis as printed (a1_22 = 10.6, actor -1/2 R^-1, and alpha(s)
-  for TV-RISE); the default runs use the resolved readings (README, Interpretation choices)."""
+  for TV-RISE); the default runs use the resolved readings (README, Interpretation choices).
+- Chapter 4: the thesis states neither the run length nor which errors its RMSE covers. We use
+  one revolution of the reference circle (2 pi / 0.2 = 31.42 s) and the errors of (x, y, psi),
+  sampled every 1 ms. With the NDO the error is a start-up transient, so the RMSE falls as the
+  run gets longer: see rmse_vs_length.png and the RMSE-at-T rows. The NDO converges in
+  milliseconds (its poles are at -780 and faster), not in the 0.5 s the thesis reports."""
 
 
 def reproduce(config_dir: Path, out_dir: Path, *, progress: bool = False, echo=print) -> list[dict]:
@@ -84,6 +143,45 @@ def reproduce(config_dir: Path, out_dir: Path, *, progress: bool = False, echo=p
             f"status {run.metrics['status']}"
         )
         rows += arm_rows(label, run.metrics, _thesis.TABLE_3_1[column])
+    vessel = {}
+    for label, file in VESSEL_RUNS:
+        config = load_config(Path(config_dir) / file)
+        echo(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
+        run = run_config(config, progress=progress)
+        write_run(run, out_dir / label)
+        echo(
+            f"[reproduce] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
+            f"status {run.metrics['status']}"
+        )
+        vessel[label] = (config, run)
+    config = vessel["vessel_ndo"][0]
+    components = config.metrics.error_components or [0, 1, 2]
+    definition = f"({', '.join(['x', 'y', 'psi'][c] for c in components)}), 0-{config.sim.t1:g} s"
+    no_ndo, ndo = (vessel[k][1].metrics for k in ("vessel_no_ndo", "vessel_ndo"))
+    rows += vessel_rows(no_ndo, ndo, definition)
+    curves = {}
+    for label, (_, run) in vessel.items():
+        error = np.asarray(run.trajectory.tracking_error)[:, components]
+        curves[label] = (
+            np.asarray(run.trajectory.sample_ts),
+            np.asarray(metrics.rmse_against_length(error)),
+        )
+    for horizon in (10.0, 20.0):
+        for label, (ts, curve) in curves.items():
+            k = int(np.searchsorted(ts, horizon))
+            thesis = _thesis.CHAPTER_4["rmse_ndo" if label == "vessel_ndo" else "rmse_no_ndo"]
+            rows.append(
+                _row(
+                    "ch4_vessel", label, f"RMSE at T = {horizon:g} s", thesis, float(curve[k]), 0.05
+                )
+            )
+    from ._figures import rmse_length_figure
+
+    rmse_length_figure(
+        curves,
+        out_dir / "rmse_vs_length.png",
+        marks={"thesis, no NDO (2.38)": 2.38, "thesis, NDO (0.81)": 0.81},
+    )
     table = format_table(rows)
     (out_dir / "table.txt").write_text(table + "\n\n" + NOTES + "\n")
     (out_dir / "table.json").write_text(json.dumps(rows, indent=2) + "\n")

@@ -58,8 +58,13 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory) -> dict:
     """The metrics of `metrics.json` (plain Python values)."""
     ideal = ideal_weights(config)
     learner_state = trajectory.final_state.learner
+    components = config.metrics.error_components
+    error = trajectory.tracking_error
+    if components is not None:
+        error = error[:, np.asarray(components)]
     out = {
-        "rmse": float(metrics.rmse(trajectory.tracking_error)),
+        "rmse": float(metrics.rmse(error)),
+        "rmse_error_components": components,
         "energy": float(metrics.energy(trajectory.plant_input)),
         "t_final": float(config.sim.t1),
         "solver": build_settings(config.sim).describe(),
@@ -79,6 +84,13 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory) -> dict:
             out["ideal_weights"] = ideal.tolist()
             out["critic_weight_error"] = float(metrics.weight_error(wc, ideal))
             out["actor_weight_error"] = float(metrics.weight_error(wa, ideal))
+    if trajectory.final_state.observer is not None:
+        out["observer_convergence_time"] = float(
+            metrics.settling_time(
+                trajectory.sample_ts, trajectory.estimation_error, config.metrics.settle_fraction
+            )
+        )
+        out["observer_settle_fraction"] = config.metrics.settle_fraction
     events = np.asarray(trajectory.event_times)
     out["event_times"] = events[np.isfinite(events)].tolist()
     return out

@@ -63,7 +63,8 @@ class Trajectory(eqx.Module):
     """What `simulate` returns.
 
     - `ts`, `states`: the state on the output grid (every `output_dt`).
-    - `sample_ts`, `tracking_error`, `plant_input`: the metric samples (every `sample_dt`).
+    - `sample_ts`, `tracking_error`, `plant_input`, `estimation_error`: the metric samples
+      (every `sample_dt`); `estimation_error` is `Delta - Delta_hat` of the observer.
     - `final_state`: the state at `t1`.
     - `event_times`: times of the applied events, padded with `inf`; `num_events`.
     - `num_steps`, `num_accepted_steps`, `num_rejected_steps`: solver statistics.
@@ -75,6 +76,7 @@ class Trajectory(eqx.Module):
     sample_ts: Array
     tracking_error: Array
     plant_input: Array
+    estimation_error: Array
     final_state: ClosedLoopState
     event_times: Array
     num_events: Array
@@ -111,13 +113,14 @@ _STAT_KEYS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
 def _trajectory(
     output_ts, sample_ts, samples, states, final_state, event_times, num_events, stats, result
 ) -> Trajectory:
-    tracking_error, plant_input = samples
+    tracking_error, plant_input, estimation_error = samples
     return Trajectory(
         ts=output_ts,
         states=states,
         sample_ts=sample_ts,
         tracking_error=tracking_error,
         plant_input=plant_input,
+        estimation_error=estimation_error,
         final_state=final_state,
         event_times=event_times,
         num_events=jnp.asarray(num_events, dtype=jnp.int32),
@@ -130,7 +133,11 @@ def _trajectory(
 
 def _sample(t, y, loop):
     signals = loop._evaluate(t, y)[1]
-    return signals.tracking_error, signals.plant_input
+    return (
+        signals.tracking_error,
+        signals.plant_input,
+        signals.disturbance - signals.disturbance_estimate,
+    )
 
 
 def _save_state(t, y, loop):
@@ -207,7 +214,7 @@ def simulate(
     )
     # Shapes of the saved quantities, for the accumulators of the segment loop.
     shapes = jax.eval_shape(lambda: solve(t0, y0, event).ys)
-    (err_shape, input_shape), state_shape, _ = shapes
+    sample_shape, state_shape, _ = shapes
 
     def empty(shape_tree):
         return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shape_tree)
@@ -258,7 +265,7 @@ def simulate(
     init = (
         jnp.asarray(t0, dtype=sample_ts.dtype),
         y0,
-        empty((err_shape, input_shape)),
+        empty(sample_shape),
         empty(state_shape),
         jnp.full((settings.max_events,), jnp.inf, dtype=sample_ts.dtype),
         jnp.zeros((), dtype=jnp.int32),

@@ -15,3 +15,12 @@ TABLE_3_1 = {
         "energy": 2.4637e6,
     },
 }
+
+# Section 4.4.2: tracking RMSE without and with the disturbance observer, its reduction ("66 %"),
+# and the observer's convergence ("accurately observed just after about 0.5 seconds").
+CHAPTER_4 = {
+    "rmse_no_ndo": 2.38,
+    "rmse_ndo": 0.81,
+    "rmse_reduction": 0.66,
+    "ndo_convergence_time": 0.5,
+}

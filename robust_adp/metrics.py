@@ -33,4 +33,24 @@ def weight_error(weights: Array, ideal: Array) -> Array:
     return jnp.linalg.norm(weights - ideal, axis=-1)
 
 
-__all__ = ["energy", "rmse", "weight_error"]
+def settling_time(ts: Array, error: Array, fraction: float) -> Array:
+    """First time after which `|error(t)| <= fraction |error(0)|` holds at every later sample.
+
+    Used for the observer's convergence time (the thesis's "about 0.5 s", Section 4.4.2): with
+    `Delta_hat(0) = 0`, `error(0) = Delta(0)`. Returns `inf` if the error never settles.
+    """
+    norm = jnp.linalg.norm(error, axis=-1)
+    above = norm > fraction * norm[0]
+    # Index of the last sample above the threshold; the settling time is the sample after it.
+    last = jnp.max(jnp.where(above, jnp.arange(norm.shape[0]), -1))
+    settled = last + 1 < norm.shape[0]
+    return jnp.where(settled, ts[jnp.minimum(last + 1, norm.shape[0] - 1)], jnp.inf)
+
+
+def rmse_against_length(tracking_error: Array) -> Array:
+    """RMSE (3.44) of the first `k` samples, for every `k` (its dependence on the run length)."""
+    squared = jnp.sum(tracking_error**2, axis=-1)
+    return jnp.sqrt(jnp.cumsum(squared) / jnp.arange(1, squared.shape[0] + 1))
+
+
+__all__ = ["energy", "rmse", "rmse_against_length", "settling_time", "weight_error"]

@@ -228,17 +228,21 @@ def test_version():
 @pytest.mark.slow
 @pytest.mark.ci
 def test_reproduce(request, configs_dir, tmp_path):
-    """All four thesis configs, 35 s each (~1-2 min): only when slow tests are selected."""
+    """All six thesis configs (four arm runs of 35 s, two vessel runs of 31.42 s; ~1-2 min)."""
     out = tmp_path / "reproduce"
     result = invoke(["reproduce", "--configs", str(configs_dir), "--out", str(out), "--quiet"])
     assert result.exit_code == 0, result.output
     assert (out / "table.txt").is_file() and (out / "table.json").is_file()
     rows = json.loads((out / "table.json").read_text())
-    runs = ("rise", "tv_rise", "rise_printed", "tv_rise_printed")
-    assert {row["run"] for row in rows} == set(runs)
-    for run in runs:
+    arm = ("rise", "tv_rise", "rise_printed", "tv_rise_printed")
+    vessel = ("vessel_no_ndo", "vessel_ndo")
+    assert {row["run"] for row in rows} == set(arm + vessel) | {"ndo vs no_ndo"}
+    assert {row["study"] for row in rows} == {"ch3_arm", "ch4_vessel"}
+    for run, t_final in [(r, 35.0) for r in arm] + [(r, 31.42) for r in vessel]:
         metrics = json.loads((out / run / "metrics.json").read_text())
-        assert metrics["status"] == "ok" and metrics["t_final"] == 35.0
+        assert metrics["status"] == "ok" and metrics["t_final"] == t_final
         assert all(math.isfinite(metrics[k]) for k in ("rmse", "energy"))
+    assert (out / "rmse_vs_length.png").is_file()
+    assert (out / "vessel_ndo" / "path.png").is_file()
     for row in rows:
         assert math.isfinite(row["ours"])

@@ -14,8 +14,9 @@ import pytest
 from robust_adp import controllers, learning
 from robust_adp._closed_loop import ClosedLoop
 from robust_adp.config import (
+    ArmStudyConfig,
     ConfigError,
-    StudyConfig,
+    VesselStudyConfig,
     apply_overrides,
     build_loop,
     load_config,
@@ -72,6 +73,38 @@ def assert_one_line_naming(error: ConfigError, key: str, mentions=()):
 # --- shipped configs ----------------------------------------------------------------------
 
 
+@pytest.mark.parametrize(
+    "name, observer", [("vessel_no_ndo.toml", "none"), ("vessel_ndo.toml", "ndo")]
+)
+def test_vessel_configs_load_and_build(configs_dir, name, observer):
+    config = load_config(configs_dir / name)
+    assert isinstance(config, VesselStudyConfig)
+    assert config.observer.kind == observer
+    loop = build_loop(config)
+    assert loop.learner.state_weight.shape == (9, 9)
+    np.testing.assert_array_equal(loop.learner.state_weight[:3, :3], np.eye(3))
+    assert float(jnp.abs(loop.learner.state_weight[3:, 3:]).max()) == 0.0
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("plant.inertia=[[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]", "plant.inertia"),
+        ("observer.L=[[1.0, 0.0], [0.0, 1.0]]", "observer.L"),
+        ("observer.scale=-390", "observer.scale"),
+        ("learner.Q_on=['e1']", "learner.Q_on"),
+        ("learner.basis='thesis_arm'", "learner.basis"),
+        ("initial.eta=[1.0, 2.0]", "initial.eta"),
+        ("error_system.b_eta=0", "error_system.b_eta"),
+    ],
+)
+def test_bad_vessel_configs(configs_dir, override, key):
+    with pytest.raises(ConfigError) as info:
+        load_config(configs_dir / "vessel_ndo.toml", [override])
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(key), message
+
+
 def test_the_four_thesis_configs_are_shipped(configs_dir):
     assert {p.name for p in configs_dir.glob("*.toml")} >= set(SHIPPED)
 
@@ -79,7 +112,7 @@ def test_the_four_thesis_configs_are_shipped(configs_dir):
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_config_loads_and_builds(configs_dir, name):
     config = load_config(configs_dir / name)
-    assert isinstance(config, StudyConfig)
+    assert isinstance(config, ArmStudyConfig)
     assert config.study == "arm"
     assert config.description
     assert (config.sim.t0, config.sim.t1) == (0.0, 35.0)

@@ -1,5 +1,6 @@
 """From a validated config to components: the only place that knows both."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -18,13 +19,16 @@ from .._simulate import SolverSettings
 from . import _schema as schema
 
 # The named blocks of the learner's state X, per error system, for `learner.Q_on`.
-STATE_BLOCKS = {"sliding_variable": {"e1": (0, 2), "s": (2, 4), "q_ref": (4, 6)}}
+STATE_BLOCKS = {
+    "sliding_variable": {"e1": (0, 2), "s": (2, 4), "q_ref": (4, 6)},
+    "kinematic": {"e_nu": (0, 3), "e_eta": (3, 6), "eta_d": (6, 9)},
+}
 
 
 def build_plant(config) -> plants.AbstractPlant:
     if isinstance(config, schema.TwoLinkArmConfig):
         return plants.TwoLinkArm(zeta=config.zeta, viscous_friction=config.viscous_friction)
-    raise NotImplementedError(type(config))
+    return plants.SurfaceVessel(inertia=config.inertia, damping=config.damping)
 
 
 def build_reference(config) -> references.AbstractReference:
@@ -34,6 +38,10 @@ def build_reference(config) -> references.AbstractReference:
 def build_disturbance(config, dim: int) -> disturbances.AbstractDisturbance:
     if isinstance(config, schema.SinusoidalDisturbanceConfig):
         return disturbances.SinusoidalDisturbance(config.amplitude, config.frequency, config.phase)
+    if isinstance(config, schema.VesselDisturbanceConfig):
+        return disturbances.VesselDisturbance(
+            config.amplitude, config.frequency, config.phase, config.velocity_gain
+        )
     return disturbances.ZeroDisturbance(dim)
 
 
@@ -73,7 +81,7 @@ def state_weight(config: schema.ActorCriticConfig, blocks: dict, state_dim: int)
 def build_learner(config, blocks: dict, state_dim: int) -> learning.AbstractLearner:
     if isinstance(config, schema.NoLearnerConfig):
         return learning.NoLearner()
-    basis = {"thesis_arm": learning.ThesisArmBasis}[config.basis]()
+    basis = learning.BASES[config.basis]()
     lam0 = np.asarray(config.covariance0, dtype=float)
     if lam0.ndim == 1:
         lam0 = np.diag(lam0)
@@ -116,11 +124,33 @@ def build_settings(sim: schema.SimConfig) -> SolverSettings:
     )
 
 
+def build_error_system(config) -> error_systems.AbstractErrorSystem:
+    if isinstance(config, schema.SlidingVariableConfig):
+        return error_systems.SlidingVariableErrorSystem(config.a1)
+    return error_systems.KinematicErrorSystem(config.b_eta)
+
+
+def build_observer(config) -> observers.AbstractObserver:
+    if isinstance(config, schema.NDOConfig):
+        gain = observers.LinearObserverGain(scale=config.scale, matrix=config.L, start=0)
+        return observers.NonlinearDisturbanceObserver(gain, config.initial_estimate)
+    return observers.NoObserver()
+
+
+def build_initial_state(config):
+    if isinstance(config, schema.MechanicalInitialConfig):
+        return plants.MechanicalState(
+            q=jnp.asarray(config.q, float), dq=jnp.asarray(config.dq, float)
+        )
+    return plants.VesselState(eta=jnp.asarray(config.eta, float), nu=jnp.asarray(config.nu, float))
+
+
 def build_loop(config: schema.StudyConfig) -> ClosedLoop:
     """The closed loop a study config describes."""
-    dim = len(config.initial.q)
     plant = build_plant(config.plant)
     model = plant if config.model is None else build_plant(config.model)
+    initial = build_initial_state(config.initial)
+    dim = jnp.shape(jax.tree.leaves(initial)[0])[0]
     blocks = STATE_BLOCKS[config.error_system.kind]
     state_dim = max(stop for _, stop in blocks.values())
     return ClosedLoop(
@@ -128,14 +158,12 @@ def build_loop(config: schema.StudyConfig) -> ClosedLoop:
         model=model,
         reference=build_reference(config.reference),
         disturbance=build_disturbance(config.disturbance, dim),
-        error_system=error_systems.SlidingVariableErrorSystem(config.error_system.a1),
+        error_system=build_error_system(config.error_system),
         controller=build_controller(config.controller, dim),
         learner=build_learner(config.learner, blocks, state_dim),
-        observer=observers.NoObserver(),
+        observer=build_observer(config.observer),
         probing=build_probing(config.probing, dim),
-        initial_plant_state=plants.MechanicalState(
-            q=jnp.asarray(config.initial.q, float), dq=jnp.asarray(config.initial.dq, float)
-        ),
+        initial_plant_state=initial,
     )
 
 

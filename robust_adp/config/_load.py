@@ -105,7 +105,7 @@ def _format(error: pydantic.ValidationError, raw: dict) -> str:
     for part in first["loc"]:
         # Unions add the tag or the member type to the location; drop them.
         if isinstance(node, dict) and isinstance(part, str) and part not in node:
-            if node.get("kind") == part:
+            if part in (node.get("kind"), node.get("study")):
                 continue
         if not isinstance(node, dict) and isinstance(part, str):
             continue
@@ -123,9 +123,12 @@ def _format(error: pydantic.ValidationError, raw: dict) -> str:
     return f"{where}: {message}" if where else message
 
 
+_STUDY = pydantic.TypeAdapter(StudyConfig)
+
+
 def validate(raw: dict) -> StudyConfig:
     try:
-        return StudyConfig.model_validate(raw)
+        return _STUDY.validate_python(raw)
     except pydantic.ValidationError as error:
         raise ConfigError(_format(error, raw)) from None
 

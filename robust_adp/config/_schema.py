@@ -67,7 +67,29 @@ class TwoLinkArmConfig(Strict):
         return value
 
 
-PlantConfig = TwoLinkArmConfig
+class SurfaceVesselConfig(Strict):
+    kind: Literal["surface_vessel"]
+    inertia: Matrix
+    damping: Matrix
+
+    @field_validator("inertia")
+    @classmethod
+    def _inertia(cls, value):
+        if np.asarray(value).shape != (3, 3):
+            raise ValueError("must be 3x3")
+        return symmetric_positive_definite(value)
+
+    @field_validator("damping")
+    @classmethod
+    def _damping_shape(cls, value):
+        if np.asarray(value).shape != (5, 3):
+            raise ValueError("must be 5x3 (rows d11, d22, d23, d32, d33)")
+        return value
+
+
+class VesselInitialConfig(Strict):
+    eta: Annotated[Vector, Field(min_length=3, max_length=3)]
+    nu: Annotated[Vector, Field(min_length=3, max_length=3)]
 
 
 class MechanicalInitialConfig(Strict):
@@ -107,12 +129,23 @@ class SinusoidalDisturbanceConfig(Strict):
         return self
 
 
+class VesselDisturbanceConfig(Strict):
+    kind: Literal["vessel"]
+    amplitude: Annotated[Vector, Field(min_length=3, max_length=3)]
+    frequency: Annotated[Vector, Field(min_length=3, max_length=3)]
+    phase: Annotated[Vector, Field(min_length=3, max_length=3)]
+    velocity_gain: FiniteFloat
+
+
 class ZeroDisturbanceConfig(Strict):
     kind: Literal["zero"]
 
 
 DisturbanceConfig = Annotated[
     SinusoidalDisturbanceConfig | ZeroDisturbanceConfig, Field(discriminator="kind")
+]
+VesselDisturbanceChoice = Annotated[
+    VesselDisturbanceConfig | ZeroDisturbanceConfig, Field(discriminator="kind")
 ]
 
 
@@ -143,6 +176,11 @@ class SlidingVariableConfig(Strict):
         if np.linalg.eigvals(array).real.min() <= 0:
             raise ValueError("must have eigenvalues with positive real part (a1 > 0)")
         return value
+
+
+class KinematicConfig(Strict):
+    kind: Literal["kinematic"]
+    b_eta: PositiveFloat
 
 
 class RISEConfig(Strict):
@@ -188,7 +226,7 @@ ControllerConfig = Annotated[
 
 class ActorCriticConfig(Strict):
     kind: Literal["actor_critic"]
-    basis: Literal["thesis_arm"]
+    basis: Literal["thesis_arm", "thesis_vessel"]
     Q: Matrix
     Q_on: list[str]
     R: Matrix
@@ -247,6 +285,32 @@ class NoObserverConfig(Strict):
 ObserverConfig = Annotated[NoObserverConfig, Field(discriminator="kind")]
 
 
+class NDOConfig(Strict):
+    """`P(X) = scale * L e_nu` (4.31); `Delta_hat(0) = initial_estimate`."""
+
+    kind: Literal["ndo"]
+    scale: PositiveFloat
+    L: Matrix
+    initial_estimate: Annotated[Vector, Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
+
+    @field_validator("L")
+    @classmethod
+    def _l(cls, value):
+        if np.asarray(value).shape != (3, 3):
+            raise ValueError("must be 3x3 (P acts on e_nu)")
+        return value
+
+
+VesselObserverConfig = Annotated[NDOConfig | NoObserverConfig, Field(discriminator="kind")]
+
+
+class MetricsConfig(Strict):
+    """Which tracking-error components the RMSE (3.44) sums (default all)."""
+
+    error_components: list[Annotated[int, Field(ge=0)]] | None = None
+    settle_fraction: Annotated[float, Field(gt=0, lt=1)] = 0.01
+
+
 # --- simulation ---------------------------------------------------------------------------
 
 
@@ -295,8 +359,8 @@ class ArmStudyConfig(Strict):
 
     study: Literal["arm"]
     description: str = ""
-    plant: PlantConfig
-    model: PlantConfig | None = None
+    plant: TwoLinkArmConfig
+    model: TwoLinkArmConfig | None = None
     initial: MechanicalInitialConfig
     reference: LinearExosystemConfig
     disturbance: DisturbanceConfig
@@ -306,6 +370,7 @@ class ArmStudyConfig(Strict):
     observer: ObserverConfig = NoObserverConfig(kind="none")
     probing: ProbingConfig
     sim: SimConfig
+    metrics: MetricsConfig = MetricsConfig()
 
     @model_validator(mode="after")
     def _dimensions(self):
@@ -335,21 +400,55 @@ class ArmStudyConfig(Strict):
                 raise ValueError(
                     f"{key} must have {n} entries (the arm has {n} joints), got {length}"
                 )
-        if isinstance(self.learner, ActorCriticConfig):
-            blocks = {"e1": 2, "s": 2, "q_ref": 2}
-            unknown = [b for b in self.learner.Q_on if b not in blocks]
-            if unknown:
-                raise ValueError(
-                    f"learner.Q_on: unknown block {unknown[0]!r}; one of {list(blocks)}"
-                )
-            k = sum(blocks[b] for b in self.learner.Q_on)
-            if np.asarray(self.learner.Q).shape != (k, k):
-                raise ValueError(f"learner.Q must be {k}x{k} for Q_on = {self.learner.Q_on}")
-            if self.learner.basis == "thesis_arm" and len(self.learner.critic_weights0) != 8:
-                raise ValueError(
-                    "learner.critic_weights0 must have 8 entries for basis 'thesis_arm'"
-                )
+        check_learner(self.learner, {"e1": 2, "s": 2, "q_ref": 2}, "thesis_arm", 8)
+        if self.metrics.error_components and max(self.metrics.error_components) > 1:
+            raise ValueError("metrics.error_components must index e1 (0, 1)")
         return self
 
 
-StudyConfig = ArmStudyConfig
+def check_learner(learner, blocks: dict, basis: str, size: int) -> None:
+    if not isinstance(learner, ActorCriticConfig):
+        return
+    unknown = [b for b in learner.Q_on if b not in blocks]
+    if unknown:
+        raise ValueError(f"learner.Q_on: unknown block {unknown[0]!r}; one of {list(blocks)}")
+    k = sum(blocks[b] for b in learner.Q_on)
+    if np.asarray(learner.Q).shape != (k, k):
+        raise ValueError(f"learner.Q must be {k}x{k} for Q_on = {learner.Q_on}")
+    if learner.basis != basis:
+        raise ValueError(f"learner.basis must be {basis!r} for this study")
+    if len(learner.critic_weights0) != size:
+        raise ValueError(f"learner.critic_weights0 must have {size} entries for basis {basis!r}")
+
+
+class VesselStudyConfig(Strict):
+    """A surface vessel with kinematic law, feed-forward and an observer (Chapter 4)."""
+
+    study: Literal["vessel"]
+    description: str = ""
+    plant: SurfaceVesselConfig
+    model: SurfaceVesselConfig | None = None
+    initial: VesselInitialConfig
+    reference: LinearExosystemConfig
+    disturbance: VesselDisturbanceChoice
+    error_system: KinematicConfig
+    controller: NoControllerConfig = NoControllerConfig(kind="none")
+    learner: LearnerConfig
+    observer: VesselObserverConfig
+    probing: NoProbingConfig = NoProbingConfig(kind="none")
+    sim: SimConfig
+    metrics: MetricsConfig = MetricsConfig()
+
+    @model_validator(mode="after")
+    def _dimensions(self):
+        if len(self.reference.initial) != 3:
+            raise ValueError("reference.initial must have 3 entries (x, y, psi)")
+        if isinstance(self.learner, ActorCriticConfig) and len(self.learner.R) != 3:
+            raise ValueError("learner.R must be 3x3 (three inputs)")
+        check_learner(self.learner, {"e_nu": 3, "e_eta": 3, "eta_d": 3}, "thesis_vessel", 12)
+        if self.metrics.error_components and max(self.metrics.error_components) > 2:
+            raise ValueError("metrics.error_components must index e_eta (0, 1, 2)")
+        return self
+
+
+StudyConfig = Annotated[ArmStudyConfig | VesselStudyConfig, Field(discriminator="study")]

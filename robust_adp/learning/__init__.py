@@ -7,10 +7,20 @@ from ._actor_critic import (
     LearnerOutput,
     NoLearner,
 )
-from ._basis import AbstractBasis, FunctionBasis, QuadraticBasis, ThesisArmBasis
+from ._basis import (
+    AbstractBasis,
+    FunctionBasis,
+    QuadraticBasis,
+    ThesisArmBasis,
+    ThesisVesselBasis,
+)
 from ._covariance import AbstractCovariancePolicy, CovarianceReset, NoCovarianceReset
 
-BASES = {"thesis_arm": ThesisArmBasis, "quadratic": QuadraticBasis}
+BASES = {
+    "thesis_arm": ThesisArmBasis,
+    "thesis_vessel": ThesisVesselBasis,
+    "quadratic": QuadraticBasis,
+}
 COVARIANCE_POLICIES = {"none": NoCovarianceReset, "reset": CovarianceReset}
 
 __all__ = [
@@ -28,4 +38,5 @@ __all__ = [
     "NoLearner",
     "QuadraticBasis",
     "ThesisArmBasis",
+    "ThesisVesselBasis",
 ]

@@ -50,6 +50,39 @@ class ThesisArmBasis(AbstractBasis):
         return jnp.stack([x1**2, x1 * x2, x2**2, x3**2, x3**2 * c2, x3 * x4, x3 * x4 * c2, x4**2])
 
 
+class ThesisVesselBasis(AbstractBasis):
+    """The vessel study's twelve terms on `X = [e_nu, e_eta, eta_d]` (1-based `X1..X9`).
+
+    `psi = [X1^2, X1 X2, X1 X3, X2^2, X2 X3, X3^2,
+    X1^2 X7^2, X2^2 X8^2, X3^2 X9^2, X1^2 X4^2, X2^2 X5^2, X3^2 X6^2]`.
+
+    Thesis: eq. (4.30).
+    """
+
+    @property
+    def size(self) -> int:
+        return 12
+
+    def __call__(self, state):
+        x = state
+        return jnp.stack(
+            [
+                x[0] ** 2,
+                x[0] * x[1],
+                x[0] * x[2],
+                x[1] ** 2,
+                x[1] * x[2],
+                x[2] ** 2,
+                x[0] ** 2 * x[6] ** 2,
+                x[1] ** 2 * x[7] ** 2,
+                x[2] ** 2 * x[8] ** 2,
+                x[0] ** 2 * x[3] ** 2,
+                x[1] ** 2 * x[4] ** 2,
+                x[2] ** 2 * x[5] ** 2,
+            ]
+        )
+
+
 class QuadraticBasis(AbstractBasis):
     """All monomials `x_i x_j`, `i <= j`, of the first `dim` state components."""
 

@@ -1,7 +1,21 @@
 """Disturbance observers."""
 
 from ._base import AbstractObserver, NoObserver
+from ._ndo import (
+    AbstractObserverGain,
+    LinearObserverGain,
+    NDOState,
+    NonlinearDisturbanceObserver,
+)
 
-OBSERVERS = {"none": NoObserver}
+OBSERVERS = {"none": NoObserver, "ndo": NonlinearDisturbanceObserver}
 
-__all__ = ["OBSERVERS", "AbstractObserver", "NoObserver"]
+__all__ = [
+    "OBSERVERS",
+    "AbstractObserver",
+    "AbstractObserverGain",
+    "LinearObserverGain",
+    "NDOState",
+    "NoObserver",
+    "NonlinearDisturbanceObserver",
+]

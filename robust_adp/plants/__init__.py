@@ -2,9 +2,10 @@
 
 from ._base import AbstractEulerLagrangePlant, AbstractPlant, MechanicalState
 from ._control_affine import ControlAffineSystem
+from ._surface_vessel import SurfaceVessel, VesselState, rotation
 from ._two_link_arm import TwoLinkArm
 
-PLANTS = {"two_link_arm": TwoLinkArm}
+PLANTS = {"two_link_arm": TwoLinkArm, "surface_vessel": SurfaceVessel}
 
 __all__ = [
     "PLANTS",
@@ -12,5 +13,8 @@ __all__ = [
     "AbstractPlant",
     "ControlAffineSystem",
     "MechanicalState",
+    "SurfaceVessel",
     "TwoLinkArm",
+    "VesselState",
+    "rotation",
 ]

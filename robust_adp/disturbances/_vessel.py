@@ -1,0 +1,28 @@
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ..plants import rotation
+from ._base import AbstractDisturbance
+
+
+class VesselDisturbance(AbstractDisturbance):
+    """Sinusoids plus a term proportional to the earth-frame velocity.
+
+    `Delta_i = amplitude_i sin(frequency_i t + phase_i) + velocity_gain * (R(psi) nu)_i`; the
+    thesis's (4.27) is amplitude `30 [4, 0.7, 0.25]`, frequency 1, phase `[1.2, 0.5, pi/2]`
+    (the cosine), velocity gain `30 * 0.5 = 15`.
+
+    Thesis: eq. (4.27).
+    """
+
+    amplitude: Float[Array, "3"] = eqx.field(converter=jnp.asarray)
+    frequency: Float[Array, "3"] = eqx.field(converter=jnp.asarray)
+    phase: Float[Array, "3"] = eqx.field(converter=jnp.asarray)
+    velocity_gain: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+
+    def __call__(self, t, plant_state):
+        earth_velocity = rotation(plant_state.eta[2]) @ plant_state.nu
+        return self.amplitude * jnp.sin(self.frequency * t + self.phase) + (
+            self.velocity_gain * earth_velocity
+        )
