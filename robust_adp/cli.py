@@ -17,6 +17,11 @@ def _setup_jax() -> None:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
+def _echo(message: str) -> None:
+    click.echo(message)
+    sys.stdout.flush()
+
+
 def _fail(message: str) -> None:
     click.echo(f"error: {message}", err=True)
     sys.exit(2)
@@ -114,6 +119,114 @@ def reproduce(config_dir, out_dir, quiet):
     except ConfigError as error:
         _fail(str(error))
     click.echo(f"wrote {out_dir}/table.txt")
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        index, count = (int(x) for x in text.split("/"))
+    except ValueError:
+        _fail(f"--shard {text!r}: expected I/N, e.g. 0/4")
+    if count < 1 or not 0 <= index < count:
+        _fail(f"--shard {text!r}: need 0 <= I < N")
+    return index, count
+
+
+@main.command()
+@click.argument("spec", type=click.Path(dir_okay=False))
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Sweep directory (default runs/sweeps/<spec name>). Rerun to resume.",
+)
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a base-config value for every variant (repeatable).",
+)
+@click.option(
+    "--shard",
+    default="0/1",
+    metavar="I/N",
+    help="Run only the I-th of N disjoint slices of the chunks (for clusters).",
+)
+@click.option(
+    "--cpu-devices",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Host devices to split a CPU batch over (default: one per core).",
+)
+def sweep(spec, out_dir, overrides, shard, cpu_devices):
+    """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices."""
+    shard_ = _parse_shard(shard)
+    # XLA runs a CPU computation on one core unless the batch is split over host devices
+    # (DESIGN.md: about 2.4x on 2 cores). The flag is read when JAX is imported, which has
+    # happened by now, so restart the process with it set.
+    count = cpu_devices or os.cpu_count() or 1
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+        os.execv(sys.executable, [sys.executable, "-m", "robust_adp.cli", *sys.argv[1:]])
+    from .sweep import SpecError
+
+    _setup_jax()
+    from .sweep import run_sweep
+
+    out = Path(out_dir) if out_dir else Path("runs") / "sweeps" / Path(spec).stem
+    try:
+        result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
+    except SpecError as error:
+        _fail(str(error))
+    if result is not None:
+        status = result["status"].values.astype(str)
+        counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
+        click.echo(f"{result.sizes['variant']} variants: {counts}")
+
+
+@main.command()
+@click.argument("sources", nargs=-1, required=True, type=click.Path(file_okay=False))
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    required=True,
+    help="Where to write the merged results.nc.",
+)
+def merge(sources, out_dir):
+    """Merge the shard directories SOURCES of one sweep into one results.nc."""
+    from .sweep import SpecError
+    from .sweep import merge as merge_sweep
+
+    try:
+        if merge_sweep([Path(s) for s in sources], Path(out_dir), echo=click.echo) is None:
+            sys.exit(1)
+    except (SpecError, FileNotFoundError) as error:
+        _fail(str(error))
+
+
+@main.command()
+@click.argument("result", type=click.Path(exists=True))
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Where to write the figures (default: next to the results).",
+)
+def plot(result, out_dir):
+    """Plot a sweep's results.nc (sensitivity curves, heatmaps, histograms)."""
+    from .sweep._plot import plot_sweep
+
+    path = Path(result)
+    if path.is_dir():
+        path = path / "results.nc"
+    if not path.is_file():
+        _fail(f"{path}: no results.nc (has the sweep finished?)")
+    for written in plot_sweep(path, Path(out_dir) if out_dir else path.parent):
+        click.echo(f"wrote {written}")
 
 
 if __name__ == "__main__":

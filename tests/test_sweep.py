@@ -1,0 +1,241 @@
+"""Sweeps: batched equals single runs, sharding, failure isolation, resume, spec errors."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import equinox as eqx
+import jax
+import numpy as np
+import pytest
+import xarray as xr
+
+import robust_adp as radp
+from robust_adp import metrics
+from robust_adp.config import build_loop, build_settings, load_config
+from robust_adp.sweep import SpecError, expand, read_spec, run_sweep
+
+from .conftest import CONFIGS, ROOT
+
+ARM = CONFIGS / "arm_rise.toml"
+
+
+def write_spec(directory, body: str, name="spec.toml"):
+    path = directory / name
+    path.write_text(textwrap.dedent(body))
+    return path
+
+
+GRID = f"""
+name = "grid"
+base = "{ARM}"
+set = ["sim.t1=0.3"]
+chunk_size = 4
+
+[[axis]]
+path = "controller.ks"
+values = [150.0, 210.0, 260.0]
+
+[[axis]]
+path = "controller.beta"
+values = [2.0, 5.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def grid_sweep(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("grid")
+    spec = write_spec(directory, GRID)
+    return spec, run_sweep(spec, directory / "out", echo=lambda m: None)
+
+
+def test_sweep_equals_a_loop_of_single_runs(grid_sweep):
+    _, data = grid_sweep
+    assert data.sizes["variant"] == 6
+    assert list(data["status"].values) == ["ok"] * 6
+    simulate = eqx.filter_jit(radp.simulate)
+    for i in range(6):
+        ks, beta = float(data["controller.ks"][i]), float(data["controller.beta"][i])
+        config = load_config(
+            ARM, ["sim.t1=0.3", f"controller.ks=[{ks}, {ks}]", f"controller.beta={beta}"]
+        )
+        traj = simulate(build_loop(config), 0.3, settings=build_settings(config.sim), output_dt=0.3)
+        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-9)
+        np.testing.assert_allclose(data["energy"][i], metrics.energy(traj.plant_input), rtol=1e-9)
+        np.testing.assert_allclose(
+            data["final_critic_weights"][i], traj.final_state.learner.critic_weights, rtol=1e-6
+        )
+
+
+def test_grid_coordinates_are_the_product_of_the_axes(grid_sweep):
+    _, data = grid_sweep
+    pairs = set(zip(data["controller.ks"].values, data["controller.beta"].values, strict=True))
+    assert pairs == {(k, b) for k in (150.0, 210.0, 260.0) for b in (2.0, 5.0)}
+
+
+def test_sharded_over_two_host_devices_equals_one_device(tmp_path, grid_sweep):
+    assert len(jax.local_devices()) == 2, "conftest sets two host devices"
+    spec, sharded = grid_sweep
+    single = run_sweep(spec, tmp_path / "one", devices=jax.local_devices()[:1], echo=lambda m: None)
+    # Different batch shapes vectorise differently; the ill-conditioned learning amplifies
+    # last-bit differences to ~1e-9 (the same as vmap against single runs).
+    for key in ("rmse", "energy", "critic_weight_error", "final_critic_weights"):
+        np.testing.assert_allclose(sharded[key], single[key], rtol=1e-7)
+
+
+DIVERGING = f"""
+name = "diverging"
+base = "{ARM}"
+set = ["sim.t1=0.2", "sim.max_steps=3000"]
+chunk_size = 4
+
+[[axis]]
+path = "learner.kc"
+values = [{{values}}]
+"""
+
+
+def test_a_diverging_variant_is_flagged_and_spoils_nothing(tmp_path):
+    bad = write_spec(tmp_path, DIVERGING.format(values="800.0, 1e14, 400.0"), "bad.toml")
+    good = write_spec(tmp_path, DIVERGING.format(values="800.0, 400.0"), "good.toml")
+    with_bad = run_sweep(bad, tmp_path / "bad", echo=lambda m: None)
+    without = run_sweep(good, tmp_path / "good", echo=lambda m: None)
+    assert list(with_bad["status"].values.astype(str)) == ["ok", "step_limit", "ok"]
+    assert np.isnan(with_bad["rmse"][1])
+    for key in ("rmse", "energy", "final_critic_weights"):
+        np.testing.assert_allclose(with_bad[key][[0, 2]], without[key], rtol=1e-7)
+    summary = json.loads(with_bad.attrs["summary"])
+    assert summary["status"] == {"ok": 2, "step_limit": 1}
+    assert summary["base"]["rmse"]["max"] == pytest.approx(float(np.nanmax(without["rmse"])))
+
+
+RESUMABLE = f"""
+name = "resumable"
+base = "{ARM}"
+set = ["sim.t1=3.0"]
+chunk_size = 1
+
+[[axis]]
+path = "controller.beta"
+linspace = [1.0, 8.0, 8]
+"""
+
+
+def _cli(*args):
+    env = dict(
+        os.environ, ROBUST_ADP_CACHE="", XLA_FLAGS="--xla_force_host_platform_device_count=1"
+    )
+    return [sys.executable, "-m", "robust_adp.cli", *args], env
+
+
+def test_kill_and_resume_gives_the_uninterrupted_dataset(tmp_path):
+    spec = write_spec(tmp_path, RESUMABLE)
+    out = tmp_path / "killed"
+    command, env = _cli("sweep", str(spec), "--out", str(out))
+    process = subprocess.Popen(
+        command, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.time() + 240
+    while not (out / "chunks" / "chunk_00001.nc").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    finished = sorted((out / "chunks").glob("chunk_*.nc"))
+    assert 2 <= len(finished) < 8, "the kill must land mid-sweep"
+    assert not (out / "results.nc").exists()
+    resumed = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"({len(finished)} of this shard's 8 already done)" in resumed.stdout
+    whole = run_sweep(
+        spec, tmp_path / "whole", devices=jax.local_devices()[:1], echo=lambda m: None
+    )
+    again = xr.load_dataset(out / "results.nc", engine="h5netcdf")
+    xr.testing.assert_allclose(again.drop_attrs(), whole.drop_attrs(), rtol=1e-12)
+    assert again.attrs["fingerprint"] == whole.attrs["fingerprint"]
+
+
+def test_a_changed_spec_is_refused(tmp_path, grid_sweep):
+    spec, _ = grid_sweep
+    out = spec.parent / "out"
+    with pytest.raises(SpecError, match="different spec"):
+        run_sweep(spec, out, overrides=["controller.alpha=[1.0, 2.0]"], echo=lambda m: None)
+
+
+def test_shards_merge_into_the_whole(tmp_path, grid_sweep):
+    spec, whole = grid_sweep
+    for index in (0, 1):
+        part = run_sweep(spec, tmp_path / f"s{index}", shard=(index, 2), echo=lambda m: None)
+        assert part is None
+    from robust_adp.sweep import merge
+
+    merged = merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged", echo=lambda m: None)
+    xr.testing.assert_allclose(merged.drop_attrs(), whole.drop_attrs(), rtol=1e-7)
+
+
+def test_monte_carlo_is_seeded_and_percent_stays_in_range(tmp_path):
+    spec = write_spec(
+        tmp_path,
+        f"""
+        name = "mc"
+        base = "{ARM}"
+        [monte_carlo]
+        samples = 200
+        seed = 3
+        [[monte_carlo.param]]
+        path = "plant.zeta.0"
+        percent = 10.0
+        [[monte_carlo.param]]
+        path = "initial.q.0"
+        normal = [0.5, 0.1]
+        """,
+    )
+    first = expand(*read_spec(spec))
+    second = expand(*read_spec(spec))
+    zeta = np.array([v.values["plant.zeta.0"] for v in first])
+    assert zeta.min() >= 4.5 and zeta.max() <= 5.5 and zeta.std() > 0.2
+    assert [v.values for v in first] == [v.values for v in second]
+    assert first[7].raw["plant"]["zeta"][0] == zeta[7]
+
+
+@pytest.mark.parametrize(
+    "body, words",
+    [
+        ('[[axis]]\npath = "controller.nope"\nvalues = [1.0]', "controller.nope"),
+        ('[[axis]]\npath = "controller.ks"\nvalues = []', "values is empty"),
+        ('[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, 0]', "positive count"),
+        ('[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, -3]', "positive count"),
+        (
+            '[[axis]]\npath = "controller.ks"\nvalues = [1.0]\nlinspace = [1.0, 2.0, 3]',
+            "exactly one",
+        ),
+        ('[[axis]]\npath = "learner.Q"\nvalues = [1.0]', "matrix"),
+        ('[[axis]]\npath = "controller.kind"\nvalues = [1.0]', "not a numeric"),
+        ('[[axis]]\npath = "sim.t1"\nvalues = [1.0]', "separate sweeps"),
+        (
+            '[[axis]]\npath = "controller.ks"\nvalues = [1.0, 2.0]\nzip = "g"\n'
+            '[[axis]]\npath = "controller.beta"\nvalues = [1.0]\nzip = "g"',
+            "different lengths",
+        ),
+        ('bogus = 1\n[[axis]]\npath = "controller.ks"\nvalues = [1.0]', "unknown key"),
+        ("", "at least one"),
+        (
+            '[monte_carlo]\nsamples = -5\n[[monte_carlo.param]]\npath = "initial.q.0"\n'
+            "uniform = [0.0, 1.0]",
+            "monte_carlo.samples",
+        ),
+    ],
+)
+def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
+    spec = write_spec(tmp_path, f'name = "bad"\nbase = "{ARM}"\n' + body)
+    with pytest.raises(SpecError) as info:
+        expand(*read_spec(spec))
+    assert "\n" not in str(info.value) and words in str(info.value)
+    command, env = _cli("sweep", str(spec), "--out", str(tmp_path / "out"))
+    result = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "Traceback" not in result.stderr
