@@ -239,3 +239,32 @@ def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and "Traceback" not in result.stderr
+
+
+def test_loops_with_resets_sweep_like_single_runs(tmp_path):
+    """Covariance-reset loops take the lax.map path; results equal single runs."""
+    vessel = CONFIGS / "vessel_no_ndo.toml"
+    spec = write_spec(
+        tmp_path,
+        f"""
+        name = "resets"
+        base = "{vessel}"
+        set = ["sim.t1=6.0"]
+        chunk_size = 4
+        [[axis]]
+        path = "learner.kc"
+        values = [0.5, 1.0, 2.0]
+        """,
+    )
+    data = run_sweep(spec, tmp_path / "out", echo=lambda m: None)
+    assert list(data["status"].values.astype(str)) == ["ok"] * 3
+    assert int(data["num_events"][1]) >= 1
+    simulate = eqx.filter_jit(radp.simulate)
+    for i, kc in enumerate((0.5, 1.0, 2.0)):
+        config = load_config(vessel, ["sim.t1=6.0", f"learner.kc={kc}"])
+        traj = simulate(build_loop(config), 6.0, settings=build_settings(config.sim), output_dt=6.0)
+        assert int(data["num_events"][i]) == int(traj.num_events)
+        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-9)
+        np.testing.assert_allclose(
+            data["final_critic_weights"][i], traj.final_state.learner.critic_weights, rtol=1e-9
+        )

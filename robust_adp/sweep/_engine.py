@@ -2,6 +2,7 @@
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import diffrax as dfx
@@ -105,34 +106,52 @@ class _Group:
         )
 
 
-def _batched_runner(meta, sim_args, num_devices):
-    """A jitted function of a stacked batch of loops, split over `num_devices` local devices.
+def _batched_runner(meta, sim_args, devices):
+    """A function of a stacked batch of loops that splits it over `devices`.
 
-    Each device runs `vmap` over its own slice with `shard_map`, so its adaptive solver loop
-    stops when its own slowest variant finishes. (A GSPMD-sharded `vmap` instead synchronises
-    the devices at every step: measured twice as slow on 2 CPU devices as one device.)
+    Each device gets its own contiguous slice, placed on it, and runs one jitted `vmap` over
+    it; dispatch is asynchronous, so the devices run at once and each stops at its own slowest
+    variant. (A GSPMD-sharded `vmap` instead synchronised the devices at every solver step and
+    ran twice as slow on two CPU devices as on one; `shard_map` and `pmap` do not trace the
+    event root finder of covariance resetting.)
     """
-    mesh = jax.make_mesh((num_devices,), ("batch",), axis_types=(jax.sharding.AxisType.Auto,))
-    spec = jax.sharding.PartitionSpec("batch")
-    sharding = jax.sharding.NamedSharding(mesh, spec)
-
-    def local(loops):
-        return eqx.filter_vmap(lambda loop: _variant_metrics(loop, meta, sim_args))(loops)
 
     @eqx.filter_jit
     def run(loops):
+        one = lambda loop: _variant_metrics(loop, meta, sim_args)  # noqa: E731
+        if not loops.has_events:
+            return eqx.filter_vmap(one)(loops)
+        # Under vmap, event handling (covariance resets) turns the solver's branches into
+        # selects and ties the lanes' segment loops together: measured 2-3x slower per
+        # variant than one at a time. lax.map runs them one after another in one call.
         dynamic, static = eqx.partition(loops, eqx.is_array)
+        return jax.lax.map(lambda d: one(eqx.combine(d, static)), dynamic)
 
-        def body(dynamic):
-            return local(eqx.combine(dynamic, static))
+    def dispatch(loops):
+        dynamic, static = eqx.partition(loops, eqx.is_array)
+        size = jax.tree.leaves(dynamic)[0].shape[0]
+        per_device = -(-size // len(devices))
+        slices = [
+            jax.tree.map(lambda x, k=k: x[k * per_device : (k + 1) * per_device], dynamic)
+            for k in range(len(devices))
+        ]
+        work = [
+            (piece, device)
+            for piece, device in zip(slices, devices, strict=True)
+            if jax.tree.leaves(piece)[0].shape[0] > 0
+        ]
 
-        # Diffrax builds loop carries from unsharded constants, so the varying-axis check of
-        # shard_map would reject them; each shard is independent, so it is safe to turn off.
-        return jax.shard_map(body, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(
-            dynamic
-        )
+        def one(item):
+            piece, device = item
+            out = run(eqx.combine(jax.device_put(piece, device), static))
+            return jax.tree.map(np.asarray, out)
 
-    return lambda loops: run(eqx.filter_shard(loops, sharding))
+        # One host thread per device: XLA's CPU devices otherwise run one after another.
+        with ThreadPoolExecutor(len(work)) as pool:
+            pieces = list(pool.map(one, work))
+        return jax.tree.map(lambda *xs: np.concatenate(xs), *pieces)
+
+    return dispatch
 
 
 def _stack(loops):
@@ -252,7 +271,7 @@ def run_sweep(
     for n, k in enumerate(todo):
         group, indices, local = plan[k]
         if group.label not in runners:
-            runners[group.label] = _batched_runner(group.meta, group.sim_args, len(devices))
+            runners[group.label] = _batched_runner(group.meta, group.sim_args, devices)
         size = -(-spec.chunk_size // len(devices)) * len(devices)
         chunk = [group.loops[i] for i in local]
         chunk += [chunk[0]] * (size - len(chunk))

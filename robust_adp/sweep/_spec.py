@@ -86,7 +86,6 @@ class MonteCarloSpec(_Strict):
 class OutputSpec(_Strict):
     trajectories: bool = False
     decimate: Annotated[int, Field(gt=0)] = 10
-    sensitivities: bool = False
 
 
 class SweepSpec(_Strict):
