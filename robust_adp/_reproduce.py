@@ -133,27 +133,22 @@ def reproduce(config_dir: Path, out_dir: Path, *, progress: bool = False, echo=p
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
+
+    def run_one(label, file):
+        config = load_config(Path(config_dir) / file)
+        echo(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
+        run = run_config(config, progress=progress)
+        write_run(run, out_dir / label)
+        echo(
+            f"[reproduce] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
+            f"status {run.metrics['status']}"
+        )
+        return config, run
+
     for label, file, column in ARM_RUNS:
-        config = load_config(Path(config_dir) / file)
-        echo(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
-        run = run_config(config, progress=progress)
-        write_run(run, out_dir / label)
-        echo(
-            f"[reproduce] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
-            f"status {run.metrics['status']}"
-        )
+        _, run = run_one(label, file)
         rows += arm_rows(label, run.metrics, _thesis.TABLE_3_1[column])
-    vessel = {}
-    for label, file in VESSEL_RUNS:
-        config = load_config(Path(config_dir) / file)
-        echo(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
-        run = run_config(config, progress=progress)
-        write_run(run, out_dir / label)
-        echo(
-            f"[reproduce] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
-            f"status {run.metrics['status']}"
-        )
-        vessel[label] = (config, run)
+    vessel = {label: run_one(label, file) for label, file in VESSEL_RUNS}
     config = vessel["vessel_ndo"][0]
     components = config.metrics.error_components or [0, 1, 2]
     definition = f"({', '.join(['x', 'y', 'psi'][c] for c in components)}), 0-{config.sim.t1:g} s"

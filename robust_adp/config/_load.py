@@ -30,20 +30,25 @@ def _merge(base: dict, update: dict) -> dict:
     return merged
 
 
+def load_toml(path: Path, error_type: type[Exception], what: str) -> dict:
+    """Parse a TOML file, turning every way of failing into one line of `error_type`."""
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise error_type(f"{path}: no such {what}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise error_type(f"{path}: not valid TOML ({error})") from None
+    except OSError as error:
+        raise error_type(f"{path}: cannot read ({error.strerror})") from None
+
+
 def read_raw(path: str | Path, _seen: tuple = ()) -> dict:
     """Read a TOML file, resolving `extends = "other.toml"` (relative to the file)."""
     path = Path(path)
     if path.resolve() in _seen:
         raise ConfigError(f"{path}: 'extends' forms a cycle")
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-        raise ConfigError(f"{path}: not valid TOML ({error})") from None
-    except OSError as error:
-        raise ConfigError(f"{path}: cannot read ({error.strerror})") from None
+    raw = load_toml(path, ConfigError, "config file")
     parent = raw.pop("extends", None)
     if parent is None:
         return raw

@@ -4,7 +4,6 @@ import copy
 import hashlib
 import itertools
 import json
-import tomllib
 from pathlib import Path
 from typing import Annotated
 
@@ -12,6 +11,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..config import ConfigError, apply_overrides, read_raw
+from ..config._load import load_toml
 
 
 class SpecError(ValueError):
@@ -127,13 +127,7 @@ def read_spec(path: str | Path, overrides: list[str] = ()) -> tuple[SweepSpec, d
     import pydantic
 
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            raw = tomllib.load(f)
-    except FileNotFoundError:
-        raise SpecError(f"{path}: no such sweep spec") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-        raise SpecError(f"{path}: not valid TOML ({error})") from None
+    raw = load_toml(path, SpecError, "sweep spec")
     try:
         spec = SweepSpec.model_validate(raw)
     except pydantic.ValidationError as error:
