@@ -153,6 +153,7 @@ def simulate(
     sample_dt: float = 1e-3,
     output_dt: float = 1e-2,
     progress: bool = False,
+    adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
 ) -> Trajectory:
     """Integrate a closed loop from `t0` to `t1` with diffrax.
 
@@ -164,6 +165,8 @@ def simulate(
     one diverging variant in a `vmap` leaves the others intact.
 
     Pure and traceable: wrap in `eqx.filter_jit`, `jax.vmap` over loops, differentiate.
+    `adjoint` is diffrax's: the default supports reverse mode; pass `dfx.ForwardMode()` for
+    `jax.jvp`/`jax.jacfwd` (forward mode is cheaper with few parameters).
     """
     sample_ts = jnp.asarray(_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(_grid(t0, t1, output_dt))
@@ -195,6 +198,7 @@ def simulate(
             max_steps=settings.max_steps,
             throw=False,
             progress_meter=meter,
+            adjoint=adjoint,
         )
 
     if not loop.has_events:

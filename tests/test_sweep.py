@@ -268,3 +268,43 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
         np.testing.assert_allclose(
             data["final_critic_weights"][i], traj.final_state.learner.critic_weights, rtol=1e-9
         )
+
+
+def test_sensitivities_agree_with_central_finite_differences(tmp_path):
+    """Forward-mode d(metric)/d(parameter) against central differences of single runs."""
+    common = ["sim.t1=0.3", "controller.sign_width=0.05"]
+    spec = write_spec(
+        tmp_path,
+        f"""
+        name = "sens"
+        base = "{ARM}"
+        set = {common + ["sim.rtol=1e-10", "sim.atol=1e-10"]}
+        chunk_size = 2
+        [output]
+        sensitivities = true
+        [[axis]]
+        path = "controller.beta"
+        values = [3.0]
+        [[axis]]
+        path = "controller.ks"
+        values = [210.0]
+        """.replace("'", '"'),
+    )
+    data = run_sweep(spec, tmp_path / "out", echo=lambda m: None)
+    assert list(data["parameter"].values) == ["controller.beta", "controller.ks"]
+    simulate = eqx.filter_jit(radp.simulate)
+    tight = common + ["sim.rtol=1e-12", "sim.atol=1e-12"]
+
+    def run(beta, ks):
+        config = load_config(
+            ARM, tight + [f"controller.beta={beta}", f"controller.ks=[{ks}, {ks}]"]
+        )
+        traj = simulate(build_loop(config), 0.3, settings=build_settings(config.sim), output_dt=0.3)
+        return np.array([metrics.rmse(traj.tracking_error), metrics.energy(traj.plant_input)])
+
+    fd_beta = (run(3.0 + 1e-3, 210.0) - run(3.0 - 1e-3, 210.0)) / 2e-3
+    fd_ks = (run(3.0, 210.01) - run(3.0, 209.99)) / 0.02
+    for k, fd in enumerate((fd_beta, fd_ks)):
+        ad = np.array([data["d_rmse"][0, k], data["d_energy"][0, k]])
+        np.testing.assert_allclose(ad, fd, rtol=1e-4)
+    assert abs(float(data["d_rmse"][0, 0])) > 0 and abs(float(data["d_energy"][0, 1])) > 1.0

@@ -15,7 +15,7 @@ import xarray as xr
 from .. import metrics
 from .._simulate import simulate
 from ..config import ConfigError, build_loop, build_settings, ideal_weights, validate
-from ._spec import SpecError, axis_names, expand, fingerprint, read_spec
+from ._spec import SpecError, _axis_paths, axis_names, expand, fingerprint, read_spec, set_value
 
 STATUS = ("ok", "non_finite", "step_limit", "failed", "invalid")
 
@@ -29,7 +29,38 @@ def _status_code(traj) -> jax.Array:
     return jnp.where(ok & finite, 0, jnp.where(ok | ~finite, 1, jnp.where(step_limit, 2, 3)))
 
 
-def _variant_metrics(loop, config_meta, sim_args):
+def _scalar_metrics(traj, config_meta):
+    components, ideal, _, _ = config_meta
+    error = traj.tracking_error if components is None else traj.tracking_error[:, components]
+    out = {"rmse": metrics.rmse(error), "energy": metrics.energy(traj.plant_input)}
+    learner = traj.final_state.learner
+    if learner is not None and ideal is not None:
+        out["critic_weight_error"] = metrics.weight_error(learner.critic_weights, ideal)
+        out["actor_weight_error"] = metrics.weight_error(learner.actor_weights, ideal)
+    return out
+
+
+def _sensitivities(loop, directions, config_meta, sim_args):
+    """d metric / d parameter along each direction (one per swept parameter), forward mode."""
+    t0, t1, settings, sample_dt, output_dt = sim_args
+    dynamic, static = eqx.partition(loop, eqx.is_array)
+
+    def scalars(dynamic):
+        traj = simulate(
+            eqx.combine(dynamic, static),
+            t1,
+            t0=t0,
+            settings=settings,
+            sample_dt=sample_dt,
+            output_dt=t1 - t0,
+            adjoint=dfx.ForwardMode(),
+        )
+        return _scalar_metrics(traj, config_meta)
+
+    return jax.vmap(lambda tangent: jax.jvp(scalars, (dynamic,), (tangent,))[1])(directions)
+
+
+def _variant_metrics(loop, config_meta, sim_args, directions=None):
     """Simulate one loop and reduce it to its metrics (all arrays, so it vmaps)."""
     t0, t1, settings, sample_dt, output_dt = sim_args
     components, ideal, settle_fraction, keep_states = config_meta
@@ -55,6 +86,8 @@ def _variant_metrics(loop, config_meta, sim_args):
         )
     if keep_states:
         out["trajectory"] = traj.states
+    if directions is not None:
+        out["sensitivity"] = _sensitivities(loop, directions, config_meta, sim_args)
     return out
 
 
@@ -104,9 +137,47 @@ class _Group:
             self.config.metrics.settle_fraction,
             spec.output.trajectories,
         )
+        self.directions = self._directions(spec) if spec.output.sensitivities else None
+
+    def _directions(self, spec):
+        """For each swept parameter, the (constant) change of the loop's array leaves per unit
+        change of the config value; configs map values onto leaves affinely (diagonals,
+        broadcasts, block placement), which is checked."""
+        paths = dict(zip(axis_names(spec), _axis_paths(spec), strict=True))
+        index = self.invalid.index(False)
+        variant = self.variants[index]
+        base = eqx.filter(self.loops[index], eqx.is_array)
+        rows = []
+        for name, path in paths.items():
+            value = variant.values[name]
+            step = 1e-3 * max(abs(value), 1.0)
+            try:
+                one, two = (
+                    eqx.filter(
+                        build_loop(validate(set_value(variant.raw, path, value + k * step))),
+                        eqx.is_array,
+                    )
+                    for k in (1, 2)
+                )
+            except ConfigError as error:
+                raise SpecError(
+                    f"axis {name!r}: cannot perturb for sensitivities ({error})"
+                ) from None
+            slope = jax.tree.map(lambda a, b, h=step: (b - a) / h, base, one)
+            slope2 = jax.tree.map(lambda a, b, h=step: (b - a) / (2 * h), base, two)
+            if not all(
+                np.allclose(x, y, rtol=1e-6, atol=1e-9)
+                for x, y in zip(jax.tree.leaves(slope), jax.tree.leaves(slope2), strict=True)
+            ):
+                raise SpecError(
+                    f"axis {name!r}: does not map linearly onto the loop; "
+                    "sensitivities need an affine parameter"
+                )
+            rows.append(slope)
+        return jax.tree.map(lambda *xs: jnp.stack(xs), *rows)
 
 
-def _batched_runner(meta, sim_args, devices):
+def _batched_runner(meta, sim_args, devices, directions=None):
     """A function of a stacked batch of loops that splits it over `devices`.
 
     Each device gets its own contiguous slice, placed on it, and runs one jitted `vmap` over
@@ -118,7 +189,7 @@ def _batched_runner(meta, sim_args, devices):
 
     @eqx.filter_jit
     def run(loops):
-        one = lambda loop: _variant_metrics(loop, meta, sim_args)  # noqa: E731
+        one = lambda loop: _variant_metrics(loop, meta, sim_args, directions)  # noqa: E731
         if not loops.has_events:
             return eqx.filter_vmap(one)(loops)
         # Under vmap, event handling (covariance resets) turns the solver's branches into
@@ -183,6 +254,11 @@ def _chunk_dataset(group, indices, local, results, names, spec):
             data[name] = (dims, value)
         t0, t1, _, _, output_dt = group.sim_args
         coords["time"] = t0 + output_dt * np.arange(int(round((t1 - t0) / output_dt)) + 1)
+    if "sensitivity" in results:
+        coords["parameter"] = np.array(names, dtype=object)
+        for key, value in results["sensitivity"].items():
+            value = np.asarray(value, dtype=float)[: len(local)]
+            data[f"d_{key}"] = (("variant", "parameter"), np.where(good[:, None], value, np.nan))
     data["status"] = ("variant", np.array([STATUS[c] for c in status], dtype=object))
     data["invalid_reason"] = (
         "variant",
@@ -271,7 +347,9 @@ def run_sweep(
     for n, k in enumerate(todo):
         group, indices, local = plan[k]
         if group.label not in runners:
-            runners[group.label] = _batched_runner(group.meta, group.sim_args, devices)
+            runners[group.label] = _batched_runner(
+                group.meta, group.sim_args, devices, group.directions
+            )
         size = -(-spec.chunk_size // len(devices)) * len(devices)
         chunk = [group.loops[i] for i in local]
         chunk += [chunk[0]] * (size - len(chunk))

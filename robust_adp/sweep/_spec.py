@@ -84,8 +84,13 @@ class MonteCarloSpec(_Strict):
 
 
 class OutputSpec(_Strict):
+    """`trajectories`: keep the states every `decimate` output steps. `sensitivities`: the
+    derivative of each metric with respect to each swept parameter, by forward-mode autodiff
+    (set `controller.sign_width > 0`: the exact sgn has zero derivative)."""
+
     trajectories: bool = False
     decimate: Annotated[int, Field(gt=0)] = 10
+    sensitivities: bool = False
 
 
 class SweepSpec(_Strict):
@@ -194,6 +199,11 @@ def axis_names(spec: SweepSpec) -> list[str]:
     if spec.monte_carlo is not None:
         names += [p.name or p.path for p in spec.monte_carlo.param]
     return names
+
+
+def _axis_paths(spec: SweepSpec) -> list[str]:
+    """Config paths of the axes, in the order of `axis_names`."""
+    return list(_paths(spec).values())
 
 
 def _paths(spec: SweepSpec) -> dict[str, str]:
