@@ -323,13 +323,12 @@ def run_sweep(
             )
             + "\n"
         )
-    groups, plan = [], []
+    plan = []
     start = 0
     labels = list(raws)
     for label in labels:
         members = [v for v in variants if v.base == label]
         group = _Group(label, members, spec)
-        groups.append(group)
         for offset in range(0, len(members), spec.chunk_size):
             local = list(range(offset, min(offset + spec.chunk_size, len(members))))
             plan.append((group, [start + i for i in local], local))
