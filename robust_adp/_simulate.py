@@ -1,5 +1,6 @@
 import diffrax as dfx
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -276,8 +277,17 @@ def simulate(
         jnp.zeros((3,), dtype=jnp.int32),
         dfx.RESULTS.successful,
     )
+    # Reverse mode needs a checkpointed loop (one checkpoint per segment is cheap: segments are
+    # few); `lax` keeps forward mode (`dfx.ForwardMode`) working.
+    reverse = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint)
     t_reached, final_state, samples, states, event_times, num_events, stats, result = (
-        jax.lax.while_loop(cond, body, init)
+        eqxi.while_loop(
+            cond,
+            body,
+            init,
+            max_steps=settings.max_events + 1,
+            kind="checkpointed" if reverse else "lax",
+        )
     )
     # Stopping on the event limit short of t1 is a failure, reported like a step limit.
     result = dfx.RESULTS.where(t_reached < t1, dfx.RESULTS.max_steps_reached, result)

@@ -37,7 +37,7 @@ def _default_configs() -> Path:
 @click.group()
 @click.version_option(package_name="robust-adp")
 def main() -> None:
-    """Robust adaptive dynamic programming on JAX: simulate, reproduce, sweep."""
+    """Robust adaptive dynamic programming on JAX: simulate, reproduce, sweep, tune."""
 
 
 @main.command()
@@ -184,6 +184,31 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
         status = result["status"].values.astype(str)
         counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
         click.echo(f"{result.sizes['variant']} variants: {counts}")
+
+
+@main.command()
+@click.argument("spec", type=click.Path(dir_okay=False, exists=True))
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Run directory (default runs/tune/<spec name>).",
+)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override the base.")
+@click.option("--iterations", type=click.IntRange(min=0), default=None, help="Override the budget.")
+def tune(spec, out_dir, overrides, iterations):
+    """Tune config gains by gradient descent through the rollout, as the tuning SPEC says."""
+    from .sweep import SpecError
+
+    _setup_jax()
+    from .tune import TuneError, run_tune
+
+    out = Path(out_dir) if out_dir else Path("runs") / "tune" / Path(spec).stem
+    try:
+        run_tune(spec, out, overrides=overrides, iterations=iterations, echo=_echo)
+    except (SpecError, TuneError) as error:
+        _fail(str(error))
 
 
 @main.command()

@@ -15,7 +15,8 @@ import xarray as xr
 from .. import metrics
 from .._simulate import simulate
 from ..config import ConfigError, build_loop, build_settings, ideal_weights, validate
-from ._spec import SpecError, _axis_paths, axis_names, expand, fingerprint, read_spec, set_value
+from ._directions import affine_directions
+from ._spec import SpecError, _axis_paths, axis_names, expand, fingerprint, read_spec
 
 STATUS = ("ok", "non_finite", "step_limit", "failed", "invalid")
 
@@ -141,40 +142,14 @@ class _Group:
 
     def _directions(self, spec):
         """For each swept parameter, the (constant) change of the loop's array leaves per unit
-        change of the config value; configs map values onto leaves affinely (diagonals,
-        broadcasts, block placement), which is checked."""
-        paths = dict(zip(axis_names(spec), _axis_paths(spec), strict=True))
+        change of the config value (checked affine)."""
         index = self.invalid.index(False)
         variant = self.variants[index]
-        base = eqx.filter(self.loops[index], eqx.is_array)
-        rows = []
-        for name, path in paths.items():
-            value = variant.values[name]
-            step = 1e-3 * max(abs(value), 1.0)
-            try:
-                one, two = (
-                    eqx.filter(
-                        build_loop(validate(set_value(variant.raw, path, value + k * step))),
-                        eqx.is_array,
-                    )
-                    for k in (1, 2)
-                )
-            except ConfigError as error:
-                raise SpecError(
-                    f"axis {name!r}: cannot perturb for sensitivities ({error})"
-                ) from None
-            slope = jax.tree.map(lambda a, b, h=step: (b - a) / h, base, one)
-            slope2 = jax.tree.map(lambda a, b, h=step: (b - a) / (2 * h), base, two)
-            if not all(
-                np.allclose(x, y, rtol=1e-6, atol=1e-9)
-                for x, y in zip(jax.tree.leaves(slope), jax.tree.leaves(slope2), strict=True)
-            ):
-                raise SpecError(
-                    f"axis {name!r}: does not map linearly onto the loop; "
-                    "sensitivities need an affine parameter"
-                )
-            rows.append(slope)
-        return jax.tree.map(lambda *xs: jnp.stack(xs), *rows)
+        paths = dict(zip(axis_names(spec), _axis_paths(spec), strict=True))
+        try:
+            return affine_directions(variant.raw, paths, variant.values)
+        except SpecError as error:
+            raise SpecError(f"axis {error}") from None
 
 
 def _batched_runner(meta, sim_args, devices, directions=None):

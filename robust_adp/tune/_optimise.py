@@ -1,0 +1,284 @@
+"""Gradient-based tuning of a few parameters of a rollout with optax."""
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+
+class TuneError(ValueError):
+    """A bad tuning problem; `str(error)` is one line naming what is wrong."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """One tuned parameter: its starting value and bounds.
+
+    With `log = True` the optimiser works on `log(value)`: the value stays positive and the
+    learning rate is a relative step (0.05 is about 5 % per iteration). The box
+    `[lower, upper]` is enforced by projection after every step (in log space for a log
+    parameter), so every iterate satisfies it.
+    """
+
+    initial: float
+    lower: float = -math.inf
+    upper: float = math.inf
+    log: bool = False
+
+    def check(self, name: str) -> None:
+        if not math.isfinite(self.initial):
+            raise TuneError(f"{name}: initial value {self.initial} is not finite")
+        if not self.lower <= self.initial <= self.upper:
+            raise TuneError(
+                f"{name}: initial value {self.initial:g} is outside "
+                f"[{self.lower:g}, {self.upper:g}]"
+            )
+        if self.log and not self.initial > 0:
+            raise TuneError(f"{name}: a log parameter needs a positive value, got {self.initial:g}")
+        if self.log and self.upper <= 0:
+            raise TuneError(f"{name}: a log parameter needs a positive upper bound")
+
+
+@dataclasses.dataclass
+class Iteration:
+    """One accepted iterate: `loss`, `values` by name, the gradient norm in the optimiser's
+    coordinates, the step scale that was accepted (1 unless halved after non-finite trials),
+    the number of rejected trials before it, and the wall time of the iteration."""
+
+    iteration: int
+    loss: float
+    values: dict[str, float]
+    gradient_norm: float
+    step_scale: float
+    rejected: int
+    seconds: float
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """What `tune` returns.
+
+    - `best`: the values with the lowest loss seen (the ones to use), `best_loss`.
+    - `history`: every accepted iterate, iteration 0 being the start.
+    - `status`: `converged` (relative loss change or gradient norm below tolerance),
+      `iterations` (the budget ran out), `non_finite` (every halving of a step gave a
+      non-finite loss or gradient; the last good values are kept) or `interrupted`.
+    - `rejected`: the total number of rejected (non-finite) trial steps.
+    - `compile_seconds`: the time to compile the gradient; `gradient`: `reverse`/`forward`;
+      `temp_bytes`: the compiled gradient's temporary memory (XLA's memory analysis).
+    """
+
+    best: dict[str, float]
+    best_loss: float
+    history: list[Iteration]
+    status: str
+    rejected: int
+    compile_seconds: float
+    gradient: str
+    temp_bytes: int | None = None
+
+    @property
+    def initial_loss(self) -> float:
+        return self.history[0].loss
+
+    @property
+    def reduction(self) -> float:
+        """Initial loss over best loss."""
+        return self.initial_loss / self.best_loss if self.best_loss != 0 else math.inf
+
+
+ADJOINTS = {
+    "reverse": lambda checkpoints: dfx.RecursiveCheckpointAdjoint(checkpoints=checkpoints),
+    "forward": lambda checkpoints: dfx.ForwardMode(),
+}
+
+
+def make_optimizer(name: str, settings: dict) -> optax.GradientTransformation:
+    """An optax optimiser by name (`adam`, `sgd`, `lbfgs`, ...) with its keyword settings."""
+    factory = getattr(optax, name, None)
+    if not callable(factory):
+        raise TuneError(f"optimizer.name: optax has no optimiser {name!r}")
+    try:
+        optimizer = factory(**settings)
+    except TypeError as error:
+        raise TuneError(f"optimizer: {name}: {error}") from None
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise TuneError(f"optimizer.name: optax.{name} is not an optimiser")
+    return optimizer
+
+
+def _finite(*values) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(v)))) for v in values)
+
+
+def tune(
+    loss: Callable[[dict[str, jax.Array], dfx.AbstractAdjoint], jax.Array],
+    parameters: dict[str, Parameter],
+    *,
+    optimizer: optax.GradientTransformation | None = None,
+    iterations: int = 50,
+    gradient: str = "reverse",
+    checkpoints: int | None = None,
+    rtol: float = 0.0,
+    gtol: float = 0.0,
+    patience: int = 3,
+    max_halvings: int = 8,
+    callback: Callable[[Iteration], None] | None = None,
+) -> TuneResult:
+    """Minimise `loss` over `parameters` by gradient descent through the rollout.
+
+    **Arguments:**
+
+    - `loss`: `loss(values, adjoint) -> scalar`, a pure JAX function of the parameter values
+      (a dict of scalars); it must pass `adjoint` to `simulate` (or `diffeqsolve`), which is
+      how the gradient mode reaches the solver. A failed rollout should return NaN.
+    - `parameters`: name -> `Parameter` (start, bounds, log).
+    - `optimizer`: an optax optimiser (default `optax.adam(0.05)`).
+    - `iterations`: the most optimiser steps.
+    - `gradient`: `"reverse"` (`jax.value_and_grad` with diffrax's recursive checkpointing:
+      memory grows with `checkpoints`, not with the horizon) or `"forward"` (`jax.jacfwd`
+      with `dfx.ForwardMode`: one tangent per parameter, cheaper for a few parameters).
+    - `checkpoints`: reverse-mode checkpoints per solve (None: diffrax's default, about
+      log(max_steps), least memory).
+    - `rtol`, `gtol`, `patience`: stop once the relative loss change stayed below `rtol`
+      for `patience` iterations, or the gradient norm (in the optimiser's coordinates, with
+      components pinned at an active bound removed) is below `gtol`.
+    - `max_halvings`: a trial step whose loss or gradient is not finite is rejected and
+      halved, up to this many times; then the run stops with status `non_finite`, keeping the
+      last good values. A non-finite value is never passed to the optimiser.
+    - `callback`: called with every accepted `Iteration` (progress, writing files).
+
+    Every iterate satisfies the bounds: each optax update is followed by a projection onto
+    the box (`optax.projections.projection_box`).
+    """
+    if not parameters:
+        raise TuneError("no parameters to tune")
+    if gradient not in ADJOINTS:
+        raise TuneError(f"gradient: {gradient!r} is not one of {sorted(ADJOINTS)}")
+    for name, parameter in parameters.items():
+        parameter.check(name)
+    names = list(parameters)
+    logs = np.array([parameters[n].log for n in names])
+    lower = np.array([parameters[n].lower for n in names], dtype=float)
+    upper = np.array([parameters[n].upper for n in names], dtype=float)
+    with np.errstate(divide="ignore"):
+        z_lower = jnp.asarray(np.where(logs, np.log(np.maximum(lower, 0.0)), lower))
+        z_upper = jnp.asarray(np.where(logs, np.log(upper), upper))
+    initial = np.array([parameters[n].initial for n in names], dtype=float)
+    z = jnp.asarray(np.where(logs, np.log(np.where(logs, initial, 1.0)), initial))
+    adjoint = ADJOINTS[gradient](checkpoints)
+    jlogs, jlower, jupper = jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper)
+
+    def values_of(z):
+        theta = jnp.clip(jnp.where(jlogs, jnp.exp(z), z), jlower, jupper)
+        return {n: theta[i] for i, n in enumerate(names)}
+
+    def objective(z):
+        value = loss(values_of(z), adjoint)
+        return value, value
+
+    if gradient == "reverse":
+        value_and_gradient = jax.jit(lambda z: jax.value_and_grad(objective, has_aux=True)(z))
+    else:
+        value_and_gradient = jax.jit(lambda z: jax.jacfwd(objective, has_aux=True)(z)[::-1])
+
+    began = time.perf_counter()
+    compiled = value_and_gradient.lower(z).compile()
+    compile_seconds = time.perf_counter() - began
+    analysis = compiled.memory_analysis()
+    temp_bytes = None if analysis is None else int(analysis.temp_size_in_bytes)
+
+    def evaluate(z):
+        if gradient == "reverse":
+            (value, _), grad = compiled(z)
+        else:
+            value, grad = compiled(z)
+        return float(value), np.asarray(grad)
+
+    def as_values(z):
+        return {n: float(v) for n, v in values_of(z).items()}
+
+    def free_norm(z, grad):
+        # Components pinned at a bound with the gradient pushing outwards do not count.
+        z = np.asarray(z)
+        pinned = ((z <= np.asarray(z_lower)) & (grad > 0)) | (
+            (z >= np.asarray(z_upper)) & (grad < 0)
+        )
+        return float(np.linalg.norm(np.where(pinned, 0.0, grad)))
+
+    optimizer = optax.adam(0.05) if optimizer is None else optimizer
+    state = optimizer.init(z)
+    began = time.perf_counter()
+    value, grad = evaluate(z)
+    if not _finite(value, grad):
+        raise TuneError(
+            f"the loss or its gradient is not finite at the initial values {as_values(z)} "
+            "(a failed rollout? check the base config runs)"
+        )
+    history = [
+        Iteration(0, value, as_values(z), free_norm(z, grad), 1.0, 0, time.perf_counter() - began)
+    ]
+    if callback is not None:
+        callback(history[-1])
+    best_z, best_loss = z, value
+    status, rejected_total, quiet = "iterations", 0, 0
+    try:
+        for k in range(1, iterations + 1):
+            began = time.perf_counter()
+            try:
+                updates, new_state = optimizer.update(jnp.asarray(grad), state, z)
+            except TypeError as error:  # e.g. optax.lbfgs wants value_fn for its line search
+                raise TuneError(f"optimizer: cannot step with this optimiser ({error})") from None
+            scale, rejected = 1.0, 0
+            while True:
+                trial = optax.projections.projection_box(z + scale * updates, z_lower, z_upper)
+                trial_value, trial_grad = evaluate(trial)
+                if _finite(trial_value, trial_grad):
+                    break
+                rejected += 1
+                if rejected > max_halvings:
+                    break
+                scale *= 0.5
+            rejected_total += rejected
+            if rejected > max_halvings:
+                status = "non_finite"
+                break
+            previous = value
+            z, value, grad, state = trial, trial_value, trial_grad, new_state
+            history.append(
+                Iteration(
+                    k,
+                    value,
+                    as_values(z),
+                    free_norm(z, grad),
+                    scale,
+                    rejected,
+                    time.perf_counter() - began,
+                )
+            )
+            if callback is not None:
+                callback(history[-1])
+            if value < best_loss:
+                best_z, best_loss = z, value
+            quiet = quiet + 1 if abs(previous - value) <= rtol * abs(previous) else 0
+            if quiet >= patience or history[-1].gradient_norm <= gtol:
+                status = "converged"
+                break
+    except KeyboardInterrupt:
+        status = "interrupted"
+    return TuneResult(
+        best=as_values(best_z),
+        best_loss=best_loss,
+        history=history,
+        status=status,
+        rejected=rejected_total,
+        compile_seconds=compile_seconds,
+        gradient=gradient,
+        temp_bytes=temp_bytes,
+    )
