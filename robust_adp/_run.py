@@ -1,8 +1,11 @@
 """One study run: simulate a config, compute its metrics, write the run directory."""
 
+from __future__ import annotations
+
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import diffrax as dfx
 import equinox as eqx
@@ -10,12 +13,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tomli_w
-import xarray as xr
 
 from . import metrics
 from ._closed_loop import ClosedLoop
 from ._simulate import Trajectory, simulate
 from .config import StudyConfig, build_loop, build_settings, ideal_weights
+
+if TYPE_CHECKING:
+    import xarray as xr
 
 
 class RunResult(eqx.Module):
@@ -39,6 +44,29 @@ def status_of(trajectory: Trajectory) -> str:
     if not finite or trajectory.result == dfx.RESULTS.dt_min_reached:
         return "non_finite"
     return "failed"
+
+
+_COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+
+
+class _CompileTimer:
+    """Sums JAX's reported tracing/lowering/compilation durations while active."""
+
+    def __enter__(self):
+        self.seconds = 0.0
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def _listen(self, event, duration, **kwargs):
+        if event in _COMPILE_EVENTS:
+            self.seconds += duration
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self._listen)
 
 
 @eqx.filter_jit
@@ -99,14 +127,20 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory) -> dict:
 def run_config(config: StudyConfig, *, progress: bool = False) -> RunResult:
     """Simulate a validated config (jitted) and compute its metrics, with timings."""
     loop = build_loop(config)
-    settings = build_settings(config.sim)
+    settings = build_settings(config.sim).without_reverse_mode()
     args = (config.sim.t0, config.sim.t1, settings, config.sim.sample_dt, config.sim.output_dt)
-    start = time.perf_counter()
-    trajectory = _simulate_jit(loop, *args, progress)
-    jax.block_until_ready(trajectory)
+    started_at, start = time.time(), time.perf_counter()
+    with _CompileTimer() as compile_time:
+        trajectory = _simulate_jit(loop, *args, progress)
+        jax.block_until_ready(trajectory)
     wall = time.perf_counter() - start
     result = compute_metrics(config, trajectory)
     result["wall_time_s"] = wall
+    # Tracing, lowering and compiling (or loading from the persistent cache) happen before the
+    # solve starts; JAX reports their durations.
+    result["compile_time_s"] = compile_time.seconds
+    result["simulate_time_s"] = wall - compile_time.seconds
+    result["simulation_started_unix"] = started_at + compile_time.seconds
     return RunResult(config=config, loop=loop, trajectory=trajectory, metrics=result)
 
 
@@ -123,6 +157,8 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     ...) and every algebraic signal (`signals.plant_input`, `signals.robust_term`, ...); on
     `sample_time` (the metric grid): the sampled tracking error and plant input.
     """
+    import xarray as xr  # imported here: it is slow to import and not needed to simulate
+
     traj = run.trajectory
     signals = jax.vmap(run.loop.signals)(traj.ts, traj.states)
     data = {}

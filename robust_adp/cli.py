@@ -15,6 +15,16 @@ def _setup_jax() -> None:
     if cache:
         jax.config.update("jax_compilation_cache_dir", cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        # Equinox's runtime checks compile to host callbacks by default, and JAX's persistent
+        # cache refuses executables with host callbacks; as NaNs instead, a failed check shows
+        # up as a non-finite result (reported in `status`) and the executable can be cached.
+        if "EQX_ON_ERROR" not in os.environ:
+            try:
+                import equinox._errors
+
+                equinox._errors.EQX_ON_ERROR = "nan"
+            except (ImportError, AttributeError):
+                pass
 
 
 def _echo(message: str) -> None:

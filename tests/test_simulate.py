@@ -7,6 +7,7 @@ import pytest
 
 import robust_adp as radp
 from robust_adp import learning, metrics
+from robust_adp._simulate import SOLVERS
 
 from . import _arm
 from . import scipy_reference as ref
@@ -181,3 +182,28 @@ def test_metric_grid_is_exact_and_includes_both_ends():
     traj = _arm.simulate(_arm.loop("arm_rise"), 0.5, settings=_arm.settings("arm_rise"))
     np.testing.assert_allclose(traj.sample_ts, np.arange(501) * 1e-3, atol=1e-15)
     assert traj.result == dfx.RESULTS.successful
+
+
+def test_unrolled_tsit5_takes_the_same_steps_as_diffrax_tsit5():
+    """`tsit5_unrolled` is diffrax's Tsit5 with its stages written out (for speed under
+    vmap); same tableau, error estimate and interpolation. One step agrees to rounding; over a
+    run, rounding in the error estimate (a difference of nearly equal sums) nudges the step
+    sizes, so the states agree far below the tolerances but not bit for bit."""
+    loop = _arm.loop("arm_rise")
+    term = dfx.ODETerm(loop.vector_field)
+    y0 = loop.init()
+    steps = []
+    for solver in (SOLVERS["tsit5_unrolled"](), dfx.Tsit5()):
+        state = solver.init(term, 0.0, 1e-3, y0, loop)
+        y1, _, dense, _, _ = solver.step(term, 0.0, 1e-3, y0, loop, state, False)
+        steps.append((y1, dense["k"]))
+    for a, b in zip(jax.tree.leaves(steps[0]), jax.tree.leaves(steps[1]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    runs = [
+        _arm.simulate(loop, 0.5, settings=radp.SolverSettings(solver=name, rtol=1e-8, atol=1e-8))
+        for name in ("tsit5_unrolled", "tsit5")
+    ]
+    assert int(runs[0].num_steps) == int(runs[1].num_steps)
+    finals = [jax.tree.leaves(run.final_state) for run in runs]
+    for a, b in zip(*finals, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)

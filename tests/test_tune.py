@@ -108,6 +108,11 @@ def test_gradients_through_covariance_resets_agree_with_finite_differences(tmp_p
     _gradient_check(rollout, rtol=1e-4, modes=("reverse",))
 
 
+def test_reverse_mode_refuses_the_unrolled_tsit5(tmp_path):
+    with pytest.raises(SpecError, match="tsit5_unrolled has wrong reverse-mode gradients"):
+        _rollout(tmp_path, '"sim.t1=0.3", "sim.solver=\'tsit5_unrolled\'"')
+
+
 def _linear_regulator(a=1.0, b=1.0, q=1.0, r=1.0, x0=1.0):
     """x' = a x + b u with the actor frozen (no learning): u = -2 b Wa x / r, a linear
     feedback whose cost c * int(q x^2 + r u^2) is minimal at the LQR gain."""

@@ -325,6 +325,7 @@ class SimConfig(Strict):
         "bosh3",
         "rk4",
         "tsit5",
+        "tsit5_unrolled",
         "dopri5",
         "dopri8",
         "kvaerno3",

@@ -129,7 +129,9 @@ class _Group:
         output_dt = (
             sim.output_dt * spec.output.decimate if spec.output.trajectories else sim.t1 - sim.t0
         )
-        self.sim_args = (sim.t0, sim.t1, build_settings(sim), sim.sample_dt, output_dt)
+        # Forward runs and forward-mode sensitivities only: the unrolled Tsit5 is allowed.
+        settings = build_settings(sim).without_reverse_mode()
+        self.sim_args = (sim.t0, sim.t1, settings, sim.sample_dt, output_dt)
         ideal = ideal_weights(self.config)
         components = self.config.metrics.error_components
         self.meta = (

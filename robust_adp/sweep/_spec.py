@@ -98,7 +98,7 @@ class SweepSpec(_Strict):
     description: str = ""
     base: str | dict[str, str]
     set: list[str] = []
-    chunk_size: Annotated[int, Field(gt=0)] = 64
+    chunk_size: Annotated[int, Field(gt=0)] = 256
     axis: list[AxisSpec] = []
     monte_carlo: MonteCarloSpec | None = None
     output: OutputSpec = OutputSpec()

@@ -42,7 +42,7 @@ TERMS = {
 }
 TERMS_DOC = {
     "rmse": "RMSE of the tracking error over the metric samples (3.44)",
-    "energy": "E_T, the sum of squared plant inputs over the samples (3.45)",
+    "energy": "E_T, the sum of |tau| over the samples and channels (3.45)",
     "critic_weight_error": "|Wc(T) - W| / |W| against the config's ideal weights",
     "actor_weight_error": "|Wa(T) - W| / |W|",
     "terminal_error": "|e(T)|, the norm of the final tracking error",
@@ -52,8 +52,11 @@ TERMS_DOC = {
 
 def rollout_terms(traj, names, components, ideal) -> dict[str, jax.Array]:
     """The named terms of one trajectory; NaN for all of them if the rollout failed (step
-    limit, non-finite state), so a failed rollout is a non-finite loss."""
+    limit, non-finite state), so a failed rollout is a non-finite loss. `num_steps` is added
+    (not a term: it sizes the reverse-mode checkpoints)."""
     ok = traj.ok & jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(traj.final_state)])
     )
-    return {k: jnp.where(ok, TERMS[k](traj, components, ideal), jnp.nan) for k in names}
+    out = {k: jnp.where(ok, TERMS[k](traj, components, ideal), jnp.nan) for k in names}
+    out["num_steps"] = jax.lax.stop_gradient(traj.num_steps)
+    return out

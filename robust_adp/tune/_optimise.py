@@ -144,8 +144,9 @@ def tune(
     - `gradient`: `"reverse"` (`jax.value_and_grad` with diffrax's recursive checkpointing:
       memory grows with `checkpoints`, not with the horizon) or `"forward"` (`jax.jacfwd`
       with `dfx.ForwardMode`: one tangent per parameter, cheaper for a few parameters).
-    - `checkpoints`: reverse-mode checkpoints per solve (None: diffrax's default, about
-      log(max_steps), least memory).
+    - `checkpoints`: reverse-mode checkpoints per solve (None: diffrax's default,
+      about sqrt(2 max_steps)). With at least as many checkpoints as steps nothing is
+      recomputed on the backward pass; memory is `checkpoints` copies of the solver state.
     - `rtol`, `gtol`, `patience`: stop once the relative loss change stayed below `rtol`
       for `patience` iterations, or the gradient norm (in the optimiser's coordinates, with
       components pinned at an active bound removed) is below `gtol`.

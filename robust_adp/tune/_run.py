@@ -86,7 +86,15 @@ class ConfigRollout:
         self.directions = jax.tree.map(lambda *xs: jnp.stack(xs), *directions)
         self.scenarios = len(raws)
         sim = self.config.sim
-        self.sim = (sim.t0, sim.t1, build_settings(sim), sim.sample_dt)
+        settings = build_settings(sim)
+        if spec.gradient == "forward":
+            settings = settings.without_reverse_mode()
+        elif settings.solver == "tsit5_unrolled":
+            raise SpecError(
+                "sim.solver: tsit5_unrolled has wrong reverse-mode gradients; "
+                "use tsit5 or gradient = 'forward'"
+            )
+        self.sim = (sim.t0, sim.t1, settings, sim.sample_dt)
         ideal = ideal_weights(self.config)
         self.ideal = None if ideal is None else jnp.asarray(ideal)
         components = self.config.metrics.error_components
@@ -234,6 +242,12 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
     forward = terms_fn.lower(start_values).compile()
     forward_compile = time.perf_counter() - began
     before = {k: np.asarray(v) for k, v in forward(start_values).items()}
+    steps = int(np.max(before.pop("num_steps")))
+    # "auto": a checkpoint for every step of the initial rollout with 50 % headroom, so the
+    # backward pass recomputes (almost) nothing; memory is that many copies of the state.
+    checkpoints = {"auto": int(1.5 * steps) + 64, "default": None}.get(
+        spec.checkpoints, spec.checkpoints
+    )
     if not all(np.all(np.isfinite(v)) for v in before.values()):
         raise TuneError("the rollout fails at the initial values; check the base config runs")
     if spec.objective.normalise:
@@ -283,7 +297,7 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
             optimizer=optimizer,
             iterations=spec.iterations,
             gradient=spec.gradient,
-            checkpoints=spec.checkpoints,
+            checkpoints=checkpoints,
             rtol=spec.rtol,
             gtol=spec.gtol,
             patience=spec.patience,
@@ -294,12 +308,14 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         history_file.close()
     tuned_values = {n: jnp.asarray(v) for n, v in result.best.items()}
     after = {k: np.asarray(v) for k, v in forward(tuned_values).items()}
+    after.pop("num_steps")
 
     report = {
         "name": spec.name,
         "status": result.status,
         "iterations": len(result.history) - 1,
         "gradient": spec.gradient,
+        "checkpoints": checkpoints if spec.gradient == "reverse" else None,
         "sign_width": spec.sign_width if rollout.uses_sign else None,
         "scenarios": rollout.scenarios,
         "initial_loss": result.initial_loss,

@@ -92,7 +92,7 @@ class TuneSpec(_Strict):
     optimizer: OptimizerSpec = OptimizerSpec()
     iterations: Annotated[int, Field(ge=0)] = 30
     gradient: Literal["reverse", "forward"] = "reverse"
-    checkpoints: Annotated[int, Field(gt=0)] | None = None
+    checkpoints: Annotated[int, Field(gt=0)] | Literal["auto", "default"] = "auto"
     sign_width: Annotated[float, Field(ge=0)] = 0.05
     rtol: Annotated[float, Field(ge=0)] = 1e-4
     gtol: Annotated[float, Field(ge=0)] = 0.0

@@ -1,0 +1,137 @@
+"""Single-run latency of every shipped config (compile, run, total) from the API and the CLI,
+and the compile time of each CLI entry point, first call and with JAX's persistent
+compilation cache (which the CLI enables: `ROBUST_ADP_CACHE`, default ~/.cache/robust-adp/jax).
+
+    python benchmarks/latency.py [--quick] [--jsonl results.jsonl]
+
+"start_to_simulate_s" is the time from launching the CLI process to the moment the solve
+starts (after imports, config validation, tracing, lowering and compiling or loading the
+executable from the cache), from the `simulation_started_unix` the run writes to metrics.json.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import CONFIGS, ROOT, Reporter, parser, setup_jax
+
+SHIPPED = ["arm_rise", "arm_tv_rise", "arm_rise_printed", "arm_tv_rise_printed"]
+SHIPPED += ["vessel_no_ndo", "vessel_ndo"]
+CLI = [sys.executable, "-m", "robust_adp.cli"]
+
+
+def api_case(report, name, overrides):
+    jax = setup_jax()
+    from robust_adp._run import run_config
+    from robust_adp.config import load_config
+
+    config = load_config(CONFIGS / f"{name}.toml", overrides)
+    began = time.perf_counter()
+    first = run_config(config)
+    total = time.perf_counter() - began
+    again = run_config(config)
+    jax.clear_caches()
+    report.emit(
+        {
+            "case": "api",
+            "config": name,
+            "t1": config.sim.t1,
+            "compile_s": first.metrics["compile_time_s"],
+            "run_s": again.metrics["wall_time_s"],
+            "first_call_s": total,
+        }
+    )
+
+
+def cli(args, cache, out):
+    env = dict(os.environ, ROBUST_ADP_CACHE=str(cache))
+    launched = time.time()
+    began = time.perf_counter()
+    done = subprocess.run(
+        [*CLI, *args, "--out", str(out)], env=env, capture_output=True, text=True, cwd=ROOT
+    )
+    wall = time.perf_counter() - began
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)} failed: {done.stderr.strip()[-500:]}")
+    return launched, wall
+
+
+def cli_run_case(report, name, overrides, cache, tmp):
+    for label in ("first", "cached"):
+        out = tmp / f"{name}_{label}"
+        sets = [a for o in overrides for a in ("--set", o)]
+        launched, wall = cli(
+            ["run", str(CONFIGS / f"{name}.toml"), *sets, "--no-figures", "--quiet"], cache, out
+        )
+        metrics = json.loads((out / "metrics.json").read_text())
+        report.emit(
+            {
+                "case": "cli_run",
+                "config": name,
+                "cache": label,
+                "process_s": wall,
+                "start_to_simulate_s": metrics["simulation_started_unix"] - launched,
+                "compile_s": metrics["compile_time_s"],
+                "run_s": metrics["simulate_time_s"],
+            }
+        )
+
+
+def cli_entry_case(report, entry, args, cache, tmp):
+    for label in ("first", "cached"):
+        _, wall = cli(args, cache, tmp / f"{entry}_{label}")
+        report.emit({"case": "cli_entry", "entry": entry, "cache": label, "process_s": wall})
+
+
+def main():
+    args = parser(__doc__.splitlines()[0]).parse_args()
+    report = Reporter("latency", args)
+    names = ["arm_rise"] if args.quick else SHIPPED
+    overrides = ["sim.t1=2.0"] if args.quick else []
+    for name in names:
+        api_case(report, name, overrides)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        cache = tmp / "jax-cache"
+        for name in names:
+            cli_run_case(report, name, overrides, cache, tmp)
+        import_began = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import robust_adp, robust_adp._run"], check=True)
+        report.emit({"case": "import", "process_s": time.perf_counter() - import_began})
+        if not args.quick:
+            cli_entry_case(
+                report,
+                "sweep vessel_ndo_scale (t1=2, 16 variants)",
+                ["sweep", str(ROOT / "sweeps" / "vessel_ndo_scale.toml"), "--set", "sim.t1=2.0"],
+                cache,
+                tmp,
+            )
+            cli_entry_case(
+                report,
+                "tune arm_rise_gains (t1=1, 2 iterations)",
+                [
+                    "tune",
+                    str(CONFIGS / "tuning" / "arm_rise_gains.toml"),
+                    "--set",
+                    "sim.t1=1.0",
+                    "--iterations",
+                    "2",
+                ],
+                cache,
+                tmp,
+            )
+    report.table(["config", "t1", "compile_s", "run_s", "first_call_s"], "API", cases={"api"})
+    report.table(
+        ["config", "cache", "process_s", "start_to_simulate_s", "compile_s", "run_s"],
+        "CLI `robust-adp run --no-figures --quiet`",
+        cases={"cli_run"},
+    )
+    report.table(["entry", "cache", "process_s"], "CLI entry points", cases={"cli_entry", "import"})
+
+
+if __name__ == "__main__":
+    main()

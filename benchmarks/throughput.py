@@ -1,0 +1,272 @@
+"""Sweep throughput of the arm study against batch size, and the headline comparison of a
+256-variant arm sweep with a plain SciPy loop and a compiled (numba) scalar loop at equal
+accuracy of the learned weights.
+
+    python benchmarks/throughput.py [--quick] [--jsonl results.jsonl]
+
+Every number is wall time on this machine, compile excluded (reported separately). Per-variant
+times divide the wall time of the whole batch by its size. The JAX path is the sweep engine's
+(`robust_adp.sweep._engine._batched_runner`): one jitted vmap per device, one host thread each.
+"""
+
+import sys
+import time
+
+from _common import CONFIGS, Reporter, host_devices, parser, setup_jax, steady
+
+host_devices()
+jax = setup_jax()
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from robust_adp.config import (  # noqa: E402
+    apply_overrides,
+    build_loop,
+    build_settings,
+    ideal_weights,
+    read_raw,
+    validate,
+)
+from robust_adp.sweep._engine import _batched_runner, _stack  # noqa: E402
+from robust_adp.sweep._spec import set_value  # noqa: E402
+
+sys.path.insert(0, str(CONFIGS.parent / "tests"))
+import scipy_reference as ref  # noqa: E402
+
+# Tsit5 evaluates the vector field 6 times per step attempt (7 stages, first same as last).
+EVALS_PER_STEP = 6
+
+
+def gains(count: int) -> list[tuple[float, float]]:
+    """`count` (ks, beta) pairs on a grid around the thesis's (210, 5)."""
+    side = int(np.ceil(np.sqrt(count)))
+    grid = [(ks, b) for ks in np.linspace(180, 240, side) for b in np.linspace(4.0, 6.0, side)]
+    pick = np.linspace(0, len(grid) - 1, count).round().astype(int)
+    return [grid[i] for i in pick]
+
+
+def configs(pairs, t1, rtol, solver="tsit5"):
+    raw = apply_overrides(
+        read_raw(CONFIGS / "arm_rise.toml"),
+        [f"sim.t1={t1}", f"sim.rtol={rtol}", f"sim.atol={rtol}", f"sim.solver='{solver}'"],
+    )
+    out = []
+    for ks, beta in pairs:
+        out.append(
+            validate(set_value(set_value(raw, "controller.ks", ks), "controller.beta", beta))
+        )
+    return out
+
+
+def runner(config, devices):
+    sim = config.sim
+    ideal = ideal_weights(config)
+    meta = (None, None if ideal is None else jnp.asarray(ideal), 0.01, False)
+    # As the sweep engine: tsit5 runs unrolled (no reverse mode here).
+    settings = build_settings(sim).without_reverse_mode()
+    args = (sim.t0, sim.t1, settings, sim.sample_dt, sim.t1 - sim.t0)
+    return _batched_runner(meta, args, devices)
+
+
+def run_batch(cfgs, devices, repeats):
+    """Compile, then time; returns (compile s, steady s, results)."""
+    run = runner(cfgs[0], devices)
+    loops = _stack([build_loop(c) for c in cfgs])
+    began = time.perf_counter()
+    out = run(loops)
+    first = time.perf_counter() - began
+    best, times = steady(lambda: run(loops), repeats)
+    run_batch.last_times = times
+    return first - best, best, out
+
+
+def weights(out, k=0):
+    return np.concatenate([out["final_critic_weights"][k], out["final_actor_weights"][k]])
+
+
+def rel(a, b):
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def scan(report, args):
+    t1 = 0.5 if args.quick else 2.0
+    sizes = [1, 8, 32] if args.quick else [1, 4, 16, 64, 256, 1024]
+    all_devices = jax.local_devices()
+    for devices in ([all_devices[0]], all_devices):
+        for n in sizes:
+            cfgs = configs(gains(n), t1, 1e-7)
+            compile_s, wall, out = run_batch(cfgs, devices, args.repeats)
+            steps = float(np.sum(out["num_steps"]))
+            report.emit(
+                {
+                    "case": "scan",
+                    "devices": len(devices),
+                    "batch": n,
+                    "t1": t1,
+                    "compile_s": compile_s,
+                    "wall_s": wall,
+                    "variants_per_s": n / wall,
+                    "ms_per_variant": 1e3 * wall / n,
+                    "rhs_evals_per_s": EVALS_PER_STEP * steps / wall,
+                }
+            )
+
+
+def scipy_run(ks, beta, t1, rtol):
+    """One SciPy RK45 variant including its metrics (signals on the 1 ms grid)."""
+    began = time.perf_counter()
+    t_eval = np.round(np.arange(0, t1 + 5e-4, 1e-3), 10)
+    out = ref.arm_closed_loop(t_eval, ks=(ks, ks), beta=beta, method="RK45", rtol=rtol, atol=rtol)
+    rmse = float(np.sqrt(np.mean(np.sum(out["e1"] ** 2, axis=1))))
+    energy = float(np.sum(out["tau"] ** 2))
+    wall = time.perf_counter() - began
+    w = np.concatenate([out["Wc"][-1], out["Wa"][-1]])
+    return wall, w, rmse, energy, int(out["nfev"])
+
+
+def headline(report, args):
+    t1 = 5.0 if args.quick else 35.0
+    n = 16 if args.quick else 256
+    pairs = gains(n)
+    base = (210.0, 5.0)
+    reference_cfg = configs([base], t1, 1e-11, solver="dopri8")
+    _, _, ref_out = run_batch(reference_cfg, [jax.local_devices()[0]], 1)
+    w_ref = weights(ref_out)
+
+    cfgs = configs([base] + pairs[1:], t1, 1e-7)
+    compile_s, wall, out = run_batch(cfgs, jax.local_devices(), args.repeats)
+    ours_error = rel(weights(out, 0), w_ref)
+    ours = wall / n
+    report.emit(
+        {
+            "case": "headline",
+            "method": "robust-adp tsit5 rtol=1e-7 (vmap, all devices)",
+            "variants": n,
+            "t1": t1,
+            "compile_s": compile_s,
+            "s_per_variant": ours,
+            "s_per_variant_repeats": [t / n for t in run_batch.last_times],
+            "weights_rel_error": ours_error,
+            "rhs_evals_per_variant": EVALS_PER_STEP * float(np.mean(out["num_steps"])),
+        }
+    )
+
+    # SciPy: the loosest tolerance whose weights are as accurate as ours.
+    scipy_choice = None
+    for rtol in [1e-6, 1e-7] if args.quick else [1e-6, 1e-7, 1e-8]:
+        s_wall, w, _, _, nfev = scipy_run(*base, t1, rtol)
+        error = rel(w, w_ref)
+        report.emit(
+            {
+                "case": "scipy_accuracy",
+                "method": f"scipy RK45 rtol={rtol:g}",
+                "t1": t1,
+                "s_per_variant": s_wall,
+                "weights_rel_error": error,
+                "rhs_evals_per_variant": nfev,
+            }
+        )
+        if error <= ours_error and scipy_choice is None:
+            scipy_choice = (rtol, s_wall)
+    if scipy_choice is None:
+        scipy_choice = (rtol, s_wall)
+    samples = 1 if args.quick else 3
+    times = [scipy_choice[1]] + [scipy_run(*p, t1, scipy_choice[0])[0] for p in pairs[1:samples]]
+    scipy_per = float(np.mean(times))
+    report.emit(
+        {
+            "case": "headline",
+            "method": f"scipy RK45 rtol={scipy_choice[0]:g} (plain loop, 1 core)",
+            "variants": len(times),
+            "t1": t1,
+            "s_per_variant": scipy_per,
+            "s_per_variant_samples": times,
+            "speedup_of_ours": scipy_per / ours,
+        }
+    )
+
+    try:
+        import _numba_loops as nb
+    except ImportError as error:
+        report.emit({"case": "headline", "method": "numba", "skipped": str(error)})
+        return
+    compile_nb = nb.warmup()
+    nb_choice = None
+    # dt = 1 ms / k (the metric samples must fall on steps), coarsest first.
+    for dt in [1e-3 / k for k in (1, 2, 4, 5, 6, 7, 8, 10, 12, 16)]:
+        params = [nb.arm_params(ks=(base[0], base[0]), beta=base[1])]
+        began = time.perf_counter()
+        res = nb.arm_batch(params, t1, dt)
+        one = time.perf_counter() - began
+        w = res["final_state"][0][ref.ARM_SLICES["Wc"].start : ref.ARM_SLICES["Wa"].stop]
+        error = rel(w, w_ref) if res["ok"][0] else float("inf")
+        report.emit(
+            {
+                "case": "numba_accuracy",
+                "method": f"numba rk4 dt={dt:g}",
+                "t1": t1,
+                "s_per_variant_single": one,
+                "weights_rel_error": error,
+            }
+        )
+        if error <= ours_error:
+            nb_choice = dt
+            break
+    if nb_choice is None:
+        nb_choice = dt
+    params = [nb.arm_params(ks=(ks, ks), beta=b) for ks, b in pairs]
+    nb_wall, nb_times = steady(lambda: nb.arm_batch(params, t1, nb_choice), args.repeats)
+    report.emit(
+        {
+            "case": "headline",
+            "method": f"numba rk4 dt={nb_choice:g} (prange, all cores)",
+            "variants": n,
+            "t1": t1,
+            "compile_s": compile_nb,
+            "s_per_variant": nb_wall / n,
+            "s_per_variant_repeats": [t / n for t in nb_times],
+            "speedup_of_ours": nb_wall / n / ours,
+        }
+    )
+
+
+def main():
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--only", choices=["scan", "headline"], default=None)
+    args = p.parse_args()
+    report = Reporter("throughput", args)
+    if args.only != "headline":
+        scan(report, args)
+    if args.only != "scan":
+        headline(report, args)
+    report.table(
+        [
+            "devices",
+            "batch",
+            "t1",
+            "compile_s",
+            "ms_per_variant",
+            "variants_per_s",
+            "rhs_evals_per_s",
+        ],
+        "Throughput against batch size (arm RISE, tsit5 rtol=1e-7)",
+        cases={"scan"},
+    )
+    report.table(
+        [
+            "case",
+            "method",
+            "variants",
+            "t1",
+            "s_per_variant",
+            "weights_rel_error",
+            "speedup_of_ours",
+        ],
+        "Headline: per-variant time at equal accuracy of the final weights",
+        cases={"headline", "scipy_accuracy", "numba_accuracy"},
+    )
+
+
+if __name__ == "__main__":
+    main()
