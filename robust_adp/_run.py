@@ -127,7 +127,7 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory) -> dict:
 def run_config(config: StudyConfig, *, progress: bool = False) -> RunResult:
     """Simulate a validated config (jitted) and compute its metrics, with timings."""
     loop = build_loop(config)
-    settings = build_settings(config.sim).without_reverse_mode()
+    settings = build_settings(config.sim)
     args = (config.sim.t0, config.sim.t1, settings, config.sim.sample_dt, config.sim.output_dt)
     started_at, start = time.time(), time.perf_counter()
     with _CompileTimer() as compile_time:

@@ -60,8 +60,9 @@ class SolverSettings(eqx.Module):
             raise ValueError("sim.dt: a fixed-step solve needs a positive dt")
 
     def without_reverse_mode(self) -> "SolverSettings":
-        """These settings for a run that is not reverse-differentiated: `tsit5` becomes
-        `tsit5_unrolled` (the same method and steps, 1.7x faster per step under vmap)."""
+        """These settings for a batched run that is not reverse-differentiated: `tsit5`
+        becomes `tsit5_unrolled` (the same method and steps, 1.7x faster per step under vmap,
+        twice the compile time)."""
         if self.solver != "tsit5":
             return self
         return dataclasses.replace(self, solver="tsit5_unrolled")

@@ -34,8 +34,8 @@ class UnrolledTsit5(dfx.AbstractAdaptiveSolver):
 
     For plain runs and forward-mode derivatives only: its reverse-mode gradients through the
     arm loop disagree with central differences by percents (forward mode and `dfx.Tsit5`
-    agree to 1e-6), and the cause is not found. `robust-adp run`, `reproduce` and sweeps use
-    it in place of `tsit5`; tuning in reverse mode uses `dfx.Tsit5`.
+    agree to 1e-6), and the cause is not found. Sweeps use it in place of `tsit5` (batched, it
+    is 1.74x faster per step; it compiles in twice the time, so single runs keep `dfx.Tsit5`).
     """
 
     term_structure: ClassVar = dfx.AbstractTerm

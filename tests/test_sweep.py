@@ -63,7 +63,12 @@ def test_sweep_equals_a_loop_of_single_runs(grid_sweep):
         config = load_config(
             ARM, ["sim.t1=0.3", f"controller.ks=[{ks}, {ks}]", f"controller.beta={beta}"]
         )
-        traj = simulate(build_loop(config), 0.3, settings=build_settings(config.sim), output_dt=0.3)
+        traj = simulate(
+            build_loop(config),
+            0.3,
+            settings=build_settings(config.sim).without_reverse_mode(),
+            output_dt=0.3,
+        )
         np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-9)
         np.testing.assert_allclose(data["energy"][i], metrics.energy(traj.plant_input), rtol=1e-9)
         np.testing.assert_allclose(
@@ -262,7 +267,12 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
     simulate = eqx.filter_jit(radp.simulate)
     for i, kc in enumerate((0.5, 1.0, 2.0)):
         config = load_config(vessel, ["sim.t1=6.0", f"learner.kc={kc}"])
-        traj = simulate(build_loop(config), 6.0, settings=build_settings(config.sim), output_dt=6.0)
+        traj = simulate(
+            build_loop(config),
+            6.0,
+            settings=build_settings(config.sim).without_reverse_mode(),
+            output_dt=6.0,
+        )
         assert int(data["num_events"][i]) == int(traj.num_events)
         np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-9)
         np.testing.assert_allclose(
@@ -299,7 +309,12 @@ def test_sensitivities_agree_with_central_finite_differences(tmp_path):
         config = load_config(
             ARM, tight + [f"controller.beta={beta}", f"controller.ks=[{ks}, {ks}]"]
         )
-        traj = simulate(build_loop(config), 0.3, settings=build_settings(config.sim), output_dt=0.3)
+        traj = simulate(
+            build_loop(config),
+            0.3,
+            settings=build_settings(config.sim).without_reverse_mode(),
+            output_dt=0.3,
+        )
         return np.array([metrics.rmse(traj.tracking_error), metrics.energy(traj.plant_input)])
 
     fd_beta = (run(3.0 + 1e-3, 210.0) - run(3.0 - 1e-3, 210.0)) / 2e-3

@@ -93,6 +93,7 @@ def test_gradients_agree_with_central_finite_differences(tmp_path):
     _gradient_check(rollout, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_gradients_through_covariance_resets_agree_with_finite_differences(tmp_path):
     """Reverse mode goes through the checkpointed loop of solves between events; the event
     times move with the gains and are differentiated through the root finder."""

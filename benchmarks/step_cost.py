@@ -1,0 +1,104 @@
+"""Where the time of one batched solver step goes: the vector field alone, a bare diffrax
+solve with diffrax's Tsit5 and with the unrolled Tsit5, with the step clipping at the probing
+switch-off, and the full `simulate` (metric samples on the 1 ms grid); per lane and step.
+
+    python benchmarks/step_cost.py [--quick] [--jsonl results.jsonl]
+
+Arm RISE, rtol = atol = 1e-7, batch 128 on one device (`--quick`: batch 16, 1 s).
+"""
+
+from _common import CONFIGS, Reporter, parser, setup_jax, steady
+
+jax = setup_jax()
+
+import diffrax as dfx  # noqa: E402
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from robust_adp._simulate import simulate  # noqa: E402
+from robust_adp._tsit5 import UnrolledTsit5  # noqa: E402
+from robust_adp.config import build_loop, build_settings, load_config  # noqa: E402
+
+
+def main():
+    args = parser(__doc__.splitlines()[0]).parse_args()
+    report = Reporter("step_cost", args)
+    t1, n = (1.0, 16) if args.quick else (5.0, 128)
+    config = load_config(CONFIGS / "arm_rise.toml", [f"sim.t1={t1}"])
+    loop = build_loop(config)
+    loops = jax.tree.map(lambda *x: jnp.stack(x), *[loop] * n)
+    pid = dfx.PIDController(rtol=1e-7, atol=1e-7)
+    clipped = dfx.ClipStepSizeController(pid, jump_ts=loop.jump_times())
+
+    def bare(solver, controller):
+        def run(l):
+            return dfx.diffeqsolve(
+                dfx.ODETerm(l.vector_field),
+                solver,
+                0.0,
+                t1,
+                None,
+                l.init(),
+                args=l,
+                saveat=dfx.SaveAt(t1=True),
+                stepsize_controller=controller,
+                max_steps=1_000_000,
+                throw=False,
+            ).stats["num_steps"]
+
+        return run
+
+    settings = build_settings(config.sim)
+    cases = {
+        "bare solve, dfx.Tsit5, PID": bare(dfx.Tsit5(), pid),
+        "bare solve, tsit5_unrolled, PID": bare(UnrolledTsit5(), pid),
+        "bare solve, tsit5_unrolled, PID + jump clipping": bare(UnrolledTsit5(), clipped),
+        "simulate (tsit5_unrolled, 1 ms samples)": lambda l: (
+            simulate(l, t1, settings=settings.without_reverse_mode(), output_dt=t1).num_steps
+        ),
+        "simulate (dfx.Tsit5, 1 ms samples)": lambda l: (
+            simulate(l, t1, settings=settings, output_dt=t1).num_steps
+        ),
+    }
+    for name, fn in cases.items():
+        f = eqx.filter_jit(eqx.filter_vmap(fn))
+        steps = int(jax.block_until_ready(f(loops))[0])
+        seconds, _ = steady(lambda f=f: jax.block_until_ready(f(loops)), args.repeats)
+        report.emit(
+            {
+                "case": "step",
+                "what": name,
+                "batch": n,
+                "steps": steps,
+                "us_per_lane_step": 1e6 * seconds / n / steps,
+            }
+        )
+
+    y0 = jax.tree.map(lambda *x: jnp.stack(x), *[loop.init()] * n)
+
+    def evaluations(loops, ys):
+        def body(i, ys):
+            t = 0.1 + 1e-6 * i
+            d = jax.vmap(lambda l, y: l.vector_field(t, y, l))(loops, ys)
+            return jax.tree.map(lambda a, b: a + 1e-9 * b, ys, d)
+
+        return jax.lax.fori_loop(0, 1000, body, ys)
+
+    f = eqx.filter_jit(evaluations)
+    jax.block_until_ready(f(loops, y0))
+    seconds, _ = steady(lambda: jax.block_until_ready(f(loops, y0)), args.repeats)
+    report.emit(
+        {
+            "case": "step",
+            "what": "vector field alone (per evaluation)",
+            "batch": n,
+            "us_per_lane_step": 1e6 * seconds / n / 1000,
+        }
+    )
+    report.table(
+        ["what", "batch", "steps", "us_per_lane_step"], "Cost per lane and step", cases={"step"}
+    )
+
+
+if __name__ == "__main__":
+    main()
