@@ -41,10 +41,11 @@ def ours(report, study, name, t1, w_ref, rmse_ref, solver, rtol=None, dt=None, b
         "study": study,
         "method": f"robust-adp {solver} " + (f"rtol={rtol:g}" if dt is None else f"dt={dt:g}"),
         "t1": t1,
-        "weights_rel_error": rel(weights(out), w_ref),
-        "rmse_rel_error": abs(float(out["rmse"][0]) - rmse_ref) / rmse_ref,
         "s_single": single,
     }
+    if w_ref is not None:  # None: this run is the reference
+        row["weights_rel_error"] = rel(weights(out), w_ref)
+        row["rmse_rel_error"] = abs(float(out["rmse"][0]) - rmse_ref) / rmse_ref
     if batch:
         _, wall, _ = run_batch([cfg] * batch, devices, 2)
         row["s_per_variant_batched"] = wall / batch
