@@ -15,7 +15,7 @@ import numpy as np
 import tomli_w
 
 from . import metrics
-from ._closed_loop import ClosedLoop
+from ._closed_loop import ClosedLoop, Signals
 from ._simulate import Trajectory, simulate
 from .config import StudyConfig, build_loop, build_settings, ideal_weights
 
@@ -24,19 +24,22 @@ if TYPE_CHECKING:
 
 
 class RunResult(eqx.Module):
-    """A finished run: its config, loop, trajectory, metrics and timings."""
+    """A finished run: its config, loop, trajectory, the signals on the output grid, metrics
+    and timings."""
 
     config: StudyConfig = eqx.field(static=True)
     loop: ClosedLoop
     trajectory: Trajectory
+    signals: Signals
     metrics: dict = eqx.field(static=True)
 
 
-def status_of(trajectory: Trajectory) -> str:
+def status_of(trajectory: Trajectory, finite: bool | None = None) -> str:
     """`ok`, `non_finite` or `step_limit` (or diffrax's message for other failures)."""
-    finite = all(
-        bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(trajectory.final_state)
-    )
+    if finite is None:
+        finite = all(
+            bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(trajectory.final_state)
+        )
     if trajectory.result == dfx.RESULTS.successful:
         return "ok" if finite else "non_finite"
     if trajectory.result == dfx.RESULTS.max_steps_reached:
@@ -70,8 +73,10 @@ class _CompileTimer:
 
 
 @eqx.filter_jit
-def _simulate_jit(loop, t0, t1, settings, sample_dt, output_dt, progress):
-    return simulate(
+def _run_jit(loop, t0, t1, settings, sample_dt, output_dt, progress, metric_args):
+    """The solve, the signals on the output grid and the scalar metrics, in one compiled
+    function (evaluated op by op outside a jit, the signals and metrics took seconds)."""
+    trajectory = simulate(
         loop,
         t1,
         t0=t0,
@@ -80,44 +85,59 @@ def _simulate_jit(loop, t0, t1, settings, sample_dt, output_dt, progress):
         output_dt=output_dt,
         progress=progress,
     )
+    signals = jax.vmap(loop.signals)(trajectory.ts, trajectory.states)
+    components, ideal, settle_fraction = metric_args
+    scalars = metrics.trajectory_metrics(
+        trajectory, components=components, ideal=ideal, settle_fraction=settle_fraction
+    )
+    finite = jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trajectory.final_state)])
+    )
+    return trajectory, signals, scalars, finite
 
 
-def compute_metrics(config: StudyConfig, trajectory: Trajectory) -> dict:
-    """The metrics of `metrics.json` (plain Python values)."""
+def _metric_args(config: StudyConfig):
     ideal = ideal_weights(config)
-    learner_state = trajectory.final_state.learner
     components = config.metrics.error_components
-    error = trajectory.tracking_error
-    if components is not None:
-        error = error[:, np.asarray(components)]
+    return (
+        None if components is None else np.asarray(components),
+        None if ideal is None else jnp.asarray(ideal),
+        config.metrics.settle_fraction,
+    )
+
+
+def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars=None, finite=None):
+    """The metrics of `metrics.json` (plain Python values); `scalars` from
+    `metrics.trajectory_metrics` if already computed."""
+    if scalars is None:
+        components, ideal, settle_fraction = _metric_args(config)
+        scalars = metrics.trajectory_metrics(
+            trajectory, components=components, ideal=ideal, settle_fraction=settle_fraction
+        )
+    scalars = jax.tree.map(np.asarray, scalars)
+    ideal = ideal_weights(config)
     out = {
-        "rmse": float(metrics.rmse(error)),
-        "rmse_error_components": components,
-        "energy": float(metrics.energy(trajectory.plant_input)),
+        "rmse": float(scalars["rmse"]),
+        "rmse_error_components": config.metrics.error_components,
+        "energy": float(scalars["energy"]),
         "t_final": float(config.sim.t1),
         "solver": build_settings(config.sim).describe(),
         "num_steps": int(trajectory.num_steps),
         "num_rejected_steps": int(trajectory.num_rejected_steps),
         "num_events": int(trajectory.num_events),
-        "status": status_of(trajectory),
+        "status": status_of(trajectory, None if finite is None else bool(finite)),
         "sample_dt": config.sim.sample_dt,
         "num_samples": int(trajectory.sample_ts.shape[0]),
     }
-    if learner_state is not None:
-        wc = np.asarray(learner_state.critic_weights)
-        wa = np.asarray(learner_state.actor_weights)
-        out["final_critic_weights"] = wc.tolist()
-        out["final_actor_weights"] = wa.tolist()
+    if "final_critic_weights" in scalars:
+        out["final_critic_weights"] = scalars["final_critic_weights"].tolist()
+        out["final_actor_weights"] = scalars["final_actor_weights"].tolist()
         if ideal is not None:
             out["ideal_weights"] = ideal.tolist()
-            out["critic_weight_error"] = float(metrics.weight_error(wc, ideal))
-            out["actor_weight_error"] = float(metrics.weight_error(wa, ideal))
-    if trajectory.final_state.observer is not None:
-        out["observer_convergence_time"] = float(
-            metrics.settling_time(
-                trajectory.sample_ts, trajectory.estimation_error, config.metrics.settle_fraction
-            )
-        )
+            out["critic_weight_error"] = float(scalars["critic_weight_error"])
+            out["actor_weight_error"] = float(scalars["actor_weight_error"])
+    if "observer_convergence_time" in scalars:
+        out["observer_convergence_time"] = float(scalars["observer_convergence_time"])
         out["observer_settle_fraction"] = config.metrics.settle_fraction
     events = np.asarray(trajectory.event_times)
     out["event_times"] = events[np.isfinite(events)].tolist()
@@ -131,17 +151,20 @@ def run_config(config: StudyConfig, *, progress: bool = False) -> RunResult:
     args = (config.sim.t0, config.sim.t1, settings, config.sim.sample_dt, config.sim.output_dt)
     started_at, start = time.time(), time.perf_counter()
     with _CompileTimer() as compile_time:
-        trajectory = _simulate_jit(loop, *args, progress)
-        jax.block_until_ready(trajectory)
+        trajectory, signals, scalars, finite = jax.block_until_ready(
+            _run_jit(loop, *args, progress, _metric_args(config))
+        )
     wall = time.perf_counter() - start
-    result = compute_metrics(config, trajectory)
+    result = compute_metrics(config, trajectory, scalars, finite)
     result["wall_time_s"] = wall
     # Tracing, lowering and compiling (or loading from the persistent cache) happen before the
     # solve starts; JAX reports their durations.
     result["compile_time_s"] = compile_time.seconds
     result["simulate_time_s"] = wall - compile_time.seconds
     result["simulation_started_unix"] = started_at + compile_time.seconds
-    return RunResult(config=config, loop=loop, trajectory=trajectory, metrics=result)
+    return RunResult(
+        config=config, loop=loop, trajectory=trajectory, signals=signals, metrics=result
+    )
 
 
 def _named_leaves(tree, prefix: str):
@@ -160,9 +183,8 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     import xarray as xr  # imported here: it is slow to import and not needed to simulate
 
     traj = run.trajectory
-    signals = jax.vmap(run.loop.signals)(traj.ts, traj.states)
     data = {}
-    for prefix, tree in (("state", traj.states), ("signals", signals)):
+    for prefix, tree in (("state", traj.states), ("signals", run.signals)):
         for name, value in _named_leaves(tree, prefix):
             if value.ndim == 0 or value.shape[0] != traj.ts.shape[0]:
                 continue

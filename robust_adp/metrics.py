@@ -53,4 +53,38 @@ def rmse_against_length(tracking_error: Array) -> Array:
     return jnp.sqrt(jnp.cumsum(squared) / jnp.arange(1, squared.shape[0] + 1))
 
 
-__all__ = ["energy", "rmse", "rmse_against_length", "settling_time", "weight_error"]
+def trajectory_metrics(
+    trajectory, *, components=None, ideal=None, settle_fraction: float = 0.05
+) -> dict[str, Array]:
+    """The scalar metrics of one `Trajectory` (traceable; `jax.vmap` it over a batch).
+
+    `rmse` (3.44) over the error `components` (all if None), `energy` (3.45), and where the
+    loop has them: `critic_weight_error`, `actor_weight_error` (3.46) against `ideal`, the
+    final weights, and the observer's `observer_convergence_time` (`settling_time`).
+    """
+    error = trajectory.tracking_error
+    if components is not None:
+        error = error[..., components]
+    out = {"rmse": rmse(error), "energy": energy(trajectory.plant_input)}
+    learner = trajectory.final_state.learner
+    if learner is not None:
+        out["final_critic_weights"] = learner.critic_weights
+        out["final_actor_weights"] = learner.actor_weights
+        if ideal is not None:
+            out["critic_weight_error"] = weight_error(learner.critic_weights, ideal)
+            out["actor_weight_error"] = weight_error(learner.actor_weights, ideal)
+    if trajectory.final_state.observer is not None:
+        out["observer_convergence_time"] = settling_time(
+            trajectory.sample_ts, trajectory.estimation_error, settle_fraction
+        )
+    return out
+
+
+__all__ = [
+    "energy",
+    "rmse",
+    "rmse_against_length",
+    "settling_time",
+    "trajectory_metrics",
+    "weight_error",
+]

@@ -43,8 +43,8 @@ TERMS = {
 TERMS_DOC = {
     "rmse": "RMSE of the tracking error over the metric samples (3.44)",
     "energy": "E_T, the sum of |tau| over the samples and channels (3.45)",
-    "critic_weight_error": "|Wc(T) - W| / |W| against the config's ideal weights",
-    "actor_weight_error": "|Wa(T) - W| / |W|",
+    "critic_weight_error": "|Wc(T) - W| against the config's ideal weights (3.46)",
+    "actor_weight_error": "|Wa(T) - W| (3.46)",
     "terminal_error": "|e(T)|, the norm of the final tracking error",
     "observer_error": "RMS of Delta - Delta_hat (the NDO's estimation error)",
 }
