@@ -1,6 +1,7 @@
 """Where the time of one batched solver step goes: the vector field alone, a bare diffrax
 solve with diffrax's Tsit5 and with the unrolled Tsit5, with the step clipping at the probing
-switch-off, and the full `simulate` (metric samples on the 1 ms grid); per lane and step.
+switch-off, the full `simulate` (metric samples on the 1 ms grid), and the lockstep batch
+(one solve, common steps); per lane and step.
 
     python benchmarks/step_cost.py [--quick] [--jsonl results.jsonl]
 
@@ -15,6 +16,7 @@ import diffrax as dfx  # noqa: E402
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from robust_adp._lockstep import simulate_lockstep  # noqa: E402
 from robust_adp._simulate import simulate  # noqa: E402
 from robust_adp._tsit5 import UnrolledTsit5  # noqa: E402
 from robust_adp.config import build_loop, build_settings, load_config  # noqa: E402
@@ -60,8 +62,11 @@ def main():
             simulate(l, t1, settings=settings, output_dt=t1).num_steps
         ),
     }
-    for name, fn in cases.items():
-        f = eqx.filter_jit(eqx.filter_vmap(fn))
+    batched = {name: eqx.filter_jit(eqx.filter_vmap(fn)) for name, fn in cases.items()}
+    batched["simulate lockstep (dfx.Tsit5, 1 ms samples, common steps)"] = eqx.filter_jit(
+        lambda l: simulate_lockstep(l, t1, settings=settings, output_dt=t1).num_steps
+    )
+    for name, f in batched.items():
         steps = int(jax.block_until_ready(f(loops))[0])
         seconds, _ = steady(lambda f=f: jax.block_until_ready(f(loops)), args.repeats)
         report.emit(

@@ -6,7 +6,8 @@ accuracy of the learned weights.
 
 Every number is wall time on this machine, compile excluded (reported separately). Per-variant
 times divide the wall time of the whole batch by its size. The JAX path is the sweep engine's
-(`robust_adp.sweep._engine._batched_runner`): one jitted vmap per device, one host thread each.
+(`robust_adp.sweep._engine._batched_runner`): one jitted lockstep batch per device, one host
+thread each; the headline also times each variant on its own steps (vmapped solves).
 """
 
 import sys
@@ -59,19 +60,17 @@ def configs(pairs, t1, rtol, solver="tsit5"):
     return out
 
 
-def runner(config, devices):
+def runner(config, devices, stepping="lockstep"):
     sim = config.sim
     ideal = ideal_weights(config)
     meta = (None, None if ideal is None else jnp.asarray(ideal), 0.01, False)
-    # As the sweep engine: tsit5 runs unrolled (no reverse mode here).
-    settings = build_settings(sim).without_reverse_mode()
-    args = (sim.t0, sim.t1, settings, sim.sample_dt, sim.t1 - sim.t0)
-    return _batched_runner(meta, args, devices)
+    args = (sim.t0, sim.t1, build_settings(sim), sim.sample_dt, sim.t1 - sim.t0)
+    return _batched_runner(meta, args, devices, stepping=stepping)
 
 
-def run_batch(cfgs, devices, repeats):
+def run_batch(cfgs, devices, repeats, stepping="lockstep"):
     """Compile, then time; returns (compile s, steady s, results)."""
-    run = runner(cfgs[0], devices)
+    run = runner(cfgs[0], devices, stepping)
     loops = _stack([build_loop(c) for c in cfgs])
     began = time.perf_counter()
     out = run(loops)
@@ -131,60 +130,72 @@ def headline(report, args):
     pairs = gains(n)
     base = (210.0, 5.0)
     reference_cfg = configs([base], t1, 1e-11, solver="dopri8")
-    _, _, ref_out = run_batch(reference_cfg, [jax.local_devices()[0]], 1)
+    _, _, ref_out = run_batch(reference_cfg, [jax.local_devices()[0]], 1, "independent")
     w_ref = weights(ref_out)
+    if not np.all(np.isfinite(w_ref)):
+        raise SystemExit("the Dopri8 reference run failed; no accuracy to compare at")
 
     cfgs = configs([base] + pairs[1:], t1, 1e-7)
-    compile_s, wall, out = run_batch(cfgs, jax.local_devices(), args.repeats)
-    ours_error = rel(weights(out, 0), w_ref)
-    ours = wall / n
-    report.emit(
-        {
-            "case": "headline",
-            "method": "robust-adp tsit5 rtol=1e-7 (vmap, all devices)",
-            "variants": n,
-            "t1": t1,
-            "compile_s": compile_s,
-            "s_per_variant": ours,
-            "s_per_variant_repeats": [t / n for t in run_batch.last_times],
-            "weights_rel_error": ours_error,
-            "rhs_evals_per_variant": EVALS_PER_STEP * float(np.mean(out["num_steps"])),
-        }
-    )
+    # The sweep default (lockstep: the variants on a device share their steps), and each
+    # variant on its own steps (`stepping = "independent"`: tsit5 unrolled, vmapped solves).
+    # The thesis variant's weights error is measured inside its batch in both cases, and each
+    # is compared with the baselines at its own accuracy.
+    ours = {}
+    for stepping in ("independent", "lockstep"):
+        compile_s, wall, out = run_batch(cfgs, jax.local_devices(), args.repeats, stepping)
+        ours[stepping] = (wall / n, rel(weights(out, 0), w_ref))
+        report.emit(
+            {
+                "case": "headline",
+                "method": f"robust-adp tsit5 rtol=1e-7, {stepping} (all devices)",
+                "variants": n,
+                "t1": t1,
+                "compile_s": compile_s,
+                "s_per_variant": wall / n,
+                "s_per_variant_repeats": [t / n for t in run_batch.last_times],
+                "weights_rel_error": ours[stepping][1],
+                "rhs_evals_per_variant": EVALS_PER_STEP * float(np.mean(out["num_steps"])),
+            }
+        )
 
-    # SciPy: the loosest tolerance whose weights are as accurate as ours.
-    scipy_choice = None
+    # SciPy: per mode of ours, the loosest tolerance whose weights are as accurate.
+    scipy_errors = {}
     for rtol in [1e-6, 1e-7] if args.quick else [1e-6, 1e-7, 1e-8]:
         s_wall, w, _, _, nfev = scipy_run(*base, t1, rtol)
-        error = rel(w, w_ref)
+        scipy_errors[rtol] = (rel(w, w_ref), s_wall)
         report.emit(
             {
                 "case": "scipy_accuracy",
                 "method": f"scipy RK45 rtol={rtol:g}",
                 "t1": t1,
                 "s_per_variant": s_wall,
-                "weights_rel_error": error,
+                "weights_rel_error": scipy_errors[rtol][0],
                 "rhs_evals_per_variant": nfev,
             }
         )
-        if error <= ours_error and scipy_choice is None:
-            scipy_choice = (rtol, s_wall)
-    if scipy_choice is None:
-        scipy_choice = (rtol, s_wall)
     samples = 1 if args.quick else 3
-    times = [scipy_choice[1]] + [scipy_run(*p, t1, scipy_choice[0])[0] for p in pairs[1:samples]]
-    scipy_per = float(np.mean(times))
-    report.emit(
-        {
-            "case": "headline",
-            "method": f"scipy RK45 rtol={scipy_choice[0]:g} (plain loop, 1 core)",
-            "variants": len(times),
-            "t1": t1,
-            "s_per_variant": scipy_per,
-            "s_per_variant_samples": times,
-            "speedup_of_ours": scipy_per / ours,
-        }
-    )
+    scipy_times = {}
+    for stepping, (ours_per, ours_error) in ours.items():
+        good = [r for r, (e, _) in scipy_errors.items() if e <= ours_error]
+        rtol = max(good) if good else min(scipy_errors)
+        if rtol not in scipy_times:
+            scipy_times[rtol] = [scipy_errors[rtol][1]] + [
+                scipy_run(*p, t1, rtol)[0] for p in pairs[1:samples]
+            ]
+        times = scipy_times[rtol]
+        report.emit(
+            {
+                "case": "headline",
+                "method": f"scipy RK45 rtol={rtol:g} (plain loop, 1 core)",
+                "against": stepping,
+                "variants": len(times),
+                "t1": t1,
+                "s_per_variant": float(np.mean(times)),
+                "s_per_variant_samples": times,
+                "speedup_of_ours": float(np.mean(times)) / ours_per,
+                "speedup_range": [min(times) / ours_per, max(times) / ours_per],
+            }
+        )
 
     try:
         import _numba_loops as nb
@@ -192,43 +203,48 @@ def headline(report, args):
         report.emit({"case": "headline", "method": "numba", "skipped": str(error)})
         return
     compile_nb = nb.warmup()
-    nb_choice = None
-    # dt = 1 ms / k (the metric samples must fall on steps), coarsest first.
+    numba_errors = {}
+    # dt = 1 ms / k (the metric samples must fall on steps), coarsest first, until one is as
+    # accurate as the more accurate of ours.
     for dt in [1e-3 / k for k in (1, 2, 4, 5, 6, 7, 8, 10, 12, 16)]:
         params = [nb.arm_params(ks=(base[0], base[0]), beta=base[1])]
         began = time.perf_counter()
         res = nb.arm_batch(params, t1, dt)
         one = time.perf_counter() - began
         w = res["final_state"][0][ref.ARM_SLICES["Wc"].start : ref.ARM_SLICES["Wa"].stop]
-        error = rel(w, w_ref) if res["ok"][0] else float("inf")
+        numba_errors[dt] = rel(w, w_ref) if res["ok"][0] else float("inf")
         report.emit(
             {
                 "case": "numba_accuracy",
                 "method": f"numba rk4 dt={dt:g}",
                 "t1": t1,
                 "s_per_variant_single": one,
-                "weights_rel_error": error,
+                "weights_rel_error": numba_errors[dt],
             }
         )
-        if error <= ours_error:
-            nb_choice = dt
+        if numba_errors[dt] <= min(e for _, e in ours.values()):
             break
-    if nb_choice is None:
-        nb_choice = dt
     params = [nb.arm_params(ks=(ks, ks), beta=b) for ks, b in pairs]
-    nb_wall, nb_times = steady(lambda: nb.arm_batch(params, t1, nb_choice), args.repeats)
-    report.emit(
-        {
-            "case": "headline",
-            "method": f"numba rk4 dt={nb_choice:g} (prange, all cores)",
-            "variants": n,
-            "t1": t1,
-            "compile_s": compile_nb,
-            "s_per_variant": nb_wall / n,
-            "s_per_variant_repeats": [t / n for t in nb_times],
-            "speedup_of_ours": nb_wall / n / ours,
-        }
-    )
+    numba_times = {}
+    for stepping, (ours_per, ours_error) in ours.items():
+        good = [dt for dt, e in numba_errors.items() if e <= ours_error]
+        dt = max(good) if good else min(numba_errors)
+        if dt not in numba_times:
+            numba_times[dt] = steady(lambda dt=dt: nb.arm_batch(params, t1, dt), args.repeats)
+        nb_wall, nb_times = numba_times[dt]
+        report.emit(
+            {
+                "case": "headline",
+                "method": f"numba rk4 dt={dt:g} (prange, all cores)",
+                "against": stepping,
+                "variants": n,
+                "t1": t1,
+                "compile_s": compile_nb,
+                "s_per_variant": nb_wall / n,
+                "s_per_variant_repeats": [t / n for t in nb_times],
+                "speedup_of_ours": nb_wall / n / ours_per,
+            }
+        )
 
 
 def main():
@@ -257,6 +273,7 @@ def main():
         [
             "case",
             "method",
+            "against",
             "variants",
             "t1",
             "s_per_variant",

@@ -1,4 +1,5 @@
 import dataclasses
+from collections.abc import Callable
 
 import diffrax as dfx
 import equinox as eqx
@@ -111,10 +112,16 @@ def _grid(t0: float, t1: float, dt: float) -> np.ndarray:
     return t0 + dt * np.arange(count + 1)
 
 
-def _stepsize_controller(loop: ClosedLoop, settings: SolverSettings):
+def pid_controller(settings: SolverSettings) -> dfx.AbstractAdaptiveStepSizeController:
+    """diffrax's PID controller (an I controller with its default coefficients) with the
+    settings' tolerances."""
+    return dfx.PIDController(rtol=settings.rtol, atol=settings.atol)
+
+
+def _stepsize_controller(loop: ClosedLoop, settings: SolverSettings, adaptive_controller):
     if not settings.adaptive:
         return dfx.ConstantStepSize()
-    pid = dfx.PIDController(rtol=settings.rtol, atol=settings.atol)
+    pid = adaptive_controller(settings)
     jumps = loop.jump_times()
     if jumps.shape[0] == 0:
         return pid
@@ -168,6 +175,9 @@ def simulate(
     output_dt: float = 1e-2,
     progress: bool = False,
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
+    adaptive_controller: Callable[
+        [SolverSettings], dfx.AbstractAdaptiveStepSizeController
+    ] = pid_controller,
 ) -> Trajectory:
     """Integrate a closed loop from `t0` to `t1` with diffrax.
 
@@ -180,13 +190,15 @@ def simulate(
 
     Pure and traceable: wrap in `eqx.filter_jit`, `jax.vmap` over loops, differentiate.
     `adjoint` is diffrax's: the default supports reverse mode; pass `dfx.ForwardMode()` for
-    `jax.jvp`/`jax.jacfwd` (forward mode is cheaper with few parameters).
+    `jax.jvp`/`jax.jacfwd` (forward mode is cheaper with few parameters). `adaptive_controller`
+    makes the step-size controller of an adaptive solve from the settings (a `LockstepBatch`
+    passes one that controls every variant's error).
     """
     sample_ts = jnp.asarray(_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(_grid(t0, t1, output_dt))
     term = dfx.ODETerm(loop.vector_field)
     solver = SOLVERS[settings.solver]()
-    controller = _stepsize_controller(loop, settings)
+    controller = _stepsize_controller(loop, settings, adaptive_controller)
     y0 = loop.init()
     meter = dfx.TqdmProgressMeter() if progress else dfx.NoProgressMeter()
 

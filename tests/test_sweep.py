@@ -13,9 +13,11 @@ import jax
 import numpy as np
 import pytest
 import xarray as xr
+from click.testing import CliRunner
 
 import robust_adp as radp
 from robust_adp import metrics
+from robust_adp.cli import main
 from robust_adp.config import build_loop, build_settings, load_config
 from robust_adp.sweep import SpecError, expand, read_spec, run_sweep
 
@@ -69,10 +71,16 @@ def test_sweep_equals_a_loop_of_single_runs(grid_sweep):
             settings=build_settings(config.sim).without_reverse_mode(),
             output_dt=0.3,
         )
-        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-9)
-        np.testing.assert_allclose(data["energy"][i], metrics.energy(traj.plant_input), rtol=1e-9)
-        np.testing.assert_allclose(
-            data["final_critic_weights"][i], traj.final_state.learner.critic_weights, rtol=1e-6
+        # The sweep integrates its variants in lockstep (common steps), a single run on its
+        # own steps: both are within tolerance of the truth (tests/test_lockstep.py), and the
+        # ill-conditioned learning turns the different step sequences into ~1e-4 relative
+        # differences of the weights at 0.3 s. The variants differ from each other by far more
+        # (this test would catch a variant landing in the wrong place).
+        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-5)
+        np.testing.assert_allclose(data["energy"][i], metrics.energy(traj.plant_input), rtol=1e-5)
+        weights = traj.final_state.learner.critic_weights
+        assert np.linalg.norm(data["final_critic_weights"][i] - weights) < 1e-3 * np.linalg.norm(
+            weights
         )
 
 
@@ -86,17 +94,21 @@ def test_sharded_over_two_host_devices_equals_one_device(tmp_path, grid_sweep):
     assert len(jax.local_devices()) == 2, "conftest sets two host devices"
     spec, sharded = grid_sweep
     single = run_sweep(spec, tmp_path / "one", devices=jax.local_devices()[:1], echo=lambda m: None)
-    # Different batch shapes vectorise differently; the ill-conditioned learning amplifies
-    # last-bit differences to ~1e-9 (the same as vmap against single runs).
-    for key in ("rmse", "energy", "critic_weight_error", "final_critic_weights"):
-        np.testing.assert_allclose(sharded[key], single[key], rtol=1e-7)
+    # Two devices hold two lockstep batches of 2 variants, one device one batch of 4: the
+    # common steps differ, so the results agree to the solver's accuracy, not to rounding.
+    for key in ("rmse", "energy"):
+        np.testing.assert_allclose(sharded[key], single[key], rtol=1e-5)
+    weights = single["final_critic_weights"].values
+    difference = sharded["final_critic_weights"].values - weights
+    assert np.all(np.linalg.norm(difference, axis=1) < 1e-3 * np.linalg.norm(weights, axis=1))
 
 
 DIVERGING = f"""
 name = "diverging"
 base = "{ARM}"
-set = ["sim.t1=0.2", "sim.max_steps=3000"]
+set = ["sim.t1=0.2", "sim.max_steps=800"]
 chunk_size = 4
+stepping = "{{stepping}}"
 
 [[axis]]
 path = "learner.kc"
@@ -105,16 +117,26 @@ values = [{{values}}]
 
 
 def test_a_diverging_variant_is_flagged_and_spoils_nothing(tmp_path):
-    bad = write_spec(tmp_path, DIVERGING.format(values="800.0, 1e14, 400.0"), "bad.toml")
-    good = write_spec(tmp_path, DIVERGING.format(values="800.0, 400.0"), "good.toml")
+    # kc = 1e5 and 1e6 need more than 800 steps (alone: over 3000 and ~1040; kc = 800 and
+    # 400 need ~380 and ~300): each device's lockstep batch fails and falls back to
+    # independent steps per variant; the reference sweep takes those directly. (A variant
+    # that turns non-finite instead is left out of the common step: test_lockstep.)
+    bad = write_spec(
+        tmp_path,
+        DIVERGING.format(values="800.0, 1e5, 1e6, 400.0", stepping="lockstep"),
+        "bad.toml",
+    )
+    good = write_spec(
+        tmp_path, DIVERGING.format(values="800.0, 400.0", stepping="independent"), "good.toml"
+    )
     with_bad = run_sweep(bad, tmp_path / "bad", echo=lambda m: None)
     without = run_sweep(good, tmp_path / "good", echo=lambda m: None)
-    assert list(with_bad["status"].values.astype(str)) == ["ok", "step_limit", "ok"]
+    assert list(with_bad["status"].values.astype(str)) == ["ok", "step_limit", "step_limit", "ok"]
     assert np.isnan(with_bad["rmse"][1])
     for key in ("rmse", "energy", "final_critic_weights"):
-        np.testing.assert_allclose(with_bad[key][[0, 2]], without[key], rtol=1e-7)
+        np.testing.assert_allclose(with_bad[key][[0, 3]], without[key], rtol=1e-7)
     summary = json.loads(with_bad.attrs["summary"])
-    assert summary["status"] == {"ok": 2, "step_limit": 1}
+    assert summary["status"] == {"ok": 2, "step_limit": 2}
     assert summary["base"]["rmse"]["max"] == pytest.approx(float(np.nanmax(without["rmse"])))
 
 
@@ -239,6 +261,11 @@ def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
     with pytest.raises(SpecError) as info:
         expand(*read_spec(spec))
     assert "\n" not in str(info.value) and words in str(info.value)
+    result = CliRunner().invoke(main, ["sweep", str(spec), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert result.output.strip().startswith("error:") and len(result.output.splitlines()) == 1
+    if words not in ("unknown key", "values is empty"):
+        return  # a real process (exit status, no traceback) for two of them: seconds each
     command, env = _cli("sweep", str(spec), "--out", str(tmp_path / "out"))
     result = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 2

@@ -13,6 +13,7 @@ import numpy as np
 import xarray as xr
 
 from .. import metrics
+from .._lockstep import simulate_lockstep
 from .._simulate import simulate
 from ..config import ConfigError, build_loop, build_settings, ideal_weights, validate
 from ._directions import affine_directions
@@ -31,14 +32,11 @@ def _status_code(traj) -> jax.Array:
 
 
 def _scalar_metrics(traj, config_meta):
-    components, ideal, _, _ = config_meta
-    error = traj.tracking_error if components is None else traj.tracking_error[:, components]
-    out = {"rmse": metrics.rmse(error), "energy": metrics.energy(traj.plant_input)}
-    learner = traj.final_state.learner
-    if learner is not None and ideal is not None:
-        out["critic_weight_error"] = metrics.weight_error(learner.critic_weights, ideal)
-        out["actor_weight_error"] = metrics.weight_error(learner.actor_weights, ideal)
-    return out
+    components, ideal, settle_fraction, _ = config_meta
+    out = metrics.trajectory_metrics(
+        traj, components=components, ideal=ideal, settle_fraction=settle_fraction
+    )
+    return {k: v for k, v in out.items() if k in ("rmse", "energy") or k.endswith("_error")}
 
 
 def _sensitivities(loop, directions, config_meta, sim_args):
@@ -64,31 +62,30 @@ def _sensitivities(loop, directions, config_meta, sim_args):
 def _variant_metrics(loop, config_meta, sim_args, directions=None):
     """Simulate one loop and reduce it to its metrics (all arrays, so it vmaps)."""
     t0, t1, settings, sample_dt, output_dt = sim_args
-    components, ideal, settle_fraction, keep_states = config_meta
     traj = simulate(loop, t1, t0=t0, settings=settings, sample_dt=sample_dt, output_dt=output_dt)
-    error = traj.tracking_error if components is None else traj.tracking_error[:, components]
-    out = {
-        "rmse": metrics.rmse(error),
-        "energy": metrics.energy(traj.plant_input),
-        "num_steps": traj.num_steps,
-        "num_events": traj.num_events,
-        "status": _status_code(traj),
-    }
-    learner = traj.final_state.learner
-    if learner is not None:
-        out["final_critic_weights"] = learner.critic_weights
-        out["final_actor_weights"] = learner.actor_weights
-        if ideal is not None:
-            out["critic_weight_error"] = metrics.weight_error(learner.critic_weights, ideal)
-            out["actor_weight_error"] = metrics.weight_error(learner.actor_weights, ideal)
-    if traj.final_state.observer is not None:
-        out["observer_convergence_time"] = metrics.settling_time(
-            traj.sample_ts, traj.estimation_error, settle_fraction
-        )
-    if keep_states:
-        out["trajectory"] = traj.states
+    out = _trajectory_metrics(traj, config_meta)
     if directions is not None:
         out["sensitivity"] = _sensitivities(loop, directions, config_meta, sim_args)
+    return out
+
+
+def _lockstep_metrics(loops, config_meta, sim_args):
+    """`vmap` of `_variant_metrics` (without sensitivities), the batch integrated in lockstep."""
+    t0, t1, settings, sample_dt, output_dt = sim_args
+    trajs = simulate_lockstep(
+        loops, t1, t0=t0, settings=settings, sample_dt=sample_dt, output_dt=output_dt
+    )
+    return jax.vmap(lambda traj: _trajectory_metrics(traj, config_meta))(trajs)
+
+
+def _trajectory_metrics(traj, config_meta):
+    components, ideal, settle_fraction, keep_states = config_meta
+    out = metrics.trajectory_metrics(
+        traj, components=components, ideal=ideal, settle_fraction=settle_fraction
+    )
+    out.update(num_steps=traj.num_steps, num_events=traj.num_events, status=_status_code(traj))
+    if keep_states:
+        out["trajectory"] = traj.states
     return out
 
 
@@ -129,9 +126,7 @@ class _Group:
         output_dt = (
             sim.output_dt * spec.output.decimate if spec.output.trajectories else sim.t1 - sim.t0
         )
-        # Forward runs and forward-mode sensitivities only: the unrolled Tsit5 is allowed.
-        settings = build_settings(sim).without_reverse_mode()
-        self.sim_args = (sim.t0, sim.t1, settings, sim.sample_dt, output_dt)
+        self.sim_args = (sim.t0, sim.t1, build_settings(sim), sim.sample_dt, output_dt)
         ideal = ideal_weights(self.config)
         components = self.config.metrics.error_components
         self.meta = (
@@ -154,7 +149,7 @@ class _Group:
             raise SpecError(f"axis {error}") from None
 
 
-def _batched_runner(meta, sim_args, devices, directions=None):
+def _batched_runner(meta, sim_args, devices, directions=None, stepping="lockstep"):
     """A function of a stacked batch of loops that splits it over `devices`.
 
     Each device gets its own contiguous slice, placed on it, and runs one jitted `vmap` over
@@ -163,11 +158,22 @@ def _batched_runner(meta, sim_args, devices, directions=None):
     the devices at every solver step and ran twice as slow on two CPU devices as on one;
     `shard_map` gave 1.8x, and neither it nor `pmap` traces the event root finder of
     covariance resetting.
+
+    `stepping = "lockstep"`: the variants on a device share their steps (`LockstepBatch`),
+    unless they have events or sensitivities are asked for; "independent": each variant takes
+    its own steps, so its result does not depend on its batch-mates even at the level of the
+    solver tolerance.
     """
 
+    t0, t1, settings, sample_dt, output_dt = sim_args
+    # Forward runs and forward-mode sensitivities only: per variant, under vmap, the unrolled
+    # Tsit5 is 1.7x faster per step. In lockstep the per-step work is shared and it gains
+    # too little for its twice longer compile (`benchmarks/step_cost.py`).
+    independent_args = (t0, t1, settings.without_reverse_mode(), sample_dt, output_dt)
+
     @eqx.filter_jit
-    def run(loops):
-        one = lambda loop: _variant_metrics(loop, meta, sim_args, directions)  # noqa: E731
+    def per_variant(loops):
+        one = lambda loop: _variant_metrics(loop, meta, independent_args, directions)  # noqa: E731
         if not loops.has_events:
             return eqx.filter_vmap(one)(loops)
         # Under vmap, event handling (covariance resets) turns the solver's branches into
@@ -175,6 +181,19 @@ def _batched_runner(meta, sim_args, devices, directions=None):
         # variant than one at a time. lax.map runs them one after another in one call.
         dynamic, static = eqx.partition(loops, eqx.is_array)
         return jax.lax.map(lambda d: one(eqx.combine(d, static)), dynamic)
+
+    lockstep = eqx.filter_jit(lambda loops: _lockstep_metrics(loops, meta, sim_args))
+
+    def run(loops):
+        if stepping == "independent" or loops.has_events or directions is not None:
+            return jax.tree.map(np.asarray, per_variant(loops))
+        out = jax.tree.map(np.asarray, lockstep(loops))
+        if np.all(out["status"] <= STATUS.index("non_finite")):
+            return out
+        # The common step failed the batch (a variant needing far more steps than the rest,
+        # e.g. a stiff or diverging one): integrate each variant on its own, so only the
+        # failing ones are flagged.
+        return jax.tree.map(np.asarray, per_variant(loops))
 
     def dispatch(loops):
         dynamic, static = eqx.partition(loops, eqx.is_array)
@@ -192,8 +211,7 @@ def _batched_runner(meta, sim_args, devices, directions=None):
 
         def one(item):
             piece, device = item
-            out = run(eqx.combine(jax.device_put(piece, device), static))
-            return jax.tree.map(np.asarray, out)
+            return run(eqx.combine(jax.device_put(piece, device), static))
 
         # One host thread per device: XLA's CPU devices otherwise run one after another.
         with ThreadPoolExecutor(len(work)) as pool:
@@ -325,7 +343,7 @@ def run_sweep(
         group, indices, local = plan[k]
         if group.label not in runners:
             runners[group.label] = _batched_runner(
-                group.meta, group.sim_args, devices, group.directions
+                group.meta, group.sim_args, devices, group.directions, spec.stepping
             )
         size = -(-spec.chunk_size // len(devices)) * len(devices)
         chunk = [group.loops[i] for i in local]

@@ -5,7 +5,7 @@ import hashlib
 import itertools
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -99,6 +99,7 @@ class SweepSpec(_Strict):
     base: str | dict[str, str]
     set: list[str] = []
     chunk_size: Annotated[int, Field(gt=0)] = 256
+    stepping: Literal["lockstep", "independent"] = "lockstep"
     axis: list[AxisSpec] = []
     monte_carlo: MonteCarloSpec | None = None
     output: OutputSpec = OutputSpec()

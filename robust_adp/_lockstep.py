@@ -1,0 +1,181 @@
+import functools
+
+import diffrax as dfx
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax.tree_util import tree_leaves
+
+from ._closed_loop import ClosedLoop, ClosedLoopState
+from ._custom_types import Array, ScalarLike
+from ._simulate import Trajectory, simulate
+
+
+def _lanes_finite(tree) -> Array:
+    """Per variant (leading axis): are all its entries finite?"""
+    leaves = [jnp.all(jnp.isfinite(x.reshape(x.shape[0], -1)), axis=1) for x in tree_leaves(tree)]
+    return functools.reduce(jnp.logical_and, leaves)
+
+
+def _where_lanes(mask, value, tree):
+    def leaf(x):
+        return jnp.where(mask.reshape((-1,) + (1,) * (x.ndim - 1)), value, x)
+
+    return jax.tree.map(leaf, tree)
+
+
+def lane_max_rms_norm(error) -> Array:
+    """The largest per-variant RMS norm of a batched error pytree (leading axis = variant).
+    Not finite if any variant's is not (the step is then rejected)."""
+    leaves = [x.reshape(x.shape[0], -1) for x in tree_leaves(error)]
+    size = sum(x.shape[1] for x in leaves)
+    squares = sum(jnp.sum(x**2, axis=1) for x in leaves)
+    return jnp.max(jnp.sqrt(squares / size))
+
+
+def _finite_lanes_max_rms_norm(error) -> Array:
+    """`lane_max_rms_norm` over the variants whose error is finite (for the first step's
+    size only, so that a variant that is not finite from the start does not set it)."""
+    leaves = [x.reshape(x.shape[0], -1) for x in tree_leaves(error)]
+    size = sum(x.shape[1] for x in leaves)
+    lanes = jnp.sqrt(sum(jnp.sum(x**2, axis=1) for x in leaves) / size)
+    return jnp.max(jnp.where(jnp.isfinite(lanes), lanes, 0.0))
+
+
+class LockstepController(dfx.AbstractAdaptiveStepSizeController):
+    """A PID controller for a batch that shares its steps: a step is accepted only if every
+    live variant's own error norm is within tolerance.
+
+    A variant is dead, and left out of the step-size control from then on, once its state is
+    not finite, or when its trial step is not finite even at a step of `dead_dt` or less;
+    above that, a non-finite trial is an infinite error, so the step is rejected and shrunk
+    as diffrax does for a failed step. So a stiff variant gets the small steps it needs
+    (slowing its batch, which the sweep engine handles), and a diverged one is reported
+    non-finite without stalling the others.
+
+    **Arguments:**
+
+    - `controller`: the `dfx.PIDController` (its norm: `lane_max_rms_norm`).
+    - `dead_dt`: the step below which a non-finite trial marks its variant dead.
+    """
+
+    controller: dfx.PIDController
+    dead_dt: float = eqx.field(static=True)
+
+    @property
+    def rtol(self):
+        return self.controller.rtol
+
+    @property
+    def atol(self):
+        return self.controller.atol
+
+    @property
+    def norm(self):
+        return self.controller.norm
+
+    def wrap(self, direction):
+        return eqx.tree_at(lambda c: c.controller, self, self.controller.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        guess = eqx.tree_at(lambda c: c.norm, self.controller, _finite_lanes_max_rms_norm)
+        return guess.init(terms, t0, t1, y0, dt0, args, func, error_order)
+
+    def adapt_step_size(
+        self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+    ):
+        trial_finite = _lanes_finite(y1_candidate) & _lanes_finite(y_error)
+        dead = ~_lanes_finite(y0) | (~trial_finite & (t1 - t0 <= self.dead_dt))
+        failed = ~trial_finite & ~dead
+        y_error = _where_lanes(failed, jnp.inf, _where_lanes(dead, 0.0, y_error))
+        y0 = _where_lanes(dead, 0.0, y0)
+        y1_candidate = _where_lanes(dead | failed, 0.0, y1_candidate)
+        return self.controller.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+        )
+
+
+class LockstepBatch(eqx.Module):
+    """A batch of closed loops of one structure, integrated as one ODE with a common step.
+
+    `vmap` of a whole adaptive solve gives every variant its own steps; on a CPU the
+    solver's per-step work (step-size control, interpolation, loop bookkeeping, and the
+    selects that keep finished variants in place) is then paid per variant and costs about
+    twice the vector field (`benchmarks/step_cost.py`). Here the variants share their steps:
+    the vector field is vmapped inside one solve, and the step is accepted only when every
+    variant's own error norm is within tolerance (`LockstepController`), so each variant is
+    integrated at least as accurately as alone, and the per-step work is paid once per batch.
+
+    Similar variants need similar steps, so little is lost; a variant that needs many more
+    steps than the others (a stiff or diverging one) slows the whole batch, which is why the
+    sweep engine falls back to per-variant solves for a batch that fails. No events: a
+    covariance reset stops the solve, which cannot happen for one variant alone here.
+
+    **Arguments:**
+
+    - `loops`: a `ClosedLoop` whose array leaves are stacked along a leading variant axis.
+    """
+
+    loops: ClosedLoop
+
+    def __check_init__(self):
+        if self.loops.has_events:
+            raise ValueError("a lockstep batch cannot hold loops with events")
+
+    @property
+    def has_events(self) -> bool:
+        return False
+
+    def init(self) -> ClosedLoopState:
+        return eqx.filter_vmap(lambda loop: loop.init())(self.loops)
+
+    def _evaluate(self, t: ScalarLike, state: ClosedLoopState):
+        return eqx.filter_vmap(lambda loop, y: loop._evaluate(t, y))(self.loops, state)
+
+    def vector_field(self, t: ScalarLike, state: ClosedLoopState, args=None) -> ClosedLoopState:
+        return self._evaluate(t, state)[0]
+
+    def jump_times(self) -> Array:
+        """Every variant's jump times, sorted (the common steps stop at each of them)."""
+        times = eqx.filter_vmap(lambda loop: loop.jump_times())(self.loops)
+        return jnp.sort(times.reshape(-1))
+
+
+def simulate_lockstep(loops: ClosedLoop, t1: float, **kwargs) -> Trajectory:
+    """`simulate` for a stacked batch of loops, integrated in lockstep (`LockstepBatch`).
+
+    Takes `simulate`'s keywords and returns what `jax.vmap(simulate)` would: a `Trajectory`
+    whose every leaf has the variant axis first. The step statistics and `result` are the
+    batch's, repeated for each variant: a step limit fails the whole batch.
+    """
+    batch = LockstepBatch(loops)
+    span = t1 - kwargs.get("t0", 0.0)
+
+    def controller(settings):
+        pid = dfx.PIDController(rtol=settings.rtol, atol=settings.atol, norm=lane_max_rms_norm)
+        return LockstepController(pid, dead_dt=1e-12 * span)
+
+    traj = simulate(batch, t1, adaptive_controller=controller, **kwargs)
+    size = jax.tree.leaves(eqx.filter(loops, eqx.is_array))[0].shape[0]
+
+    def variant_first(x):
+        return jnp.moveaxis(x, 1, 0)
+
+    def repeated(x):
+        return jnp.broadcast_to(x, (size,) + jnp.shape(x))
+
+    return Trajectory(
+        ts=repeated(traj.ts),
+        states=jax.tree.map(variant_first, traj.states),
+        sample_ts=repeated(traj.sample_ts),
+        tracking_error=variant_first(traj.tracking_error),
+        plant_input=variant_first(traj.plant_input),
+        estimation_error=variant_first(traj.estimation_error),
+        final_state=traj.final_state,
+        event_times=repeated(traj.event_times),
+        num_events=repeated(traj.num_events),
+        num_steps=repeated(traj.num_steps),
+        num_accepted_steps=repeated(traj.num_accepted_steps),
+        num_rejected_steps=repeated(traj.num_rejected_steps),
+        result=jax.tree.map(repeated, traj.result),
+    )
