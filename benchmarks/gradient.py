@@ -75,9 +75,11 @@ def case(report, t1, args):
 
 
 def main():
-    args = parser(__doc__.splitlines()[0]).parse_args()
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--horizons", type=float, nargs="+", default=None, help="t1 values (s)")
+    args = p.parse_args()
     report = Reporter("gradient", args)
-    horizons = [0.5, 1.0] if args.quick else [1.0, 5.0, 10.0, 35.0]
+    horizons = args.horizons or ([0.5, 1.0] if args.quick else [1.0, 5.0, 10.0, 35.0])
     for t1 in horizons:
         case(report, t1, args)
     report.table(

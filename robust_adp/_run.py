@@ -73,10 +73,8 @@ class _CompileTimer:
 
 
 @eqx.filter_jit
-def _run_jit(loop, t0, t1, settings, sample_dt, output_dt, progress, metric_args):
-    """The solve, the signals on the output grid and the scalar metrics, in one compiled
-    function (evaluated op by op outside a jit, the signals and metrics took seconds)."""
-    trajectory = simulate(
+def _simulate_jit(loop, t0, t1, settings, sample_dt, output_dt, progress):
+    return simulate(
         loop,
         t1,
         t0=t0,
@@ -85,6 +83,13 @@ def _run_jit(loop, t0, t1, settings, sample_dt, output_dt, progress, metric_args
         output_dt=output_dt,
         progress=progress,
     )
+
+
+@eqx.filter_jit
+def _signals_and_metrics_jit(loop, trajectory, metric_args):
+    """The signals on the output grid and the scalar metrics, compiled (evaluated op by op,
+    they took seconds after the solve). Separate from the solve, so that the solve starts
+    as soon as it is traced."""
     signals = jax.vmap(loop.signals)(trajectory.ts, trajectory.states)
     components, ideal, settle_fraction = metric_args
     scalars = metrics.trajectory_metrics(
@@ -93,7 +98,7 @@ def _run_jit(loop, t0, t1, settings, sample_dt, output_dt, progress, metric_args
     finite = jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trajectory.final_state)])
     )
-    return trajectory, signals, scalars, finite
+    return signals, scalars, finite
 
 
 def _metric_args(config: StudyConfig):
@@ -151,10 +156,9 @@ def run_config(config: StudyConfig, *, progress: bool = False) -> RunResult:
     args = (config.sim.t0, config.sim.t1, settings, config.sim.sample_dt, config.sim.output_dt)
     started_at, start = time.time(), time.perf_counter()
     with _CompileTimer() as compile_time:
-        trajectory, signals, scalars, finite = jax.block_until_ready(
-            _run_jit(loop, *args, progress, _metric_args(config))
-        )
+        trajectory = jax.block_until_ready(_simulate_jit(loop, *args, progress))
     wall = time.perf_counter() - start
+    signals, scalars, finite = _signals_and_metrics_jit(loop, trajectory, _metric_args(config))
     result = compute_metrics(config, trajectory, scalars, finite)
     result["wall_time_s"] = wall
     # Tracing, lowering and compiling (or loading from the persistent cache) happen before the

@@ -309,7 +309,7 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
 
 def test_sensitivities_agree_with_central_finite_differences(tmp_path):
     """Forward-mode d(metric)/d(parameter) against central differences of single runs."""
-    common = ["sim.t1=0.3", "controller.sign_width=0.05"]
+    common = ["sim.t1=0.2", "controller.sign_width=0.05"]
     spec = write_spec(
         tmp_path,
         f"""
@@ -336,12 +336,7 @@ def test_sensitivities_agree_with_central_finite_differences(tmp_path):
         config = load_config(
             ARM, tight + [f"controller.beta={beta}", f"controller.ks=[{ks}, {ks}]"]
         )
-        traj = simulate(
-            build_loop(config),
-            0.3,
-            settings=build_settings(config.sim).without_reverse_mode(),
-            output_dt=0.3,
-        )
+        traj = simulate(build_loop(config), 0.2, settings=build_settings(config.sim), output_dt=0.2)
         return np.array([metrics.rmse(traj.tracking_error), metrics.energy(traj.plant_input)])
 
     fd_beta = (run(3.0 + 1e-3, 210.0) - run(3.0 - 1e-3, 210.0)) / 2e-3

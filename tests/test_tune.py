@@ -88,7 +88,7 @@ def _gradient_check(rollout, rtol, modes=("reverse", "forward")):
 
 
 def test_gradients_agree_with_central_finite_differences(tmp_path):
-    rollout = _rollout(tmp_path, f'"sim.t1=0.3", {TIGHT}')
+    rollout = _rollout(tmp_path, f'"sim.t1=0.2", {TIGHT}')
     assert not rollout.has_events
     _gradient_check(rollout, rtol=1e-4)
 
@@ -146,7 +146,9 @@ def _quadratic_cost(loop, t1, q=1.0, r=1.0):
     return loss
 
 
-@pytest.mark.parametrize("gradient", ["reverse", "forward"])
+# Reverse-mode gradients are checked against finite differences above; the closed-form
+# optimum in reverse mode too is a slow test.
+@pytest.mark.parametrize("gradient", [pytest.param("reverse", marks=pytest.mark.slow), "forward"])
 def test_tuning_converges_to_the_lqr_gain(gradient):
     # a = b = q = r = 1: P = 1 + sqrt(2) solves 2aP - P^2 b^2 / r + q = 0, K* = b P / r,
     # so Wa* = K* r / (2 b) = P / 2 and the cost from x0 = 1 is P.
@@ -264,7 +266,7 @@ def test_unknown_optimiser_is_an_error():
 CLI_SPEC = """
 name = "cli"
 base = "{base}"
-set = ["sim.t1=0.2"]
+set = ["sim.t1=0.2", "sim.solver='dopri5'"]  # compiles in half the time of unrolled tsit5
 gradient = "forward"
 iterations = 3
 [optimizer]

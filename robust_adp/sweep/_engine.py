@@ -166,10 +166,13 @@ def _batched_runner(meta, sim_args, devices, directions=None, stepping="lockstep
     """
 
     t0, t1, settings, sample_dt, output_dt = sim_args
-    # Forward runs and forward-mode sensitivities only: per variant, under vmap, the unrolled
-    # Tsit5 is 1.7x faster per step. In lockstep the per-step work is shared and it gains
-    # too little for its twice longer compile (`benchmarks/step_cost.py`).
-    independent_args = (t0, t1, settings.without_reverse_mode(), sample_dt, output_dt)
+    # Plain forward runs per variant, under vmap: the unrolled Tsit5 is 1.7x faster per step.
+    # In lockstep the per-step work is shared and it gains too little for its twice longer
+    # compile (`benchmarks/step_cost.py`); so it does under forward-mode sensitivities, whose
+    # compile it made the longest of any sweep.
+    if directions is None:
+        settings = settings.without_reverse_mode()
+    independent_args = (t0, t1, settings, sample_dt, output_dt)
 
     @eqx.filter_jit
     def per_variant(loops):
