@@ -24,21 +24,23 @@ def _where_lanes(mask, value, tree):
     return jax.tree.map(leaf, tree)
 
 
+def _lane_rms(error) -> Array:
+    """The RMS norm of each variant's entries of a batched pytree (leading axis = variant)."""
+    leaves = [x.reshape(x.shape[0], -1) for x in tree_leaves(error)]
+    size = sum(x.shape[1] for x in leaves)
+    return jnp.sqrt(sum(jnp.sum(x**2, axis=1) for x in leaves) / size)
+
+
 def lane_max_rms_norm(error) -> Array:
     """The largest per-variant RMS norm of a batched error pytree (leading axis = variant).
     Not finite if any variant's is not (the step is then rejected)."""
-    leaves = [x.reshape(x.shape[0], -1) for x in tree_leaves(error)]
-    size = sum(x.shape[1] for x in leaves)
-    squares = sum(jnp.sum(x**2, axis=1) for x in leaves)
-    return jnp.max(jnp.sqrt(squares / size))
+    return jnp.max(_lane_rms(error))
 
 
 def _finite_lanes_max_rms_norm(error) -> Array:
     """`lane_max_rms_norm` over the variants whose error is finite (for the first step's
     size only, so that a variant that is not finite from the start does not set it)."""
-    leaves = [x.reshape(x.shape[0], -1) for x in tree_leaves(error)]
-    size = sum(x.shape[1] for x in leaves)
-    lanes = jnp.sqrt(sum(jnp.sum(x**2, axis=1) for x in leaves) / size)
+    lanes = _lane_rms(error)
     return jnp.max(jnp.where(jnp.isfinite(lanes), lanes, 0.0))
 
 

@@ -188,7 +188,10 @@ def _batched_runner(meta, sim_args, devices, directions=None, stepping="lockstep
     lockstep = eqx.filter_jit(lambda loops: _lockstep_metrics(loops, meta, sim_args))
 
     def run(loops):
-        if stepping == "independent" or loops.has_events or directions is not None:
+        size = jax.tree.leaves(eqx.filter(loops, eqx.is_array))[0].shape[0]
+        # One variant gains nothing from lockstep and pays its per-step masking.
+        alone = size == 1 or stepping == "independent"
+        if alone or loops.has_events or directions is not None:
             return jax.tree.map(np.asarray, per_variant(loops))
         out = jax.tree.map(np.asarray, lockstep(loops))
         if np.all(out["status"] <= STATUS.index("non_finite")):
