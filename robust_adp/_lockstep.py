@@ -105,8 +105,11 @@ class LockstepBatch(eqx.Module):
     selects that keep finished variants in place) is then paid per variant and costs about
     twice the vector field (`benchmarks/step_cost.py`). Here the variants share their steps:
     the vector field is vmapped inside one solve, and the step is accepted only when every
-    variant's own error norm is within tolerance (`LockstepController`), so each variant is
-    integrated at least as accurately as alone, and the per-step work is paid once per batch.
+    variant's own error norm is within tolerance (`LockstepController`), so every variant's
+    local error is controlled as when alone, and the per-step work is paid once per batch. Its
+    global error is of the same order but not always smaller: the step sequence differs (the
+    arm's thesis variant ends at 5.4e-5 instead of 1.4e-5 in the weights after 35 s;
+    benchmarks/RESULTS.md).
 
     Similar variants need similar steps, so little is lost; a variant that needs many more
     steps than the others (a stiff or diverging one) slows the whole batch, which is why the

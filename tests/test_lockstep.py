@@ -56,9 +56,9 @@ def test_every_variant_is_as_accurate_as_when_integrated_alone(reference):
     together = lockstep(_stack(_variants()), T1, settings=_arm.settings("arm_rise"))
     assert bool(jnp.all(together.ok))
     error_together = np.linalg.norm(_weights(together) - truth, axis=1)
-    # The common step is accepted only when every variant's error is within tolerance, so
-    # no variant is integrated less accurately than on its own steps (up to the controller's
-    # step-to-step noise).
+    # The common step is accepted only when every variant's local error is within tolerance:
+    # the global errors are of the order of the independent solves' (not always smaller; the
+    # step sequence differs), here within 2x of the worst of them.
     assert np.all(error_together <= 2.0 * error_alone.max())
     # Shared steps: at least as many as the variant that needed the most on its own.
     assert int(together.num_steps[0]) >= 0.95 * int(alone.num_accepted_steps.max())
