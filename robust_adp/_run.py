@@ -34,12 +34,9 @@ class RunResult(eqx.Module):
     metrics: dict = eqx.field(static=True)
 
 
-def status_of(trajectory: Trajectory, finite: bool | None = None) -> str:
-    """`ok`, `non_finite` or `step_limit` (or diffrax's message for other failures)."""
-    if finite is None:
-        finite = all(
-            bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree.leaves(trajectory.final_state)
-        )
+def status_of(trajectory: Trajectory, finite: bool) -> str:
+    """`ok`, `non_finite` or `step_limit` (or diffrax's message for other failures), given
+    whether the final state is `finite`."""
     if trajectory.result == dfx.RESULTS.successful:
         return "ok" if finite else "non_finite"
     if trajectory.result == dfx.RESULTS.max_steps_reached:
@@ -95,10 +92,7 @@ def _signals_and_metrics_jit(loop, trajectory, metric_args):
     scalars = metrics.trajectory_metrics(
         trajectory, components=components, ideal=ideal, settle_fraction=settle_fraction
     )
-    finite = jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(trajectory.final_state)])
-    )
-    return signals, scalars, finite
+    return signals, scalars, trajectory.final_finite
 
 
 def _metric_args(config: StudyConfig):
@@ -111,14 +105,9 @@ def _metric_args(config: StudyConfig):
     )
 
 
-def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars=None, finite=None):
-    """The metrics of `metrics.json` (plain Python values); `scalars` from
-    `metrics.trajectory_metrics` if already computed."""
-    if scalars is None:
-        components, ideal, settle_fraction = _metric_args(config)
-        scalars = metrics.trajectory_metrics(
-            trajectory, components=components, ideal=ideal, settle_fraction=settle_fraction
-        )
+def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars, finite) -> dict:
+    """The metrics of `metrics.json` (plain Python values), from the trajectory and its
+    `metrics.trajectory_metrics` and final-state finiteness."""
     scalars = jax.tree.map(np.asarray, scalars)
     ideal = ideal_weights(config)
     out = {
@@ -130,7 +119,7 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars=None, f
         "num_steps": int(trajectory.num_steps),
         "num_rejected_steps": int(trajectory.num_rejected_steps),
         "num_events": int(trajectory.num_events),
-        "status": status_of(trajectory, None if finite is None else bool(finite)),
+        "status": status_of(trajectory, bool(finite)),
         "sample_dt": config.sim.sample_dt,
         "num_samples": int(trajectory.sample_ts.shape[0]),
     }

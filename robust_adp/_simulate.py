@@ -104,6 +104,12 @@ class Trajectory(eqx.Module):
     def ok(self) -> Array:
         return self.result == dfx.RESULTS.successful
 
+    @property
+    def final_finite(self) -> Array:
+        """Whether every entry of the final state is finite."""
+        leaves = jax.tree.leaves(self.final_state)
+        return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
 
 def _grid(t0: float, t1: float, dt: float) -> np.ndarray:
     count = int(round((t1 - t0) / dt))

@@ -23,9 +23,7 @@ STATUS = ("ok", "non_finite", "step_limit", "failed", "invalid")
 
 
 def _status_code(traj) -> jax.Array:
-    finite = jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(traj.final_state)])
-    )
+    finite = traj.final_finite
     ok = traj.result == dfx.RESULTS.successful
     step_limit = traj.result == dfx.RESULTS.max_steps_reached
     return jnp.where(ok & finite, 0, jnp.where(ok | ~finite, 1, jnp.where(step_limit, 2, 3)))

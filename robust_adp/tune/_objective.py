@@ -54,9 +54,7 @@ def rollout_terms(traj, names, components, ideal) -> dict[str, jax.Array]:
     """The named terms of one trajectory; NaN for all of them if the rollout failed (step
     limit, non-finite state), so a failed rollout is a non-finite loss. `num_steps` is added
     (not a term: it sizes the reverse-mode checkpoints)."""
-    ok = traj.ok & jnp.all(
-        jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(traj.final_state)])
-    )
+    ok = traj.ok & traj.final_finite
     out = {k: jnp.where(ok, TERMS[k](traj, components, ideal), jnp.nan) for k in names}
     out["num_steps"] = jax.lax.stop_gradient(traj.num_steps)
     return out
