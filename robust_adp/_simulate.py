@@ -243,9 +243,14 @@ def simulate(
             output_ts, sample_ts, samples, states, final_state, no_events, 0, stats, sol.result
         )
 
+    # Bisection within the step that crossed, not Newton: it needs no derivative of the
+    # condition and cannot leave the step (Newton stalled on the curved, cheap covariance
+    # condition from the step's far end). Conditions cross downwards, so `flip=True`; set
+    # rather than detected, because diffrax also runs it for the variants of a vmap that had
+    # no event, on `t_next - t`, which has no sign change.
     event = dfx.Event(
         cond_fn=lambda t, y, args, **kwargs: args.event_condition(y),
-        root_finder=optx.Newton(rtol=1e-10, atol=1e-12),
+        root_finder=optx.Bisection(rtol=1e-10, atol=1e-12, flip=True),
         direction=False,
     )
     # Shapes of the saved quantities, for the accumulators of the segment loop.

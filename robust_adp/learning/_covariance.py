@@ -5,6 +5,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._linalg import definiteness_margin
+
 
 class AbstractCovariancePolicy(eqx.Module):
     """What happens to the critic covariance `lam` outside its continuous update.
@@ -55,7 +57,10 @@ class CovarianceReset(AbstractCovariancePolicy):
     phi1: Float[Array, ""] = eqx.field(converter=jnp.asarray)
 
     def condition(self, covariance):
-        return jnp.linalg.eigvalsh(covariance)[0] - self.phi1
+        """`definiteness_margin(lam - phi1 I)`: it crosses zero where `lambda_min(lam)` crosses
+        `phi1`, with its slope, without an eigenvalue solver at every step."""
+        eye = jnp.eye(covariance.shape[0], dtype=covariance.dtype)
+        return definiteness_margin(covariance - self.phi1 * eye)
 
     def reset(self, covariance):
         return self.phi0 * jnp.eye(covariance.shape[0], dtype=covariance.dtype)
