@@ -128,18 +128,27 @@ NOTES = """Notes:
   milliseconds (its poles are at -780 and faster), not in the 0.5 s the thesis reports."""
 
 
-def reproduce(config_dir: Path, out_dir: Path, *, progress: bool = False, echo=print) -> list[dict]:
-    """Run every thesis config, write each run directory and the comparison table."""
+def reproduce(
+    config_dir: Path,
+    out_dir: Path,
+    *,
+    progress: bool = False,
+    echo=print,
+    quiet: bool = False,
+) -> list[dict]:
+    """Run every thesis config, write each run directory and the comparison table (`quiet`:
+    without the per-study messages)."""
+    say = (lambda message: None) if quiet else echo
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
 
     def run_one(label, file):
         config = load_config(Path(config_dir) / file)
-        echo(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
+        say(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
         run = run_config(config, progress=progress)
         write_run(run, out_dir / label)
-        echo(
+        say(
             f"[reproduce] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
             f"status {run.metrics['status']}"
         )

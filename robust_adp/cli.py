@@ -14,7 +14,7 @@ def _setup_jax() -> None:
     cache = os.environ.get("ROBUST_ADP_CACHE", str(Path.home() / ".cache" / "robust-adp" / "jax"))
     if cache:
         jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
         # Equinox's runtime checks compile to host callbacks by default, and JAX's persistent
         # cache refuses executables with host callbacks; as NaNs instead, a failed check shows
         # up as a non-finite result (reported in `status`) and the executable can be cached.
@@ -67,8 +67,14 @@ def main() -> None:
     help="Run directory (default runs/<config name>).",
 )
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
-@click.option("--quiet", is_flag=True, help="No progress output.")
-def run(config, overrides, out_dir, no_figures, quiet):
+@click.option("--quiet", is_flag=True, help="No messages but the result line.")
+@click.option(
+    "--progress",
+    is_flag=True,
+    help="Show the solver's progress bar. Its host callback keeps the executable out of "
+    "JAX's compilation cache, so the run compiles afresh each time.",
+)
+def run(config, overrides, out_dir, no_figures, quiet, progress):
     """Simulate one study CONFIG and write its run directory."""
     from .config import ConfigError, load_config
 
@@ -82,7 +88,7 @@ def run(config, overrides, out_dir, no_figures, quiet):
     out = Path(out_dir) if out_dir else Path("runs") / Path(config).stem
     if not quiet:
         click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
-    result = run_config(study, progress=not quiet)
+    result = run_config(study, progress=progress)
     write_run(result, out, figures=not no_figures)
     m = result.metrics
     line = f"status {m['status']}  RMSE {m['rmse']:.5g}  E_T {m['energy']:.5g}"
@@ -111,8 +117,14 @@ def run(config, overrides, out_dir, no_figures, quiet):
     default="runs/reproduce",
     help="Output directory.",
 )
-@click.option("--quiet", is_flag=True, help="No progress output.")
-def reproduce(config_dir, out_dir, quiet):
+@click.option("--quiet", is_flag=True, help="No per-study messages, only the table.")
+@click.option(
+    "--progress",
+    is_flag=True,
+    help="Show the solver's progress bar. Its host callback keeps the executable out of "
+    "JAX's compilation cache, so the run compiles afresh each time.",
+)
+def reproduce(config_dir, out_dir, quiet, progress):
     """Run the thesis's studies and print the side-by-side table."""
     from .config import ConfigError
 
@@ -123,8 +135,9 @@ def reproduce(config_dir, out_dir, quiet):
         run_all(
             Path(config_dir) if config_dir else _default_configs(),
             Path(out_dir),
-            progress=not quiet,
+            progress=progress,
             echo=click.echo,
+            quiet=quiet,
         )
     except ConfigError as error:
         _fail(str(error))
