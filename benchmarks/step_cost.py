@@ -5,7 +5,9 @@ switch-off, the full `simulate` (metric samples on the 1 ms grid), and the locks
 
     python benchmarks/step_cost.py [--quick] [--jsonl results.jsonl]
 
-Arm RISE, rtol = atol = 1e-7, batch 128 on one device (`--quick`: batch 16, 1 s).
+Arm RISE, rtol = atol = 1e-7, batch 128 on one device (`--quick`: batch 16, 1 s). Then the
+vessel with the NDO (`configs/vessel_ndo.toml`, 5 s, `--quick` 0.5 s): its vector field, its
+covariance-reset condition against the `eigvalsh` it replaced, and `simulate` per lane-step.
 """
 
 from _common import CONFIGS, Reporter, parser, setup_jax, steady
@@ -100,8 +102,69 @@ def main():
             "us_per_lane_step": 1e6 * seconds / n / 1000,
         }
     )
+    vessel(report, args, n)
     report.table(
         ["what", "batch", "steps", "us_per_lane_step"], "Cost per lane and step", cases={"step"}
+    )
+
+
+def per_evaluation(fn, loops, ys, repeats):
+    """Microseconds per lane of one batched call of `fn(loop, y)`, in a jitted loop."""
+    count = 200
+
+    def many(loops, ys):
+        def body(i, total):
+            shifted = jax.tree.map(lambda a: a + 1e-12 * i, ys)
+            out = jax.vmap(fn)(loops, shifted)
+            return total + sum(jnp.sum(x) for x in jax.tree.leaves(out))
+
+        return jax.lax.fori_loop(0, count, body, 0.0)
+
+    f = eqx.filter_jit(many)
+    jax.block_until_ready(f(loops, ys))
+    seconds, _ = steady(lambda: jax.block_until_ready(f(loops, ys)), repeats)
+    return 1e6 * seconds / count / jax.tree.leaves(ys)[0].shape[0]
+
+
+def vessel(report, args, n):
+    t1 = 0.5 if args.quick else 5.0
+    config = load_config(CONFIGS / "vessel_ndo.toml", [f"sim.t1={t1}"])
+    loop = build_loop(config)
+    loops = jax.tree.map(lambda *x: jnp.stack(x), *[loop] * n)
+    ys = jax.vmap(lambda l: l.init())(loops)
+    phi1 = loop.learner.covariance_policy.phi1
+    cases = {
+        "vessel+NDO: vector field alone (per evaluation)": lambda l, y: l.vector_field(0.1, y),
+        "vessel+NDO: reset condition, LDL' margin (per evaluation)": (
+            lambda l, y: l.event_condition(y)
+        ),
+        "vessel+NDO: reset condition, eigvalsh (per evaluation)": (
+            lambda l, y: jnp.linalg.eigvalsh(y.learner.covariance)[0] - phi1
+        ),
+    }
+    for name, fn in cases.items():
+        report.emit(
+            {
+                "case": "step",
+                "what": name,
+                "batch": n,
+                "us_per_lane_step": per_evaluation(fn, loops, ys, args.repeats),
+            }
+        )
+    settings = build_settings(config.sim).without_reverse_mode()
+    f = eqx.filter_jit(
+        eqx.filter_vmap(lambda l: simulate(l, t1, settings=settings, output_dt=t1).num_steps)
+    )
+    steps = int(jax.block_until_ready(f(loops))[0])
+    seconds, _ = steady(lambda: jax.block_until_ready(f(loops)), args.repeats)
+    report.emit(
+        {
+            "case": "step",
+            "what": "vessel+NDO: simulate (tsit5_unrolled, 1 ms samples, reset events)",
+            "batch": n,
+            "steps": steps,
+            "us_per_lane_step": 1e6 * seconds / n / steps,
+        }
     )
 
 
