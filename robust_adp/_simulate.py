@@ -253,12 +253,12 @@ def simulate(
         root_finder=optx.Bisection(rtol=1e-10, atol=1e-12, flip=True),
         direction=False,
     )
-    # Shapes of the saved quantities, for the accumulators of the segment loop.
-    shapes = jax.eval_shape(lambda: solve(t0, y0, event).ys)
-    sample_shape, state_shape, _ = shapes
+    # The accumulators of the segment loop: one sample and one state per grid point (from a
+    # single evaluation; tracing a whole solve for its output shapes doubled the tracing).
+    one_sample = jax.eval_shape(lambda: _sample(sample_ts[0], y0, loop))
 
-    def empty(shape_tree):
-        return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shape_tree)
+    def empty(one, count):
+        return jax.tree.map(lambda s: jnp.zeros((count,) + s.shape, s.dtype), one)
 
     def merge(acc, new, ts, t_start):
         keep = ts >= t_start
@@ -306,8 +306,8 @@ def simulate(
     init = (
         jnp.asarray(t0, dtype=sample_ts.dtype),
         y0,
-        empty(sample_shape),
-        empty(state_shape),
+        empty(one_sample, sample_ts.shape[0]),
+        empty(y0, output_ts.shape[0]),
         jnp.full((settings.max_events,), jnp.inf, dtype=sample_ts.dtype),
         jnp.zeros((), dtype=jnp.int32),
         jnp.zeros((3,), dtype=jnp.int32),
