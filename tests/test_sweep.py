@@ -274,7 +274,8 @@ def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
 
 
 def test_loops_with_resets_sweep_like_single_runs(tmp_path):
-    """Covariance-reset loops take the lax.map path; results equal single runs."""
+    """Covariance-reset loops are vmapped with their own steps (no lockstep); results equal
+    single runs."""
     vessel = CONFIGS / "vessel_no_ndo.toml"
     spec = write_spec(
         tmp_path,
@@ -301,10 +302,15 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
             output_dt=6.0,
         )
         assert int(data["num_events"][i]) == int(traj.num_events)
-        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-9)
-        np.testing.assert_allclose(
-            data["final_critic_weights"][i], traj.final_state.learner.critic_weights, rtol=1e-9
-        )
+        # The vmapped code rounds differently from the single run's, which flips borderline
+        # step acceptances (349 against 342 steps for kc = 0.5): equal at the level of the
+        # solver's own global error (the weights' error against Dopri8 at 1e-12 is 3e-7 at
+        # this rtol of 1e-8, benchmarks/RESULTS.md), not to the last bits (measured: 1.3e-8
+        # in RMSE, 1.1e-7 of |W| in the weights).
+        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-7)
+        weights = traj.final_state.learner.critic_weights
+        gap = np.max(np.abs(data["final_critic_weights"][i] - weights))
+        assert gap <= 1e-6 * np.max(np.abs(weights))
 
 
 def test_sensitivities_agree_with_central_finite_differences(tmp_path):

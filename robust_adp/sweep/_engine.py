@@ -172,16 +172,15 @@ def _batched_runner(meta, sim_args, devices, directions=None, stepping="lockstep
         settings = settings.without_reverse_mode()
     independent_args = (t0, t1, settings, sample_dt, output_dt)
 
+    # Loops with events (covariance resets) are vmapped too. Under vmap the lanes' segment
+    # loops are tied together and the solver's branches become selects; with `eigvalsh` as the
+    # reset condition that made them 2-3x slower than one at a time (`lax.map`). With the
+    # written-out condition (`definiteness_margin`), 8 vessel variants: 2.6x faster vmapped
+    # with the NDO (no reset fires; 2 s), and 7 % slower without it (7 resets each; 31 s).
     @eqx.filter_jit
     def per_variant(loops):
         one = lambda loop: _variant_metrics(loop, meta, independent_args, directions)  # noqa: E731
-        if not loops.has_events:
-            return eqx.filter_vmap(one)(loops)
-        # Under vmap, event handling (covariance resets) turns the solver's branches into
-        # selects and ties the lanes' segment loops together: measured 2-3x slower per
-        # variant than one at a time. lax.map runs them one after another in one call.
-        dynamic, static = eqx.partition(loops, eqx.is_array)
-        return jax.lax.map(lambda d: one(eqx.combine(d, static)), dynamic)
+        return eqx.filter_vmap(one)(loops)
 
     lockstep = eqx.filter_jit(lambda loops: _lockstep_metrics(loops, meta, sim_args))
 
