@@ -27,6 +27,14 @@ def _setup_jax() -> None:
                 pass
 
 
+_progress_option = click.option(
+    "--progress",
+    is_flag=True,
+    help="Show the solver's progress bar. Its host callback keeps the executable out of "
+    "JAX's compilation cache, so the run compiles afresh each time.",
+)
+
+
 def _echo(message: str) -> None:
     click.echo(message)
     sys.stdout.flush()
@@ -68,12 +76,7 @@ def main() -> None:
 )
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
 @click.option("--quiet", is_flag=True, help="No messages but the result line.")
-@click.option(
-    "--progress",
-    is_flag=True,
-    help="Show the solver's progress bar. Its host callback keeps the executable out of "
-    "JAX's compilation cache, so the run compiles afresh each time.",
-)
+@_progress_option
 def run(config, overrides, out_dir, no_figures, quiet, progress):
     """Simulate one study CONFIG and write its run directory."""
     from .config import ConfigError, load_config
@@ -118,12 +121,7 @@ def run(config, overrides, out_dir, no_figures, quiet, progress):
     help="Output directory.",
 )
 @click.option("--quiet", is_flag=True, help="No per-study messages, only the table.")
-@click.option(
-    "--progress",
-    is_flag=True,
-    help="Show the solver's progress bar. Its host callback keeps the executable out of "
-    "JAX's compilation cache, so the run compiles afresh each time.",
-)
+@_progress_option
 def reproduce(config_dir, out_dir, quiet, progress):
     """Run the thesis's studies and print the side-by-side table."""
     from .config import ConfigError
