@@ -2,7 +2,7 @@
 reference, versus time per variant, for our solver choices and the baselines (plain SciPy,
 numba fixed-step RK4), on the arm (RISE) and on the vessel with the NDO.
 
-    python benchmarks/work_precision.py [--quick] [--jsonl results.jsonl]
+    python benchmarks/work_precision.py [--quick] [--only arm|vessel] [--jsonl results.jsonl]
 
 The reference is our Dopri8 at rtol = atol = 1e-12; the SciPy implementation at DOP853 1e-12
 is reported against it too (how far two independent implementations agree). Batched times are
@@ -105,12 +105,7 @@ def numba_case(report, study, t1, w_ref, rmse_ref, dt, batch=64):
     )
 
 
-def main():
-    args = parser(__doc__.splitlines()[0]).parse_args()
-    report = Reporter("work_precision", args)
-    if nb is not None:
-        report.emit({"case": "numba_compile", "seconds": nb.warmup()})
-
+def arm(report, args):
     t1 = 1.0 if args.quick else 10.0
     reference = ours(report, "arm", "arm_rise", t1, None, 1.0, "dopri8", 1e-12, batch=0)
     w_ref, rmse_ref = weights(reference), float(reference["rmse"][0])
@@ -130,6 +125,8 @@ def main():
         for dt in [2.5e-4] if args.quick else [2.5e-4, 1.25e-4, 6.25e-5, 3.125e-5]:
             numba_case(report, "arm", t1, w_ref, rmse_ref, dt)
 
+
+def vessel(report, args):
     t1 = 0.5 if args.quick else 5.0
     reference = ours(report, "vessel_ndo", "vessel_ndo", t1, None, 1.0, "dopri8", 1e-12, batch=0)
     w_ref, rmse_ref = weights(reference), float(reference["rmse"][0])
@@ -143,6 +140,19 @@ def main():
     if nb is not None:
         for dt in [1e-3] if args.quick else [1e-3, 5e-4, 2.5e-4]:
             numba_case(report, "vessel_ndo", t1, w_ref, rmse_ref, dt, batch=16)
+
+
+def main():
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--only", choices=["arm", "vessel"], default=None, help="one study only")
+    args = p.parse_args()
+    report = Reporter("work_precision", args)
+    if nb is not None:
+        report.emit({"case": "numba_compile", "seconds": nb.warmup()})
+    if args.only != "vessel":
+        arm(report, args)
+    if args.only != "arm":
+        vessel(report, args)
     report.table(
         [
             "study",
