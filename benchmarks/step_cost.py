@@ -81,25 +81,15 @@ def main():
             }
         )
 
-    y0 = jax.tree.map(lambda *x: jnp.stack(x), *[loop.init()] * n)
-
-    def evaluations(loops, ys):
-        def body(i, ys):
-            t = 0.1 + 1e-6 * i
-            d = jax.vmap(lambda l, y: l.vector_field(t, y, l))(loops, ys)
-            return jax.tree.map(lambda a, b: a + 1e-9 * b, ys, d)
-
-        return jax.lax.fori_loop(0, 1000, body, ys)
-
-    f = eqx.filter_jit(evaluations)
-    jax.block_until_ready(f(loops, y0))
-    seconds, _ = steady(lambda: jax.block_until_ready(f(loops, y0)), args.repeats)
+    ys = jax.vmap(lambda l: l.init())(loops)
     report.emit(
         {
             "case": "step",
             "what": "vector field alone (per evaluation)",
             "batch": n,
-            "us_per_lane_step": 1e6 * seconds / n / 1000,
+            "us_per_lane_step": per_evaluation(
+                lambda l, y: l.vector_field(0.1, y), loops, ys, args.repeats
+            ),
         }
     )
     vessel(report, args, n)

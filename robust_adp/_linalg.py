@@ -79,7 +79,8 @@ def definiteness_margin(matrix: Array) -> Array:
     for _ in range(n):
         pivot = rest[0, 0]
         column = rest[1:, 0]
-        multiplier = jnp.where(pivot > 0, column / jnp.where(pivot > 0, pivot, 1.0), 0.0)
+        positive = pivot > 0
+        multiplier = jnp.where(positive, column / jnp.where(positive, pivot, 1.0), 0.0)
         pivots.append(pivot)
         multipliers.append(multiplier)
         rest = rest[1:, 1:] - jnp.outer(multiplier, column)
