@@ -1,12 +1,16 @@
 """Single-run latency of every shipped config (compile, run, total) from the API and the CLI,
-and the compile time of each CLI entry point, first call and with JAX's persistent
-compilation cache (which the CLI enables: `ROBUST_ADP_CACHE`, default ~/.cache/robust-adp/jax).
+and the compile time of each CLI entry point, first call and cached. The CLI keeps two caches
+under `ROBUST_ADP_CACHE` (default ~/.cache/robust-adp/jax): JAX's persistent compilation
+cache (compiled executables) and, for `run` and `reproduce`, the traced solves and metrics
+(`exported/`, robust_adp/_export_cache.py), so a cached run neither traces nor compiles.
 
     python benchmarks/latency.py [--quick] [--jsonl results.jsonl]
 
 "start_to_simulate_s" is the time from launching the CLI process to the moment the solve
-starts (after imports, config validation, tracing, lowering and compiling or loading the
-executable from the cache), from the `simulation_started_unix` the run writes to metrics.json.
+starts (after imports, config validation, tracing, lowering and compiling or loading them
+from the caches), from the `simulation_started_unix` the run writes to metrics.json. The CLI
+processes run with Python's default bytecode caching (PYTHONDONTWRITEBYTECODE removed from
+their environment), as on a user's machine: the first run writes robust_adp's .pyc files.
 """
 
 import json
@@ -49,6 +53,7 @@ def api_case(report, name, overrides):
 
 def cli(args, cache, out):
     env = dict(os.environ, ROBUST_ADP_CACHE=str(cache))
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     launched = time.time()
     began = time.perf_counter()
     done = subprocess.run(
@@ -77,8 +82,20 @@ def cli_run_case(report, name, overrides, cache, tmp):
                 "start_to_simulate_s": metrics["simulation_started_unix"] - launched,
                 "compile_s": metrics["compile_time_s"],
                 "run_s": metrics["simulate_time_s"],
+                "traced_solve": metrics["executable_cache"]["solve"],
             }
         )
+
+
+def import_case(report, label, statement):
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    times = []
+    for _ in range(3):
+        began = time.perf_counter()
+        subprocess.run([sys.executable, "-c", statement], check=True, env=env)
+        times.append(time.perf_counter() - began)
+    report.emit({"case": "import", "entry": label, "process_s": min(times), "repeats": times})
 
 
 def cli_entry_case(report, entry, args, cache, tmp):
@@ -99,9 +116,12 @@ def main():
         cache = tmp / "jax-cache"
         for name in names:
             cli_run_case(report, name, overrides, cache, tmp)
-        import_began = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import robust_adp, robust_adp._run"], check=True)
-        report.emit({"case": "import", "process_s": time.perf_counter() - import_began})
+        import ml_dtypes
+
+        import_case(report, "python -c pass", "pass")
+        import_case(report, f"import ml_dtypes ({ml_dtypes.__version__})", "import ml_dtypes")
+        import_case(report, "import jax", "import jax")
+        import_case(report, "import robust_adp._run", "import robust_adp, robust_adp._run")
         if not args.quick:
             cli_entry_case(
                 report,
@@ -126,11 +146,13 @@ def main():
             )
     report.table(["config", "t1", "compile_s", "run_s", "first_call_s"], "API", cases={"api"})
     report.table(
-        ["config", "cache", "process_s", "start_to_simulate_s", "compile_s", "run_s"],
+        ["config", "cache", "traced_solve", "process_s", "start_to_simulate_s", "compile_s"]
+        + ["run_s"],
         "CLI `robust-adp run --no-figures --quiet`",
         cases={"cli_run"},
     )
-    report.table(["entry", "cache", "process_s"], "CLI entry points", cases={"cli_entry", "import"})
+    report.table(["entry", "cache", "process_s"], "CLI entry points", cases={"cli_entry"})
+    report.table(["entry", "process_s"], "Imports (fastest of 3 processes)", cases={"import"})
 
 
 if __name__ == "__main__":

@@ -133,11 +133,12 @@ def reproduce(
     out_dir: Path,
     *,
     progress: bool = False,
+    export_cache: Path | None = None,
     echo=print,
     quiet: bool = False,
 ) -> list[dict]:
     """Run every thesis config, write each run directory and the comparison table (`quiet`:
-    without the per-study messages)."""
+    without the per-study messages; `export_cache`: as for `run_config`)."""
     say = (lambda message: None) if quiet else echo
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -146,7 +147,7 @@ def reproduce(
     def run_one(label, file):
         config = load_config(Path(config_dir) / file)
         say(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
-        run = run_config(config, progress=progress)
+        run = run_config(config, progress=progress, export_cache=export_cache)
         write_run(run, out_dir / label)
         say(
             f"[reproduce] {label}: done in {run.metrics['wall_time_s']:.1f} s, "

@@ -16,6 +16,7 @@ import tomli_w
 
 from . import metrics
 from ._closed_loop import ClosedLoop, Signals
+from ._export_cache import prepare
 from ._simulate import Trajectory, simulate
 from .config import StudyConfig, build_loop, build_settings, ideal_weights
 
@@ -69,8 +70,7 @@ class _CompileTimer:
         jax.monitoring.unregister_event_duration_listener(self._listen)
 
 
-@eqx.filter_jit
-def _simulate_jit(loop, t0, t1, settings, sample_dt, output_dt, progress):
+def _solve(loop, t0, t1, settings, sample_dt, output_dt, progress):
     return simulate(
         loop,
         t1,
@@ -82,11 +82,10 @@ def _simulate_jit(loop, t0, t1, settings, sample_dt, output_dt, progress):
     )
 
 
-@eqx.filter_jit
-def _signals_and_metrics_jit(loop, trajectory, metric_args):
+def _signals_and_metrics(loop, trajectory, metric_args):
     """The signals on the output grid and the scalar metrics, compiled (evaluated op by op,
     they took seconds after the solve). Separate from the solve, so that the solve starts
-    as soon as it is traced."""
+    as soon as it is compiled."""
     signals = jax.vmap(loop.signals)(trajectory.ts, trajectory.states)
     components, ideal, settle_fraction = metric_args
     scalars = metrics.trajectory_metrics(
@@ -138,23 +137,37 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars, finite
     return out
 
 
-def run_config(config: StudyConfig, *, progress: bool = False) -> RunResult:
-    """Simulate a validated config (jitted) and compute its metrics, with timings."""
+def run_config(
+    config: StudyConfig, *, progress: bool = False, export_cache: Path | None = None
+) -> RunResult:
+    """Simulate a validated config (compiled) and compute its metrics, with timings.
+
+    `export_cache`: a directory keeping the traced and lowered solve and metrics across
+    processes (`_export_cache.prepare`), so that a later run of the same config structure
+    skips tracing too (None: traced in every process; a run with `progress` is never kept,
+    its host callback cannot be exported)."""
     loop = build_loop(config)
     settings = build_settings(config.sim)
-    args = (config.sim.t0, config.sim.t1, settings, config.sim.sample_dt, config.sim.output_dt)
-    started_at, start = time.time(), time.perf_counter()
+    args = (loop, config.sim.t0, config.sim.t1, settings, config.sim.sample_dt)
+    args += (config.sim.output_dt, progress)
+    start = time.perf_counter()
+    solve = prepare(_solve, *args, directory=None if progress else export_cache)
+    prepared = time.perf_counter()
+    started_at = time.time()
     with _CompileTimer() as compile_time:
-        trajectory = jax.block_until_ready(_simulate_jit(loop, *args, progress))
+        trajectory = jax.block_until_ready(solve(*args))
     wall = time.perf_counter() - start
-    signals, scalars, finite = _signals_and_metrics_jit(loop, trajectory, _metric_args(config))
+    metric_args = (loop, trajectory, _metric_args(config))
+    evaluate = prepare(_signals_and_metrics, *metric_args, directory=export_cache)
+    signals, scalars, finite = evaluate(*metric_args)
     result = compute_metrics(config, trajectory, scalars, finite)
     result["wall_time_s"] = wall
-    # Tracing, lowering and compiling (or loading from the persistent cache) happen before the
-    # solve starts; JAX reports their durations.
-    result["compile_time_s"] = compile_time.seconds
-    result["simulate_time_s"] = wall - compile_time.seconds
+    # Loading or tracing, lowering and compiling happen before the solve starts: in
+    # `prepare` for a cached solve, else in the first call (JAX reports their durations).
+    result["compile_time_s"] = (prepared - start) + compile_time.seconds
+    result["simulate_time_s"] = wall - result["compile_time_s"]
     result["simulation_started_unix"] = started_at + compile_time.seconds
+    result["executable_cache"] = {"solve": solve.status, "metrics": evaluate.status}
     return RunResult(
         config=config, loop=loop, trajectory=trajectory, signals=signals, metrics=result
     )

@@ -7,24 +7,28 @@ from pathlib import Path
 import click
 
 
-def _setup_jax() -> None:
+def _setup_jax() -> Path | None:
+    """float64, and the compilation caches under `ROBUST_ADP_CACHE`; returns the directory
+    of the traced solves (`_export_cache`), None if caching is off."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     cache = os.environ.get("ROBUST_ADP_CACHE", str(Path.home() / ".cache" / "robust-adp" / "jax"))
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-        # Equinox's runtime checks compile to host callbacks by default, and JAX's persistent
-        # cache refuses executables with host callbacks; as NaNs instead, a failed check shows
-        # up as a non-finite result (reported in `status`) and the executable can be cached.
-        if "EQX_ON_ERROR" not in os.environ:
-            try:
-                import equinox._errors
+    if not cache:
+        return None
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    # Equinox's runtime checks compile to host callbacks by default, and JAX's persistent
+    # cache refuses executables with host callbacks; as NaNs instead, a failed check shows
+    # up as a non-finite result (reported in `status`) and the executable can be cached.
+    if "EQX_ON_ERROR" not in os.environ:
+        try:
+            import equinox._errors
 
-                equinox._errors.EQX_ON_ERROR = "nan"
-            except (ImportError, AttributeError):
-                pass
+            equinox._errors.EQX_ON_ERROR = "nan"
+        except (ImportError, AttributeError):
+            pass
+    return Path(cache) / "exported"
 
 
 _progress_option = click.option(
@@ -85,13 +89,13 @@ def run(config, overrides, out_dir, no_figures, quiet, progress):
         study = load_config(config, overrides)
     except ConfigError as error:
         _fail(str(error))
-    _setup_jax()
+    export_cache = _setup_jax()
     from ._run import run_config, write_run
 
     out = Path(out_dir) if out_dir else Path("runs") / Path(config).stem
     if not quiet:
         click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
-    result = run_config(study, progress=progress)
+    result = run_config(study, progress=progress, export_cache=export_cache)
     write_run(result, out, figures=not no_figures)
     m = result.metrics
     line = f"status {m['status']}  RMSE {m['rmse']:.5g}  E_T {m['energy']:.5g}"
@@ -126,7 +130,7 @@ def reproduce(config_dir, out_dir, quiet, progress):
     """Run the thesis's studies and print the side-by-side table."""
     from .config import ConfigError
 
-    _setup_jax()
+    export_cache = _setup_jax()
     from ._reproduce import reproduce as run_all
 
     try:
@@ -134,6 +138,7 @@ def reproduce(config_dir, out_dir, quiet, progress):
             Path(config_dir) if config_dir else _default_configs(),
             Path(out_dir),
             progress=progress,
+            export_cache=export_cache,
             echo=click.echo,
             quiet=quiet,
         )

@@ -246,3 +246,33 @@ def test_reproduce(request, configs_dir, tmp_path):
     assert (out / "vessel_ndo" / "path.png").is_file()
     for row in rows:
         assert math.isfinite(row["ours"])
+
+
+def test_cached_run_in_a_new_process_skips_tracing(configs_dir, tmp_path):
+    """With `ROBUST_ADP_CACHE` set, a second process loads the traced solve and metrics
+    (`hit`) instead of tracing them; a gain changed with --set reuses them (gains are traced
+    arrays) and gives exactly what an uncached run with that gain gives."""
+
+    def run_process(cache, out, *overrides):
+        sets = [a for o in ("sim.t1=0.3", *overrides) for a in ("--set", o)]
+        args = ["run", str(configs_dir / "arm_rise.toml"), *sets, "--no-figures", "--quiet"]
+        proc = subprocess.run(
+            [sys.executable, "-m", "robust_adp.cli", *args, "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "ROBUST_ADP_CACHE": cache},
+        )
+        assert proc.returncode == 0, proc.stderr
+        return json.loads((out / "metrics.json").read_text())
+
+    cache = str(tmp_path / "cache")
+    first = run_process(cache, tmp_path / "first")
+    again = run_process(cache, tmp_path / "again", "learner.kc=400")
+    plain = run_process("", tmp_path / "plain", "learner.kc=400")
+    assert first["executable_cache"] == {"solve": "stored", "metrics": "stored"}
+    assert again["executable_cache"] == {"solve": "hit", "metrics": "hit"}
+    assert plain["executable_cache"] == {"solve": "off", "metrics": "off"}
+    for key in ("rmse", "energy", "final_critic_weights", "final_actor_weights", "num_steps"):
+        assert again[key] == plain[key], key
+    assert again["final_critic_weights"] != first["final_critic_weights"]
