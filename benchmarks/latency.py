@@ -21,6 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import ml_dtypes
 from _common import CONFIGS, ROOT, Reporter, parser, setup_jax
 
 SHIPPED = ["arm_rise", "arm_tv_rise", "arm_rise_printed", "arm_tv_rise_printed"]
@@ -65,19 +66,19 @@ def cli(args, cache, out):
     return launched, wall
 
 
-def cli_run_case(report, name, overrides, cache, tmp):
-    for label in ("first", "cached"):
-        out = tmp / f"{name}_{label}"
-        sets = [a for o in overrides for a in ("--set", o)]
+def cli_run_case(report, name, overrides, cache, tmp, repeats):
+    """The first run of a config (whatever the cache already holds from earlier configs), then
+    `repeats` cached runs, each a new process: min and range of the cached ones."""
+    sets = [a for o in overrides for a in ("--set", o)]
+    records = []
+    for k in range(1 + repeats):
+        out = tmp / f"{name}_{k}"
         launched, wall = cli(
             ["run", str(CONFIGS / f"{name}.toml"), *sets, "--no-figures", "--quiet"], cache, out
         )
         metrics = json.loads((out / "metrics.json").read_text())
-        report.emit(
+        records.append(
             {
-                "case": "cli_run",
-                "config": name,
-                "cache": label,
                 "process_s": wall,
                 "start_to_simulate_s": metrics["simulation_started_unix"] - launched,
                 "compile_s": metrics["compile_time_s"],
@@ -85,6 +86,20 @@ def cli_run_case(report, name, overrides, cache, tmp):
                 "traced_solve": metrics["executable_cache"]["solve"],
             }
         )
+    report.emit({"case": "cli_run", "config": name, "cache": "first", **records[0]})
+    cached = records[1:]
+    best = min(cached, key=lambda r: r["start_to_simulate_s"])
+    starts = [r["start_to_simulate_s"] for r in cached]
+    report.emit(
+        {
+            "case": "cli_run",
+            "config": name,
+            "cache": f"cached (min of {len(cached)})",
+            **best,
+            "start_range_s": f"{min(starts):.2f}-{max(starts):.2f}",
+            "repeats_start_s": starts,
+        }
+    )
 
 
 def import_case(report, label, statement):
@@ -115,9 +130,7 @@ def main():
         tmp = Path(tmp)
         cache = tmp / "jax-cache"
         for name in names:
-            cli_run_case(report, name, overrides, cache, tmp)
-        import ml_dtypes
-
+            cli_run_case(report, name, overrides, cache, tmp, args.repeats)
         import_case(report, "python -c pass", "pass")
         import_case(report, f"import ml_dtypes ({ml_dtypes.__version__})", "import ml_dtypes")
         import_case(report, "import jax", "import jax")
@@ -146,8 +159,8 @@ def main():
             )
     report.table(["config", "t1", "compile_s", "run_s", "first_call_s"], "API", cases={"api"})
     report.table(
-        ["config", "cache", "traced_solve", "process_s", "start_to_simulate_s", "compile_s"]
-        + ["run_s"],
+        ["config", "cache", "traced_solve", "process_s", "start_to_simulate_s", "start_range_s"]
+        + ["compile_s", "run_s"],
         "CLI `robust-adp run --no-figures --quiet`",
         cases={"cli_run"},
     )

@@ -17,6 +17,9 @@ structure. Anything the key cannot describe faithfully (a function or class from
 the versioned packages, whose source could change unseen; an object without a value repr)
 is not cached: the call is traced as usual. So is a function that cannot be exported (host
 callbacks: a progress bar, equinox's checks in their default `raise` mode).
+
+Like JAX's persistent cache beside it, whose entries are machine code, the directory must be
+trusted: loading an entry unpickles its tree structure.
 """
 
 from __future__ import annotations
