@@ -36,7 +36,7 @@ class SolverSettings(eqx.Module):
     **Arguments:**
 
     - `solver`: a key of `SOLVERS` (`tsit5` default; `tsit5_unrolled` the same method, faster
-      under vmap, for runs without reverse-mode autodiff; `kvaerno5` for stiff loops).
+      under vmap, slower to compile; `kvaerno5` for stiff loops).
     - `adaptive`: PID step-size control with `rtol`/`atol` (default), or fixed steps of `dt`.
     - `rtol`, `atol`: tolerances of the adaptive controller.
     - `dt`: the fixed step, or the initial step of an adaptive solve (None: diffrax's guess).

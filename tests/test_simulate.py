@@ -200,10 +200,11 @@ def test_unrolled_tsit5_takes_the_same_steps_as_diffrax_tsit5():
     for a, b in zip(jax.tree.leaves(steps[0]), jax.tree.leaves(steps[1]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     runs = [
-        _arm.simulate(loop, 0.5, settings=radp.SolverSettings(solver=name, rtol=1e-8, atol=1e-8))
-        for name in ("tsit5_unrolled", "tsit5")
+        _arm.simulate(loop, 0.5, settings=radp.SolverSettings(solver=name, rtol=tol, atol=tol))
+        for name, tol in (("tsit5_unrolled", 1e-8), ("tsit5", 1e-8), ("tsit5", 1e-12))
     ]
     assert int(runs[0].num_steps) == int(runs[1].num_steps)
-    finals = [jax.tree.leaves(run.final_state) for run in runs]
-    for a, b in zip(*finals, strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)
+    unrolled, tsit5, reference = (jax.tree.leaves(run.final_state) for run in runs)
+    # The two differ by less than either's own error at this tolerance.
+    for a, b, exact in zip(unrolled, tsit5, reference, strict=True):
+        assert np.linalg.norm(a - b) <= np.linalg.norm(b - exact) + 1e-13

@@ -1,5 +1,6 @@
 """Sweeps: batched equals single runs, sharding, failure isolation, resume, spec errors."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -295,22 +296,22 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
     simulate = eqx.filter_jit(radp.simulate)
     for i, kc in enumerate((0.5, 1.0, 2.0)):
         config = load_config(vessel, ["sim.t1=6.0", f"learner.kc={kc}"])
-        traj = simulate(
-            build_loop(config),
-            6.0,
-            settings=build_settings(config.sim).without_reverse_mode(),
-            output_dt=6.0,
+        settings = build_settings(config.sim).without_reverse_mode()
+        traj, tight = (
+            simulate(build_loop(config), 6.0, settings=s, output_dt=6.0)
+            for s in (settings, dataclasses.replace(settings, rtol=1e-11, atol=1e-11))
         )
         assert int(data["num_events"][i]) == int(traj.num_events)
         # The vmapped code rounds differently from the single run's, which flips borderline
         # step acceptances (349 against 342 steps for kc = 0.5): equal at the level of the
-        # solver's own global error (the weights' error against Dopri8 at 1e-12 is 3e-7 at
-        # this rtol of 1e-8, benchmarks/RESULTS.md), not to the last bits (measured: 1.3e-8
-        # in RMSE, 1.1e-7 of |W| in the weights).
+        # solver's own global error, measured here against rtol 1e-11 (2e-7 to 3e-7 in the
+        # weights at the config's rtol of 1e-8), not to the last bits (measured: 1.3e-8 in
+        # RMSE, 3e-9 to 4e-8 in the weights).
         np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-7)
         weights = traj.final_state.learner.critic_weights
+        own_error = np.max(np.abs(weights - tight.final_state.learner.critic_weights))
         gap = np.max(np.abs(data["final_critic_weights"][i] - weights))
-        assert gap <= 1e-6 * np.max(np.abs(weights))
+        assert gap <= own_error
 
 
 def test_sensitivities_agree_with_central_finite_differences(tmp_path):

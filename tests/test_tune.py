@@ -109,9 +109,26 @@ def test_gradients_through_covariance_resets_agree_with_finite_differences(tmp_p
     _gradient_check(rollout, rtol=1e-4, modes=("reverse",))
 
 
-def test_reverse_mode_refuses_the_unrolled_tsit5(tmp_path):
-    with pytest.raises(SpecError, match="tsit5_unrolled has wrong reverse-mode gradients"):
-        _rollout(tmp_path, '"sim.t1=0.3", "sim.solver=\'tsit5_unrolled\'"')
+@pytest.mark.slow
+@pytest.mark.ci
+def test_unrolled_tsit5_reverse_gradients_equal_diffrax_tsit5s(tmp_path):
+    """Reverse mode recomputes every step on the backward pass and redoes accept/reject from
+    the recomputation. With its stages inline the unrolled Tsit5 was recompiled there with
+    other rounding, flipped borderline steps at these tolerances and gave gradients off by
+    1e-4 to 5e-4; with the stages in a checkpointed loop the two solvers' reverse gradients
+    agree to rounding (the steps are the same; measured 1e-11). Two reverse-mode compiles
+    (2.5 min), so in the CI selection."""
+    gradients = []
+    for solver in ("tsit5", "tsit5_unrolled"):
+        rollout = _rollout(tmp_path, f'"sim.t1=0.2", {TIGHT}, "sim.solver=\'{solver}\'"')
+        names = rollout.names
+        x0 = jnp.array([rollout.initial[n] for n in names])
+
+        def loss(x, rollout=rollout, names=names):
+            return rollout({n: x[i] for i, n in enumerate(names)}, REVERSE)
+
+        gradients.append(np.asarray(jax.jit(jax.grad(loss))(x0)))
+    np.testing.assert_allclose(gradients[1], gradients[0], rtol=1e-8)
 
 
 def _linear_regulator(a=1.0, b=1.0, q=1.0, r=1.0, x0=1.0):

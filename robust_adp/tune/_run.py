@@ -89,11 +89,6 @@ class ConfigRollout:
         settings = build_settings(sim)
         if spec.gradient == "forward":
             settings = settings.without_reverse_mode()
-        elif settings.solver == "tsit5_unrolled":
-            raise SpecError(
-                "sim.solver: tsit5_unrolled has wrong reverse-mode gradients; "
-                "use tsit5 or gradient = 'forward'"
-            )
         self.sim = (sim.t0, sim.t1, settings, sim.sample_dt)
         ideal = ideal_weights(self.config)
         self.ideal = None if ideal is None else jnp.asarray(ideal)
