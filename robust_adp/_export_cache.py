@@ -263,14 +263,17 @@ def prepare(function: Callable, *args, directory: Path | None) -> PreparedCall:
         reason = f"uncached: {type(error).__name__}: {str(error).splitlines()[0][:200]}"
         return _traced(function, reason)
     prepared = _compiled_export(exported, out_tree, leaves, "stored")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(f".partial{os.getpid()}")
-    with open(partial, "wb") as file:
-        np.savez(
-            file,
-            exported=np.frombuffer(bytes(serialized), np.uint8),
-            out_tree=np.frombuffer(tree_bytes, np.uint8),
-        )
-    partial.replace(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_suffix(f".partial{os.getpid()}")
+        with open(partial, "wb") as file:
+            np.savez(
+                file,
+                exported=np.frombuffer(bytes(serialized), np.uint8),
+                out_tree=np.frombuffer(tree_bytes, np.uint8),
+            )
+        partial.replace(path)
+    except OSError as error:  # an unwritable cache costs the next process a trace, no more
+        prepared.status = f"uncached: cannot write {directory}: {error.strerror or error}"
     _PREPARED[key] = prepared
     return prepared

@@ -144,3 +144,13 @@ def test_without_directory_is_filter_jit():
     prepared = export_cache.prepare(response, gain, x, 1.0, directory=None)
     assert prepared.status == "off"
     assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
+
+
+def test_unwritable_directory_is_reported_not_raised(trusted, tmp_path):
+    x = jnp.arange(3.0)
+    gain = Gain(jnp.ones(3), power=2)
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    prepared = export_cache.prepare(response, gain, x, 1.0, directory=blocker / "cache")
+    assert prepared.status.startswith(f"uncached: cannot write {blocker / 'cache'}")
+    assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
