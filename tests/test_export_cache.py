@@ -41,6 +41,10 @@ def fresh_process(monkeypatch):
     monkeypatch.setattr(export_cache, "_PREPARED", {})
 
 
+def small_arguments():
+    return Gain(jnp.ones(3), power=2), jnp.arange(3.0)
+
+
 def assert_same(a, b):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
@@ -94,8 +98,7 @@ def test_key_follows_what_changes_the_trace(trusted, monkeypatch):
 
 def test_what_cannot_be_described_is_traced_as_usual(tmp_path, monkeypatch):
     monkeypatch.setattr(export_cache, "_PREPARED", {})
-    x = jnp.arange(3.0)
-    gain = Gain(jnp.ones(3), power=2)
+    gain, x = small_arguments()
     # A class from outside the versioned packages: its source could change unseen.
     prepared = export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
     assert prepared.status.startswith("uncached: cannot describe tests.test_export_cache.")
@@ -116,8 +119,7 @@ def with_callback(gain, x, scale):
 
 
 def test_what_cannot_be_exported_is_traced_as_usual(trusted, tmp_path):
-    x = jnp.arange(3.0)
-    gain = Gain(jnp.ones(3), power=2)
+    gain, x = small_arguments()
     prepared = export_cache.prepare(with_callback, gain, x, 1.0, directory=tmp_path)
     assert prepared.status.startswith("uncached: ")
     assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
@@ -125,8 +127,7 @@ def test_what_cannot_be_exported_is_traced_as_usual(trusted, tmp_path):
 
 
 def test_damaged_file_is_replaced(trusted, monkeypatch, tmp_path):
-    x = jnp.arange(3.0)
-    gain = Gain(jnp.ones(3), power=2)
+    gain, x = small_arguments()
     export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
     (path,) = tmp_path.glob("*.jaxexport")
     path.write_bytes(b"not an export")
@@ -139,16 +140,14 @@ def test_damaged_file_is_replaced(trusted, monkeypatch, tmp_path):
 
 
 def test_without_directory_is_filter_jit():
-    x = jnp.arange(3.0)
-    gain = Gain(jnp.ones(3), power=2)
+    gain, x = small_arguments()
     prepared = export_cache.prepare(response, gain, x, 1.0, directory=None)
     assert prepared.status == "off"
     assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
 
 
 def test_unwritable_directory_is_reported_not_raised(trusted, tmp_path):
-    x = jnp.arange(3.0)
-    gain = Gain(jnp.ones(3), power=2)
+    gain, x = small_arguments()
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     prepared = export_cache.prepare(response, gain, x, 1.0, directory=blocker / "cache")
