@@ -1,7 +1,7 @@
 """Closed-form small linear algebra.
 
 XLA lowers `jnp.linalg.solve`/`inv` on 2x2 and 3x3 matrices to LAPACK calls whose per-call
-overhead dominates a batched right-hand side (measured: DESIGN.md section 4). For the sizes the
+overhead dominates a batched right-hand side (measured: benchmarks/step_cost.py). For the sizes the
 plants here use, the adjugate formula is exact, branch-free and vectorises; larger sizes fall
 back to LAPACK.
 """
@@ -69,9 +69,9 @@ def definiteness_margin(matrix: Array) -> Array:
     function value.) Away from zero it can exceed the eigenvalue a lot, so its roots are for
     bisection, not Newton.
 
-    Written out as array operations: `eigvalsh` is a LAPACK call per evaluation (DESIGN.md
-    section 4). Once a pivot is not positive the elimination leaves the rest unchanged (the
-    sign is settled), so the result stays finite.
+    Written out as array operations: `eigvalsh` is a LAPACK call per evaluation. Once a pivot
+    is not positive the elimination leaves the rest unchanged (the sign is settled), so the
+    result stays finite.
     """
     n = matrix.shape[-1]
     pivots, multipliers = [], []

@@ -117,7 +117,7 @@ NOTES = """Notes:
   not in the integration. E_T reproduces within 1 % under the default readings.
 - The learned weights (CE) do not reproduce under any reading tried: in the first 0.1 s the
   large initial error (|s(0)| ~ 26) collapses the critic covariance in the s-directions by ~8
-  orders of magnitude and the weights lock early (DESIGN.md section 1). We report what the
+  orders of magnitude and the weights lock early. We report what the
   printed description gives and do not tune unstated choices to hit Table 3.1.
 - '*_printed' runs use the thesis as printed (a1_22 = 10.6, actor -1/2 R^-1, and alpha(s)
   for TV-RISE); the default runs use the resolved readings (README, Interpretation choices).

@@ -189,7 +189,7 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
     """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices."""
     shard_ = _parse_shard(shard)
     # XLA runs a CPU computation on one core unless the batch is split over host devices
-    # (DESIGN.md: about 2.4x on 2 cores). The flag is read when JAX is imported, which has
+    # (README, Performance). The flag is read when JAX is imported, which has
     # happened by now, so restart the process with it set.
     count = cpu_devices or os.cpu_count() or 1
     flags = os.environ.get("XLA_FLAGS", "")

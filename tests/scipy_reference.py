@@ -3,9 +3,8 @@
 This module is a cross-check for the JAX implementation in ``robust_adp``; it deliberately
 imports nothing from it and writes every formula out by hand (no autodiff).
 
-Sources: ``shared/DESIGN.md`` sections 1 and 2 (which resolve the thesis's typos) and the
-thesis (``shared/seed/000_287fee6a17629d36.txt``), chapters 2.2, 3 and 4.  Equation numbers
-below are the thesis's.
+Sources: the thesis, chapters 2.2, 3 and 4, with its typos resolved as the README's
+"Interpretation choices" lists them.  Equation numbers below are the thesis's.
 
 * :func:`arm_closed_loop` -- 2-DOF robot arm, RISE / time-varying RISE + actor-critic (Ch. 3).
 * :func:`vessel_closed_loop` -- 3-DOF surface vessel, kinematic + feed-forward + actor-critic,
@@ -105,7 +104,7 @@ S_REF = np.array([[0.0, 1.0], [-1.0, 0.0]])  # q_ref' = S q_ref for q_ref = [3 s
 ARM_DEFAULTS = dict(
     zeta=(5.0, 1.0, 1.0, 1.2, 9.81),  # (3.31), zeta5 = g
     friction=None,  # callable dq -> F(dq); None means F = 0 (not given in the thesis)
-    a1_22=10.4,  # (3.33) prints 10.6; 10.4 makes (3.39) solve the HJB exactly (DESIGN.md 1)
+    a1_22=10.4,  # (3.33) prints 10.6; 10.4 makes (3.39) solve the HJB exactly (README)
     a1=None,  # full 2x2 override of a1 (takes precedence over a1_22)
     controller="rise",  # "rise" (2.26) or "tv_rise" (3.27)-(3.28)
     subtract_initial=True,  # keep the -(ks+1) s(0) term of (2.26)/(3.27)
@@ -407,6 +406,37 @@ def arm_initial_state(p=None):
     return y0, s0
 
 
+def _arm_parameters(overrides):
+    unknown = set(overrides) - set(ARM_DEFAULTS)
+    if unknown:
+        raise TypeError(f"unknown arm options: {sorted(unknown)}")
+    p = dict(ARM_DEFAULTS, **overrides)
+    p["zeta"] = tuple(float(z) for z in p["zeta"])
+    return p
+
+
+def _arm_rhs(t, y, s0, a1, p):
+    sig = _arm_signals(t, y, s0, a1, p)
+    dy = np.empty_like(y)
+    dy[ARM_SLICES["q"]] = y[ARM_SLICES["dq"]]
+    dy[ARM_SLICES["dq"]] = sig["ddq"]
+    dy[ARM_SLICES["q_ref"]] = sig["dqr"]
+    dy[ARM_SLICES["rho"]] = sig["drho"]
+    dy[ARM_SLICES["sint"]] = sig["s"]
+    dy[ARM_SLICES["Wc"]] = sig["dWc"]
+    dy[ARM_SLICES["Wa"]] = sig["dWa"]
+    dy[ARM_SLICES["lam"]] = sig["dlam"].ravel()
+    return dy
+
+
+def arm_vector_field(t, y, s0, **overrides):
+    """The arm loop's right-hand side at any ``(t, y)`` (90 entries, ``ARM_SLICES``), for the
+    initial sliding variable ``s0`` that the RISE estimate subtracts. Overrides: ``ARM_DEFAULTS``.
+    """
+    p = _arm_parameters(overrides)
+    return _arm_rhs(float(t), np.asarray(y, dtype=float), np.asarray(s0, float), _arm_a1(p), p)
+
+
 def arm_closed_loop(t_eval, **overrides):
     """Simulate the Chapter 3 arm loop (3.1), (3.3), (3.21)-(3.29) and return signals at t_eval.
 
@@ -414,26 +444,12 @@ def arm_closed_loop(t_eval, **overrides):
     sint (integral of s), Wc, Wa, lam (N,8,8), tau, e1, s, u, eps, n, delta (Bellman error),
     plus ``nfev`` and ``wall_s``.
     """
-    unknown = set(overrides) - set(ARM_DEFAULTS)
-    if unknown:
-        raise TypeError(f"unknown arm options: {sorted(unknown)}")
-    p = dict(ARM_DEFAULTS, **overrides)
-    p["zeta"] = tuple(float(z) for z in p["zeta"])
+    p = _arm_parameters(overrides)
     a1 = _arm_a1(p)
     y0, s0 = arm_initial_state(p)
 
     def rhs(t, y):
-        sig = _arm_signals(t, y, s0, a1, p)
-        dy = np.empty_like(y)
-        dy[ARM_SLICES["q"]] = y[ARM_SLICES["dq"]]
-        dy[ARM_SLICES["dq"]] = sig["ddq"]
-        dy[ARM_SLICES["q_ref"]] = sig["dqr"]
-        dy[ARM_SLICES["rho"]] = sig["drho"]
-        dy[ARM_SLICES["sint"]] = sig["s"]
-        dy[ARM_SLICES["Wc"]] = sig["dWc"]
-        dy[ARM_SLICES["Wa"]] = sig["dWa"]
-        dy[ARM_SLICES["lam"]] = sig["dlam"].ravel()
-        return dy
+        return _arm_rhs(t, y, s0, a1, p)
 
     t_eval = np.asarray(t_eval, dtype=float)
     breaks = [p["t_probe_off"]] if p["probing"] else []
@@ -756,6 +772,34 @@ def vessel_initial_state(p=None):
     return y0
 
 
+def _vessel_parameters(overrides):
+    unknown = set(overrides) - set(VESSEL_DEFAULTS)
+    if unknown:
+        raise TypeError(f"unknown vessel options: {sorted(unknown)}")
+    p = dict(VESSEL_DEFAULTS, **overrides)
+    _vessel_QT(p)  # validate q_placement early
+    return p
+
+
+def _vessel_rhs(t, y, p):
+    sig = _vessel_signals(t, y, p)
+    dy = np.empty_like(y)
+    dy[VESSEL_SLICES["eta"]] = sig["eta_dot"]
+    dy[VESSEL_SLICES["nu"]] = sig["nu_dot"]
+    dy[VESSEL_SLICES["eta_d"]] = sig["eta_d_dot"]
+    dy[VESSEL_SLICES["Wc"]] = sig["dWc"]
+    dy[VESSEL_SLICES["Wa"]] = sig["dWa"]
+    dy[VESSEL_SLICES["lam"]] = sig["dlam"].ravel()
+    dy[VESSEL_SLICES["y"]] = sig["dy"]
+    return dy
+
+
+def vessel_vector_field(t, y, **overrides):
+    """The vessel loop's right-hand side at any ``(t, y)`` (180 entries, ``VESSEL_SLICES``).
+    Overrides: ``VESSEL_DEFAULTS``."""
+    return _vessel_rhs(float(t), np.asarray(y, dtype=float), _vessel_parameters(overrides))
+
+
 def vessel_closed_loop(t_eval, **overrides):
     """Simulate the Chapter 4 vessel loop (4.1), (4.8)-(4.23) and return signals at t_eval.
 
@@ -765,24 +809,11 @@ def vessel_closed_loop(t_eval, **overrides):
     Wc, Wa, lam (N,12,12), y, delta_hat, delta (true disturbance), tau, e_eta, e_nu, nu_d,
     u, u_r, delta_td (Bellman error), reset_times, plus ``nfev`` and ``wall_s``.
     """
-    unknown = set(overrides) - set(VESSEL_DEFAULTS)
-    if unknown:
-        raise TypeError(f"unknown vessel options: {sorted(unknown)}")
-    p = dict(VESSEL_DEFAULTS, **overrides)
-    _vessel_QT(p)  # validate q_placement early
+    p = _vessel_parameters(overrides)
     y0 = vessel_initial_state(p)
 
     def rhs(t, y):
-        sig = _vessel_signals(t, y, p)
-        dy = np.empty_like(y)
-        dy[VESSEL_SLICES["eta"]] = sig["eta_dot"]
-        dy[VESSEL_SLICES["nu"]] = sig["nu_dot"]
-        dy[VESSEL_SLICES["eta_d"]] = sig["eta_d_dot"]
-        dy[VESSEL_SLICES["Wc"]] = sig["dWc"]
-        dy[VESSEL_SLICES["Wa"]] = sig["dWa"]
-        dy[VESSEL_SLICES["lam"]] = sig["dlam"].ravel()
-        dy[VESSEL_SLICES["y"]] = sig["dy"]
-        return dy
+        return _vessel_rhs(t, y, p)
 
     events, on_event = None, None
     if p["reset"]:
@@ -864,7 +895,7 @@ def _check_hjb_and_jacobians(seed=0):
     for _ in range(200):
         X = rng.normal(scale=2.0, size=6)
         worst["hjb"] = max(worst["hjb"], abs(arm_hjb_residual(X, W_STAR, 10.4, 1.0)))
-        # Known non-zero residuals of the printed variants (DESIGN.md 1).
+        # Known non-zero residuals of the printed variants (README, Interpretation choices).
         e12, s = X[1], X[2:4]
         r106 = arm_hjb_residual(X, W_STAR, 10.6, 1.0)
         worst["hjb_106"] = max(worst["hjb_106"], abs(r106 - (0.8 * X[0] * e12 - 1.2 * e12**2)))

@@ -1,5 +1,5 @@
 """Chapter 4, the surface vessel: plant, kinematic error system, NDO, covariance resetting, and
-the whole closed loop against the independent SciPy implementation (DESIGN.md section 2).
+the whole closed loop against the independent SciPy implementation.
 
 Expected values come from closed forms or from ``scipy_reference`` (plain NumPy, no autodiff),
 never from this package's own output.
@@ -81,8 +81,8 @@ def short_run(name: str) -> radp.Trajectory:
 def reference_run(ndo: bool, t1: float, tol: float = 1e-10) -> dict:
     """The SciPy loop on [0, t1] every 1 ms, DOP853 at rtol = atol = tol.
 
-    With the NDO the loop is stiff (observer poles at -1950) and Radau takes fewer steps
-    (DESIGN.md 2), but its 180 x 180 LU goes through multithreaded BLAS, which slows it
+    With the NDO the loop is stiff (observer poles at -1950) and Radau takes fewer steps,
+    but its 180 x 180 LU goes through multithreaded BLAS, which slows it
     about tenfold when the cores are shared (10 s of loop: 6 s alone, 55 s beside another
     job); DOP853 at its stability limit needs no LU (10 s of loop: 10-14 s either way). Its
     Delta_hat is poorer, though (below)."""

@@ -31,8 +31,8 @@ class TimeVaryingRISE(AbstractRobustController):
 
     The argument `a` of `alpha` is ambiguous in the thesis: (2.31) writes the error itself,
     the prose after it says the integral of the filtered error. `alpha_on_integral = 1` uses
-    `a = integral of s` (default: it matches the thesis's energy within 1 %, DESIGN.md), `0`
-    uses `a = s` as printed.
+    `a = integral of s` (default: it matches the thesis's energy within 1 %; README,
+    "Reproducing Chapter 3"), `0` uses `a = s` as printed.
 
     **Arguments:**
 
