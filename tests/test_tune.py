@@ -3,6 +3,7 @@
 import csv
 import json
 import math
+from types import SimpleNamespace
 
 import diffrax as dfx
 import equinox as eqx
@@ -338,3 +339,241 @@ def test_cli_tune_bad_spec_exits_2(tmp_path):
     result = CliRunner().invoke(main, ["tune", str(_spec(tmp_path, text)), "--out", "x"])
     assert result.exit_code == 2
     assert result.output.strip().startswith("error: iterations")
+
+
+def _projected_sgd(gradient, z0, lower, upper, lr, steps):
+    """The textbook projected gradient recurrence z <- clip(z - lr grad(z)), with the free
+    gradient norm (components pushing out of the box at an active bound removed)."""
+    z, out = np.asarray(z0, dtype=float), []
+    for _ in range(steps + 1):
+        g = gradient(z)
+        pinned = ((z <= lower) & (g > 0)) | ((z >= upper) & (g < 0))
+        out.append((z, float(np.linalg.norm(np.where(pinned, 0.0, g)))))
+        z = np.clip(z - lr * g, lower, upper)
+    return out
+
+
+def test_an_overshooting_step_is_projected_and_the_next_step_leaves_the_bound():
+    # From w = 0 the first sgd step goes to 2.7, outside the box; projected, it stops at the
+    # bound 2, where the gradient points back inside, so the next iterate is inside again. An
+    # iterate kept at 2.7 and only clipped when evaluated follows another path.
+    lr, lower, upper = 0.9, -1.0, 2.0
+    result = tune(
+        lambda values, adjoint: (values["w"] - 1.5) ** 2,
+        {"w": Parameter(initial=0.0, lower=lower, upper=upper)},
+        optimizer=optax.sgd(lr),
+        iterations=8,
+    )
+    expected = _projected_sgd(lambda z: 2 * (z - 1.5), 0.0, lower, upper, lr, 8)
+    assert 0.0 - lr * 2 * (0.0 - 1.5) > upper
+    assert len(result.history) == len(expected)
+    for it, (z, norm) in zip(result.history, expected, strict=True):
+        assert lower <= it.values["w"] <= upper
+        assert it.values["w"] == pytest.approx(float(z), rel=1e-12, abs=1e-12)
+        assert it.loss == pytest.approx((float(z) - 1.5) ** 2, rel=1e-12, abs=1e-14)
+        assert it.gradient_norm == pytest.approx(norm, rel=1e-12, abs=1e-12)
+    assert result.history[1].values["w"] == upper
+    assert result.history[2].values["w"] < upper
+
+
+def test_the_optimiser_only_sees_projected_coordinates():
+    # adam's momentum keeps pushing both parameters out of the box; the coordinates it is
+    # handed (w, and log g for the log parameter) must be the projected ones reported.
+    seen = []
+    inner = optax.adam(0.5)
+
+    def update(updates, state, params=None):
+        seen.append(np.asarray(params))
+        return inner.update(updates, state, params)
+
+    def loss(values, adjoint):
+        return (values["w"] - 5.0) ** 2 + (jnp.log(values["g"]) - 3.0) ** 2
+
+    result = tune(
+        loss,
+        {
+            "w": Parameter(initial=0.0, lower=-1.0, upper=2.0),
+            "g": Parameter(initial=1.0, lower=0.5, upper=4.0, log=True),
+        },
+        optimizer=optax.GradientTransformation(inner.init, update),
+        iterations=20,
+        gtol=-1.0,  # neither stopping rule: the run goes on, pinned on the bounds
+        patience=21,
+    )
+    assert len(seen) == len(result.history) - 1 == 20
+    for z, it in zip(seen, result.history, strict=False):
+        assert -1.0 <= z[0] <= 2.0
+        assert math.log(0.5) <= z[1] <= math.log(4.0)
+        np.testing.assert_allclose(z, [it.values["w"], math.log(it.values["g"])], rtol=1e-14)
+    assert seen[-1][0] == 2.0
+
+
+def test_the_gradient_at_a_bound_is_the_loss_gradient():
+    # Started on the upper bounds, with the loss decreasing inwards: d/dw (w - 1.5)^2 = 1 at
+    # w = 2, and d/dz (e^z - 9)^2 = 2 g (g - 9) = 20 at g = e^z = 10 (exp(log 10) rounds
+    # above 10). Neither is pinned, so both count in the free norm, and one sgd step moves
+    # each inwards by lr times its own derivative.
+    parameters = {
+        "w": Parameter(initial=2.0, lower=-1.0, upper=2.0),
+        "g": Parameter(initial=10.0, lower=1.0, upper=10.0, log=True),
+    }
+
+    def loss(values, adjoint):
+        return (values["w"] - 1.5) ** 2 + (values["g"] - 9.0) ** 2
+
+    assert float(jnp.exp(jnp.log(10.0))) > 10.0
+    result = tune(loss, parameters, optimizer=optax.sgd(0.01), iterations=1)
+    assert result.history[0].gradient_norm == pytest.approx(math.hypot(1.0, 20.0), rel=1e-12)
+    assert result.history[1].values["w"] == pytest.approx(2.0 - 0.01, rel=1e-12)
+    assert result.history[1].values["g"] == pytest.approx(10.0 * math.exp(-0.2), rel=1e-12)
+
+
+def test_a_log_parameter_takes_relative_steps():
+    # adam's first step is -lr sign(gradient) in the optimiser's coordinate; for a log
+    # parameter that multiplies the value by exp(-lr) or exp(lr), at any scale.
+    def loss(values, adjoint):
+        return (values["big"] / 10.0 - 1.0) ** 2 + (values["small"] * 1e3 - 5.0) ** 2
+
+    result = tune(
+        loss,
+        {"big": Parameter(initial=1e3, log=True), "small": Parameter(initial=1e-3, log=True)},
+        optimizer=optax.adam(0.05),
+        iterations=1,
+    )
+    assert result.history[1].values["big"] == pytest.approx(1e3 * math.exp(-0.05), rel=1e-8)
+    assert result.history[1].values["small"] == pytest.approx(1e-3 * math.exp(0.05), rel=1e-8)
+
+
+def test_best_is_the_lowest_loss_in_the_history():
+    # adam with a fixed step oscillates about the minimum, so the last iterate is not the best.
+    def loss(values, adjoint):
+        return (values["w"] - 1.0) ** 2
+
+    result = tune(loss, {"w": Parameter(initial=-2.0)}, optimizer=optax.adam(0.3), iterations=30)
+    losses = [it.loss for it in result.history]
+    k = int(np.argmin(losses))
+    assert 0 < k < len(losses) - 1
+    assert losses[-1] > losses[k]
+    assert result.best == result.history[k].values
+    assert result.best_loss == losses[k]
+    assert result.best_loss == pytest.approx((result.best["w"] - 1.0) ** 2, rel=1e-12)
+
+
+@pytest.mark.parametrize(("aggregate", "expected"), [("mean", 1.75), ("max", 2.0)])
+def test_scenarios_are_aggregated_by_mean_or_worst_case(tmp_path, aggregate, expected):
+    # Weights rmse 1, energy 0.5, divided by the scales 2 and 1: the two scenarios' losses are
+    # 1 / 2 + 0.5 * 2 = 1.5 and 4 / 2 + 0 = 2.
+    text = CLI_SPEC.replace("energy = 0.5", f'energy = 0.5\naggregate = "{aggregate}"')
+    spec, _ = read_tune_spec(_spec(tmp_path, text))
+    assert spec.objective.aggregate == aggregate
+    # Building the loops compiles; the aggregation needs only the spec, weights and scales.
+    rollout = SimpleNamespace(
+        spec=spec, weights=spec.objective.weights(), scale={"rmse": 2.0, "energy": 1.0}
+    )
+    terms = {"rmse": jnp.array([1.0, 4.0]), "energy": jnp.array([2.0, 0.0])}
+    assert float(ConfigRollout.loss_of_terms(rollout, terms)) == pytest.approx(expected)
+
+
+def test_patience_does_not_report_convergence_held_on_a_bound_worse_than_the_best():
+    # adam passes close to w = 1 and its momentum then holds the iterate on the bound 1.5
+    # (loss 0.25) for several iterations: the loss change there is exactly 0.
+    result = tune(
+        lambda values, adjoint: (values["w"] - 1.0) ** 2,
+        {"w": Parameter(initial=-2.0, upper=1.5)},
+        optimizer=optax.adam(0.3),
+        iterations=30,
+        rtol=0.0,
+        patience=3,
+    )
+    at_bound = [k for k, it in enumerate(result.history) if it.values["w"] == 1.5]
+    assert len(at_bound) > 3
+    assert at_bound == list(range(at_bound[0], at_bound[0] + len(at_bound)))
+    assert min(it.loss for it in result.history[: at_bound[0]]) < 0.25 / 100
+    assert result.status == "iterations"
+    assert len(result.history) == 31
+    assert result.history[at_bound[-1] + 1].values["w"] < 1.5
+
+
+def test_patience_counts_only_iterations_within_rtol_of_the_best():
+    # A scripted optimiser moves w along the path below; the loss 1 + w goes 1.5, 1 (the
+    # best), 1.15 three times (quiet, but more than rtol = 0.1 above the best), then 1.08
+    # (within rtol of the best): the three quiet iterations near the best end at iteration 7.
+    path = iter([0.0, 0.15, 0.15, 0.15, 0.08, 0.08, 0.08, 0.08, 0.08, 0.08])
+    scripted = optax.GradientTransformation(
+        lambda params: optax.EmptyState(),
+        lambda updates, state, params: (next(path) - params, state),
+    )
+    result = tune(
+        lambda values, adjoint: 1.0 + values["w"],
+        {"w": Parameter(initial=0.5)},
+        optimizer=scripted,
+        iterations=9,
+        rtol=0.1,
+        patience=3,
+    )
+    assert [round(it.loss, 12) for it in result.history[:6]] == [1.5, 1.0, 1.15, 1.15, 1.15, 1.08]
+    assert result.status == "converged"
+    assert len(result.history) == 8
+    assert result.best_loss == 1.0
+
+
+def test_a_zero_free_gradient_on_a_bound_worse_than_the_best_is_not_convergence():
+    # w^2 exp(-w^2): the start 0.2 has loss 0.038; one long sgd step crosses the hump to the
+    # bound -2 (loss 4 e^-4 = 0.073), where the loss decreases outwards: pinned, free gradient
+    # norm 0, and sgd stays there.
+    result = tune(
+        lambda values, adjoint: values["w"] ** 2 * jnp.exp(-(values["w"] ** 2)),
+        {"w": Parameter(initial=0.2, lower=-2.0)},
+        optimizer=optax.sgd(10.0),
+        iterations=5,
+    )
+    assert all(it.values["w"] == -2.0 and it.gradient_norm == 0.0 for it in result.history[1:])
+    assert result.history[1].loss == pytest.approx(4 * math.exp(-4), rel=1e-12)
+    assert result.status == "iterations"
+    assert result.best == {"w": 0.2}
+    assert result.best_loss == pytest.approx(0.04 * math.exp(-0.04), rel=1e-12)
+
+
+def test_a_run_at_its_best_point_converges_by_patience_and_by_gtol():
+    # sgd with lr 0.5 on (w - 1)^2 reaches w = 1 exactly in one step, and stays there.
+    def run(gtol):
+        return tune(
+            lambda values, adjoint: (values["w"] - 1.0) ** 2,
+            {"w": Parameter(initial=0.0)},
+            optimizer=optax.sgd(0.5),
+            iterations=20,
+            rtol=0.0,
+            gtol=gtol,
+            patience=3,
+        )
+
+    by_gtol = run(gtol=0.0)
+    assert by_gtol.status == "converged"
+    assert len(by_gtol.history) == 2
+    by_patience = run(gtol=-1.0)  # a negative gtol turns the gradient rule off
+    assert by_patience.status == "converged"
+    assert len(by_patience.history) == 5
+    assert by_patience.best == {"w": 1.0}
+
+
+def test_non_finite_steps_are_halved_until_finite():
+    # sgd on _cliff: each trial w + s u with u = -0.4 * 2 (w - 5) is rejected while w + s u > 3,
+    # s halving from 1 for each iteration; after more than 8 halvings the run stops.
+    result = tune(_cliff, {"w": Parameter(initial=0.0)}, optimizer=optax.sgd(0.4), iterations=20)
+    w, expected, total = 0.0, [], 0
+    while True:
+        step, scale, rejected = -0.4 * 2 * (w - 5.0), 1.0, 0
+        while w + scale * step > 3.0 and rejected <= 8:
+            scale, rejected = scale / 2, rejected + 1
+        total += rejected
+        if rejected > 8:
+            break
+        w += scale * step
+        expected.append((w, scale, rejected))
+    assert 3 <= len(expected) < 20
+    assert result.status == "non_finite"
+    assert result.rejected == total
+    assert len(result.history) == len(expected) + 1
+    for it, (w, scale, rejected) in zip(result.history[1:], expected, strict=True):
+        assert (it.step_scale, it.rejected) == (scale, rejected)
+        assert it.values["w"] == pytest.approx(w, rel=1e-12)

@@ -66,9 +66,12 @@ class TuneResult:
 
     - `best`: the values with the lowest loss seen (the ones to use), `best_loss`.
     - `history`: every accepted iterate, iteration 0 being the start.
-    - `status`: `converged` (relative loss change or gradient norm below tolerance),
-      `iterations` (the budget ran out), `non_finite` (every halving of a step gave a
-      non-finite loss or gradient; the last good values are kept) or `interrupted`.
+    - `status`: `converged` (the last iterate's loss is within `rtol` of `best_loss` and
+      its relative loss change stayed below `rtol` for `patience` iterations or its free
+      gradient norm is below `gtol`; never at a point worse than the best seen),
+      `iterations` (the budget ran out, also when the run was held at a worse point, e.g.
+      on a bound), `non_finite` (every halving of a step gave a non-finite loss or gradient;
+      the last good values are kept) or `interrupted`.
     - `rejected`: the total number of rejected (non-finite) trial steps.
     - `compile_seconds`: the time to compile the gradient; `gradient`: `reverse`/`forward`;
       `temp_bytes`: the compiled gradient's temporary memory (XLA's memory analysis).
@@ -147,9 +150,14 @@ def tune(
     - `checkpoints`: reverse-mode checkpoints per solve (None: diffrax's default,
       about sqrt(2 max_steps)). With at least as many checkpoints as steps nothing is
       recomputed on the backward pass; memory is `checkpoints` copies of the solver state.
-    - `rtol`, `gtol`, `patience`: stop once the relative loss change stayed below `rtol`
-      for `patience` iterations, or the gradient norm (in the optimiser's coordinates, with
-      components pinned at an active bound removed) is below `gtol`.
+    - `rtol`, `gtol`, `patience`: stop with status `converged` once the relative loss
+      change stayed below `rtol` for `patience` iterations, or the gradient norm (in the
+      optimiser's coordinates, with components pinned at an active bound removed) is below
+      `gtol`, each only at iterates whose loss is within `rtol` of the best loss seen
+      (`loss - best_loss <= rtol * |best_loss|`; with `rtol = 0`, at the best loss itself).
+      An iterate held on a bound (the projection returns the same point, so the loss change
+      is 0) or at a stationary point worse than an earlier iterate is not converged; such a
+      run goes on and may end with status `iterations`, `best` still being the best seen.
     - `max_halvings`: a trial step whose loss or gradient is not finite is rejected and
       halved, up to this many times; then the run stops with status `non_finite`, keeping the
       last good values. A non-finite value is never passed to the optimiser.
@@ -177,7 +185,11 @@ def tune(
     jlogs, jlower, jupper = jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper)
 
     def values_of(z):
-        theta = jnp.clip(jnp.where(jlogs, jnp.exp(z), z), jlower, jupper)
+        # The clip only removes rounding (exp(log(upper)) can exceed `upper` by an ulp). Its
+        # derivative is taken as the identity's: jnp.clip's is halved at a bound and zero past
+        # it, which would halve or cancel the gradient of an iterate sitting on a bound.
+        raw = jnp.where(jlogs, jnp.exp(z), z)
+        theta = raw + jax.lax.stop_gradient(jnp.clip(raw, jlower, jupper) - raw)
         return {n: theta[i] for i, n in enumerate(names)}
 
     def objective(z):
@@ -267,8 +279,11 @@ def tune(
                 callback(history[-1])
             if value < best_loss:
                 best_z, best_loss = z, value
-            quiet = quiet + 1 if abs(previous - value) <= rtol * abs(previous) else 0
-            if quiet >= patience or history[-1].gradient_norm <= gtol:
+            # Convergence is only declared at (within rtol of) the best loss seen: a point
+            # that projection or momentum holds on a bound, or a worse stationary point, is not.
+            near_best = value - best_loss <= rtol * abs(best_loss)
+            quiet = quiet + 1 if near_best and abs(previous - value) <= rtol * abs(previous) else 0
+            if near_best and (quiet >= patience or history[-1].gradient_norm <= gtol):
                 status = "converged"
                 break
     except KeyboardInterrupt:
