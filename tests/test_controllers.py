@@ -5,6 +5,8 @@ import pytest
 
 from robust_adp import controllers
 
+from . import scipy_reference as ref
+
 
 def piecewise(x, k0, gamma, delta):
     """(2.30)/(2.31) written with the thesis's two branches."""
@@ -80,3 +82,53 @@ def test_smoothed_sign_has_gradient_and_exact_sign_does_not():
     exact = jax.grad(lambda x: controllers.sign(x, jnp.array(0.0)))(0.05)
     assert float(smooth) == pytest.approx(10 * (1 - np.tanh(0.5) ** 2))
     assert float(exact) == 0.0
+
+
+RISE = controllers.RISE(ks=[210.0, 240.0], alpha=[9.3, 149.0], beta=[5.0, 5.0])
+RANDOM = np.random.default_rng(31)
+# Sliding variables, initial values, rho and integrals of s away from each other and from
+# the thresholds delta1 = 0.05 and delta2 = 2.81 on both sides.
+S = RANDOM.normal(scale=2.0, size=(16, 2)) * RANDOM.choice([0.01, 1.0], size=(16, 2))
+S0 = RANDOM.normal(scale=5.0, size=(16, 2))
+RHO = RANDOM.normal(scale=30.0, size=(16, 2))
+INTEGRAL = RANDOM.normal(scale=3.0, size=(16, 2))
+
+
+@pytest.mark.parametrize("subtract_initial", [True, False])
+def test_rise_estimate_and_rho_rate_away_from_the_initial_error(subtract_initial):
+    rise = controllers.RISE(**{**RISE.__dict__, "subtract_initial": float(subtract_initial)})
+    options = dict(
+        ref.ARM_DEFAULTS, controller="rise", ks=(210.0, 240.0), subtract_initial=subtract_initial
+    )
+    for s, s0, rho in zip(S, S0, RHO, strict=True):
+        estimate, derivative = rise(0.0, s, controllers.RISEState(rho=rho, feedback0=s0))
+        eps, drho = ref._arm_rise(s, s0, rho, None, options)
+        np.testing.assert_allclose(estimate, eps, rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose(derivative.rho, drho, rtol=1e-13, atol=1e-12)
+
+
+@pytest.mark.parametrize("alpha_argument", ["integral", "s"])
+@pytest.mark.parametrize("subtract_initial", [True, False])
+def test_time_varying_rise_estimate_away_from_the_initial_error(alpha_argument, subtract_initial):
+    """(3.27)-(3.28) at s != s(0), where the (Ks(s) + 1) s and (Ks(s(0)) + 1) s(0) terms
+    no longer cancel."""
+    tv = controllers.TimeVaryingRISE(
+        **{
+            **TV.__dict__,
+            "alpha_on_integral": float(alpha_argument == "integral"),
+            "subtract_initial": float(subtract_initial),
+        }
+    )
+    options = dict(
+        ref.ARM_DEFAULTS,
+        controller="tv_rise",
+        alpha_argument=alpha_argument,
+        subtract_initial=subtract_initial,
+    )
+    for s, s0, rho, integral in zip(S, S0, RHO, INTEGRAL, strict=True):
+        state = controllers.TimeVaryingRISEState(rho=rho, feedback_integral=integral, feedback0=s0)
+        estimate, derivative = tv(0.0, s, state)
+        eps, drho = ref._arm_rise(s, s0, rho, integral, options)
+        np.testing.assert_allclose(estimate, eps, rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose(derivative.rho, drho, rtol=1e-13, atol=1e-12)
+        np.testing.assert_array_equal(derivative.feedback_integral, s)

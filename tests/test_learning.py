@@ -112,3 +112,54 @@ def test_covariance_reset_policy():
     assert float(policy.condition(lam)) == pytest.approx(1.0)
     np.testing.assert_array_equal(policy.reset(lam), 20.0 * jnp.eye(3))
     assert radp.learning.NoCovarianceReset.has_events is False
+
+
+def _full_covariances(count, n, seed):
+    a = jr.normal(jr.key(seed), (count, n, n))
+    return a @ jnp.swapaxes(a, 1, 2) / n + 0.5 * jnp.eye(n)
+
+
+@pytest.mark.parametrize(
+    "name, overrides, options",
+    [
+        ("arm_rise", (), {}),
+        ("arm_rise_printed", (), {"a1_22": 10.6, "actor_factor": 0.5}),
+        (
+            "arm_rise",
+            ("error_system.a1=[[15.6, 12.0], [9.0, 10.4]]",),
+            {"a1": [[15.6, 12.0], [9.0, 10.4]]},
+        ),
+    ],
+    ids=["resolved", "printed", "nonsymmetric_a1"],
+)
+def test_learning_laws_match_the_independent_implementation(name, overrides, options):
+    """Policy (3.21), critic (3.23), covariance (3.24) and actor (3.26) at random states with
+    `Wc != Wa` and a full covariance, so that every term of every law is exercised."""
+    loop = _arm.loop(name, *overrides)
+    count = 6
+    e1, s, q_ref = random_augmented_states(count, seed=11)
+    keys = jr.split(jr.key(12), 2)
+    wc, wa = jr.normal(keys[0], (count, 8)), jr.normal(keys[1], (count, 8))
+    lam = _full_covariances(count, 8, seed=13)
+    p = dict(ref.ARM_DEFAULTS, **options)
+    a1 = ref._arm_a1(p)
+    for i in range(count):
+        signals = _arm.signals_at(loop, e1[i], s[i], q_ref[i])
+        state = learning.ActorCriticState(
+            critic_weights=wc[i], actor_weights=wa[i], covariance=lam[i]
+        )
+        out = loop.learner(signals, state)
+        x = np.concatenate([e1[i], s[i], q_ref[i]])
+        u, d_wc, d_wa, d_lam, delta = ref._arm_actor_critic(
+            x, np.asarray(wc[i]), np.asarray(wa[i]), np.asarray(lam[i]), a1, p
+        )
+        np.testing.assert_allclose(out.control, u, rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(out.bellman_error, delta, rtol=1e-11, atol=1e-11)
+        derivative = out.state_derivative
+        for ours, theirs in (
+            (derivative.critic_weights, d_wc),
+            (derivative.actor_weights, d_wa),
+            (derivative.covariance, d_lam),
+        ):
+            scale = np.max(np.abs(theirs))
+            np.testing.assert_allclose(ours, theirs, rtol=1e-10, atol=1e-12 * scale)

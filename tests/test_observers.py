@@ -1,0 +1,71 @@
+"""The nonlinear disturbance observer's estimate and compensation on small hand-made systems
+(the closed-loop comparisons with the SciPy implementation are in test_vessel and
+test_closed_loop)."""
+
+import jax.numpy as jnp
+import numpy as np
+
+from robust_adp import observers
+from robust_adp.error_systems import ErrorSignals
+
+RNG = np.random.default_rng(8)
+G_U = np.vstack([np.linalg.inv(np.array([[2.0, 0.3], [0.3, 1.5]])), np.zeros((2, 2))])
+
+
+def _signals(disturbance_matrix):
+    return ErrorSignals(
+        state=jnp.asarray(RNG.normal(size=4)),
+        drift=jnp.asarray(RNG.normal(size=4)),
+        input_matrix=jnp.asarray(G_U),
+        disturbance_matrix=jnp.asarray(disturbance_matrix),
+        tracking_error=jnp.zeros(2),
+        feedback=jnp.zeros(2),
+        feedforward=jnp.zeros(2),
+        input_map=jnp.eye(2),
+    )
+
+
+OBSERVER = observers.NonlinearDisturbanceObserver(
+    gain=observers.LinearObserverGain(scale=3.0, matrix=[[1.0, 0.5], [-0.2, 2.0]], start=0),
+    initial_estimate=[0.4, -0.1],
+)
+
+
+def test_matched_disturbance_is_cancelled_by_the_negative_estimate():
+    """`G_d = G_u`: `d = -G_u^+ G_d = -I`, so `u = u_r - Delta_hat` (Theorem 4.1)."""
+    estimate = jnp.array([1.5, -2.5])
+    np.testing.assert_allclose(
+        OBSERVER.compensation(_signals(G_U), estimate), -estimate, rtol=1e-13
+    )
+
+
+def test_compensation_cancels_the_matched_part_of_a_disturbance_input():
+    """`G_d = G_u K`: the compensation `-K Delta_hat` makes `G_u u + G_d Delta_hat = 0`."""
+    k = np.array([[2.0, -1.0], [0.5, 0.25]])
+    signals = _signals(G_U @ k)
+    estimate = jnp.array([0.7, 1.9])
+    compensation = OBSERVER.compensation(signals, estimate)
+    np.testing.assert_allclose(compensation, -k @ np.asarray(estimate), rtol=1e-12)
+    np.testing.assert_allclose(G_U @ compensation + G_U @ k @ estimate, 0.0, atol=1e-12)
+
+
+def test_estimate_starts_at_the_initial_estimate_and_is_y_plus_p():
+    signals = _signals(G_U)
+    state = OBSERVER.init(signals)
+    np.testing.assert_allclose(OBSERVER.estimate(signals, state), [0.4, -0.1], atol=1e-14)
+    p = 3.0 * np.array([[1.0, 0.5], [-0.2, 2.0]]) @ np.asarray(signals.state[:2])
+    y = observers.NDOState(y=jnp.array([0.25, -4.0]))
+    np.testing.assert_allclose(OBSERVER.estimate(signals, y), [0.25, -4.0] + p, rtol=1e-13)
+
+
+def test_internal_state_rate_is_minus_dp_dx_times_the_model_rate():
+    """`y' = -dP/dX (F + G_u u + G_d (y + P))` (2.35) with `dP/dX = 3 [L 0]` here."""
+    signals = _signals(G_U)
+    control = jnp.array([0.3, -1.2])
+    state = observers.NDOState(y=jnp.array([2.0, 0.5]))
+    estimate = np.asarray(OBSERVER.estimate(signals, state))
+    rate = np.asarray(signals.drift) + G_U @ np.asarray(control) + G_U @ estimate
+    dp = np.hstack([3.0 * np.array([[1.0, 0.5], [-0.2, 2.0]]), np.zeros((2, 2))])
+    np.testing.assert_allclose(
+        OBSERVER.vector_field(signals, control, state).y, -dp @ rate, rtol=1e-12
+    )
