@@ -162,6 +162,39 @@ def test_run_no_figures(configs_dir, tmp_path, arm_run):
     assert metrics["final_critic_weights"] == first["final_critic_weights"]
 
 
+def _saved_samples(out):
+    import xarray as xr
+
+    with xr.open_dataset(out / "trajectory.nc", engine="h5netcdf") as ds:
+        return ds["sample.tracking_error"].values, ds["sample.plant_input"].values
+
+
+def test_run_metrics_are_those_of_the_saved_samples(arm_run):
+    """RMSE (3.44) and E_T (3.45) of metrics.json, recomputed with NumPy from trajectory.nc."""
+    _, out = arm_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    error, plant_input = _saved_samples(out)
+    assert error.shape == (metrics["num_samples"], 2) and plant_input.shape[1] == 2
+    assert metrics["rmse"] == pytest.approx(np.sqrt(np.mean(np.sum(error**2, axis=1))), rel=1e-12)
+    assert metrics["energy"] == pytest.approx(np.sum(np.abs(plant_input)), rel=1e-12)
+
+
+def test_run_rmse_over_chosen_error_components(configs_dir, tmp_path, arm_run):
+    # Same loop and t1 as the module run, so the jitted simulation is reused.
+    out = tmp_path / "second"
+    args = ["run", str(configs_dir / "arm_rise.toml"), "--set", f"sim.t1={T1}"]
+    args += ["--set", "metrics.error_components=[1]"]
+    result = invoke(args + ["--out", str(out), "--quiet", "--no-figures"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["rmse_error_components"] == [1]
+    error, plant_input = _saved_samples(out)
+    assert metrics["rmse"] == pytest.approx(np.sqrt(np.mean(error[:, 1] ** 2)), rel=1e-12)
+    assert metrics["energy"] == pytest.approx(np.sum(np.abs(plant_input)), rel=1e-12)
+    first = json.loads((arm_run[1] / "metrics.json").read_text())
+    assert metrics["rmse"] < first["rmse"]
+
+
 # --- bad configs through the CLI ----------------------------------------------------------
 
 

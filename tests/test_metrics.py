@@ -1,0 +1,108 @@
+"""The metrics (3.44)-(3.46) and the observer's settling time against plain NumPy, on samples
+drawn at random (the expected values are written out here, never taken from `metrics`)."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from robust_adp import metrics
+from robust_adp.learning import ActorCriticState
+from robust_adp.observers import NDOState
+
+RNG = np.random.default_rng(2026)
+ERROR = RNG.normal(size=(501, 3)) * np.array([0.5, 2.0, 0.1])
+INPUT = RNG.normal(scale=40.0, size=(501, 2))
+
+
+def test_rmse_is_the_root_mean_over_samples_of_the_summed_squared_components():
+    expected = np.sqrt(np.mean(ERROR[:, 0] ** 2 + ERROR[:, 1] ** 2 + ERROR[:, 2] ** 2))
+    assert float(metrics.rmse(jnp.asarray(ERROR))) == pytest.approx(expected, rel=1e-13)
+    # Batched over variants (leading axis), one RMSE each.
+    batch = np.stack([ERROR, 2 * ERROR])
+    np.testing.assert_allclose(metrics.rmse(jnp.asarray(batch)), [expected, 2 * expected])
+
+
+def test_energy_is_the_sum_of_absolute_inputs_over_samples_and_channels():
+    expected = sum(abs(INPUT[j, i]) for j in range(INPUT.shape[0]) for i in range(2))
+    assert float(metrics.energy(jnp.asarray(INPUT))) == pytest.approx(expected, rel=1e-13)
+    batch = np.stack([INPUT, -3 * INPUT])
+    np.testing.assert_allclose(metrics.energy(jnp.asarray(batch)), [expected, 3 * expected])
+
+
+def test_weight_error_is_the_euclidean_norm():
+    weights, ideal = RNG.normal(size=8), RNG.normal(size=8)
+    expected = np.sqrt(np.sum((weights - ideal) ** 2))
+    assert float(metrics.weight_error(weights, ideal)) == pytest.approx(expected, rel=1e-14)
+
+
+def test_rmse_against_length_is_the_rmse_of_every_prefix():
+    ours = np.asarray(metrics.rmse_against_length(jnp.asarray(ERROR)))
+    for k in (1, 2, 17, 250, 501):
+        assert ours[k - 1] == pytest.approx(np.sqrt(np.mean(np.sum(ERROR[:k] ** 2, 1))))
+
+
+def test_settling_time_is_the_first_sample_after_the_last_excursion():
+    ts = np.linspace(0.0, 1.0, 11)
+    norm = np.array([10.0, 8.0, 0.4, 0.6, 0.3, 0.2, 0.55, 0.1, 0.1, 0.05, 0.01])
+    error = np.stack([norm, np.zeros_like(norm)], axis=1)
+    # Above 5 % of 10 = 0.5 last at index 6: settled from index 7 on.
+    assert float(metrics.settling_time(ts, error, 0.05)) == pytest.approx(0.7)
+    assert float(metrics.settling_time(ts, error, 0.03)) == pytest.approx(0.7)
+    # Never settles below 0.1 %: the last sample is still above.
+    assert float(metrics.settling_time(ts, error, 0.0001)) == np.inf
+
+
+@dataclasses.dataclass
+class _Samples:
+    """The fields of a `Trajectory` that `trajectory_metrics` reads."""
+
+    tracking_error: jnp.ndarray
+    plant_input: jnp.ndarray
+    sample_ts: jnp.ndarray
+    estimation_error: jnp.ndarray
+    final_state: object
+
+
+@dataclasses.dataclass
+class _Final:
+    learner: object
+    observer: object
+
+
+@pytest.mark.parametrize("components", [None, [1], [0, 2], [2, 0]])
+def test_trajectory_metrics_select_the_error_components(components):
+    wc, wa, ideal = RNG.normal(size=(3, 12))
+    ts = np.linspace(0.0, 0.5, 501)
+    estimation = np.exp(-10 * ts)[:, None] * np.array([1.0, -2.0, 0.5])
+    samples = _Samples(
+        tracking_error=jnp.asarray(ERROR),
+        plant_input=jnp.asarray(INPUT),
+        sample_ts=jnp.asarray(ts),
+        estimation_error=jnp.asarray(estimation),
+        final_state=_Final(
+            learner=ActorCriticState(
+                critic_weights=jnp.asarray(wc),
+                actor_weights=jnp.asarray(wa),
+                covariance=jnp.eye(12),
+            ),
+            observer=NDOState(y=jnp.zeros(3)),
+        ),
+    )
+    out = metrics.trajectory_metrics(
+        samples,
+        components=None if components is None else np.asarray(components),
+        ideal=jnp.asarray(ideal),
+        settle_fraction=0.05,
+    )
+    chosen = ERROR if components is None else ERROR[:, components]
+    assert float(out["rmse"]) == pytest.approx(np.sqrt(np.mean(np.sum(chosen**2, 1))), rel=1e-13)
+    assert float(out["energy"]) == pytest.approx(np.abs(INPUT).sum(), rel=1e-13)
+    assert float(out["critic_weight_error"]) == pytest.approx(np.linalg.norm(wc - ideal))
+    assert float(out["actor_weight_error"]) == pytest.approx(np.linalg.norm(wa - ideal))
+    np.testing.assert_array_equal(out["final_critic_weights"], wc)
+    np.testing.assert_array_equal(out["final_actor_weights"], wa)
+    # |e(t)| = |e(0)| exp(-10 t) falls to 5 % at t = ln(20) / 10, on the 1 ms grid.
+    expected = np.ceil(np.log(20) / 10 / 1e-3) * 1e-3
+    assert float(out["observer_convergence_time"]) == pytest.approx(expected, abs=1e-12)
