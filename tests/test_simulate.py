@@ -84,6 +84,37 @@ def test_fixed_step_rk4_converges_only_below_the_stability_limit():
     assert errors[1e-3] > 10 * errors[1.25e-4]
 
 
+@pytest.mark.slow
+@pytest.mark.ci
+def test_whole_35_s_arm_run_agrees_with_the_independent_implementation():
+    """The thesis's arm run (RISE) over its whole length, the 10 s after the probing
+    switch-off at 25 s included, against solve_ivp(DOP853) at rtol = atol = 1e-8: states every
+    second, weights, and RMSE (3.44) and E_T (3.45) from each implementation's own 1 ms
+    samples. The bounds are about four times the reference's own error, measured by tightening
+    it to 1e-9 (5.5e-5 in the weights, 6e-7 in q, 3.4e-6 in q'); E_T differs by 1.5e-6
+    relative between the two implementations and by 9e-7 when ours is tightened to 1e-10. A
+    probing signal left on after 25 s moves the weights by 0.26 and q' by 0.47. (About a
+    minute of SciPy.)"""
+    t_eval = np.arange(0.0, 35.0 + 1e-3 / 2, 1e-3)
+    theirs = ref.arm_closed_loop(t_eval, rtol=1e-8, atol=1e-8)
+    settings = radp.SolverSettings(solver="tsit5", rtol=1e-9, atol=1e-9)
+    traj = _arm.simulate(_arm.loop("arm_rise"), 35.0, settings=settings, output_dt=1.0)
+    assert bool(traj.ok)
+    every_second = slice(None, None, 1000)
+    ours = traj.states
+    np.testing.assert_allclose(ours.plant.q, theirs["q"][every_second], rtol=0, atol=4e-6)
+    np.testing.assert_allclose(ours.plant.dq, theirs["dq"][every_second], rtol=0, atol=2e-5)
+    for field, key in (("critic_weights", "Wc"), ("actor_weights", "Wa")):
+        np.testing.assert_allclose(
+            getattr(ours.learner, field), theirs[key][every_second], rtol=0, atol=2e-4
+        )
+    np.testing.assert_array_equal(theirs["n"][t_eval >= 25.0], 0.0)
+    rmse = np.sqrt(np.mean(np.sum(theirs["e1"] ** 2, axis=1)))
+    energy = np.sum(np.abs(theirs["tau"]))
+    assert float(metrics.rmse(traj.tracking_error)) == pytest.approx(rmse, rel=1e-5)
+    assert float(metrics.energy(traj.plant_input)) == pytest.approx(energy, rel=1e-5)
+
+
 def test_vmap_over_gains_equals_single_runs():
     loops = [_arm.loop("arm_rise", f"controller.ks=[{k}, {k}]") for k in (150.0, 210.0, 260.0)]
     batched = jax.tree.map(lambda *xs: jnp.stack(xs), *loops)
