@@ -163,3 +163,16 @@ def test_learning_laws_match_the_independent_implementation(name, overrides, opt
         ):
             scale = np.max(np.abs(theirs))
             np.testing.assert_allclose(ours, theirs, rtol=1e-10, atol=1e-12 * scale)
+
+
+def test_quadratic_basis_lists_the_monomials_row_by_row():
+    basis = learning.QuadraticBasis(dim=3)
+    x = jnp.array([2.0, -3.0, 5.0, 7.0])  # the last component is not in the basis
+    expected = [4.0, -6.0, 10.0, 9.0, -15.0, 25.0]
+    assert basis.size == 6
+    np.testing.assert_array_equal(basis(x), expected)
+    jacobian = np.zeros((6, 4))
+    for row, (i, j) in enumerate([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]):
+        jacobian[row, i] += x[j]
+        jacobian[row, j] += x[i]
+    np.testing.assert_array_equal(basis.jacobian(x), jacobian)
