@@ -2,17 +2,21 @@
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 
-def _save(fig, path: Path) -> None:
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize, squeeze: bool = True):
+    """A figure and its axes without pyplot: no backend is selected and no figure is kept in
+    pyplot's registry, so writing figures leaves a user's matplotlib state alone."""
+    figure = Figure(figsize=figsize)
+    return figure, figure.subplots(nrows, ncols, squeeze=squeeze)
+
+
+def save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return path
 
 
 def _per_channel(ax_row, t, series, labels, ylabel):
@@ -50,16 +54,16 @@ def _weight_figures(dataset, t, ideal, figure_numbers, out_dir):
         ("state.learner.critic_weights", "Critic weights", "critic_weights.png"),
     ):
         if key in dataset:
-            fig, ax = plt.subplots(figsize=(7, 3.6))
+            fig, ax = subplots(figsize=(7, 3.6))
             _weights(ax, t, dataset[key].values, ideal, f"{title} ({figure_numbers[name]})")
-            _save(fig, path := out_dir / name)
+            save(fig, path := out_dir / name)
             written.append(path)
     return written
 
 
 def rmse_length_figure(curves: dict, path: Path, marks: dict | None = None) -> Path:
     """RMSE (3.44) of the first T seconds against T, one curve per run."""
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    fig, ax = subplots(figsize=(6.5, 3.6))
     for label, (t, values) in curves.items():
         ax.plot(t[1:], values[1:], lw=1.2, label=label)
     for label, value in (marks or {}).items():
@@ -71,7 +75,7 @@ def rmse_length_figure(curves: dict, path: Path, marks: dict | None = None) -> P
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title("RMSE depends on the run length")
-    _save(fig, path)
+    save(fig, path)
     return path
 
 
@@ -84,7 +88,7 @@ def plot_vessel_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
     written = []
     labels = ["x [m]", "y [m]", "psi [rad]"]
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2))
+    fig, axes = subplots(1, 3, figsize=(14, 3.2))
     for k, ax in enumerate(axes):
         ax.plot(t, eta_d[:, k], "k--", lw=1, label="reference")
         ax.plot(t, eta[:, k], "C0", lw=1, label="actual")
@@ -93,10 +97,10 @@ def plot_vessel_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle("Tracking per axis (cf. thesis Figs. 4.2-4.3)")
-    _save(fig, path := out_dir / "tracking.png")
+    save(fig, path := out_dir / "tracking.png")
     written.append(path)
 
-    fig, ax = plt.subplots(figsize=(5, 5))
+    fig, ax = subplots(figsize=(5, 5))
     ax.plot(eta_d[:, 0], eta_d[:, 1], "k--", lw=1, label="reference")
     ax.plot(eta[:, 0], eta[:, 1], "C0", lw=1, label="vessel")
     ax.plot(eta[0, 0], eta[0, 1], "C0o", ms=4)
@@ -106,10 +110,10 @@ def plot_vessel_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Planar path (cf. thesis Fig. 4.4)")
-    _save(fig, path := out_dir / "path.png")
+    save(fig, path := out_dir / "path.png")
     written.append(path)
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2))
+    fig, axes = subplots(1, 3, figsize=(14, 3.2))
     error = dataset["signals.tracking_error"].values
     for k, ax in enumerate(axes):
         ax.plot(t, error[:, k], "C3", lw=1)
@@ -117,10 +121,10 @@ def plot_vessel_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
         ax.set_ylabel("e " + labels[k])
         ax.grid(alpha=0.3)
     fig.suptitle(f"Tracking errors e_eta (RMSE {metrics['rmse']:.4f})")
-    _save(fig, path := out_dir / "errors.png")
+    save(fig, path := out_dir / "errors.png")
     written.append(path)
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.2))
+    fig, axes = subplots(1, 3, figsize=(14, 3.2))
     delta = dataset["signals.disturbance"].values
     estimate = dataset["signals.disturbance_estimate"].values
     for k, ax in enumerate(axes):
@@ -132,7 +136,7 @@ def plot_vessel_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle("Disturbance and its estimate (cf. thesis Fig. 4.5)")
-    _save(fig, path := out_dir / "disturbance.png")
+    save(fig, path := out_dir / "disturbance.png")
     written.append(path)
 
     samples = dataset["sample.tracking_error"].values
@@ -158,7 +162,7 @@ def plot_arm_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
     reference = dataset["state.reference"].values
     n = position.shape[1]
 
-    fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.2))
+    fig, axes = subplots(1, n, figsize=(5 * n, 3.2))
     _per_channel(
         np.atleast_1d(axes),
         t,
@@ -167,17 +171,17 @@ def plot_arm_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
         "q",
     )
     fig.suptitle("Tracking (cf. thesis Fig. 3.1)")
-    _save(fig, path := out_dir / "tracking.png")
+    save(fig, path := out_dir / "tracking.png")
     written.append(path)
 
-    fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.2))
+    fig, axes = subplots(1, n, figsize=(5 * n, 3.2))
     error = dataset["signals.tracking_error"].values
     _per_channel(np.atleast_1d(axes), t, [(error, f"RMSE {metrics['rmse']:.4f}", "C3")], None, "e")
     fig.suptitle("Tracking errors (cf. thesis Fig. 3.2)")
-    _save(fig, path := out_dir / "errors.png")
+    save(fig, path := out_dir / "errors.png")
     written.append(path)
 
-    fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.2))
+    fig, axes = subplots(1, n, figsize=(5 * n, 3.2))
     estimate = dataset["signals.robust_term"].values
     target = dataset["signals.lumped_uncertainty"].values
     _per_channel(
@@ -188,7 +192,7 @@ def plot_arm_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
         "f + d",
     )
     fig.suptitle("Estimate of the uncertainty and disturbance (cf. thesis Fig. 3.3)")
-    _save(fig, path := out_dir / "estimate.png")
+    save(fig, path := out_dir / "estimate.png")
     written.append(path)
 
     ideal = np.asarray(metrics["ideal_weights"]) if "ideal_weights" in metrics else None

@@ -91,6 +91,19 @@ def test_grid_coordinates_are_the_product_of_the_axes(grid_sweep):
     assert pairs == {(k, b) for k in (150.0, 210.0, 260.0) for b in (2.0, 5.0)}
 
 
+def test_plot_writes_curves_and_heatmaps_of_a_grid(grid_sweep, tmp_path):
+    spec, data = grid_sweep
+    result = CliRunner().invoke(
+        main, ["plot", str(spec.parent / "out"), "--out", str(tmp_path)], env={"MPLBACKEND": ""}
+    )
+    assert result.exit_code == 0, result.output
+    names = {p.name for p in tmp_path.iterdir()}
+    assert "curve_rmse_controller.ks.png" in names, names
+    assert any(name.startswith("heatmap_rmse_") for name in names), names
+    for name in names:
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
 def test_sharded_over_two_host_devices_equals_one_device(tmp_path, grid_sweep):
     assert len(jax.local_devices()) == 2, "conftest sets two host devices"
     spec, sharded = grid_sweep

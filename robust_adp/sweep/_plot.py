@@ -3,21 +3,11 @@
 import json
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import xarray as xr
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
-
-from ._engine import SCALAR_METRICS  # noqa: E402
-
-
-def _save(fig, path):
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+from .._figures import save, subplots
+from ._engine import SCALAR_METRICS
 
 
 def plot_sweep(results: Path, out_dir: Path) -> list[Path]:
@@ -33,7 +23,7 @@ def plot_sweep(results: Path, out_dir: Path) -> list[Path]:
     written = []
     for key in keys:
         for axis in grid:
-            fig, ax = plt.subplots(figsize=(6, 3.6))
+            fig, ax = subplots(figsize=(6, 3.6))
             for base in bases:
                 select = (dataset["base"].values.astype(str) == base) & ok
                 x = dataset[axis].values[select]
@@ -62,7 +52,7 @@ def plot_sweep(results: Path, out_dir: Path) -> list[Path]:
                 f"{key} against {axis}"
                 + (f" ({failed} failed variants left out)" if failed else "")
             )
-            written.append(_save(fig, out_dir / f"curve_{key}_{axis}.png"))
+            written.append(save(fig, out_dir / f"curve_{key}_{axis}.png"))
         if len(grid) >= 2:
             first, second = grid[:2]
             for base in bases:
@@ -77,15 +67,15 @@ def plot_sweep(results: Path, out_dir: Path) -> list[Path]:
                         cell = z[(x == xv) & (y == yv)]
                         if cell.size and np.isfinite(cell).any():
                             image[i, j] = np.nanmedian(cell)
-                fig, ax = plt.subplots(figsize=(6, 4.5))
+                fig, ax = subplots(figsize=(6, 4.5))
                 mesh = ax.pcolormesh(xs, ys, image, shading="nearest")
                 fig.colorbar(mesh, ax=ax, label=key)
                 ax.set_xlabel(first)
                 ax.set_ylabel(second)
                 ax.set_title(f"{key} ({base}; blank: failed)")
-                written.append(_save(fig, out_dir / f"heatmap_{key}_{base}.png"))
+                written.append(save(fig, out_dir / f"heatmap_{key}_{base}.png"))
         if random:
-            fig, ax = plt.subplots(figsize=(6, 3.6))
+            fig, ax = subplots(figsize=(6, 3.6))
             for base in bases:
                 select = (dataset["base"].values.astype(str) == base) & ok
                 values = dataset[key].values[select]
@@ -95,5 +85,5 @@ def plot_sweep(results: Path, out_dir: Path) -> list[Path]:
             ax.set_ylabel("variants")
             ax.legend(fontsize=8)
             ax.set_title(f"Monte Carlo: {key}")
-            written.append(_save(fig, out_dir / f"histogram_{key}.png"))
+            written.append(save(fig, out_dir / f"histogram_{key}.png"))
     return written

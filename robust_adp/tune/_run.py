@@ -170,22 +170,22 @@ def _write_toml(raw: dict, path: Path, header: str) -> None:
 
 
 def _plot(history: list[Iteration], names: list[str], out: Path) -> None:
-    from .._figures import _save, plt
+    from .._figures import save, subplots
 
     its = [h.iteration for h in history]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = subplots(figsize=(6, 3.5))
     ax.semilogy(its, [h.loss for h in history], "o-", ms=3)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)
-    _save(fig, out / "loss.png")
-    fig, axes = plt.subplots(len(names), 1, figsize=(6, 2 + 1.6 * len(names)), squeeze=False)
+    save(fig, out / "loss.png")
+    fig, axes = subplots(len(names), 1, figsize=(6, 2 + 1.6 * len(names)), squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
         ax.plot(its, [h.values[name] for h in history], "o-", ms=3)
         ax.set_ylabel(name, fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("iteration")
-    _save(fig, out / "parameters.png")
+    save(fig, out / "parameters.png")
 
 
 def _timed(compiled, *args, repeats=3):
