@@ -10,6 +10,7 @@ switch-off. `scipy_reference` writes every formula out by hand, with no autodiff
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -179,3 +180,28 @@ def test_vessel_vector_field_matches_the_reference_at_random_states(name, ndo):
         scale = np.max(np.abs(expected))
         assert scale > 0, key
         np.testing.assert_allclose(value, expected, rtol=1e-10, atol=1e-11 * scale, err_msg=key)
+
+
+@pytest.mark.parametrize("overrides", [(), (f"error_system.a1={NON_SYMMETRIC_A1}",)])
+def test_arm_lumped_uncertainty_closes_the_sliding_dynamics(overrides):
+    """`f + d = M s' + C s + tau` (3.5)-(3.6) at random states, with `s'` from the plant's
+    own acceleration: `s' = q_ref'' - q'' + a1 (q_ref' - q')`."""
+    loop = _arm.loop("arm_rise", *overrides)
+    y, s0 = _arm_states(seed=3)
+    states = _our_arm_states(loop, y, s0)
+    derivative = vector_fields(loop, TIMES, states)
+    signals = jax.vmap(loop.signals)(jnp.asarray(TIMES), states)
+    zeta = ref.ARM_DEFAULTS["zeta"]
+    a1 = np.asarray(loop.error_system.a1)
+    for i in range(COUNT):
+        q, dq = np.asarray(states.plant.q[i]), np.asarray(states.plant.dq[i])
+        q_ref = np.asarray(states.reference[i])
+        dq_ref, ddq_ref = ref.S_REF @ q_ref, ref.S_REF @ ref.S_REF @ q_ref
+        s = dq_ref - dq + a1 @ (q_ref - q)
+        ds = ddq_ref - np.asarray(derivative.plant.dq[i]) + a1 @ (dq_ref - dq)
+        expected = (
+            ref.arm_M(q, zeta) @ ds
+            + ref.arm_C(q, dq, zeta) @ s
+            + np.asarray(signals.plant_input[i])
+        )
+        np.testing.assert_allclose(signals.lumped_uncertainty[i], expected, rtol=1e-9, atol=1e-9)
