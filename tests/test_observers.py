@@ -69,3 +69,13 @@ def test_internal_state_rate_is_minus_dp_dx_times_the_model_rate():
     np.testing.assert_allclose(
         OBSERVER.vector_field(signals, control, state).y, -dp @ rate, rtol=1e-12
     )
+
+
+def test_linear_gain_reads_its_block_of_the_state():
+    gain = observers.LinearObserverGain(scale=2.0, matrix=[[1.0, 3.0], [0.5, -1.0]], start=2)
+    x = jnp.array([10.0, 20.0, 1.5, -2.0, 7.0])
+    matrix = np.array([[1.0, 3.0], [0.5, -1.0]])
+    np.testing.assert_allclose(gain(x), 2.0 * matrix @ np.array([1.5, -2.0]), rtol=1e-14)
+    expected = np.zeros((2, 5))
+    expected[:, 2:4] = 2.0 * matrix
+    np.testing.assert_allclose(gain.jacobian(x), expected, rtol=1e-14)
