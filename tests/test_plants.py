@@ -62,3 +62,21 @@ def test_vector_field_solves_euler_lagrange_equation(random_states):
     )
     np.testing.assert_allclose(residual, 0, atol=1e-12)
     np.testing.assert_array_equal(out.q, dq[0])
+
+
+def test_viscous_friction_opposes_the_motion(random_states):
+    """`M q'' = tau - C q' - G - F(q') - d` with `F = fv * q'`: friction takes power out."""
+    arm = plants.TwoLinkArm(zeta=ZETA, viscous_friction=jnp.array([0.7, 1.9]))
+    tau, d = jnp.array([3.0, -2.0]), jnp.array([0.5, 0.1])
+    q, dq = (np.asarray(x[:5]) for x in random_states)
+    for qi, dqi in zip(q, dq, strict=True):
+        out = arm.vector_field(plants.MechanicalState(qi, dqi), tau, d)
+        expected = np.linalg.solve(
+            ref.arm_M(qi, ZETA),
+            tau
+            - ref.arm_C(qi, dqi, ZETA) @ dqi
+            - ref.arm_G(qi, ZETA)
+            - np.array([0.7, 1.9]) * dqi
+            - d,
+        )
+        np.testing.assert_allclose(out.dq, expected, rtol=1e-12, atol=1e-12)

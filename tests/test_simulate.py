@@ -191,6 +191,15 @@ def test_covariance_reset_fires_where_the_smallest_eigenvalue_crosses_phi1():
     assert bool(jnp.all(jnp.diff(events) > 0))
 
 
+def test_running_out_of_events_before_t1_is_reported():
+    """A run that needs more resets than `max_events` stops short of t1 and says so."""
+    settings = radp.SolverSettings(rtol=1e-8, atol=1e-8, max_events=1)
+    traj = _arm.simulate(_reset_loop(0.5), 0.05, settings=settings, output_dt=0.05)
+    assert int(traj.num_events) == 1
+    assert not bool(traj.ok)
+    assert traj.result == dfx.RESULTS.max_steps_reached
+
+
 def test_covariance_reset_under_vmap_matches_single_runs():
     settings = radp.SolverSettings(rtol=1e-8, atol=1e-8)
     loops = [_reset_loop(p) for p in (0.5, 2.0)]
