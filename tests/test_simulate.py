@@ -189,6 +189,15 @@ def test_covariance_reset_fires_where_the_smallest_eigenvalue_crosses_phi1():
     assert float(jnp.min(jnp.linalg.eigvalsh(lam)[:, 0])) > phi1 - 1e-6
     events = with_reset.event_times[: int(with_reset.num_events)]
     assert bool(jnp.all(jnp.diff(events) > 0))
+    # Every segment's metric samples are kept: the error sampled every 1 ms is q_ref - q of
+    # the states stored at the same times (the reference's offset is 0).
+    np.testing.assert_allclose(with_reset.sample_ts, with_reset.ts, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        with_reset.tracking_error,
+        with_reset.states.reference - with_reset.states.plant.q,
+        rtol=0,
+        atol=1e-12,
+    )
 
 
 def test_running_out_of_events_before_t1_is_reported():
