@@ -8,9 +8,12 @@ import subprocess
 import sys
 import textwrap
 import time
+from types import SimpleNamespace
 
+import diffrax as dfx
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import xarray as xr
@@ -21,6 +24,7 @@ from robust_adp import metrics
 from robust_adp.cli import main
 from robust_adp.config import build_loop, build_settings, load_config
 from robust_adp.sweep import SpecError, expand, read_spec, run_sweep
+from robust_adp.sweep._engine import STATUS, _status_code
 
 from .conftest import CONFIGS, ROOT
 
@@ -89,6 +93,62 @@ def test_grid_coordinates_are_the_product_of_the_axes(grid_sweep):
     _, data = grid_sweep
     pairs = set(zip(data["controller.ks"].values, data["controller.beta"].values, strict=True))
     assert pairs == {(k, b) for k in (150.0, 210.0, 260.0) for b in (2.0, 5.0)}
+
+
+def test_expand_orders_zip_groups_by_first_appearance_with_every_grid_endpoint(tmp_path):
+    """Zip groups are one factor each, placed where their first member stands (here ks and
+    beta around alpha), a one-member group included; linspace and logspace end at stop."""
+    spec = write_spec(
+        tmp_path,
+        f"""
+        name = "order"
+        base = "{ARM}"
+        [[axis]]
+        path = "controller.ks.0"
+        linspace = [100.0, 200.0, 3]
+        zip = "g"
+        [[axis]]
+        path = "controller.alpha.0"
+        logspace = [0.0, 2.0, 3]
+        [[axis]]
+        path = "controller.beta"
+        values = [1.0, 2.0, 3.0]
+        zip = "g"
+        [[axis]]
+        path = "learner.kc"
+        values = [800.0, 400.0]
+        zip = "h"
+        """,
+    )
+    variants = expand(*read_spec(spec))
+    names = ["controller.ks.0", "controller.alpha.0", "controller.beta", "learner.kc"]
+    got = [tuple(v.values[n] for n in names) for v in variants]
+    expected = [
+        (ks, alpha, beta, kc)
+        for ks, beta in ((100.0, 1.0), (150.0, 2.0), (200.0, 3.0))
+        for alpha in (1.0, 10.0, 100.0)
+        for kc in (800.0, 400.0)
+    ]
+    np.testing.assert_allclose(np.array(got), np.array(expected), rtol=1e-15)
+    assert variants[5].raw["controller"]["ks"] == [100.0, 210.0]
+    assert variants[5].raw["learner"]["kc"] == 400.0
+
+
+@pytest.mark.parametrize(
+    "result, finite, status",
+    [
+        ("successful", True, "ok"),
+        ("successful", False, "non_finite"),
+        ("max_steps_reached", True, "step_limit"),
+        ("max_steps_reached", False, "non_finite"),
+        ("event_occurred", True, "failed"),
+    ],
+)
+def test_status_of_a_variant(result, finite, status):
+    """A solve that succeeds with a non-finite state is not ok; a step limit is told apart
+    from other failures."""
+    traj = SimpleNamespace(result=getattr(dfx.RESULTS, result), final_finite=jnp.asarray(finite))
+    assert STATUS[int(_status_code(traj))] == status
 
 
 def test_plot_writes_curves_and_heatmaps_of_a_grid(grid_sweep, tmp_path):
