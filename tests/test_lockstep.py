@@ -237,3 +237,19 @@ def test_a_non_finite_trial_above_dead_dt_is_a_failed_step(where):
     decision = _decide(y0, y1, error, dt)
     assert decision[0]
     assert decision == _decide(*(_without(x, 1) for x in (y0, y1, error)), dt)
+
+
+@jax.jit
+def _first_step(y0):
+    term = dfx.ODETerm(lambda t, y, args: jax.tree.map(lambda x: -3.0 * x + 1.0, y))
+    t1, _ = _controller().init(
+        term, 0.0, 1.0, y0, None, None, lambda terms, t, y, args: terms.vf(t, y, args), 5
+    )
+    return t1
+
+
+def test_the_first_step_is_guessed_from_the_finite_variants_only():
+    y0 = _batch([1.0, 2.0, np.nan, 0.5])
+    guess = float(_first_step(y0))
+    assert np.isfinite(guess) and guess > 0
+    assert guess == float(_first_step(_without(y0, 2)))

@@ -24,7 +24,7 @@ from robust_adp import metrics
 from robust_adp.cli import main
 from robust_adp.config import build_loop, build_settings, load_config
 from robust_adp.sweep import SpecError, expand, read_spec, run_sweep
-from robust_adp.sweep._engine import STATUS, _status_code
+from robust_adp.sweep._engine import STATUS, _status_code, paired_comparison
 
 from .conftest import CONFIGS, ROOT
 
@@ -149,6 +149,21 @@ def test_status_of_a_variant(result, finite, status):
     from other failures."""
     traj = SimpleNamespace(result=getattr(dfx.RESULTS, result), final_finite=jnp.asarray(finite))
     assert STATUS[int(_status_code(traj))] == status
+
+
+def test_paired_comparison_counts_where_the_second_base_is_lower():
+    status = ["ok", "ok", "ok", "ok", "ok", "ok", "ok", "non_finite"]
+    data = xr.Dataset(
+        {
+            "rmse": ("variant", [1.0, 2.0, 3.0, 4.0, 0.5, 3.0, 2.0, 0.1]),
+            "status": ("variant", np.array(status, dtype=object)),
+        },
+        coords={"base": ("variant", np.array(["a"] * 4 + ["b"] * 4, dtype=object))},
+    )
+    out = paired_comparison(data, "a", "b")
+    # The fourth pair is left out (b failed); b is lower in pairs 1 and 3 of the other three.
+    assert out["pairs"] == 3
+    assert out["fraction_b_lower_rmse"] == pytest.approx(2 / 3)
 
 
 def test_plot_writes_curves_and_heatmaps_of_a_grid(grid_sweep, tmp_path):

@@ -577,3 +577,79 @@ def test_non_finite_steps_are_halved_until_finite():
     for it, (w, scale, rejected) in zip(result.history[1:], expected, strict=True):
         assert (it.step_scale, it.rejected) == (scale, rejected)
         assert it.values["w"] == pytest.approx(w, rel=1e-12)
+
+
+def test_patience_counts_consecutive_quiet_iterations_only():
+    # Losses 1.5, 1, 0.999, 0.5, 0.4995, 0.1, 0.0999: every other change is quiet
+    # (relative change 1e-3 <= rtol), never two in a row, so patience 2 is never reached.
+    path = iter([0.0, -0.001, -0.5, -0.5005, -0.9, -0.9001])
+    scripted = optax.GradientTransformation(
+        lambda params: optax.EmptyState(),
+        lambda updates, state, params: (next(path) - params, state),
+    )
+    result = tune(
+        lambda values, adjoint: 1.0 + values["w"],
+        {"w": Parameter(initial=0.5)},
+        optimizer=scripted,
+        iterations=6,
+        rtol=0.01,
+        patience=2,
+    )
+    assert [round(it.loss, 12) for it in result.history] == [
+        1.5,
+        1.0,
+        0.999,
+        0.5,
+        0.4995,
+        0.1,
+        0.0999,
+    ]
+    assert result.status == "iterations"
+
+
+def _terms_trajectory(finite=True, ok=True):
+    rng = np.random.default_rng(5)
+    weights = rng.normal(size=(2, 8))
+    critic = weights[0] if finite else np.full(8, np.nan)
+    traj = SimpleNamespace(
+        tracking_error=jnp.asarray(rng.normal(size=(11, 2))),
+        plant_input=jnp.asarray(rng.normal(size=(11, 2))),
+        estimation_error=jnp.asarray(rng.normal(size=(11, 3))),
+        final_state=SimpleNamespace(
+            learner=learning.ActorCriticState(
+                critic_weights=jnp.asarray(critic),
+                actor_weights=jnp.asarray(weights[1]),
+                covariance=jnp.eye(8),
+            )
+        ),
+        ok=jnp.asarray(ok),
+        final_finite=jnp.asarray(finite),
+        num_steps=jnp.asarray(7),
+    )
+    return traj
+
+
+def test_objective_terms_are_the_metrics_of_the_trajectory():
+    traj = _terms_trajectory()
+    ideal = jnp.linspace(-1.0, 1.0, 8)
+    terms = radp.tune.rollout_terms(traj, list(radp.tune.TERMS), jnp.array([1]), ideal)
+    error = np.asarray(traj.tracking_error)[:, [1]]
+    learner = traj.final_state.learner
+    expected = {
+        "rmse": np.sqrt(np.mean(error**2)),
+        "energy": np.abs(np.asarray(traj.plant_input)).sum(),
+        "critic_weight_error": np.linalg.norm(np.asarray(learner.critic_weights - ideal)),
+        "actor_weight_error": np.linalg.norm(np.asarray(learner.actor_weights - ideal)),
+        "terminal_error": abs(error[-1, 0]),
+        "observer_error": np.sqrt(np.mean(np.sum(np.asarray(traj.estimation_error) ** 2, 1))),
+    }
+    assert set(terms) == set(expected) | {"num_steps"}
+    for key, value in expected.items():
+        assert float(terms[key]) == pytest.approx(value, rel=1e-13), key
+
+
+@pytest.mark.parametrize("finite, ok", [(False, True), (True, False)])
+def test_a_failed_or_non_finite_rollout_makes_every_term_nan(finite, ok):
+    traj = _terms_trajectory(finite=finite, ok=ok)
+    terms = radp.tune.rollout_terms(traj, ["rmse", "energy"], None, jnp.zeros(8))
+    assert np.isnan(float(terms["rmse"])) and np.isnan(float(terms["energy"]))
