@@ -30,6 +30,15 @@ def vector_fields(loop, ts, states):
     return jax.vmap(loop.vector_field)(ts, states)
 
 
+def _assert_matches(ours, theirs, slices):
+    """Each derivative of ours against the reference's entries, relative to their size."""
+    for key, value in ours.items():
+        expected = theirs[:, slices[key]]
+        scale = np.max(np.abs(expected))
+        assert scale > 0, key
+        np.testing.assert_allclose(value, expected, rtol=1e-10, atol=1e-11 * scale, err_msg=key)
+
+
 def _spd(rng, n, count):
     a = rng.normal(size=(count, n, n))
     return a @ np.swapaxes(a, 1, 2) / n + 0.5 * np.eye(n)
@@ -121,11 +130,7 @@ def test_arm_vector_field_matches_the_reference_at_random_states(name, overrides
     }
     if options["controller"] == "tv_rise":
         pairs["sint"] = ours.controller.feedback_integral
-    for key, value in pairs.items():
-        expected = theirs[:, s[key]]
-        scale = np.max(np.abs(expected))
-        assert scale > 0, key
-        np.testing.assert_allclose(value, expected, rtol=1e-10, atol=1e-11 * scale, err_msg=key)
+    _assert_matches(pairs, theirs, s)
     # s(0) is a constant of the loop.
     np.testing.assert_array_equal(ours.controller.feedback0, 0.0)
 
@@ -175,11 +180,7 @@ def test_vessel_vector_field_matches_the_reference_at_random_states(name, ndo):
     }
     if ndo:
         pairs["y"] = ours.observer.y
-    for key, value in pairs.items():
-        expected = theirs[:, s[key]]
-        scale = np.max(np.abs(expected))
-        assert scale > 0, key
-        np.testing.assert_allclose(value, expected, rtol=1e-10, atol=1e-11 * scale, err_msg=key)
+    _assert_matches(pairs, theirs, s)
 
 
 @pytest.mark.parametrize("overrides", [(), (f"error_system.a1={NON_SYMMETRIC_A1}",)])

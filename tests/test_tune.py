@@ -187,17 +187,22 @@ def test_tuning_converges_to_the_lqr_gain(gradient):
     assert result.history[0].loss > result.best_loss * 1.05
 
 
+def _outside_the_box(values, adjoint):
+    return (values["w"] - 5.0) ** 2 + (jnp.log(values["g"]) - 3.0) ** 2
+
+
+# The minimum of `_outside_the_box` (w = 5, g = e^3) lies outside this box.
+BOX = {
+    "w": Parameter(initial=0.0, lower=-1.0, upper=2.0),
+    "g": Parameter(initial=1.0, lower=0.5, upper=4.0, log=True),
+}
+
+
 def test_bounds_hold_at_every_iteration():
     # The unconstrained minimum (w = 5) lies outside the box; log parameters stay positive.
-    def loss(values, adjoint):
-        return (values["w"] - 5.0) ** 2 + (jnp.log(values["g"]) - 3.0) ** 2
-
     result = tune(
-        loss,
-        {
-            "w": Parameter(initial=0.0, lower=-1.0, upper=2.0),
-            "g": Parameter(initial=1.0, lower=0.5, upper=4.0, log=True),
-        },
+        _outside_the_box,
+        BOX,
         optimizer=optax.adam(0.5),
         iterations=40,
     )
@@ -386,15 +391,9 @@ def test_the_optimiser_only_sees_projected_coordinates():
         seen.append(np.asarray(params))
         return inner.update(updates, state, params)
 
-    def loss(values, adjoint):
-        return (values["w"] - 5.0) ** 2 + (jnp.log(values["g"]) - 3.0) ** 2
-
     result = tune(
-        loss,
-        {
-            "w": Parameter(initial=0.0, lower=-1.0, upper=2.0),
-            "g": Parameter(initial=1.0, lower=0.5, upper=4.0, log=True),
-        },
+        _outside_the_box,
+        BOX,
         optimizer=optax.GradientTransformation(inner.init, update),
         iterations=20,
         gtol=-1.0,  # neither stopping rule: the run goes on, pinned on the bounds
@@ -494,23 +493,27 @@ def test_patience_does_not_report_convergence_held_on_a_bound_worse_than_the_bes
     assert result.history[at_bound[-1] + 1].values["w"] < 1.5
 
 
+def _tune_along(path, **settings):
+    """`tune` of the loss 1 + w from w = 0.5 with an optimiser that moves w along `path`."""
+    points = iter(path)
+    scripted = optax.GradientTransformation(
+        lambda params: optax.EmptyState(),
+        lambda updates, state, params: (next(points) - params, state),
+    )
+    return tune(
+        lambda values, adjoint: 1.0 + values["w"],
+        {"w": Parameter(initial=0.5)},
+        optimizer=scripted,
+        **settings,
+    )
+
+
 def test_patience_counts_only_iterations_within_rtol_of_the_best():
     # A scripted optimiser moves w along the path below; the loss 1 + w goes 1.5, 1 (the
     # best), 1.15 three times (quiet, but more than rtol = 0.1 above the best), then 1.08
     # (within rtol of the best): the three quiet iterations near the best end at iteration 7.
-    path = iter([0.0, 0.15, 0.15, 0.15, 0.08, 0.08, 0.08, 0.08, 0.08, 0.08])
-    scripted = optax.GradientTransformation(
-        lambda params: optax.EmptyState(),
-        lambda updates, state, params: (next(path) - params, state),
-    )
-    result = tune(
-        lambda values, adjoint: 1.0 + values["w"],
-        {"w": Parameter(initial=0.5)},
-        optimizer=scripted,
-        iterations=9,
-        rtol=0.1,
-        patience=3,
-    )
+    path = [0.0, 0.15, 0.15, 0.15, 0.08, 0.08, 0.08, 0.08, 0.08, 0.08]
+    result = _tune_along(path, iterations=9, rtol=0.1, patience=3)
     assert [round(it.loss, 12) for it in result.history[:6]] == [1.5, 1.0, 1.15, 1.15, 1.15, 1.08]
     assert result.status == "converged"
     assert len(result.history) == 8
@@ -582,19 +585,8 @@ def test_non_finite_steps_are_halved_until_finite():
 def test_patience_counts_consecutive_quiet_iterations_only():
     # Losses 1.5, 1, 0.999, 0.5, 0.4995, 0.1, 0.0999: every other change is quiet
     # (relative change 1e-3 <= rtol), never two in a row, so patience 2 is never reached.
-    path = iter([0.0, -0.001, -0.5, -0.5005, -0.9, -0.9001])
-    scripted = optax.GradientTransformation(
-        lambda params: optax.EmptyState(),
-        lambda updates, state, params: (next(path) - params, state),
-    )
-    result = tune(
-        lambda values, adjoint: 1.0 + values["w"],
-        {"w": Parameter(initial=0.5)},
-        optimizer=scripted,
-        iterations=6,
-        rtol=0.01,
-        patience=2,
-    )
+    path = [0.0, -0.001, -0.5, -0.5005, -0.9, -0.9001]
+    result = _tune_along(path, iterations=6, rtol=0.01, patience=2)
     assert [round(it.loss, 12) for it in result.history] == [
         1.5,
         1.0,
