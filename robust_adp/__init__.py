@@ -2,7 +2,7 @@
 
 Components live in the namespaces `plants`, `references`, `disturbances`, `error_systems`,
 `controllers`, `learning`, `observers`, `probing`; `ClosedLoop` composes them and `simulate`
-integrates the result with diffrax.
+integrates the result, or any other `AbstractClosedLoop`, with diffrax.
 """
 
 from . import (
@@ -16,6 +16,7 @@ from . import (
     probing,
     references,
 )
+from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._closed_loop import ClosedLoop, ClosedLoopState, Signals
 from ._regulator import regulator
 from ._simulate import SolverSettings, Trajectory, simulate
@@ -23,6 +24,7 @@ from ._simulate import SolverSettings, Trajectory, simulate
 __version__ = "0.1.0"
 
 __all__ = [
+    "AbstractClosedLoop",
     "ClosedLoop",
     "ClosedLoopState",
     "Signals",
@@ -38,5 +40,6 @@ __all__ = [
     "probing",
     "references",
     "regulator",
+    "Samples",
     "simulate",
 ]

@@ -1,6 +1,7 @@
 import equinox as eqx
 import jax.numpy as jnp
 
+from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._custom_types import Array, PyTree, ScalarLike
 from .controllers import AbstractRobustController
 from .disturbances import AbstractDisturbance
@@ -36,7 +37,7 @@ class Signals(eqx.Module):
     state: Array
 
 
-class ClosedLoop(eqx.Module):
+class ClosedLoop(AbstractClosedLoop):
     """A closed loop composed from components, with no model-specific maths.
 
     At each instant: the error system maps plant and reference states to the learner's
@@ -113,6 +114,14 @@ class ClosedLoop(eqx.Module):
     def vector_field(self, t: ScalarLike, state: ClosedLoopState, args=None) -> ClosedLoopState:
         """The closed-loop right-hand side, in diffrax's `(t, y, args)` convention."""
         return self._evaluate(t, state)[0]
+
+    def samples(self, t: ScalarLike, state: ClosedLoopState) -> Samples:
+        signals = self._evaluate(t, state)[1]
+        return Samples(
+            tracking_error=signals.tracking_error,
+            plant_input=signals.plant_input,
+            estimation_error=signals.disturbance - signals.disturbance_estimate,
+        )
 
     def signals(self, t: ScalarLike, state: ClosedLoopState) -> Signals:
         """All algebraic signals at `(t, state)`, with the true lumped uncertainty."""

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import tree_leaves
 
+from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._closed_loop import ClosedLoop, ClosedLoopState
 from ._custom_types import Array, ScalarLike
 from ._simulate import Trajectory, simulate
@@ -97,7 +98,7 @@ class LockstepController(dfx.AbstractAdaptiveStepSizeController):
         )
 
 
-class LockstepBatch(eqx.Module):
+class LockstepBatch(AbstractClosedLoop):
     """A batch of closed loops of one structure, integrated as one ODE with a common step.
 
     `vmap` of a whole adaptive solve gives every variant its own steps; on a CPU the
@@ -134,11 +135,17 @@ class LockstepBatch(eqx.Module):
     def init(self) -> ClosedLoopState:
         return eqx.filter_vmap(lambda loop: loop.init())(self.loops)
 
-    def _evaluate(self, t: ScalarLike, state: ClosedLoopState):
-        return eqx.filter_vmap(lambda loop, y: loop._evaluate(t, y))(self.loops, state)
-
     def vector_field(self, t: ScalarLike, state: ClosedLoopState, args=None) -> ClosedLoopState:
-        return self._evaluate(t, state)[0]
+        return eqx.filter_vmap(lambda loop, y: loop.vector_field(t, y))(self.loops, state)
+
+    def samples(self, t: ScalarLike, state: ClosedLoopState) -> Samples:
+        return eqx.filter_vmap(lambda loop, y: loop.samples(t, y))(self.loops, state)
+
+    def event_condition(self, state: ClosedLoopState) -> Array:
+        return jnp.ones(())
+
+    def apply_event(self, state: ClosedLoopState) -> ClosedLoopState:
+        return state
 
     def jump_times(self) -> Array:
         """Every variant's jump times, sorted (the common steps stop at each of them)."""

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._closed_loop import ClosedLoop, ClosedLoopState
+from ._abstract_closed_loop import AbstractClosedLoop, Samples
+from ._closed_loop import ClosedLoopState
 from ._custom_types import Array
 from ._rk4 import RK4
 from ._tsit5 import UnrolledTsit5
@@ -124,7 +125,7 @@ def pid_controller(settings: SolverSettings) -> dfx.AbstractAdaptiveStepSizeCont
     return dfx.PIDController(rtol=settings.rtol, atol=settings.atol)
 
 
-def _stepsize_controller(loop: ClosedLoop, settings: SolverSettings, adaptive_controller):
+def _stepsize_controller(loop: AbstractClosedLoop, settings: SolverSettings, adaptive_controller):
     if not settings.adaptive:
         return dfx.ConstantStepSize()
     pid = adaptive_controller(settings)
@@ -138,16 +139,23 @@ _STAT_KEYS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
 
 
 def _trajectory(
-    output_ts, sample_ts, samples, states, final_state, event_times, num_events, stats, result
+    output_ts,
+    sample_ts,
+    samples: Samples,
+    states,
+    final_state,
+    event_times,
+    num_events,
+    stats,
+    result,
 ) -> Trajectory:
-    tracking_error, plant_input, estimation_error = samples
     return Trajectory(
         ts=output_ts,
         states=states,
         sample_ts=sample_ts,
-        tracking_error=tracking_error,
-        plant_input=plant_input,
-        estimation_error=estimation_error,
+        tracking_error=samples.tracking_error,
+        plant_input=samples.plant_input,
+        estimation_error=samples.estimation_error,
         final_state=final_state,
         event_times=event_times,
         num_events=jnp.asarray(num_events, dtype=jnp.int32),
@@ -158,21 +166,31 @@ def _trajectory(
     )
 
 
-def _sample(t, y, loop):
-    signals = loop._evaluate(t, y)[1]
-    return (
-        signals.tracking_error,
-        signals.plant_input,
-        signals.disturbance - signals.disturbance_estimate,
-    )
+def _sample(t, y, loop: AbstractClosedLoop) -> Samples:
+    return loop.samples(t, y)
 
 
 def _save_state(t, y, loop):
     return y
 
 
+class _SegmentCarry(eqx.Module):
+    """The state of the loop over solves between events: where the next solve starts, the
+    samples and states collected so far (on their whole grids), the events applied, the step
+    statistics and the last solve's result."""
+
+    t_start: Array
+    state: ClosedLoopState
+    samples: Samples
+    states: ClosedLoopState
+    event_times: Array
+    num_events: Array
+    stats: Array
+    result: dfx.RESULTS
+
+
 def simulate(
-    loop: ClosedLoop,
+    loop: AbstractClosedLoop,
     t1: float,
     *,
     t0: float = 0.0,
@@ -269,64 +287,63 @@ def simulate(
 
         return jax.tree.map(pick, acc, new)
 
-    def cond(carry):
-        t_start, _, _, _, _, num_events, _, result = carry
-        running = (t_start < t1) & (result == dfx.RESULTS.successful)
-        return running & (num_events < settings.max_events)
+    def cond(carry: _SegmentCarry):
+        running = (carry.t_start < t1) & (carry.result == dfx.RESULTS.successful)
+        return running & (carry.num_events < settings.max_events)
 
-    def body(carry):
-        t_start, y_start, samples, states, event_times, num_events, stats, _ = carry
-        sol = solve(t_start, y_start, event)
+    def body(carry: _SegmentCarry) -> _SegmentCarry:
+        sol = solve(carry.t_start, carry.state, event)
         new_samples, new_states, final = sol.ys
-        samples = merge(samples, new_samples, sample_ts, t_start)
-        states = merge(states, new_states, output_ts, t_start)
         t_end = sol.ts[2][-1]
         y_end = jax.tree.map(lambda x: x[-1], final)
         fired = sol.event_mask & (t_end < t1)
         y_next = jax.tree.map(lambda a, b: jnp.where(fired, a, b), loop.apply_event(y_end), y_end)
-        event_times = jnp.where(
-            fired & (jnp.arange(settings.max_events) == num_events), t_end, event_times
-        )
-        stats = stats + jnp.stack([sol.stats[k] for k in _STAT_KEYS])
+        slot = jnp.arange(settings.max_events) == carry.num_events
         # An event is a successful end of this segment.
         result = dfx.RESULTS.where(
             sol.result == dfx.RESULTS.event_occurred, dfx.RESULTS.successful, sol.result
         )
-        return (
-            jnp.where(fired, t_end, jnp.asarray(t1, t_end.dtype)),
-            y_next,
-            samples,
-            states,
-            event_times,
-            num_events + fired.astype(jnp.int32),
-            stats,
-            result,
+        return _SegmentCarry(
+            t_start=jnp.where(fired, t_end, jnp.asarray(t1, t_end.dtype)),
+            state=y_next,
+            samples=merge(carry.samples, new_samples, sample_ts, carry.t_start),
+            states=merge(carry.states, new_states, output_ts, carry.t_start),
+            event_times=jnp.where(fired & slot, t_end, carry.event_times),
+            num_events=carry.num_events + fired.astype(jnp.int32),
+            stats=carry.stats + jnp.stack([sol.stats[k] for k in _STAT_KEYS]),
+            result=result,
         )
 
-    init = (
-        jnp.asarray(t0, dtype=sample_ts.dtype),
-        y0,
-        empty(one_sample, sample_ts.shape[0]),
-        empty(y0, output_ts.shape[0]),
-        jnp.full((settings.max_events,), jnp.inf, dtype=sample_ts.dtype),
-        jnp.zeros((), dtype=jnp.int32),
-        jnp.zeros((3,), dtype=jnp.int32),
-        dfx.RESULTS.successful,
+    init = _SegmentCarry(
+        t_start=jnp.asarray(t0, dtype=sample_ts.dtype),
+        state=y0,
+        samples=empty(one_sample, sample_ts.shape[0]),
+        states=empty(y0, output_ts.shape[0]),
+        event_times=jnp.full((settings.max_events,), jnp.inf, dtype=sample_ts.dtype),
+        num_events=jnp.zeros((), dtype=jnp.int32),
+        stats=jnp.zeros((3,), dtype=jnp.int32),
+        result=dfx.RESULTS.successful,
     )
     # Reverse mode needs a checkpointed loop (one checkpoint per segment is cheap: segments are
     # few); `lax` keeps forward mode (`dfx.ForwardMode`) working.
     reverse = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint)
-    t_reached, final_state, samples, states, event_times, num_events, stats, result = (
-        eqxi.while_loop(
-            cond,
-            body,
-            init,
-            max_steps=settings.max_events + 1,
-            kind="checkpointed" if reverse else "lax",
-        )
+    out = eqxi.while_loop(
+        cond,
+        body,
+        init,
+        max_steps=settings.max_events + 1,
+        kind="checkpointed" if reverse else "lax",
     )
     # Stopping on the event limit short of t1 is a failure, reported like a step limit.
-    result = dfx.RESULTS.where(t_reached < t1, dfx.RESULTS.max_steps_reached, result)
+    result = dfx.RESULTS.where(out.t_start < t1, dfx.RESULTS.max_steps_reached, out.result)
     return _trajectory(
-        output_ts, sample_ts, samples, states, final_state, event_times, num_events, stats, result
+        output_ts,
+        sample_ts,
+        out.samples,
+        out.states,
+        out.state,
+        out.event_times,
+        out.num_events,
+        out.stats,
+        result,
     )
