@@ -362,9 +362,11 @@ def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
     assert len(lines) == 1 and lines[0].startswith("error:") and "Traceback" not in result.stderr
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_loops_with_resets_sweep_like_single_runs(tmp_path):
     """Covariance-reset loops are vmapped with their own steps (no lockstep); results equal
-    single runs."""
+    single runs. (About two minutes: 6 s of the vessel, each variant also at rtol 1e-11.)"""
     vessel = CONFIGS / "vessel_no_ndo.toml"
     spec = write_spec(
         tmp_path,
