@@ -1,4 +1,5 @@
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import diffrax as dfx
@@ -119,6 +120,53 @@ def _grid(t0: float, t1: float, dt: float) -> np.ndarray:
     return t0 + dt * np.arange(count + 1)
 
 
+def zero_cotangent_safe(fn: Callable) -> Callable:
+    """`fn(t, y, loop)`, the same values, with a VJP that maps an all-zero cotangent to zero.
+
+    An adaptive solve keeps a trial step only if it is accepted (`jnp.where(keep_step, new,
+    old)` in diffrax's loop), and a rejected one may have overflowed: at high gains the first
+    trial step of the TV-RISE arm reaches `|s| ~ 1e43`, where the critic's `sigma' lam sigma`
+    is `inf` and `lam' = -kc lam sigma sigma' lam / (1 + sigma' lam sigma)` is `nan`. The
+    forward pass discards that step; reverse mode pulls the discarded branch's zero cotangent
+    back through its stages, and `0 * inf = nan` in their partials made the whole gradient
+    NaN (the `jnp.where` trap of the JAX FAQ, one level up). As `J' 0 = 0` for any `J`, an
+    evaluation whose result gets no cotangent contributes zero here; any other cotangent is
+    pulled back as usual. Reverse mode only: a custom VJP has no JVP.
+    """
+
+    def call(t, y, loop):
+        dynamic, static = eqx.partition((t, y, loop), eqx.is_array)
+        return _zero_cotangent_safe_call(fn, static, dynamic)
+
+    return call
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _zero_cotangent_safe_call(fn, static, dynamic):
+    return fn(*eqx.combine(dynamic, static))
+
+
+def _zero_cotangent_safe_fwd(fn, static, dynamic):
+    return jax.vjp(lambda d: fn(*eqx.combine(d, static)), dynamic)
+
+
+def _inexact(x) -> bool:
+    return jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+def _zero_cotangent_safe_bwd(fn, static, pullback, cotangent):
+    zero = jnp.all(jnp.stack([jnp.all(c == 0) for c in jax.tree.leaves(cotangent) if _inexact(c)]))
+    (grads,) = pullback(cotangent)
+    return (jax.tree.map(lambda g: jnp.where(zero, 0, g) if _inexact(g) else g, grads),)
+
+
+_zero_cotangent_safe_call.defvjp(_zero_cotangent_safe_fwd, _zero_cotangent_safe_bwd)
+
+
+def _vector_field(t, y, loop):
+    return loop.vector_field(t, y)
+
+
 def pid_controller(settings: SolverSettings) -> dfx.AbstractAdaptiveStepSizeController:
     """diffrax's PID controller (an I controller with its default coefficients) with the
     settings' tolerances."""
@@ -129,7 +177,10 @@ def _stepsize_controller(loop: AbstractClosedLoop, settings: SolverSettings, ada
     if not settings.adaptive:
         return dfx.ConstantStepSize()
     pid = adaptive_controller(settings)
-    jumps = loop.jump_times()
+    # Where the steps stop is not differentiated: with a derivative, every step time depends
+    # on the jump times, and the zero cotangent of a rejected trial step pulls `dt * f` back
+    # as `0 * inf = nan` where `f` overflowed (see `zero_cotangent_safe`) into `t_off`.
+    jumps = jax.lax.stop_gradient(loop.jump_times())
     if jumps.shape[0] == 0:
         return pid
     return dfx.ClipStepSizeController(pid, jump_ts=jumps)
@@ -220,7 +271,10 @@ def simulate(
     """
     sample_ts = jnp.asarray(_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(_grid(t0, t1, output_dt))
-    term = dfx.ODETerm(loop.vector_field)
+    # Reverse mode (the checkpointed adjoint) gets NaN-safe pullbacks of rejected trial steps.
+    reverse_safe = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint)
+    sample = zero_cotangent_safe(_sample) if reverse_safe else _sample
+    term = dfx.ODETerm(zero_cotangent_safe(_vector_field) if reverse_safe else _vector_field)
     solver = SOLVERS[settings.solver]()
     controller = _stepsize_controller(loop, settings, adaptive_controller)
     y0 = loop.init()
@@ -229,7 +283,7 @@ def simulate(
     def solve(t_start, y_start, event):
         saveat = dfx.SaveAt(
             subs=[
-                dfx.SubSaveAt(ts=jnp.maximum(sample_ts, t_start), fn=_sample),
+                dfx.SubSaveAt(ts=jnp.maximum(sample_ts, t_start), fn=sample),
                 dfx.SubSaveAt(ts=jnp.maximum(output_ts, t_start), fn=_save_state),
                 dfx.SubSaveAt(t1=True),
             ]

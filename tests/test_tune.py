@@ -110,6 +110,37 @@ def test_gradients_through_covariance_resets_agree_with_finite_differences(tmp_p
     _gradient_check(rollout, rtol=1e-4, modes=("reverse",))
 
 
+def test_reverse_gradient_survives_a_rejected_trial_step_that_overflowed():
+    """The TV-RISE arm at ks0 = 900, alpha0 = (2.7, 400), beta = 2.4: the first trial step
+    overflows (|s| ~ 1e43, the critic's lam' is nan) and is rejected. Reverse mode pulled its
+    zero cotangent back through the overflowed stages (0 * inf) and through the step times
+    into `probing.t_off` (the jump that clips the steps), so the gradient with respect to
+    every leaf was NaN while the loss was finite."""
+    config = load_config(
+        CONFIGS / "arm_tv_rise.toml",
+        [
+            "controller.sign_width=0.05",
+            "controller.ks0=[900.0, 900.0]",
+            "controller.alpha0=[2.7, 400.0]",
+            "controller.beta=2.4",
+            "sim.t1=0.01",
+            "sim.output_dt=0.01",
+        ],
+    )
+    dynamic, static = eqx.partition(radp.config.build_loop(config), eqx.is_inexact_array)
+    settings = radp.config.build_settings(config.sim)
+
+    def energy(dynamic):
+        loop = eqx.combine(dynamic, static)
+        traj = radp.simulate(loop, 0.01, settings=settings, output_dt=0.01, adjoint=REVERSE)
+        return radp.metrics.energy(traj.plant_input), traj.num_rejected_steps
+
+    (value, rejected), grad = jax.jit(jax.value_and_grad(energy, has_aux=True))(dynamic)
+    assert np.isfinite(value) and rejected > 0
+    for path, leaf in jax.tree_util.tree_leaves_with_path(grad):
+        assert np.all(np.isfinite(leaf)), jax.tree_util.keystr(path)
+
+
 @pytest.mark.slow
 @pytest.mark.ci
 def test_unrolled_tsit5_reverse_gradients_equal_diffrax_tsit5s(tmp_path):
