@@ -14,10 +14,13 @@ from _common import CONFIGS, Reporter, parser, setup_jax, steady
 
 jax = setup_jax()
 
+import dataclasses  # noqa: E402
+
 import diffrax as dfx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from robust_adp.tune import ConfigRollout, read_tune_spec  # noqa: E402
+from robust_adp.tune import read_tune_spec  # noqa: E402
+from robust_adp.tune._tune import Rollout  # noqa: E402
 
 
 def compiled(fn, x):
@@ -30,16 +33,21 @@ def compiled(fn, x):
 
 
 def case(report, t1, args):
-    spec, base = read_tune_spec(CONFIGS / "tuning" / "arm_rise_gains.toml", [f"sim.t1={t1}"])
-    rollout = ConfigRollout(spec, base)
-    names = rollout.names
+    spec, study = read_tune_spec(CONFIGS / "tuning" / "arm_rise_gains.toml", [f"sim.t1={t1}"])
+    rollout = Rollout(study.loop, spec.parameters(), study.sim, gradient="reverse")
+    # The weighted terms without the normalisation by their initial values (a constant).
+    objective = dataclasses.replace(spec.objective.objective(), normalise=False)
+    names = list(rollout.initial)
     x0 = jnp.array([rollout.initial[n] for n in names])
 
     def loss(x, adjoint):
-        return rollout({n: x[i] for i, n in enumerate(names)}, adjoint)
+        values = {n: x[i] for i, n in enumerate(names)}
+        per_scenario = rollout.map(lambda t: objective(t, settings=study.metrics), values, adjoint)
+        return jnp.mean(per_scenario)
 
     values = {n: x0[i] for i, n in enumerate(names)}
-    steps = int(jax.jit(lambda v: rollout.terms(v, dfx.ForwardMode()))(values)["num_steps"].max())
+    count = jax.jit(lambda v: rollout.map(lambda t: t.num_steps, v, dfx.ForwardMode()))
+    steps = int(count(values).max())
     auto = int(1.5 * steps) + 64  # what `robust-adp tune` uses (checkpoints = "auto")
     modes = {
         "forward rollout": lambda x: loss(x, dfx.RecursiveCheckpointAdjoint()),

@@ -21,7 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 from robust_adp._lockstep import simulate_lockstep  # noqa: E402
 from robust_adp._simulate import simulate  # noqa: E402
 from robust_adp._tsit5 import UnrolledTsit5  # noqa: E402
-from robust_adp.config import build_loop, build_settings, load_config  # noqa: E402
+from robust_adp.config import load_config  # noqa: E402
 
 
 def main():
@@ -29,7 +29,7 @@ def main():
     report = Reporter("step_cost", args)
     t1, n = (1.0, 16) if args.quick else (5.0, 128)
     config = load_config(CONFIGS / "arm_rise.toml", [f"sim.t1={t1}"])
-    loop = build_loop(config)
+    loop = config.loop
     loops = jax.tree.map(lambda *x: jnp.stack(x), *[loop] * n)
     pid = dfx.PIDController(rtol=1e-7, atol=1e-7)
     clipped = dfx.ClipStepSizeController(pid, jump_ts=loop.jump_times())
@@ -52,21 +52,18 @@ def main():
 
         return run
 
-    settings = build_settings(config.sim)
+    options = config.sim.simulate_options() | {"output_dt": t1}
+    unrolled = config.sim.without_reverse_mode().simulate_options() | {"output_dt": t1}
     cases = {
         "bare solve, dfx.Tsit5, PID": bare(dfx.Tsit5(), pid),
         "bare solve, tsit5_unrolled, PID": bare(UnrolledTsit5(), pid),
         "bare solve, tsit5_unrolled, PID + jump clipping": bare(UnrolledTsit5(), clipped),
-        "simulate (tsit5_unrolled, 1 ms samples)": lambda l: (
-            simulate(l, t1, settings=settings.without_reverse_mode(), output_dt=t1).num_steps
-        ),
-        "simulate (dfx.Tsit5, 1 ms samples)": lambda l: (
-            simulate(l, t1, settings=settings, output_dt=t1).num_steps
-        ),
+        "simulate (tsit5_unrolled, 1 ms samples)": lambda l: simulate(l, t1, **unrolled).num_steps,
+        "simulate (dfx.Tsit5, 1 ms samples)": lambda l: simulate(l, t1, **options).num_steps,
     }
     batched = {name: eqx.filter_jit(eqx.filter_vmap(fn)) for name, fn in cases.items()}
     batched["simulate lockstep (dfx.Tsit5, 1 ms samples, common steps)"] = eqx.filter_jit(
-        lambda l: simulate_lockstep(l, t1, settings=settings, output_dt=t1).num_steps
+        lambda l: simulate_lockstep(l, t1, **options).num_steps
     )
     for name, f in batched.items():
         steps = int(jax.block_until_ready(f(loops))[0])
@@ -119,7 +116,7 @@ def per_evaluation(fn, loops, ys, repeats):
 def vessel(report, args, n):
     t1 = 0.5 if args.quick else 5.0
     config = load_config(CONFIGS / "vessel_ndo.toml", [f"sim.t1={t1}"])
-    loop = build_loop(config)
+    loop = config.loop
     loops = jax.tree.map(lambda *x: jnp.stack(x), *[loop] * n)
     ys = jax.vmap(lambda l: l.init())(loops)
     phi1 = loop.learner.covariance_policy.phi1
@@ -141,10 +138,8 @@ def vessel(report, args, n):
                 "us_per_lane_step": per_evaluation(fn, loops, ys, args.repeats),
             }
         )
-    settings = build_settings(config.sim).without_reverse_mode()
-    f = eqx.filter_jit(
-        eqx.filter_vmap(lambda l: simulate(l, t1, settings=settings, output_dt=t1).num_steps)
-    )
+    options = config.sim.without_reverse_mode().simulate_options() | {"output_dt": t1}
+    f = eqx.filter_jit(eqx.filter_vmap(lambda l: simulate(l, t1, **options).num_steps))
     steps = int(jax.block_until_ready(f(loops))[0])
     seconds, _ = steady(lambda: jax.block_until_ready(f(loops)), args.repeats)
     report.emit(

@@ -10,6 +10,7 @@ times divide the wall time of the whole batch by its size. The JAX path is the s
 thread each; the headline also times each variant on its own steps (vmapped solves).
 """
 
+import dataclasses
 import sys
 import time
 
@@ -18,19 +19,10 @@ from _common import CONFIGS, Reporter, host_devices, parser, setup_jax, steady
 host_devices()
 jax = setup_jax()
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from robust_adp.config import (  # noqa: E402
-    apply_overrides,
-    build_loop,
-    build_settings,
-    ideal_weights,
-    read_raw,
-    validate,
-)
-from robust_adp.sweep._engine import _batched_runner, _stack  # noqa: E402
-from robust_adp.sweep._spec import set_value  # noqa: E402
+from robust_adp import Grid, Zip, sweep  # noqa: E402
+from robust_adp.config import load_config  # noqa: E402
 
 sys.path.insert(0, str(CONFIGS.parent / "tests"))
 import scipy_reference as ref  # noqa: E402
@@ -47,41 +39,53 @@ def gains(count: int) -> list[tuple[float, float]]:
     return [grid[i] for i in pick]
 
 
-def configs(pairs, t1, rtol, solver="tsit5"):
-    raw = apply_overrides(
-        read_raw(CONFIGS / "arm_rise.toml"),
-        [f"sim.t1={t1}", f"sim.rtol={rtol}", f"sim.atol={rtol}", f"sim.solver='{solver}'"],
-    )
-    out = []
-    for ks, beta in pairs:
-        out.append(
-            validate(set_value(set_value(raw, "controller.ks", ks), "controller.beta", beta))
+def study(t1, rtol, solver="tsit5", name="arm_rise", extra=()):
+    sets = [f"sim.t1={t1}", f"sim.rtol={rtol}", f"sim.atol={rtol}", f"sim.solver='{solver}'"]
+    return load_config(CONFIGS / f"{name}.toml", sets + list(extra))
+
+
+def gain_axes(pairs):
+    """The (ks, beta) pairs as one zipped axis."""
+    ks, beta = zip(*pairs, strict=True)
+    return [Zip((Grid("controller.ks", ks), Grid("controller.beta", beta)))]
+
+
+def identical_axes(study_, count):
+    """`count` copies of the base loop (its first initial-state entry swept over one value)."""
+    name = dataclasses.fields(study_.loop.initial)[0].name
+    value = float(getattr(study_.loop.initial, name)[0])
+    return [Grid(f"initial.{name}.0", [value] * count)]
+
+
+def run_batch(study_, axes, devices, repeats, stepping="lockstep"):
+    """Compile, then time `sweep`; returns (compile s, steady s, the sweep's dataset)."""
+    count = 1
+    for axis in axes:
+        count *= len(axis.axes[0].values) if isinstance(axis, Zip) else len(axis.values)
+
+    def run():
+        return sweep(
+            study_.loop,
+            axes,
+            sim=study_.sim,
+            metrics=study_.metrics,
+            chunk_size=count,
+            devices=devices,
+            stepping=stepping,
         )
-    return out
 
-
-def runner(config, devices, stepping="lockstep"):
-    sim = config.sim
-    ideal = ideal_weights(config)
-    meta = (None, None if ideal is None else jnp.asarray(ideal), 0.01, False)
-    args = (sim.t0, sim.t1, build_settings(sim), sim.sample_dt, sim.t1 - sim.t0)
-    return _batched_runner(meta, args, devices, stepping=stepping)
-
-
-def run_batch(cfgs, devices, repeats, stepping="lockstep"):
-    """Compile, then time; returns (compile s, steady s, results)."""
-    run = runner(cfgs[0], devices, stepping)
-    loops = _stack([build_loop(c) for c in cfgs])
     began = time.perf_counter()
-    out = run(loops)
+    out = run()
     first = time.perf_counter() - began
-    best, times = steady(lambda: run(loops), repeats)
+    best, times = steady(run, repeats)
     run_batch.last_times = times
     return first - best, best, out
 
 
 def weights(out, k=0):
-    return np.concatenate([out["final_critic_weights"][k], out["final_actor_weights"][k]])
+    return np.concatenate(
+        [out["final_critic_weights"].values[k], out["final_actor_weights"].values[k]]
+    )
 
 
 def rel(a, b):
@@ -94,8 +98,9 @@ def scan(report, args):
     all_devices = jax.local_devices()
     for devices in ([all_devices[0]], all_devices):
         for n in sizes:
-            cfgs = configs(gains(n), t1, 1e-7)
-            compile_s, wall, out = run_batch(cfgs, devices, args.repeats)
+            compile_s, wall, out = run_batch(
+                study(t1, 1e-7), gain_axes(gains(n)), devices, args.repeats
+            )
             steps = float(np.sum(out["num_steps"]))
             report.emit(
                 {
@@ -129,20 +134,22 @@ def headline(report, args):
     n = 16 if args.quick else 256
     pairs = gains(n)
     base = (210.0, 5.0)
-    reference_cfg = configs([base], t1, 1e-11, solver="dopri8")
-    _, _, ref_out = run_batch(reference_cfg, [jax.local_devices()[0]], 1, "independent")
+    reference = study(t1, 1e-11, solver="dopri8")
+    _, _, ref_out = run_batch(
+        reference, gain_axes([base]), [jax.local_devices()[0]], 1, "independent"
+    )
     w_ref = weights(ref_out)
     if not np.all(np.isfinite(w_ref)):
         raise SystemExit("the Dopri8 reference run failed; no accuracy to compare at")
 
-    cfgs = configs([base] + pairs[1:], t1, 1e-7)
+    batch = (study(t1, 1e-7), gain_axes([base] + pairs[1:]))
     # The sweep default (lockstep: the variants on a device share their steps), and each
     # variant on its own steps (`stepping = "independent"`: tsit5 unrolled, vmapped solves).
     # The thesis variant's weights error is measured inside its batch in both cases, and each
     # is compared with the baselines at its own accuracy.
     ours = {}
     for stepping in ("independent", "lockstep"):
-        compile_s, wall, out = run_batch(cfgs, jax.local_devices(), args.repeats, stepping)
+        compile_s, wall, out = run_batch(*batch, jax.local_devices(), args.repeats, stepping)
         ours[stepping] = (wall / n, rel(weights(out, 0), w_ref))
         report.emit(
             {

@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 from _common import CONFIGS, Reporter, parser, steady
-from throughput import jax, ref, rel, run_batch, weights  # sets up host devices and JAX
+from throughput import identical_axes, jax, ref, rel, run_batch, weights  # sets up JAX
 
-from robust_adp.config import apply_overrides, read_raw, validate
+from robust_adp.config import load_config
 
 try:
     import _numba_loops as nb
@@ -29,13 +29,13 @@ def config(name, t1, solver, rtol=None, dt=None):
         sets += [f"sim.rtol={rtol}", f"sim.atol={rtol}"]
     else:
         sets += ["sim.adaptive=false", f"sim.dt={dt}", "sim.max_steps=4000000"]
-    return validate(apply_overrides(read_raw(CONFIGS / f"{name}.toml"), sets))
+    return load_config(CONFIGS / f"{name}.toml", sets)
 
 
 def ours(report, study, name, t1, w_ref, rmse_ref, solver, rtol=None, dt=None, batch=64):
     cfg = config(name, t1, solver, rtol, dt)
     devices = jax.local_devices()
-    _, single, out = run_batch([cfg], [devices[0]], 2)
+    _, single, out = run_batch(cfg, identical_axes(cfg, 1), [devices[0]], 2)
     row = {
         "case": "work_precision",
         "study": study,
@@ -47,7 +47,7 @@ def ours(report, study, name, t1, w_ref, rmse_ref, solver, rtol=None, dt=None, b
         row["weights_rel_error"] = rel(weights(out), w_ref)
         row["rmse_rel_error"] = abs(float(out["rmse"][0]) - rmse_ref) / rmse_ref
     if batch:
-        _, wall, _ = run_batch([cfg] * batch, devices, 2)
+        _, wall, _ = run_batch(cfg, identical_axes(cfg, batch), devices, 2)
         row["s_per_variant_batched"] = wall / batch
     report.emit(row)
     return out

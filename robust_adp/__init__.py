@@ -17,9 +17,12 @@ from . import (
     references,
 )
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
+from ._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip
 from ._closed_loop import ClosedLoop, ClosedLoopState, Signals
 from ._regulator import regulator
-from ._simulate import SolverSettings, Trajectory, simulate
+from ._simulate import Trajectory, simulate
+from .sweep import sweep
+from .tune import MetricObjective, TuneParameter, TuneResult, tune
 
 __version__ = "0.1.0"
 
@@ -27,9 +30,17 @@ __all__ = [
     "AbstractClosedLoop",
     "ClosedLoop",
     "ClosedLoopState",
+    "Grid",
+    "MetricObjective",
+    "MonteCarlo",
+    "Normal",
+    "Percent",
     "Signals",
-    "SolverSettings",
     "Trajectory",
+    "TuneParameter",
+    "TuneResult",
+    "Uniform",
+    "Zip",
     "controllers",
     "disturbances",
     "error_systems",
@@ -42,4 +53,6 @@ __all__ = [
     "regulator",
     "Samples",
     "simulate",
+    "sweep",
+    "tune",
 ]

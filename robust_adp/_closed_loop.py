@@ -2,14 +2,15 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
+from ._components_fit import check_components
 from ._custom_types import Array, PyTree, ScalarLike
-from .controllers import AbstractRobustController
-from .disturbances import AbstractDisturbance
+from .controllers import AbstractRobustController, NoRobustControl
+from .disturbances import AbstractDisturbance, ZeroDisturbance
 from .error_systems import AbstractErrorSystem
-from .learning import AbstractLearner
-from .observers import AbstractObserver
+from .learning import AbstractLearner, NoLearner
+from .observers import AbstractObserver, NoObserver
 from .plants import AbstractPlant
-from .probing import AbstractProbingSignal
+from .probing import AbstractProbingSignal, NoProbing
 from .references import AbstractReference
 
 
@@ -49,33 +50,60 @@ class ClosedLoop(AbstractClosedLoop):
     **Arguments:**
 
     - `plant`: the true plant.
-    - `model`: the nominal plant the error system builds `A`, `B` from (usually `plant`).
-    - `reference`, `disturbance`, `error_system`, `controller`, `learner`, `observer`,
-      `probing`: the components.
-    - `initial_plant_state`: the plant's initial state (a parameter, so it can be swept).
+    - `reference`: the reference generator.
+    - `error_system`: maps plant and reference states to the learner's model.
+    - `initial`: the plant's initial state (a parameter, so it can be swept).
+    - `model`: the nominal plant the error system builds `A`, `B` from (default `plant`).
+    - `disturbance`, `controller`, `learner`, `observer`, `probing`: the other components
+      (default: none of each).
+
+    The components are checked to fit together when the loop is built (shapes are traced
+    abstractly, nothing is integrated); a mismatch raises `ValueError` naming the pair.
     """
 
     plant: AbstractPlant
-    model: AbstractPlant
     reference: AbstractReference
-    disturbance: AbstractDisturbance
     error_system: AbstractErrorSystem
+    initial: PyTree
+    model: AbstractPlant
+    disturbance: AbstractDisturbance
     controller: AbstractRobustController
     learner: AbstractLearner
     observer: AbstractObserver
     probing: AbstractProbingSignal
-    initial_plant_state: PyTree
+
+    def __init__(
+        self,
+        plant: AbstractPlant,
+        reference: AbstractReference,
+        error_system: AbstractErrorSystem,
+        initial: PyTree,
+        model: AbstractPlant | None = None,
+        disturbance: AbstractDisturbance = ZeroDisturbance(),
+        controller: AbstractRobustController = NoRobustControl(),
+        learner: AbstractLearner = NoLearner(),
+        observer: AbstractObserver = NoObserver(),
+        probing: AbstractProbingSignal = NoProbing(),
+    ):
+        self.plant = plant
+        self.reference = reference
+        self.error_system = error_system
+        self.initial = initial
+        self.model = plant if model is None else model
+        self.disturbance = disturbance
+        self.controller = controller
+        self.learner = learner
+        self.observer = observer
+        self.probing = probing
 
     def __check_init__(self):
-        self.plant.check_state(self.initial_plant_state)
+        check_components(self)
 
     def init(self) -> ClosedLoopState:
         reference_state = self.reference.init()
-        signals = self.error_system(
-            self.model, self.initial_plant_state, self.reference, reference_state
-        )
+        signals = self.error_system(self.model, self.initial, self.reference, reference_state)
         return ClosedLoopState(
-            plant=self.initial_plant_state,
+            plant=self.initial,
             reference=reference_state,
             controller=self.controller.init(signals.feedback),
             learner=self.learner.init(),

@@ -153,21 +153,32 @@ class LockstepBatch(AbstractClosedLoop):
         return jnp.sort(times.reshape(-1))
 
 
-def simulate_lockstep(loops: ClosedLoop, t1: float, **kwargs) -> Trajectory:
+def simulate_lockstep(
+    loops: ClosedLoop,
+    t1: float,
+    *,
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-6, atol=1e-6),
+    **kwargs,
+) -> Trajectory:
     """`simulate` for a stacked batch of loops, integrated in lockstep (`LockstepBatch`).
 
     Takes `simulate`'s keywords and returns what `jax.vmap(simulate)` would: a `Trajectory`
     whose every leaf has the variant axis first. The step statistics and `result` are the
-    batch's, repeated for each variant: a step limit fails the whole batch.
+    batch's, repeated for each variant: a step limit fails the whole batch. A
+    `dfx.PIDController` becomes a `LockstepController` with its tolerances (each variant's
+    error controlled); a `dfx.ConstantStepSize` is used as it is.
     """
     batch = LockstepBatch(loops)
     span = t1 - kwargs.get("t0", 0.0)
-
-    def controller(settings):
-        pid = dfx.PIDController(rtol=settings.rtol, atol=settings.atol, norm=lane_max_rms_norm)
-        return LockstepController(pid, dead_dt=1e-12 * span)
-
-    traj = simulate(batch, t1, adaptive_controller=controller, **kwargs)
+    if isinstance(stepsize_controller, dfx.PIDController):
+        pid = eqx.tree_at(lambda c: c.norm, stepsize_controller, lane_max_rms_norm)
+        stepsize_controller = LockstepController(pid, dead_dt=1e-12 * span)
+    elif not isinstance(stepsize_controller, dfx.ConstantStepSize):
+        raise ValueError(
+            "stepsize_controller: a lockstep batch takes a dfx.PIDController or a "
+            f"dfx.ConstantStepSize, got {type(stepsize_controller).__name__}"
+        )
+    traj = simulate(batch, t1, stepsize_controller=stepsize_controller, **kwargs)
     size = jax.tree.leaves(eqx.filter(loops, eqx.is_array))[0].shape[0]
 
     def variant_first(x):

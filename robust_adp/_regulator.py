@@ -49,5 +49,5 @@ def regulator(
         learner=learner,
         observer=NoObserver(),
         probing=NoProbing(m) if probing is None else probing,
-        initial_plant_state=x0,
+        initial=x0,
     )

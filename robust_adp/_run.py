@@ -18,7 +18,7 @@ from . import metrics
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
 from ._simulate import Trajectory, simulate
-from .config import StudyConfig, build_loop, build_settings, ideal_weights
+from .config import Study
 
 if TYPE_CHECKING:
     import xarray as xr
@@ -28,7 +28,7 @@ class RunResult(eqx.Module):
     """A finished run: its config, loop, trajectory, the signals on the output grid, metrics
     and timings."""
 
-    config: StudyConfig = eqx.field(static=True)
+    config: Study = eqx.field(static=True)
     loop: ClosedLoop
     trajectory: Trajectory
     signals: Signals
@@ -70,16 +70,8 @@ class _CompileTimer:
         jax.monitoring.unregister_event_duration_listener(self._listen)
 
 
-def _solve(loop, t0, t1, settings, sample_dt, output_dt, progress):
-    return simulate(
-        loop,
-        t1,
-        t0=t0,
-        settings=settings,
-        sample_dt=sample_dt,
-        output_dt=output_dt,
-        progress=progress,
-    )
+def _solve(loop, sim, progress):
+    return simulate(loop, sim.t1, progress=progress, **sim.simulate_options())
 
 
 def _signals_and_metrics(loop, trajectory, metric_args):
@@ -94,8 +86,8 @@ def _signals_and_metrics(loop, trajectory, metric_args):
     return signals, scalars, trajectory.final_finite
 
 
-def _metric_args(config: StudyConfig):
-    ideal = ideal_weights(config)
+def _metric_args(config: Study):
+    ideal = config.metrics.ideal_weights
     components = config.metrics.error_components
     return (
         None if components is None else np.asarray(components),
@@ -104,17 +96,18 @@ def _metric_args(config: StudyConfig):
     )
 
 
-def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars, finite) -> dict:
+def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> dict:
     """The metrics of `metrics.json` (plain Python values), from the trajectory and its
     `metrics.trajectory_metrics` and final-state finiteness."""
     scalars = jax.tree.map(np.asarray, scalars)
-    ideal = ideal_weights(config)
+    ideal = config.metrics.ideal_weights
+    components = config.metrics.error_components
     out = {
         "rmse": float(scalars["rmse"]),
-        "rmse_error_components": config.metrics.error_components,
+        "rmse_error_components": None if components is None else list(components),
         "energy": float(scalars["energy"]),
         "t_final": float(config.sim.t1),
-        "solver": build_settings(config.sim).describe(),
+        "solver": config.sim.describe(),
         "num_steps": int(trajectory.num_steps),
         "num_rejected_steps": int(trajectory.num_rejected_steps),
         "num_events": int(trajectory.num_events),
@@ -126,7 +119,7 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars, finite
         out["final_critic_weights"] = scalars["final_critic_weights"].tolist()
         out["final_actor_weights"] = scalars["final_actor_weights"].tolist()
         if ideal is not None:
-            out["ideal_weights"] = ideal.tolist()
+            out["ideal_weights"] = np.asarray(ideal).tolist()
             out["critic_weight_error"] = float(scalars["critic_weight_error"])
             out["actor_weight_error"] = float(scalars["actor_weight_error"])
     if "observer_convergence_time" in scalars:
@@ -138,7 +131,7 @@ def compute_metrics(config: StudyConfig, trajectory: Trajectory, scalars, finite
 
 
 def run_config(
-    config: StudyConfig, *, progress: bool = False, export_cache: Path | None = None
+    config: Study, *, progress: bool = False, export_cache: Path | None = None
 ) -> RunResult:
     """Simulate a validated config (compiled) and compute its metrics, with timings.
 
@@ -146,10 +139,8 @@ def run_config(
     processes (`_export_cache.prepare`), so that a later run of the same config structure
     skips tracing too (None: traced in every process; a run with `progress` is never kept,
     its host callback cannot be exported)."""
-    loop = build_loop(config)
-    settings = build_settings(config.sim)
-    args = (loop, config.sim.t0, config.sim.t1, settings, config.sim.sample_dt)
-    args += (config.sim.output_dt, progress)
+    loop = config.loop
+    args = (loop, config.sim, progress)
     start = time.perf_counter()
     solve = prepare(_solve, *args, directory=None if progress else export_cache)
     prepared = time.perf_counter()
@@ -201,7 +192,7 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     attrs = {
         "title": run.config.description,
         "source": "robust-adp",
-        "config": json.dumps(run.config.model_dump()),
+        "config": json.dumps(run.config.raw),
         "metrics": json.dumps(run.metrics),
     }
     return xr.Dataset(
@@ -215,8 +206,7 @@ def write_run(run: RunResult, out_dir: Path, *, figures: bool = True) -> Path:
     """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures to `out_dir`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    resolved = run.config.model_dump(exclude_none=True)
-    (out_dir / "config.toml").write_text(tomli_w.dumps(resolved))
+    (out_dir / "config.toml").write_text(tomli_w.dumps(run.config.raw))
     (out_dir / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
     dataset = trajectory_dataset(run)
     tmp = out_dir / "trajectory.nc.partial"

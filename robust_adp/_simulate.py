@@ -1,4 +1,3 @@
-import dataclasses
 import functools
 from collections.abc import Callable
 
@@ -30,50 +29,6 @@ SOLVERS = {
     "kvaerno3": dfx.Kvaerno3,
     "kvaerno5": dfx.Kvaerno5,
 }
-
-
-class SolverSettings(eqx.Module):
-    """How to integrate: solver name, adaptive or fixed step, tolerances, limits.
-
-    **Arguments:**
-
-    - `solver`: a key of `SOLVERS` (`tsit5` default; `tsit5_unrolled` the same method, faster
-      under vmap, slower to compile; `kvaerno5` for stiff loops).
-    - `adaptive`: PID step-size control with `rtol`/`atol` (default), or fixed steps of `dt`.
-    - `rtol`, `atol`: tolerances of the adaptive controller.
-    - `dt`: the fixed step, or the initial step of an adaptive solve (None: diffrax's guess).
-    - `max_steps`: step limit of one solve (a solve that hits it is reported, not raised).
-    - `max_events`: the most discrete events (covariance resets) one run may apply.
-    """
-
-    solver: str = eqx.field(static=True, default="tsit5")
-    adaptive: bool = eqx.field(static=True, default=True)
-    rtol: float = eqx.field(static=True, default=1e-6)
-    atol: float = eqx.field(static=True, default=1e-6)
-    dt: float | None = eqx.field(static=True, default=None)
-    max_steps: int = eqx.field(static=True, default=2_000_000)
-    max_events: int = eqx.field(static=True, default=256)
-
-    def __check_init__(self):
-        if self.solver not in SOLVERS:
-            raise ValueError(
-                f"sim.solver: unknown solver {self.solver!r}; one of {sorted(SOLVERS)}"
-            )
-        if not self.adaptive and (self.dt is None or not self.dt > 0):
-            raise ValueError("sim.dt: a fixed-step solve needs a positive dt")
-
-    def without_reverse_mode(self) -> "SolverSettings":
-        """These settings for a batched run that is not reverse-differentiated: `tsit5`
-        becomes `tsit5_unrolled` (the same method and steps, 1.7x faster per step under vmap,
-        twice the compile time)."""
-        if self.solver != "tsit5":
-            return self
-        return dataclasses.replace(self, solver="tsit5_unrolled")
-
-    def describe(self) -> str:
-        if self.adaptive:
-            return f"{self.solver} adaptive (PID, rtol={self.rtol:g}, atol={self.atol:g})"
-        return f"{self.solver} fixed step dt={self.dt:g}"
 
 
 class Trajectory(eqx.Module):
@@ -167,23 +122,17 @@ def _vector_field(t, y, loop):
     return loop.vector_field(t, y)
 
 
-def pid_controller(settings: SolverSettings) -> dfx.AbstractAdaptiveStepSizeController:
-    """diffrax's PID controller (an I controller with its default coefficients) with the
-    settings' tolerances."""
-    return dfx.PIDController(rtol=settings.rtol, atol=settings.atol)
-
-
-def _stepsize_controller(loop: AbstractClosedLoop, settings: SolverSettings, adaptive_controller):
-    if not settings.adaptive:
-        return dfx.ConstantStepSize()
-    pid = adaptive_controller(settings)
+def _clipped_at_jumps(loop: AbstractClosedLoop, controller: dfx.AbstractStepSizeController):
+    """An adaptive controller whose steps end exactly at the loop's jump times."""
+    if not isinstance(controller, dfx.AbstractAdaptiveStepSizeController):
+        return controller
     # Where the steps stop is not differentiated: with a derivative, every step time depends
     # on the jump times, and the zero cotangent of a rejected trial step pulls `dt * f` back
     # as `0 * inf = nan` where `f` overflowed (see `zero_cotangent_safe`) into `t_off`.
     jumps = jax.lax.stop_gradient(loop.jump_times())
     if jumps.shape[0] == 0:
-        return pid
-    return dfx.ClipStepSizeController(pid, jump_ts=jumps)
+        return controller
+    return dfx.ClipStepSizeController(controller, jump_ts=jumps)
 
 
 _STAT_KEYS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
@@ -245,14 +194,15 @@ def simulate(
     t1: float,
     *,
     t0: float = 0.0,
-    settings: SolverSettings = SolverSettings(),
+    solver: dfx.AbstractSolver = dfx.Tsit5(),
+    stepsize_controller: dfx.AbstractStepSizeController = dfx.PIDController(rtol=1e-6, atol=1e-6),
+    dt0: float | None = None,
+    max_steps: int = 2_000_000,
+    max_events: int = 256,
     sample_dt: float = 1e-3,
     output_dt: float = 1e-2,
     progress: bool = False,
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
-    adaptive_controller: Callable[
-        [SolverSettings], dfx.AbstractAdaptiveStepSizeController
-    ] = pid_controller,
 ) -> Trajectory:
     """Integrate a closed loop from `t0` to `t1` with diffrax.
 
@@ -264,19 +214,31 @@ def simulate(
     one diverging variant in a `vmap` leaves the others intact.
 
     Pure and traceable: wrap in `eqx.filter_jit`, `jax.vmap` over loops, differentiate.
-    `adjoint` is diffrax's: the default supports reverse mode; pass `dfx.ForwardMode()` for
-    `jax.jvp`/`jax.jacfwd` (forward mode is cheaper with few parameters). `adaptive_controller`
-    makes the step-size controller of an adaptive solve from the settings (a `LockstepBatch`
-    passes one that controls every variant's error).
+
+    **Arguments:**
+
+    - `loop`: any `AbstractClosedLoop`.
+    - `t1`, `t0`: the time window.
+    - `solver`, `stepsize_controller`, `dt0`, `max_steps`, `adjoint`: as for
+      `diffrax.diffeqsolve` (`dt0` is the fixed step of a `dfx.ConstantStepSize`, or the first
+      step of an adaptive solve; None lets diffrax choose it). An adaptive controller's steps
+      are clipped at the loop's jump times (`dfx.ClipStepSizeController`). The default adjoint
+      supports reverse mode; pass `dfx.ForwardMode()` for `jax.jvp`/`jax.jacfwd` (cheaper
+      with few parameters).
+    - `max_events`: the most discrete events one run may apply (more is reported as a step
+      limit).
+    - `sample_dt`, `output_dt`: the metric sampling step and the stored state's step.
+    - `progress`: show diffrax's progress bar.
     """
+    if isinstance(stepsize_controller, dfx.ConstantStepSize) and dt0 is None:
+        raise ValueError("dt0: a fixed-step solve (dfx.ConstantStepSize) needs dt0")
     sample_ts = jnp.asarray(_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(_grid(t0, t1, output_dt))
     # Reverse mode (the checkpointed adjoint) gets NaN-safe pullbacks of rejected trial steps.
     reverse_safe = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint)
     sample = zero_cotangent_safe(_sample) if reverse_safe else _sample
     term = dfx.ODETerm(zero_cotangent_safe(_vector_field) if reverse_safe else _vector_field)
-    solver = SOLVERS[settings.solver]()
-    controller = _stepsize_controller(loop, settings, adaptive_controller)
+    controller = _clipped_at_jumps(loop, stepsize_controller)
     y0 = loop.init()
     meter = dfx.TqdmProgressMeter() if progress else dfx.NoProgressMeter()
 
@@ -293,13 +255,13 @@ def simulate(
             solver,
             t_start,
             t1,
-            settings.dt,
+            dt0,
             y_start,
             args=loop,
             saveat=saveat,
             stepsize_controller=controller,
             event=event,
-            max_steps=settings.max_steps,
+            max_steps=max_steps,
             throw=False,
             progress_meter=meter,
             adjoint=adjoint,
@@ -309,7 +271,7 @@ def simulate(
         sol = solve(t0, y0, None)
         samples, states, final = sol.ys
         stats = jnp.stack([sol.stats[k] for k in _STAT_KEYS])
-        no_events = jnp.full((settings.max_events,), jnp.inf)
+        no_events = jnp.full((max_events,), jnp.inf)
         final_state = jax.tree.map(lambda x: x[-1], final)
         return _trajectory(
             output_ts, sample_ts, samples, states, final_state, no_events, 0, stats, sol.result
@@ -343,7 +305,7 @@ def simulate(
 
     def cond(carry: _SegmentCarry):
         running = (carry.t_start < t1) & (carry.result == dfx.RESULTS.successful)
-        return running & (carry.num_events < settings.max_events)
+        return running & (carry.num_events < max_events)
 
     def body(carry: _SegmentCarry) -> _SegmentCarry:
         sol = solve(carry.t_start, carry.state, event)
@@ -352,7 +314,7 @@ def simulate(
         y_end = jax.tree.map(lambda x: x[-1], final)
         fired = sol.event_mask & (t_end < t1)
         y_next = jax.tree.map(lambda a, b: jnp.where(fired, a, b), loop.apply_event(y_end), y_end)
-        slot = jnp.arange(settings.max_events) == carry.num_events
+        slot = jnp.arange(max_events) == carry.num_events
         # An event is a successful end of this segment.
         result = dfx.RESULTS.where(
             sol.result == dfx.RESULTS.event_occurred, dfx.RESULTS.successful, sol.result
@@ -373,7 +335,7 @@ def simulate(
         state=y0,
         samples=empty(one_sample, sample_ts.shape[0]),
         states=empty(y0, output_ts.shape[0]),
-        event_times=jnp.full((settings.max_events,), jnp.inf, dtype=sample_ts.dtype),
+        event_times=jnp.full((max_events,), jnp.inf, dtype=sample_ts.dtype),
         num_events=jnp.zeros((), dtype=jnp.int32),
         stats=jnp.zeros((3,), dtype=jnp.int32),
         result=dfx.RESULTS.successful,
@@ -385,7 +347,7 @@ def simulate(
         cond,
         body,
         init,
-        max_steps=settings.max_events + 1,
+        max_steps=max_events + 1,
         kind="checkpointed" if reverse else "lax",
     )
     # Stopping on the event limit short of t1 is a failure, reported like a step limit.

@@ -83,13 +83,13 @@ def main() -> None:
 @_progress_option
 def run(config, overrides, out_dir, no_figures, quiet, progress):
     """Simulate one study CONFIG and write its run directory."""
+    export_cache = _setup_jax()  # float64 before the config's arrays are built
     from .config import ConfigError, load_config
 
     try:
         study = load_config(config, overrides)
     except ConfigError as error:
         _fail(str(error))
-    export_cache = _setup_jax()
     from ._run import run_config, write_run
 
     out = Path(out_dir) if out_dir else Path("runs") / Path(config).stem
@@ -196,10 +196,9 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
     if "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
         os.execv(sys.executable, [sys.executable, "-m", "robust_adp.cli", *sys.argv[1:]])
-    from .sweep import SpecError
-
+    # float64 before the base configs are built (their arrays are made as they load).
     _setup_jax()
-    from .sweep import run_sweep
+    from .sweep import SpecError, run_sweep
 
     out = Path(out_dir) if out_dir else Path("runs") / "sweeps" / Path(spec).stem
     try:
@@ -224,16 +223,14 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override the base.")
 @click.option("--iterations", type=click.IntRange(min=0), default=None, help="Override the budget.")
 def tune(spec, out_dir, overrides, iterations):
-    """Tune config gains by gradient descent through the rollout, as the tuning SPEC says."""
-    from .sweep import SpecError
-
-    _setup_jax()
+    """Tune loop leaves by gradient descent through the rollout, as the tuning SPEC says."""
+    _setup_jax()  # float64 before the base config's arrays are built
     from .tune import TuneError, run_tune
 
     out = Path(out_dir) if out_dir else Path("runs") / "tune" / Path(spec).stem
     try:
         run_tune(spec, out, overrides=overrides, iterations=iterations, echo=_echo)
-    except (SpecError, TuneError) as error:
+    except TuneError as error:
         _fail(str(error))
 
 

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 import robust_adp as radp
-from robust_adp.config import build_loop, build_settings, load_config
+from robust_adp.config import SimulationSettings, load_config
 
 from .conftest import CONFIGS
 
@@ -19,11 +19,23 @@ def config(name: str, *overrides: str):
 
 
 def loop(name: str, *overrides: str) -> radp.ClosedLoop:
-    return build_loop(config(name, *overrides))
+    return config(name, *overrides).loop
 
 
-def settings(name: str, *overrides: str) -> radp.SolverSettings:
-    return build_settings(config(name, *overrides).sim)
+_WINDOW = ("t0", "sample_dt", "output_dt")
+
+
+def settings(name: str, *overrides: str) -> dict:
+    """`simulate`'s solver keywords (solver, step-size controller, limits) of a config."""
+    options = config(name, *overrides).sim.simulate_options()
+    return {k: v for k, v in options.items() if k not in _WINDOW}
+
+
+def solver(**names) -> dict:
+    """`simulate`'s solver keywords from the names a config's `[sim]` table uses
+    (`solver="rk4", adaptive=False, dt=1e-3`, `rtol=1e-9`, ...)."""
+    options = SimulationSettings(t1=1.0, **names).simulate_options()
+    return {k: v for k, v in options.items() if k not in _WINDOW}
 
 
 # One jit for every test: loops of the same structure share the compiled function.

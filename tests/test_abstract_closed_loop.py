@@ -1,6 +1,7 @@
 """`simulate` integrates any `AbstractClosedLoop`: a hand-written one with a closed-form
 solution, with and without discrete events."""
 
+import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -42,12 +43,12 @@ class Decay(AbstractClosedLoop):
         return jnp.zeros((0,))
 
 
-SETTINGS = radp.SolverSettings(rtol=1e-10, atol=1e-12)
+SETTINGS = dict(stepsize_controller=dfx.PIDController(rtol=1e-10, atol=1e-12))
 simulate = eqx.filter_jit(radp.simulate)
 
 
 def test_simulate_integrates_a_user_loop_to_its_closed_form():
-    traj = simulate(Decay(rate=2.0, reset=False), 1.0, settings=SETTINGS, output_dt=0.25)
+    traj = simulate(Decay(rate=2.0, reset=False), 1.0, **SETTINGS, output_dt=0.25)
     assert bool(traj.ok)
     np.testing.assert_allclose(traj.states[:, 0], np.exp(-2.0 * traj.ts), rtol=1e-9)
     np.testing.assert_allclose(traj.tracking_error[:, 0], np.exp(-2.0 * traj.sample_ts), rtol=1e-9)
@@ -58,7 +59,7 @@ def test_simulate_integrates_a_user_loop_to_its_closed_form():
 
 def test_events_of_a_user_loop_are_located_and_applied():
     rate = 2.0
-    traj = simulate(Decay(rate=rate, reset=True), 1.0, settings=SETTINGS, output_dt=0.25)
+    traj = simulate(Decay(rate=rate, reset=True), 1.0, **SETTINGS, output_dt=0.25)
     assert bool(traj.ok)
     count = int(np.floor(rate / np.log(2.0)))
     assert int(traj.num_events) == count

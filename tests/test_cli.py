@@ -7,6 +7,7 @@ several tests assert on its run directory.
 import json
 import math
 import os
+import pathlib
 import subprocess
 import sys
 import textwrap
@@ -144,9 +145,9 @@ def test_run_resolved_config_reloads(arm_run, configs_dir):
     text = (out / "config.toml").read_text()
     assert "extends" not in text
     resolved = load_config(out / "config.toml")
-    assert resolved == load_config(configs_dir / "arm_rise.toml", [f"sim.t1={T1}"])
+    assert resolved.raw == load_config(configs_dir / "arm_rise.toml", [f"sim.t1={T1}"]).raw
     assert resolved.sim.t1 == T1
-    assert resolved != load_config(configs_dir / "arm_rise.toml")
+    assert resolved.raw != load_config(configs_dir / "arm_rise.toml").raw
 
 
 def test_run_no_figures(configs_dir, tmp_path, arm_run):
@@ -249,7 +250,7 @@ def test_real_process_bad_config_exits_2(configs_dir, tmp_path):
     )
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == ""
-    assert proc.stderr == "error: learner.kc: Input should be greater than 0\n"
+    assert proc.stderr == "error: learner.kc: must be positive, got -1.\n"
 
 
 def test_version():
@@ -279,6 +280,17 @@ def test_reproduce(request, configs_dir, tmp_path):
     assert (out / "vessel_ndo" / "path.png").is_file()
     for row in rows:
         assert math.isfinite(row["ours"])
+    # Regression reference: this table from the shipped configs at commit f4d9573, to six
+    # digits. A change of the numerics that moves any entry beyond 4 significant digits must
+    # be explained in CHANGELOG.md and this file updated with it.
+    reference = json.loads(
+        (pathlib.Path(__file__).parent / "data" / "reproduce_table.json").read_text()
+    )
+    assert [(r["run"], r["quantity"]) for r in rows] == [
+        (r["run"], r["quantity"]) for r in reference
+    ]
+    for row, expected in zip(rows, reference, strict=True):
+        assert row["ours"] == pytest.approx(expected["ours"], rel=5e-5), row
 
 
 def test_cached_run_in_a_new_process_skips_tracing(configs_dir, tmp_path):

@@ -1,6 +1,6 @@
-"""The config layer: shipped configs, one-line validation errors, overrides, `extends`, builder.
+"""The config layer: shipped configs, one-line errors, overrides, `extends`, the builder.
 
-Nothing here simulates; every test runs in well under a second.
+Nothing here simulates.
 """
 
 import math
@@ -11,19 +11,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from robust_adp import controllers, learning
+from robust_adp import controllers, error_systems, learning, observers
 from robust_adp._closed_loop import ClosedLoop
 from robust_adp.config import (
-    ArmStudyConfig,
     ConfigError,
-    VesselStudyConfig,
     apply_overrides,
-    build_loop,
+    build_study,
     load_config,
     read_raw,
-    validate,
 )
-from robust_adp.config import _schema as schema
 
 SHIPPED = (
     "arm_rise.toml",
@@ -77,23 +73,32 @@ def assert_one_line_naming(error: ConfigError, key: str, mentions=()):
     "name, observer", [("vessel_no_ndo.toml", "none"), ("vessel_ndo.toml", "ndo")]
 )
 def test_vessel_configs_load_and_build(configs_dir, name, observer):
-    config = load_config(configs_dir / name)
-    assert isinstance(config, VesselStudyConfig)
-    assert config.observer.kind == observer
-    loop = build_loop(config)
-    assert loop.learner.state_weight.shape == (9, 9)
-    np.testing.assert_array_equal(loop.learner.state_weight[:3, :3], np.eye(3))
-    assert float(jnp.abs(loop.learner.state_weight[3:, 3:]).max()) == 0.0
+    study = load_config(configs_dir / name)
+    loop = study.loop
+    expected = observers.NonlinearDisturbanceObserver if observer == "ndo" else observers.NoObserver
+    assert isinstance(loop.observer, expected)
+    assert isinstance(loop.error_system, error_systems.KinematicErrorSystem)
+    assert isinstance(loop.controller, controllers.NoRobustControl)
+    assert loop.learner.Q_on == ("e_nu",)
+    np.testing.assert_array_equal(loop.learner.Q, np.eye(3))
+    assert isinstance(loop.learner.covariance_policy, learning.CovarianceReset)
+    assert (
+        float(loop.learner.covariance_policy.phi0),
+        float(loop.learner.covariance_policy.phi1),
+    ) == (20.0, 12.0)
+    assert study.metrics.error_components == (0, 1, 2)
 
 
 @pytest.mark.parametrize(
     "override, key",
     [
         ("plant.inertia=[[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]", "plant.inertia"),
-        ("observer.L=[[1.0, 0.0], [0.0, 1.0]]", "observer.L"),
-        ("observer.scale=-390", "observer.scale"),
+        ("observer.gain.matrix=[[1.0, 0.0], [0.0, 1.0]]", "observer"),
+        ("observer.gain.scale=-390", "observer.gain.scale"),
+        ("observer.gain.bogus=1", "observer.gain.bogus"),
+        ("observer.gain.kind='bogus'", "observer.gain.kind"),
         ("learner.Q_on=['e1']", "learner.Q_on"),
-        ("learner.basis='thesis_arm'", "learner.basis"),
+        ("learner.basis='thesis_arm'", "learner"),
         ("initial.eta=[1.0, 2.0]", "initial.eta"),
         ("error_system.b_eta=0", "error_system.b_eta"),
     ],
@@ -111,29 +116,31 @@ def test_the_four_thesis_configs_are_shipped(configs_dir):
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_config_loads_and_builds(configs_dir, name):
-    config = load_config(configs_dir / name)
-    assert isinstance(config, ArmStudyConfig)
-    assert config.study == "arm"
-    assert config.description
-    assert (config.sim.t0, config.sim.t1) == (0.0, 35.0)
-    loop = build_loop(config)
+    study = load_config(configs_dir / name)
+    assert study.description
+    assert (study.sim.t0, study.sim.t1) == (0.0, 35.0)
+    loop = study.loop
     assert isinstance(loop, ClosedLoop)
     assert isinstance(loop.learner, learning.ActorCritic)
     expected = controllers.TimeVaryingRISE if "tv_rise" in name else controllers.RISE
     assert isinstance(loop.controller, expected)
-    # The raw file and the validated config agree: load_config is read_raw + validate.
-    assert validate(read_raw(configs_dir / name)) == config
+    # load_config is read_raw + build_study, and the study keeps the resolved raw config.
+    raw = read_raw(configs_dir / name)
+    assert study.raw == raw
+    again = build_study(raw).loop
+    for a, b in zip(jax.tree.leaves(loop), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_tv_rise_inherits_learner_and_swaps_controller(configs_dir):
     rise = load_config(configs_dir / "arm_rise.toml")
     tv = load_config(configs_dir / "arm_tv_rise.toml")
-    assert tv.learner == rise.learner
-    assert isinstance(rise.controller, schema.RISEConfig)
-    assert isinstance(tv.controller, schema.TimeVaryingRISEConfig)
-    assert tv.controller.alpha_argument == "integral"
+    assert rise.raw["learner"] == tv.raw["learner"]
+    assert isinstance(rise.loop.controller, controllers.RISE)
+    assert isinstance(tv.loop.controller, controllers.TimeVaryingRISE)
+    assert tv.loop.controller.alpha_argument == "integral"
     # Only the controller (replaced, not merged: its kind changed) and the description differ.
-    changed = {p.split(".")[0] for p in diff_paths(rise.model_dump(), tv.model_dump())}
+    changed = {p.split(".")[0] for p in diff_paths(rise.raw, tv.raw)}
     assert changed == {"controller", "description"}
     raw = read_raw(configs_dir / "arm_tv_rise.toml")
     assert raw["controller"]["kind"] == "tv_rise"
@@ -154,12 +161,12 @@ def test_printed_variants_differ_exactly_in_the_printed_readings(
     a = load_config(configs_dir / default)
     b = load_config(configs_dir / printed)
     expected = {"description", "error_system.a1.1.1", "learner.actor_factor"} | extra
-    assert diff_paths(a.model_dump(), b.model_dump()) == expected
-    assert a.error_system.a1[1][1] == 10.4 and b.error_system.a1[1][1] == 10.6
-    assert a.learner.actor_factor == 1.0 and b.learner.actor_factor == 0.5
+    assert diff_paths(a.raw, b.raw) == expected
+    assert a.loop.error_system.a1[1, 1] == 10.4 and b.loop.error_system.a1[1, 1] == 10.6
+    assert a.loop.learner.actor_factor == 1.0 and b.loop.learner.actor_factor == 0.5
     if extra:
-        assert a.controller.alpha_argument == "integral"
-        assert b.controller.alpha_argument == "error"
+        assert a.loop.controller.alpha_argument == "integral"
+        assert b.loop.controller.alpha_argument == "error"
 
 
 # --- bad configs --------------------------------------------------------------------------
@@ -169,28 +176,40 @@ def test_printed_variants_differ_exactly_in_the_printed_readings(
 # fmt: off
 BAD_OVERRIDES = [
     ("unknown-top-level-key", "arm_rise.toml", ["bogus=1"], "bogus", ["unknown key"]),
+    ("study-key-is-gone", "arm_rise.toml", ["study='arm'"], "study", ["unknown key"]),
     ("unknown-key-in-table", "arm_rise.toml", ["controller.bogus=1"], "controller.bogus",
-     ["unknown key"]),
+     ["unknown key", "ks"]),
     ("unknown-key-in-sim", "arm_rise.toml", ["sim.t2=1"], "sim.t2", ["unknown key"]),
-    ("unknown-learner-kind", "arm_rise.toml", ["learner.kind='bogus'"], "learner", ["bogus"]),
-    ("unknown-controller-kind", "arm_rise.toml", ["controller.kind='bogus'"], "controller",
-     ["bogus"]),
+    ("unknown-learner-kind", "arm_rise.toml", ["learner.kind='bogus'"], "learner.kind",
+     ["bogus", "actor_critic"]),
+    ("unknown-controller-kind", "arm_rise.toml", ["controller.kind='bogus'"],
+     "controller.kind", ["bogus", "tv_rise"]),
     ("unknown-plant-kind", "arm_rise.toml", ["plant.kind='bogus'"], "plant.kind", []),
-    ("unknown-solver", "arm_rise.toml", ["sim.solver='bogus'"], "sim.solver", []),
+    ("unknown-basis", "arm_rise.toml", ["learner.basis='bogus'"], "learner.basis.kind",
+     ["quadratic"]),
+    ("unknown-solver", "arm_rise.toml", ["sim.solver='bogus'"], "sim.solver", ["tsit5"]),
     ("unknown-alpha-argument", "arm_tv_rise.toml", ["controller.alpha_argument='s'"],
-     "controller.alpha_argument", []),
+     "controller.alpha_argument", ["integral"]),
     ("initial-q-length-3", "arm_rise.toml", ["initial.q=[0.5, 0.0, 0.0]"], "initial.q",
-     ["2 entries", "got 3"]),
+     ["(2,)", "(3,)"]),
+    ("initial-unknown-key", "arm_rise.toml", ["initial.eta=[0.5, 0.0]"], "initial.eta",
+     ["unknown key", "MechanicalState"]),
     ("Q-not-4x4", "arm_rise.toml", [f"learner.Q={EYE3}"], "learner.Q", ["4x4"]),
-    ("Q-ragged", "arm_rise.toml", ["learner.Q=[[1.0, 0.0], [0.0]]"], "learner.Q", []),
-    ("R-3x3", "arm_rise.toml", [f"learner.R={EYE3}"], "learner.R", ["2"]),
+    ("Q-ragged", "arm_rise.toml", ["learner.Q=[[1.0, 0.0], [0.0]]"], "learner.Q",
+     ["rectangular"]),
+    ("R-3x3", "arm_rise.toml", [f"learner.R={EYE3}"], "learner.R", ["2x2"]),
     ("critic-weights0-length-7", "arm_rise.toml",
-     ["learner.critic_weights0=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"], "learner",
-     ["critic_weights0"]),
+     ["learner.critic_weights0=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"],
+     "learner.critic_weights0", ["(8,)", "8 terms"]),
     ("all-weights-length-7", "arm_rise.toml",
      [f"learner.{k}=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"
-      for k in ("critic_weights0", "actor_weights0", "covariance0", "ideal_weights")],
-     "learner.critic_weights0", ["8 entries"]),
+      for k in ("critic_weights0", "actor_weights0", "covariance0")],
+     "learner.critic_weights0", ["8 terms"]),
+    ("ideal-weights-length-7", "arm_rise.toml",
+     ["metrics.ideal_weights=[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]"], "metrics.ideal_weights",
+     ["(8,)"]),
+    ("error-components-out-of-range", "arm_rise.toml", ["metrics.error_components=[2]"],
+     "metrics.error_components", ["2 components"]),
     ("a1-not-square", "arm_rise.toml", ["error_system.a1=[[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]"],
      "error_system.a1", ["square"]),
     ("a1-not-positive", "arm_rise.toml", ["error_system.a1=[[-1.0, 0.0], [0.0, 1.0]]"],
@@ -204,8 +223,10 @@ BAD_OVERRIDES = [
      "learner.R", ["positive definite"]),
     ("covariance0-negative", "arm_rise.toml", ["learner.covariance0.0=-1"],
      "learner.covariance0", ["positive"]),
-    ("kc-negative", "arm_rise.toml", ["learner.kc=-800"], "learner.kc", ["greater than 0"]),
-    ("kc-zero", "arm_rise.toml", ["learner.kc=0"], "learner.kc", ["greater than 0"]),
+    ("kc-negative", "arm_rise.toml", ["learner.kc=-800"], "learner.kc", ["positive", "-800"]),
+    ("kc-zero", "arm_rise.toml", ["learner.kc=0"], "learner.kc", ["positive"]),
+    ("ks-negative", "arm_rise.toml", ["controller.ks=-1"], "controller.ks",
+     ["must be positive, got -1"]),
     ("ks-entry-negative", "arm_rise.toml", ["controller.ks.1=-210"], "controller.ks",
      ["positive"]),
     ("alpha-entry-zero", "arm_rise.toml", ["controller.alpha.0=0"], "controller.alpha",
@@ -216,6 +237,21 @@ BAD_OVERRIDES = [
      "controller.gamma1", []),
     ("tv-ks0-entry-negative", "arm_tv_rise.toml", ["controller.ks0.0=-200"],
      "controller.ks0", ["positive"]),
+    ("ks-strings", "arm_rise.toml", ['controller.ks=["210", "210"]'], "controller.ks",
+     ["number", "'210'"]),
+    ("kc-bool", "arm_rise.toml", ["learner.kc=true"], "learner.kc", ["number", "True"]),
+    ("subtract-initial-number", "arm_rise.toml", ["controller.subtract_initial=1"],
+     "controller.subtract_initial", ["true or false"]),
+    ("Q-on-not-a-list", "arm_rise.toml", ["learner.Q_on=3"], "learner.Q_on", ["list"]),
+    ("ks-length-3", "arm_rise.toml", ["controller.ks=[210.0, 210.0, 210.0]"],
+     "controller.ks", ["3 entries", "2"]),
+    ("error-system-does-not-fit-plant", "arm_rise.toml",
+     ["error_system={kind='kinematic', b_eta=0.5}"], "error_system",
+     ["KinematicErrorSystem", "TwoLinkArm"]),
+    ("model-of-another-plant", "arm_rise.toml",
+     ["model={kind='surface_vessel', inertia=[[20.0, 0.0, 0.0], [0.0, 19.0, 0.72], "
+      "[0.0, 0.72, 2.7]], damping=[[0.7, 1.3, 5.8], [0.9, 36.0, 3.0], [-0.1, -2.0, 2.0], "
+      "[-0.1, -5.0, 3.0], [6.0, 4.0, 4.0]]}"], "model", ["SurfaceVessel", "TwoLinkArm"]),
     ("t1-nan", "arm_rise.toml", ["sim.t1=nan"], "sim.t1", ["finite"]),
     ("t1-NaN-not-toml", "arm_rise.toml", ["sim.t1=NaN"], "sim.t1", ["finite"]),
     ("kc-nan", "arm_rise.toml", ["learner.kc=nan"], "learner.kc", ["finite"]),
@@ -223,25 +259,28 @@ BAD_OVERRIDES = [
     ("kc-minus-inf", "arm_rise.toml", ["learner.kc=-inf"], "learner.kc", ["finite"]),
     ("Q-entry-nan", "arm_rise.toml", ["learner.Q.0.0=nan"], "learner.Q", ["finite"]),
     ("zeta-entry-inf", "arm_rise.toml", ["plant.zeta.0=inf"], "plant.zeta", ["finite"]),
-    ("t1-not-a-number", "arm_rise.toml", ["sim.t1='soon'"], "sim.t1", []),
+    ("t1-not-a-number", "arm_rise.toml", ["sim.t1='soon'"], "sim.t1", ["number"]),
     ("t1-zero", "arm_rise.toml", ["sim.t1=0"], "sim.t1", []),
-    ("t1-before-t0", "arm_rise.toml", ["sim.t0=40"], "sim", ["t1 must be greater than t0"]),
-    ("t1-equals-t0", "arm_rise.toml", ["sim.t0=35"], "sim", ["t1 must be greater than t0"]),
-    ("sample-dt-not-dividing", "arm_rise.toml", ["sim.sample_dt=0.3"], "sim", ["sample_dt"]),
-    ("output-dt-not-dividing", "arm_rise.toml", ["sim.output_dt=0.3"], "sim", ["output_dt"]),
-    ("fixed-step-without-dt", "arm_rise.toml", ["sim.adaptive=false"], "sim", ["dt"]),
-    ("reset-without-phi", "arm_rise.toml", ["learner.covariance_policy='reset'"], "learner",
-     ["phi0", "phi1"]),
+    ("t1-before-t0", "arm_rise.toml", ["sim.t0=40"], "sim.t1", ["greater than t0"]),
+    ("t1-equals-t0", "arm_rise.toml", ["sim.t0=35"], "sim.t1", ["greater than t0"]),
+    ("sample-dt-not-dividing", "arm_rise.toml", ["sim.sample_dt=0.3"], "sim.sample_dt",
+     ["divide"]),
+    ("output-dt-not-dividing", "arm_rise.toml", ["sim.output_dt=0.3"], "sim.output_dt",
+     ["divide"]),
+    ("fixed-step-without-dt", "arm_rise.toml", ["sim.adaptive=false"], "sim.dt", ["required"]),
+    ("reset-without-phi", "arm_rise.toml", ["learner.covariance_policy='reset'"],
+     "learner.covariance_policy.phi0", ["missing"]),
     ("reset-without-phi1", "arm_rise.toml",
-     ["learner.covariance_policy='reset'", "learner.phi0=10"], "learner", ["phi1"]),
+     ["learner.covariance_policy={kind='reset', phi0=10}"],
+     "learner.covariance_policy.phi1", ["missing"]),
     ("phi1-above-phi0", "arm_rise.toml",
-     ["learner.covariance_policy='reset'", "learner.phi0=1", "learner.phi1=2"], "learner",
-     ["phi1", "phi0"]),
+     ["learner.covariance_policy={kind='reset', phi0=1, phi1=2}"],
+     "learner.covariance_policy.phi1", ["phi0"]),
     ("phi1-equals-phi0", "arm_rise.toml",
-     ["learner.covariance_policy='reset'", "learner.phi0=1", "learner.phi1=1"], "learner",
-     ["phi1", "phi0"]),
+     ["learner.covariance_policy={kind='reset', phi0=1, phi1=1}"],
+     "learner.covariance_policy.phi1", ["phi0"]),
     ("Q-on-unknown-block", "arm_rise.toml", ["learner.Q_on=['e1', 'x']"], "learner.Q_on",
-     ["'x'"]),
+     ["'x'", "e1, s, q_ref"]),
     ("zeta-not-positive-definite", "arm_rise.toml", ["plant.zeta.2=-1"], "plant.zeta", []),
     ("set-without-equals", "arm_rise.toml", ["sim.t1"], "--set", ["sim.t1"]),
     ("set-index-out-of-range", "arm_rise.toml", ["learner.Q.9.0=1"], "--set", ["learner.Q"]),
@@ -279,7 +318,7 @@ def write_bad_file(case: str, directory):
         return path, str(path)
     if case == "missing-table":
         path = directory / "empty.toml"
-        path.write_text('study = "arm"\n')
+        path.write_text('description = "nothing else"\n')
         return path, "plant"
     raise KeyError(case)
 
@@ -375,22 +414,22 @@ def test_unreadable_file_is_a_config_error(tmp_path, case):
 
 
 def test_override_sets_a_float(configs_dir):
-    config = load_config(configs_dir / "arm_rise.toml", ["sim.t1=60"])
-    assert config.sim.t1 == 60.0
-    assert isinstance(config.sim.t1, float)
+    study = load_config(configs_dir / "arm_rise.toml", ["sim.t1=60"])
+    assert study.sim.t1 == 60.0
+    assert isinstance(study.sim.t1, float)
 
 
 def test_override_list_index(configs_dir):
-    config = load_config(configs_dir / "arm_rise.toml", ["learner.Q.0.1=3", "learner.Q.1.0=3"])
+    study = load_config(configs_dir / "arm_rise.toml", ["learner.Q.0.1=3", "learner.Q.1.0=3"])
     expected = ARM_Q.copy()
     expected[0, 1] = expected[1, 0] = 3.0
-    np.testing.assert_array_equal(config.learner.Q, expected)
-    config = load_config(configs_dir / "arm_rise.toml", ["initial.q.1=-0.25"])
-    assert config.initial.q == [0.5, -0.25]
+    np.testing.assert_array_equal(study.loop.learner.Q, expected)
+    study = load_config(configs_dir / "arm_rise.toml", ["initial.q.1=-0.25"])
+    np.testing.assert_array_equal(study.loop.initial.q, [0.5, -0.25])
 
 
 def test_override_whole_array_string_and_bool(configs_dir):
-    config = load_config(
+    study = load_config(
         configs_dir / "arm_rise.toml",
         [
             "controller.beta=[4.0, 6.0]",
@@ -400,14 +439,14 @@ def test_override_whole_array_string_and_bool(configs_dir):
             'description="a b = c"',  # only the first '=' splits
         ],
     )
-    assert config.controller.beta == [4.0, 6.0]
-    assert config.sim.solver == "dopri5"
-    assert config.sim.adaptive is False and config.sim.dt == 1e-3
-    assert config.description == "a b = c"
+    np.testing.assert_array_equal(study.loop.controller.beta, [4.0, 6.0])
+    assert study.sim.solver == "dopri5"
+    assert study.sim.adaptive is False and study.sim.dt == 1e-3
+    assert study.description == "a b = c"
 
 
 def test_override_later_wins_and_creates_tables(configs_dir):
-    config = load_config(
+    study = load_config(
         configs_dir / "arm_rise.toml",
         [
             "sim.t1=10",
@@ -416,9 +455,14 @@ def test_override_later_wins_and_creates_tables(configs_dir):
             "model.zeta=[6.0, 1.0, 1.0, 1.2, 9.81]",
         ],
     )
-    assert config.sim.t1 == 20.0
-    assert config.model is not None and config.model.zeta[0] == 6.0
-    assert config.plant.zeta[0] == 5.0
+    assert study.sim.t1 == 20.0
+    assert study.loop.model is not study.loop.plant and study.loop.model.zeta[0] == 6.0
+    assert study.loop.plant.zeta[0] == 5.0
+
+
+def test_model_defaults_to_the_plant(configs_dir):
+    loop = load_config(configs_dir / "arm_rise.toml").loop
+    assert loop.model is loop.plant
 
 
 def test_override_does_not_mutate_raw(configs_dir):
@@ -442,6 +486,41 @@ def test_nan_override_parses_to_nan():
     assert raw["a"]["d"] == math.inf
 
 
+@pytest.mark.parametrize(
+    "overrides, family, kind",
+    [
+        (["controller.kind=none"], "controller", controllers.NoRobustControl),
+        (["controller.kind='none'"], "controller", controllers.NoRobustControl),
+        (["learner.kind=none"], "learner", learning.NoLearner),
+        (
+            [
+                "controller.kind=tv_rise",
+                "controller.ks0=[200.0, 200.0]",
+                "controller.gamma1=0.96",
+                "controller.delta1=0.05",
+                "controller.alpha0=[5.0, 80.0]",
+                "controller.gamma2=1.6",
+                "controller.delta2=2.81",
+                "controller.beta=5.0",
+            ],
+            "controller",
+            controllers.TimeVaryingRISE,
+        ),
+    ],
+)
+def test_set_kind_replaces_the_table(configs_dir, overrides, family, kind):
+    """A `--set` that changes a table's kind drops the old kind's keys (`ks` would be an unknown
+    key of `none`); keys set after it fill the new table."""
+    study = load_config(configs_dir / "arm_rise.toml", overrides)
+    assert isinstance(getattr(study.loop, family), kind)
+    assert "ks" not in study.raw["controller"] or family != "controller"
+
+
+def test_set_same_kind_keeps_the_table(configs_dir):
+    study = load_config(configs_dir / "arm_rise.toml", ["controller.kind=rise"])
+    np.testing.assert_array_equal(study.loop.controller.ks, [210.0, 210.0])
+
+
 # --- extends ------------------------------------------------------------------------------
 
 
@@ -452,22 +531,22 @@ def test_extends_merges_tables_and_resolves_absolute_parent(configs_dir, tmp_pat
         "[sim]\nt1 = 5.0\n"
         "[learner]\nkc = 400.0\n"
     )
-    config = load_config(child)
+    study = load_config(child)
     base = load_config(configs_dir / "arm_rise.toml")
-    assert config.sim.t1 == 5.0 and config.learner.kc == 400.0
-    assert diff_paths(base.model_dump(), config.model_dump()) == {"sim.t1", "learner.kc"}
+    assert study.sim.t1 == 5.0 and study.loop.learner.kc == 400.0
+    assert diff_paths(base.raw, study.raw) == {"sim.t1", "learner.kc"}
 
 
 def test_extends_kind_change_replaces_table(configs_dir, tmp_path):
     (tmp_path / "base.toml").write_text((configs_dir / "arm_rise.toml").read_text())
     child = tmp_path / "child.toml"
     child.write_text('extends = "base.toml"\n[controller]\nkind = "none"\n')
-    config = load_config(child)
-    assert isinstance(config.controller, schema.NoControllerConfig)
+    assert isinstance(load_config(child).loop.controller, controllers.NoRobustControl)
     # Same kind: merged, so the parent's other keys survive.
     child.write_text('extends = "base.toml"\n[controller]\nkind = "rise"\nbeta = 7.0\n')
-    config = load_config(child)
-    assert config.controller.beta == 7.0 and config.controller.ks == [210.0, 210.0]
+    controller = load_config(child).loop.controller
+    assert controller.beta == 7.0
+    np.testing.assert_array_equal(controller.ks, [210.0, 210.0])
 
 
 def test_extends_chain_of_three(configs_dir, tmp_path):
@@ -476,74 +555,86 @@ def test_extends_chain_of_three(configs_dir, tmp_path):
         f'extends = "{(configs_dir / "arm_tv_rise_printed.toml").as_posix()}"\n'
         "[controller]\ngamma1 = 0.5\n"
     )
-    config = load_config(child)
-    assert config.controller.gamma1 == 0.5
-    assert config.controller.alpha_argument == "error"  # from the printed child
-    assert config.learner.actor_factor == 0.5
-    assert config.learner.kc == 800.0  # from arm_rise.toml
+    loop = load_config(child).loop
+    assert loop.controller.gamma1 == 0.5
+    assert loop.controller.alpha_argument == "error"  # from the printed child
+    assert loop.learner.actor_factor == 0.5
+    assert loop.learner.kc == 800.0  # from arm_rise.toml
 
 
 # --- builder ------------------------------------------------------------------------------
 
 
-def test_builder_state_weight_and_covariance(configs_dir):
-    loop = build_loop(load_config(configs_dir / "arm_rise.toml"))
-    learner = loop.learner
-    expected = np.zeros((6, 6))
-    expected[:4, :4] = ARM_Q
-    assert learner.state_weight.shape == (6, 6)
-    np.testing.assert_array_equal(learner.state_weight, expected)
-    np.testing.assert_array_equal(learner.covariance0, np.diag(ARM_COVARIANCE0))
-    np.testing.assert_array_equal(learner.control_weight, 0.25 * np.eye(2))
-    assert learner.covariance0.shape == (8, 8)
+def test_builder_weights_and_covariance(configs_dir):
+    study = load_config(configs_dir / "arm_rise.toml")
+    learner = study.loop.learner
+    np.testing.assert_array_equal(learner.Q, ARM_Q)
+    assert learner.Q_on == ("e1", "s")
+    np.testing.assert_array_equal(learner.R, 0.25 * np.eye(2))
+    # The diagonal is kept as written; the learner's initial state is the matrix.
+    np.testing.assert_array_equal(learner.covariance0, ARM_COVARIANCE0)
+    np.testing.assert_array_equal(learner.init().covariance, np.diag(ARM_COVARIANCE0))
     assert isinstance(learner.covariance_policy, learning.NoCovarianceReset)
+    assert isinstance(learner.basis, learning.ThesisArmBasis)
+    np.testing.assert_array_equal(study.metrics.ideal_weights, [2, -4, 3, 2.5, 1, 1, 1, 0.5])
 
 
 def test_builder_arrays_are_float64(configs_dir):
-    loop = build_loop(load_config(configs_dir / "arm_tv_rise.toml"))
+    loop = load_config(configs_dir / "arm_tv_rise.toml").loop
     leaves = jax.tree.leaves(eqx.filter(loop, eqx.is_array))
     assert leaves
     for leaf in leaves:
         assert isinstance(leaf, jax.Array)
         if jnp.issubdtype(leaf.dtype, jnp.inexact):
             assert leaf.dtype == jnp.float64, leaf
-    assert loop.learner.state_weight.dtype == jnp.float64
-    assert loop.learner.covariance0.dtype == jnp.float64
-    assert loop.initial_plant_state.q.dtype == jnp.float64
+    assert loop.learner.Q.dtype == jnp.float64
+    assert loop.initial.q.dtype == jnp.float64
 
 
 def test_builder_controllers(configs_dir):
-    rise = build_loop(load_config(configs_dir / "arm_rise.toml")).controller
-    np.testing.assert_array_equal(rise.beta, [5.0, 5.0])  # scalar beta broadcast per joint
+    rise = load_config(configs_dir / "arm_rise.toml").loop.controller
+    assert float(rise.beta) == 5.0  # a scalar sign gain acts on every channel
     np.testing.assert_array_equal(rise.ks, [210.0, 210.0])
-    assert float(rise.subtract_initial) == 1.0
-    tv = build_loop(load_config(configs_dir / "arm_tv_rise.toml")).controller
-    tv_printed = build_loop(load_config(configs_dir / "arm_tv_rise_printed.toml")).controller
-    assert float(tv.alpha_on_integral) == 1.0
-    assert float(tv_printed.alpha_on_integral) == 0.0
-    printed = build_loop(load_config(configs_dir / "arm_rise_printed.toml"))
+    assert rise.subtract_initial is True
+    tv = load_config(configs_dir / "arm_tv_rise.toml").loop.controller
+    tv_printed = load_config(configs_dir / "arm_tv_rise_printed.toml").loop.controller
+    assert tv.alpha_argument == "integral"
+    assert tv_printed.alpha_argument == "error"
+    printed = load_config(configs_dir / "arm_rise_printed.toml").loop
     assert float(printed.learner.actor_factor) == 0.5
     assert float(printed.error_system.a1[1, 1]) == 10.6
 
 
 def test_builder_options(configs_dir):
-    config = load_config(
+    study = load_config(
         configs_dir / "arm_rise.toml",
         [
             "learner.Q_on=['s']",
             "learner.Q=[[2.0, 0.5], [0.5, 3.0]]",
             f"learner.covariance0={np.diag(np.arange(1.0, 9.0)).tolist()}",
-            "learner.covariance_policy='reset'",
-            "learner.phi0=100",
-            "learner.phi1=1",
+            "learner.covariance_policy={kind='reset', phi0=100, phi1=1}",
         ],
     )
-    learner = build_loop(config).learner
-    expected = np.zeros((6, 6))
-    expected[2:4, 2:4] = [[2.0, 0.5], [0.5, 3.0]]
-    np.testing.assert_array_equal(learner.state_weight, expected)
+    learner = study.loop.learner
+    assert learner.Q_on == ("s",)
     np.testing.assert_array_equal(learner.covariance0, np.diag(np.arange(1.0, 9.0)))
     assert isinstance(learner.covariance_policy, learning.CovarianceReset)
+    assert float(learner.covariance_policy.phi0) == 100.0
+
+
+def test_q_on_selects_the_named_blocks_of_x(configs_dir):
+    """The learner's state cost is `X_w' Q X_w` with `X_w` the blocks `Q_on` of `X`, checked
+    against the explicit block-diagonal `Q_T = blkdiag(Q, 0)` of (3.15)."""
+    loop = load_config(configs_dir / "arm_rise.toml", ["learner.Q_on=['s', 'e1']"]).loop
+    q = np.asarray(loop.learner.Q)
+    x = np.array([0.3, -0.2, 0.5, 0.1, 0.7, -1.1])
+    order = [2, 3, 0, 1]  # s then e1
+    q_t = np.zeros((6, 6))
+    q_t[np.ix_(order, order)] = q
+    signals = loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
+    signals = eqx.tree_at(lambda s: s.state, signals, jnp.asarray(x))
+    weighted = loop.learner.weighted_state(signals)
+    np.testing.assert_allclose(weighted @ q @ weighted, x @ q_t @ x, rtol=1e-14)
 
 
 def test_no_learner_no_controller_builds(configs_dir, tmp_path):
@@ -553,6 +644,6 @@ def test_no_learner_no_controller_builds(configs_dir, tmp_path):
         '[learner]\nkind = "none"\n[controller]\nkind = "none"\n'
         '[probing]\nkind = "none"\n[disturbance]\nkind = "zero"\n'
     )
-    loop = build_loop(load_config(child))
+    loop = load_config(child).loop
     assert isinstance(loop.learner, learning.NoLearner)
     assert isinstance(loop.controller, controllers.NoRobustControl)

@@ -54,7 +54,7 @@ def test_rise_estimate_starts_at_zero_and_integrates_sign():
         derivative.rho, 211 * jnp.array([9.3, 149.0]) * s0 + 5 * jnp.sign(s0)
     )
     without = controllers.RISE(
-        ks=[210.0, 210.0], alpha=[9.3, 149.0], beta=[5.0, 5.0], subtract_initial=0.0
+        ks=[210.0, 210.0], alpha=[9.3, 149.0], beta=[5.0, 5.0], subtract_initial=False
     )
     np.testing.assert_allclose(without(0.0, s0, state)[0], 211 * s0)
 
@@ -68,7 +68,7 @@ def test_time_varying_rise_estimate_and_alpha_argument():
         rho=jnp.zeros(2), feedback_integral=jnp.array([4.0, -0.5]), feedback0=s0
     )
     _, on_integral = TV(0.0, s, state)
-    printed = controllers.TimeVaryingRISE(**{**TV.__dict__, "alpha_on_integral": 0.0})
+    printed = controllers.TimeVaryingRISE(**{**TV.__dict__, "alpha_argument": "error"})
     _, on_error = printed(0.0, s, state)
     a_int = piecewise(np.array([4.0, -0.5]), np.array([5.0, 80.0]), 1.6, 2.81)
     a_err = piecewise(np.asarray(s), np.array([5.0, 80.0]), 1.6, 2.81)
@@ -96,7 +96,7 @@ INTEGRAL = RANDOM.normal(scale=3.0, size=(16, 2))
 
 @pytest.mark.parametrize("subtract_initial", [True, False])
 def test_rise_estimate_and_rho_rate_away_from_the_initial_error(subtract_initial):
-    rise = controllers.RISE(**{**RISE.__dict__, "subtract_initial": float(subtract_initial)})
+    rise = controllers.RISE(**{**RISE.__dict__, "subtract_initial": subtract_initial})
     options = dict(
         ref.ARM_DEFAULTS, controller="rise", ks=(210.0, 240.0), subtract_initial=subtract_initial
     )
@@ -115,8 +115,8 @@ def test_time_varying_rise_estimate_away_from_the_initial_error(alpha_argument, 
     tv = controllers.TimeVaryingRISE(
         **{
             **TV.__dict__,
-            "alpha_on_integral": float(alpha_argument == "integral"),
-            "subtract_initial": float(subtract_initial),
+            "alpha_argument": "integral" if alpha_argument == "integral" else "error",
+            "subtract_initial": subtract_initial,
         }
     )
     options = dict(

@@ -88,7 +88,7 @@ def test_loop_started_at_the_ideal_weights_stays_there(name):
         _arm.loop(name),
         (ideal, ideal),
     )
-    traj = _arm.simulate(loop, 3.0, settings=_arm.settings(name), output_dt=0.5)
+    traj = _arm.simulate(loop, 3.0, **_arm.settings(name), output_dt=0.5)
     weights = traj.states.learner
     np.testing.assert_allclose(weights.critic_weights, np.broadcast_to(ideal, (7, 8)), atol=1e-8)
     np.testing.assert_allclose(weights.actor_weights, np.broadcast_to(ideal, (7, 8)), atol=1e-8)

@@ -1,8 +1,6 @@
 """Lockstep batches: the step is decided by the worst live variant's own error norm, every
 variant is as accurate as when integrated alone, and a diverged variant is contained."""
 
-import dataclasses
-
 import diffrax as dfx
 import equinox as eqx
 import jax
@@ -34,8 +32,8 @@ lockstep = eqx.filter_jit(simulate_lockstep)
 
 
 @eqx.filter_jit
-def independent(loops, t1, settings):
-    return eqx.filter_vmap(lambda loop: radp.simulate(loop, t1, settings=settings))(loops)
+def independent(loops, t1, options):
+    return eqx.filter_vmap(lambda loop: radp.simulate(loop, t1, **options))(loops)
 
 
 def _weights(traj):
@@ -46,16 +44,16 @@ def _weights(traj):
 def reference():
     """The three variants on their own steps, and the truth (Dopri8 at 1e-12)."""
     loops = _stack(_variants())
-    settings = _arm.settings("arm_rise")
-    tight = dataclasses.replace(settings, solver="dopri8", rtol=1e-12, atol=1e-12)
-    truth = _weights(independent(loops, T1, settings=tight))
-    alone = independent(loops, T1, settings=settings)
+    options = _arm.settings("arm_rise")
+    tight = _arm.solver(solver="dopri8", rtol=1e-12, atol=1e-12)
+    truth = _weights(independent(loops, T1, tight))
+    alone = independent(loops, T1, options)
     return truth, alone, np.linalg.norm(_weights(alone) - truth, axis=1)
 
 
 def test_every_variant_is_as_accurate_as_when_integrated_alone(reference):
     truth, alone, error_alone = reference
-    together = lockstep(_stack(_variants()), T1, settings=_arm.settings("arm_rise"))
+    together = lockstep(_stack(_variants()), T1, **_arm.settings("arm_rise"))
     assert bool(jnp.all(together.ok))
     error_together = np.linalg.norm(_weights(together) - truth, axis=1)
     # The common step is accepted only when every variant's local error is within tolerance,
@@ -78,7 +76,7 @@ def test_a_diverged_variant_does_not_spoil_the_others(reference):
     truth, _, error_alone = reference
     good = _variants()
     bad = eqx.tree_at(lambda l: l.learner.kc, good[0], jnp.asarray(jnp.nan))
-    with_bad = lockstep(_stack([good[0], bad, good[2]]), T1, settings=_arm.settings("arm_rise"))
+    with_bad = lockstep(_stack([good[0], bad, good[2]]), T1, **_arm.settings("arm_rise"))
     assert not np.all(np.isfinite(_weights(with_bad)[1]))
     # The diverged variant is left out of the error norm (a NaN norm would reject every step
     # until the step limit), and the others are as accurate as alone.
@@ -95,9 +93,9 @@ def test_a_variant_batched_with_dead_variants_takes_exactly_its_solo_steps(refer
     steps and moves the solution by a large fraction of its solo error."""
     _, alone, error_alone = reference
     loops = _variants()
-    dead = eqx.tree_at(lambda l: l.initial_plant_state.q, loops[0], jnp.full(2, jnp.nan))
+    dead = eqx.tree_at(lambda l: l.initial.q, loops[0], jnp.full(2, jnp.nan))
     for i, loop in enumerate(loops):
-        traj = lockstep(_stack([loop, dead, dead]), T1, settings=_arm.settings("arm_rise"))
+        traj = lockstep(_stack([loop, dead, dead]), T1, **_arm.settings("arm_rise"))
         assert bool(traj.ok[0])
         assert not np.all(np.isfinite(_weights(traj)[1]))
         assert not np.all(np.isfinite(_weights(traj)[2]))

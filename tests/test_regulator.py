@@ -1,5 +1,6 @@
 """The public API on a user's system whose optimal value function is known in closed form."""
 
+import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -27,8 +28,8 @@ W_OPTIMAL = np.array([0.5, 0.0, 1.0])
 def make_learner(**overrides):
     options = dict(
         basis=learning.QuadraticBasis(2),
-        state_weight=jnp.eye(2),
-        control_weight=jnp.eye(1),
+        Q=jnp.eye(2),
+        R=jnp.eye(1),
         kc=100.0,
         normaliser=1.0,
         ka1=1.0,
@@ -57,8 +58,8 @@ def learned():
         amplitude=[[2.0, 2.0, 2.0, 2.0]], frequency=[[1.0, 3.3, 7.1, 11.7]], t_off=80.0
     )
     loop = radp.regulator(drift, input_matrix, make_learner(), x0=[1.0, 1.0], probing=exploration)
-    settings = radp.SolverSettings(rtol=1e-8, atol=1e-8)
-    return eqx.filter_jit(radp.simulate)(loop, 100.0, settings=settings, output_dt=0.5)
+    controller = dfx.PIDController(rtol=1e-8, atol=1e-8)
+    return eqx.filter_jit(radp.simulate)(loop, 100.0, stepsize_controller=controller, output_dt=0.5)
 
 
 def test_critic_and_actor_converge_to_the_optimal_weights(learned):

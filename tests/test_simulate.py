@@ -12,7 +12,7 @@ from robust_adp._simulate import SOLVERS
 from . import _arm
 from . import scipy_reference as ref
 
-TIGHT = radp.SolverSettings(solver="tsit5", rtol=1e-10, atol=1e-10)
+TIGHT = _arm.solver(solver="tsit5", rtol=1e-10, atol=1e-10)
 
 
 @pytest.mark.parametrize(
@@ -30,7 +30,7 @@ def test_agrees_with_independent_scipy_implementation(name, options):
     """Two seconds of the full loop (the stiff start included) against solve_ivp(DOP853)."""
     t_eval = np.linspace(0.0, 2.0, 21)
     theirs = ref.arm_closed_loop(t_eval, **options)
-    traj = _arm.simulate(_arm.loop(name), 2.0, settings=TIGHT, output_dt=0.1)
+    traj = _arm.simulate(_arm.loop(name), 2.0, **TIGHT, output_dt=0.1)
     ours = traj.states
     np.testing.assert_allclose(ours.plant.q, theirs["q"], rtol=1e-6, atol=1e-7)
     # sgn(s) chatters near s = 0; both integrators resolve it to about 1e-6.
@@ -48,12 +48,13 @@ def default_and_tight(request):
     """The shipped config at its tolerances and at tolerances ten times tighter (35 s)."""
     name = request.param
     base = _arm.settings(name)
-    tighter = radp.SolverSettings(solver=base.solver, rtol=base.rtol / 10, atol=base.atol / 10)
+    sim = _arm.config(name).sim
+    tighter = _arm.solver(solver=sim.solver, rtol=sim.rtol / 10, atol=sim.atol / 10)
     t1 = _arm.config(name).sim.t1
     loop = _arm.loop(name)
     return (
-        _arm.simulate(loop, t1, settings=base, output_dt=t1),
-        _arm.simulate(loop, t1, settings=tighter, output_dt=t1),
+        _arm.simulate(loop, t1, **base, output_dt=t1),
+        _arm.simulate(loop, t1, **tighter, output_dt=t1),
     )
 
 
@@ -73,12 +74,12 @@ def test_default_tolerances_are_converged(default_and_tight):
 def test_fixed_step_rk4_converges_only_below_the_stability_limit():
     """README, Numerics: RK4 at 1 ms gets the learned weights wrong; at 0.125 ms it agrees."""
     loop = _arm.loop("arm_rise")
-    reference = _arm.simulate(loop, 35.0, settings=_arm.settings("arm_rise"), output_dt=35.0)
+    reference = _arm.simulate(loop, 35.0, **_arm.settings("arm_rise"), output_dt=35.0)
     w_ref = reference.final_state.learner.critic_weights
     errors = {}
     for dt in (1e-3, 1.25e-4):
-        settings = radp.SolverSettings(solver="rk4", adaptive=False, dt=dt)
-        traj = _arm.simulate(loop, 35.0, settings=settings, output_dt=35.0)
+        settings = _arm.solver(solver="rk4", adaptive=False, dt=dt)
+        traj = _arm.simulate(loop, 35.0, **settings, output_dt=35.0)
         errors[dt] = float(jnp.max(jnp.abs(traj.final_state.learner.critic_weights - w_ref)))
     assert errors[1.25e-4] < 1e-3
     assert errors[1e-3] > 10 * errors[1.25e-4]
@@ -97,8 +98,8 @@ def test_whole_35_s_arm_run_agrees_with_the_independent_implementation():
     minute of SciPy.)"""
     t_eval = np.arange(0.0, 35.0 + 1e-3 / 2, 1e-3)
     theirs = ref.arm_closed_loop(t_eval, rtol=1e-8, atol=1e-8)
-    settings = radp.SolverSettings(solver="tsit5", rtol=1e-9, atol=1e-9)
-    traj = _arm.simulate(_arm.loop("arm_rise"), 35.0, settings=settings, output_dt=1.0)
+    settings = _arm.solver(solver="tsit5", rtol=1e-9, atol=1e-9)
+    traj = _arm.simulate(_arm.loop("arm_rise"), 35.0, **settings, output_dt=1.0)
     assert bool(traj.ok)
     every_second = slice(None, None, 1000)
     ours = traj.states
@@ -119,11 +120,11 @@ def test_vmap_over_gains_equals_single_runs():
     loops = [_arm.loop("arm_rise", f"controller.ks=[{k}, {k}]") for k in (150.0, 210.0, 260.0)]
     batched = jax.tree.map(lambda *xs: jnp.stack(xs), *loops)
     run = eqx.filter_jit(
-        eqx.filter_vmap(lambda l: radp.simulate(l, 1.0, settings=_arm.settings("arm_rise")))
+        eqx.filter_vmap(lambda l: radp.simulate(l, 1.0, **_arm.settings("arm_rise")))
     )
     out = run(batched)
     for i, loop in enumerate(loops):
-        single = _arm.simulate(loop, 1.0, settings=_arm.settings("arm_rise"))
+        single = _arm.simulate(loop, 1.0, **_arm.settings("arm_rise"))
         np.testing.assert_allclose(
             out.final_state.learner.critic_weights[i],
             single.final_state.learner.critic_weights,
@@ -136,13 +137,11 @@ def test_a_diverging_variant_is_reported_not_raised():
     loop = _arm.loop("arm_rise")
     bad = eqx.tree_at(lambda l: l.learner.kc, loop, jnp.asarray(jnp.nan))
     batched = jax.tree.map(lambda a, b: jnp.stack([a, b]), loop, bad)
-    settings = radp.SolverSettings(rtol=1e-7, atol=1e-7, max_steps=20_000)
-    out = eqx.filter_jit(eqx.filter_vmap(lambda l: radp.simulate(l, 0.5, settings=settings)))(
-        batched
-    )
+    settings = _arm.solver(rtol=1e-7, atol=1e-7, max_steps=20_000)
+    out = eqx.filter_jit(eqx.filter_vmap(lambda l: radp.simulate(l, 0.5, **settings)))(batched)
     assert bool(out.ok[0])
     assert not bool(out.ok[1])
-    single = _arm.simulate(loop, 0.5, settings=settings)
+    single = _arm.simulate(loop, 0.5, **settings)
     np.testing.assert_allclose(
         out.final_state.learner.critic_weights[0],
         single.final_state.learner.critic_weights,
@@ -151,8 +150,8 @@ def test_a_diverging_variant_is_reported_not_raised():
 
 
 def test_second_call_with_new_values_does_not_recompile():
-    settings = radp.SolverSettings(rtol=1e-6, atol=1e-6)
-    run = eqx.filter_jit(lambda l: radp.simulate(l, 0.2, settings=settings))
+    settings = _arm.solver(rtol=1e-6, atol=1e-6)
+    run = eqx.filter_jit(lambda l: radp.simulate(l, 0.2, **settings))
     run(_arm.loop("arm_rise"))
     size = run._cached._cache_size()
     run(_arm.loop("arm_rise", "controller.beta=7.0", "initial.q=[0.1, 0.2]"))
@@ -168,11 +167,11 @@ def _reset_loop(phi1: float):
 def test_covariance_reset_fires_where_the_smallest_eigenvalue_crosses_phi1():
     """The first reset time equals the crossing time of the loop without resets."""
     phi1 = 0.5
-    settings = radp.SolverSettings(rtol=1e-9, atol=1e-9)
-    with_reset = _arm.simulate(_reset_loop(phi1), 0.2, settings=settings, output_dt=0.001)
+    settings = _arm.solver(rtol=1e-9, atol=1e-9)
+    with_reset = _arm.simulate(_reset_loop(phi1), 0.2, **settings, output_dt=0.001)
     assert int(with_reset.num_events) >= 2
     t_first = float(with_reset.event_times[0])
-    plain = _arm.simulate(_arm.loop("arm_rise"), 0.002, settings=settings, output_dt=1e-6)
+    plain = _arm.simulate(_arm.loop("arm_rise"), 0.002, **settings, output_dt=1e-6)
     assert t_first < 0.002
     smallest = jnp.linalg.eigvalsh(plain.states.learner.covariance)[:, 0]
     k = int(jnp.argmax(smallest < phi1))
@@ -202,22 +201,20 @@ def test_covariance_reset_fires_where_the_smallest_eigenvalue_crosses_phi1():
 
 def test_running_out_of_events_before_t1_is_reported():
     """A run that needs more resets than `max_events` stops short of t1 and says so."""
-    settings = radp.SolverSettings(rtol=1e-8, atol=1e-8, max_events=1)
-    traj = _arm.simulate(_reset_loop(0.5), 0.05, settings=settings, output_dt=0.05)
+    settings = _arm.solver(rtol=1e-8, atol=1e-8, max_events=1)
+    traj = _arm.simulate(_reset_loop(0.5), 0.05, **settings, output_dt=0.05)
     assert int(traj.num_events) == 1
     assert not bool(traj.ok)
     assert traj.result == dfx.RESULTS.max_steps_reached
 
 
 def test_covariance_reset_under_vmap_matches_single_runs():
-    settings = radp.SolverSettings(rtol=1e-8, atol=1e-8)
+    settings = _arm.solver(rtol=1e-8, atol=1e-8)
     loops = [_reset_loop(p) for p in (0.5, 2.0)]
     batched = jax.tree.map(lambda *xs: jnp.stack(xs), *loops)
-    out = eqx.filter_jit(eqx.filter_vmap(lambda l: radp.simulate(l, 0.1, settings=settings)))(
-        batched
-    )
+    out = eqx.filter_jit(eqx.filter_vmap(lambda l: radp.simulate(l, 0.1, **settings)))(batched)
     for i, loop in enumerate(loops):
-        single = _arm.simulate(loop, 0.1, settings=settings)
+        single = _arm.simulate(loop, 0.1, **settings)
         assert int(out.num_events[i]) == int(single.num_events)
         np.testing.assert_allclose(out.event_times[i], single.event_times, rtol=1e-9)
         np.testing.assert_allclose(
@@ -228,7 +225,7 @@ def test_covariance_reset_under_vmap_matches_single_runs():
 
 
 def test_metric_grid_is_exact_and_includes_both_ends():
-    traj = _arm.simulate(_arm.loop("arm_rise"), 0.5, settings=_arm.settings("arm_rise"))
+    traj = _arm.simulate(_arm.loop("arm_rise"), 0.5, **_arm.settings("arm_rise"))
     np.testing.assert_allclose(traj.sample_ts, np.arange(501) * 1e-3, atol=1e-15)
     assert traj.result == dfx.RESULTS.successful
 
@@ -249,7 +246,7 @@ def test_unrolled_tsit5_takes_the_same_steps_as_diffrax_tsit5():
     for a, b in zip(jax.tree.leaves(steps[0]), jax.tree.leaves(steps[1]), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     runs = [
-        _arm.simulate(loop, 0.5, settings=radp.SolverSettings(solver=name, rtol=tol, atol=tol))
+        _arm.simulate(loop, 0.5, **_arm.solver(solver=name, rtol=tol, atol=tol))
         for name, tol in (("tsit5_unrolled", 1e-8), ("tsit5", 1e-8), ("tsit5", 1e-12))
     ]
     assert int(runs[0].num_steps) == int(runs[1].num_steps)

@@ -1,4 +1,5 @@
-"""Sweeps: batched equals single runs, sharding, failure isolation, resume, spec errors."""
+"""Sweeps: batched equals single runs, sensitivities, sharding, failure isolation, resume,
+spec errors."""
 
 import dataclasses
 import json
@@ -21,10 +22,19 @@ from click.testing import CliRunner
 
 import robust_adp as radp
 from robust_adp import metrics
+from robust_adp._axes import apply, variants
 from robust_adp.cli import main
-from robust_adp.config import build_loop, build_settings, load_config
-from robust_adp.sweep import SpecError, expand, read_spec, run_sweep
-from robust_adp.sweep._engine import STATUS, _status_code, paired_comparison
+from robust_adp.config import SimulationSettings, load_config
+from robust_adp.sweep import (
+    STATUS,
+    SpecError,
+    expand,
+    paired_comparison,
+    read_spec,
+    run_sweep,
+    spec_axes,
+)
+from robust_adp.sweep._sweep import _status_code
 
 from .conftest import CONFIGS, ROOT
 
@@ -67,15 +77,11 @@ def test_sweep_equals_a_loop_of_single_runs(grid_sweep):
     simulate = eqx.filter_jit(radp.simulate)
     for i in range(6):
         ks, beta = float(data["controller.ks"][i]), float(data["controller.beta"][i])
-        config = load_config(
+        study = load_config(
             ARM, ["sim.t1=0.3", f"controller.ks=[{ks}, {ks}]", f"controller.beta={beta}"]
         )
-        traj = simulate(
-            build_loop(config),
-            0.3,
-            settings=build_settings(config.sim).without_reverse_mode(),
-            output_dt=0.3,
-        )
+        options = study.sim.without_reverse_mode().simulate_options()
+        traj = simulate(study.loop, 0.3, **(options | {"output_dt": 0.3}))
         # The sweep integrates its variants in lockstep (common steps), a single run on its
         # own steps: both are within tolerance of the truth (tests/test_lockstep.py), and the
         # ill-conditioned learning turns the different step sequences into ~1e-4 relative
@@ -97,7 +103,8 @@ def test_grid_coordinates_are_the_product_of_the_axes(grid_sweep):
 
 def test_expand_orders_zip_groups_by_first_appearance_with_every_grid_endpoint(tmp_path):
     """Zip groups are one factor each, placed where their first member stands (here ks and
-    beta around alpha), a one-member group included; linspace and logspace end at stop."""
+    beta around alpha), a one-member group included; linspace and logspace end at stop; a
+    row sets exactly its leaves."""
     spec = write_spec(
         tmp_path,
         f"""
@@ -120,18 +127,21 @@ def test_expand_orders_zip_groups_by_first_appearance_with_every_grid_endpoint(t
         zip = "h"
         """,
     )
-    variants = expand(*read_spec(spec))
-    names = ["controller.ks.0", "controller.alpha.0", "controller.beta", "learner.kc"]
-    got = [tuple(v.values[n] for n in names) for v in variants]
+    spec, studies = read_spec(spec)
+    table = expand(spec, studies)["base"]
+    names, paths, _ = variants(studies["base"].loop, spec_axes(spec))
+    assert names == ["controller.ks.0", "controller.beta", "controller.alpha.0", "learner.kc"]
     expected = [
-        (ks, alpha, beta, kc)
+        (ks, beta, alpha, kc)
         for ks, beta in ((100.0, 1.0), (150.0, 2.0), (200.0, 3.0))
         for alpha in (1.0, 10.0, 100.0)
         for kc in (800.0, 400.0)
     ]
-    np.testing.assert_allclose(np.array(got), np.array(expected), rtol=1e-15)
-    assert variants[5].raw["controller"]["ks"] == [100.0, 210.0]
-    assert variants[5].raw["learner"]["kc"] == 400.0
+    np.testing.assert_allclose(table, np.array(expected), rtol=1e-15)
+    loop = apply(studies["base"].loop, paths, table[5])
+    np.testing.assert_array_equal(loop.controller.ks, [100.0, 210.0])
+    np.testing.assert_array_equal(loop.controller.alpha, [100.0, 149.0])
+    assert float(loop.learner.kc) == 400.0 and float(loop.controller.beta) == 1.0
 
 
 @pytest.mark.parametrize(
@@ -293,7 +303,7 @@ def test_shards_merge_into_the_whole(tmp_path, grid_sweep):
 
 
 def test_monte_carlo_is_seeded_and_percent_stays_in_range(tmp_path):
-    spec = write_spec(
+    path = write_spec(
         tmp_path,
         f"""
         name = "mc"
@@ -309,18 +319,22 @@ def test_monte_carlo_is_seeded_and_percent_stays_in_range(tmp_path):
         normal = [0.5, 0.1]
         """,
     )
-    first = expand(*read_spec(spec))
-    second = expand(*read_spec(spec))
-    zeta = np.array([v.values["plant.zeta.0"] for v in first])
+    spec, studies = read_spec(path)
+    first, second = (expand(*read_spec(path))["base"] for _ in range(2))
+    zeta = first[:, 0]
     assert zeta.min() >= 4.5 and zeta.max() <= 5.5 and zeta.std() > 0.2
-    assert [v.values for v in first] == [v.values for v in second]
-    assert first[7].raw["plant"]["zeta"][0] == zeta[7]
+    np.testing.assert_array_equal(first, second)
+    _, paths, _ = variants(studies["base"].loop, spec_axes(spec))
+    loop = apply(studies["base"].loop, paths, first[7])
+    assert float(loop.plant.zeta[0]) == zeta[7] and float(loop.initial.q[0]) == first[7, 1]
+    np.testing.assert_array_equal(loop.plant.zeta[1:], studies["base"].loop.plant.zeta[1:])
 
 
 @pytest.mark.parametrize(
     "body, words",
     [
-        ('[[axis]]\npath = "controller.nope"\nvalues = [1.0]', "controller.nope"),
+        ('[[axis]]\npath = "controller.nope"\nvalues = [1.0]', "axis controller.nope: RISE has no"),
+        ('[[axis]]\npath = "controller.ks0"\nname = "ks0"\nvalues = [1.0]', "axis ks0: controller"),
         ('[[axis]]\npath = "controller.ks"\nvalues = []', "values is empty"),
         ('[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, 0]', "positive count"),
         ('[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, -3]', "positive count"),
@@ -328,13 +342,18 @@ def test_monte_carlo_is_seeded_and_percent_stays_in_range(tmp_path):
             '[[axis]]\npath = "controller.ks"\nvalues = [1.0]\nlinspace = [1.0, 2.0, 3]',
             "exactly one",
         ),
-        ('[[axis]]\npath = "learner.Q"\nvalues = [1.0]', "matrix"),
-        ('[[axis]]\npath = "controller.kind"\nvalues = [1.0]', "not a numeric"),
+        ('[[axis]]\npath = "controller"\nvalues = [1.0]', "not a numeric leaf"),
+        ('[[axis]]\npath = "controller.subtract_initial"\nvalues = [1.0]', "static field"),
+        ('[[axis]]\npath = "controller.ks.2"\nvalues = [1.0]', "out of range"),
         ('[[axis]]\npath = "sim.t1"\nvalues = [1.0]', "separate sweeps"),
         (
             '[[axis]]\npath = "controller.ks"\nvalues = [1.0, 2.0]\nzip = "g"\n'
             '[[axis]]\npath = "controller.beta"\nvalues = [1.0]\nzip = "g"',
-            "different lengths",
+            "equal lengths",
+        ),
+        (
+            '[monte_carlo]\nsamples = 2\n[[monte_carlo.param]]\npath = "plant.zeta"\npercent = 5.0',
+            "percent needs a scalar leaf",
         ),
         ('bogus = 1\n[[axis]]\npath = "controller.ks"\nvalues = [1.0]', "unknown key"),
         ("", "at least one"),
@@ -353,6 +372,7 @@ def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
     result = CliRunner().invoke(main, ["sweep", str(spec), "--out", str(tmp_path / "out")])
     assert result.exit_code == 2
     assert result.output.strip().startswith("error:") and len(result.output.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
     if words not in ("unknown key", "values is empty"):
         return  # a real process (exit status, no traceback) for two of them: seconds each
     command, env = _cli("sweep", str(spec), "--out", str(tmp_path / "out"))
@@ -385,11 +405,11 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
     assert int(data["num_events"][1]) >= 1
     simulate = eqx.filter_jit(radp.simulate)
     for i, kc in enumerate((0.5, 1.0, 2.0)):
-        config = load_config(vessel, ["sim.t1=6.0", f"learner.kc={kc}"])
-        settings = build_settings(config.sim).without_reverse_mode()
+        study = load_config(vessel, ["sim.t1=6.0", f"learner.kc={kc}"])
+        sim = study.sim.without_reverse_mode()
         traj, tight = (
-            simulate(build_loop(config), 6.0, settings=s, output_dt=6.0)
-            for s in (settings, dataclasses.replace(settings, rtol=1e-11, atol=1e-11))
+            simulate(study.loop, 6.0, **(s.simulate_options() | {"output_dt": 6.0}))
+            for s in (sim, dataclasses.replace(sim, rtol=1e-11, atol=1e-11))
         )
         assert int(data["num_events"][i]) == int(traj.num_events)
         # The vmapped code rounds differently from the single run's, which flips borderline
@@ -404,41 +424,94 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
         assert gap <= own_error
 
 
-def test_sensitivities_agree_with_central_finite_differences(tmp_path):
-    """Forward-mode d(metric)/d(parameter) against central differences of single runs."""
-    common = ["sim.t1=0.2", "controller.sign_width=0.05"]
-    spec = write_spec(
-        tmp_path,
-        f"""
-        name = "sens"
-        base = "{ARM}"
-        set = {common + ["sim.rtol=1e-10", "sim.atol=1e-10"]}
-        chunk_size = 2
-        [output]
-        sensitivities = true
-        [[axis]]
-        path = "controller.beta"
-        values = [3.0]
-        [[axis]]
-        path = "controller.ks"
-        values = [210.0]
-        """.replace("'", '"'),
-    )
-    data = run_sweep(spec, tmp_path / "out", echo=lambda m: None)
-    assert list(data["parameter"].values) == ["controller.beta", "controller.ks"]
-    simulate = eqx.filter_jit(radp.simulate)
-    tight = common + ["sim.rtol=1e-12", "sim.atol=1e-12"]
+# A loop built in Python (no config): RISE on the arm, no learner, a smooth sign so that the
+# metrics are differentiable; one second of it.
+SIM = SimulationSettings(t1=1.0, rtol=1e-7, atol=1e-7, sample_dt=1e-3, output_dt=1e-2)
+TIGHT = dataclasses.replace(SIM, rtol=1e-10, atol=1e-10)
 
-    def run(beta, ks):
-        config = load_config(
-            ARM, tight + [f"controller.beta={beta}", f"controller.ks=[{ks}, {ks}]"]
-        )
-        traj = simulate(build_loop(config), 0.2, settings=build_settings(config.sim), output_dt=0.2)
+
+@pytest.fixture(scope="module")
+def rise_arm():
+    return radp.ClosedLoop(
+        plant=radp.plants.TwoLinkArm(zeta=[5.0, 1.0, 1.0, 1.2, 9.81]),
+        reference=radp.references.LinearExosystem(
+            generator=[[0.0, 1.0], [-1.0, 0.0]], offset=[0.0, 0.0], initial=[0.0, 3.0]
+        ),
+        error_system=radp.error_systems.SlidingVariableErrorSystem(a1=[[15.6, 10.6], [10.6, 10.4]]),
+        initial=radp.plants.MechanicalState(q=jnp.array([0.5, 0.0]), dq=jnp.array([0.9, 0.8])),
+        disturbance=radp.disturbances.SinusoidalDisturbance(
+            amplitude=[50.0, 50.0], frequency=[1.0, 1.0], phase=[0.0, np.pi / 2]
+        ),
+        controller=radp.controllers.RISE(ks=[210.0, 210.0], alpha=[9.3, 149.0], beta=5.0),
+        learner=radp.learning.NoLearner(),
+    )
+
+
+@pytest.fixture(scope="module")
+def single_run():
+    """The metrics of one variant run alone, at `SIM` or at `TIGHT` (one compile each)."""
+    simulate = eqx.filter_jit(radp.simulate)
+
+    def run(loop, sim):
+        traj = simulate(loop, sim.t1, **(sim.simulate_options() | {"output_dt": sim.t1}))
         return np.array([metrics.rmse(traj.tracking_error), metrics.energy(traj.plant_input)])
 
-    fd_beta = (run(3.0 + 1e-3, 210.0) - run(3.0 - 1e-3, 210.0)) / 2e-3
-    fd_ks = (run(3.0, 210.01) - run(3.0, 209.99)) / 0.02
-    for k, fd in enumerate((fd_beta, fd_ks)):
+    return run
+
+
+def test_python_sweep_equals_single_runs_within_the_solver_error(rise_arm, single_run):
+    """A grid times Monte Carlo draws over a loop built in Python, in lockstep on two devices:
+    every variant's metrics are those of its single run, to within that run's own error
+    against rtol 1e-10; a variant with a negative gain is `invalid`, its batch unaffected."""
+    axes = [
+        radp.Grid("controller.ks", [-5.0, 150.0, 260.0]),
+        radp.MonteCarlo(2, [radp.Uniform("initial.q.0", 0.2, 0.8)], seed=1),
+    ]
+    data = radp.sweep(rise_arm, axes, sim=SIM)
+    assert data.sizes["variant"] == 6
+    assert list(data["status"].values) == ["invalid"] * 2 + ["ok"] * 4
+    assert data["invalid_reason"].values[0].startswith("controller.ks: must be positive")
+    assert np.all(np.isnan(data["rmse"].values[:2]))
+    _, paths, values = variants(rise_arm, axes)
+    np.testing.assert_array_equal(values[:, 0], data["controller.ks"])
+    np.testing.assert_array_equal(values[:, 1], data["initial.q.0"])
+    got = np.stack([data["rmse"].values, data["energy"].values], axis=1)[2:]
+    single, tight = (
+        np.array([single_run(apply(rise_arm, paths, row), sim) for row in values[2:]])
+        for sim in (SIM, TIGHT)
+    )
+    own_error = np.max(np.abs(single - tight) / np.abs(tight), axis=0)
+    gap = np.max(np.abs(got - single) / np.abs(single), axis=0)
+    # Lockstep's common steps differ from each run's own: agreement is at the level of the
+    # solver's error, not of rounding. The variants differ by far more (a variant landing in
+    # the wrong place would fail).
+    assert np.all(gap <= 10 * own_error), (gap, own_error)
+    spread = np.min(np.abs(np.diff(np.sort(single, axis=0), axis=0)) / np.abs(single[1:]), axis=0)
+    assert np.all(spread > 100 * (gap + 10 * own_error)), spread
+
+
+def test_sensitivities_of_nonlinear_leaves_agree_with_central_differences(rise_arm, single_run):
+    """d(metric)/d(value) by forward mode through `LeafPath.set`, for leaves entering the loop
+    nonlinearly: the width of the smooth sign (`tanh(s / width)`) and an inertia parameter of
+    the true plant (through `M^-1`), against central differences of single runs."""
+    axes = [
+        radp.Grid("controller.sign_width", [0.05]),
+        radp.Grid("plant.zeta.0", [5.0]),
+    ]
+    data = radp.sweep(rise_arm, axes, sim=TIGHT, sensitivities=True)
+    assert list(data["parameter"].values) == ["controller.sign_width", "plant.zeta.0"]
+    _, paths, _ = variants(rise_arm, axes)
+
+    def run(width, zeta0):
+        return single_run(apply(rise_arm, paths, np.array([width, zeta0])), TIGHT)
+
+    fd_width = (run(0.05 + 1e-4, 5.0) - run(0.05 - 1e-4, 5.0)) / 2e-4
+    fd_zeta = (run(0.05, 5.0 + 1e-3) - run(0.05, 5.0 - 1e-3)) / 2e-3
+    # Measured: agreement to 4e-7 (width) and 1e-7 (zeta.0) relative.
+    for k, fd in enumerate((fd_width, fd_zeta)):
         ad = np.array([data["d_rmse"][0, k], data["d_energy"][0, k]])
-        np.testing.assert_allclose(ad, fd, rtol=1e-4)
-    assert abs(float(data["d_rmse"][0, 0])) > 0 and abs(float(data["d_energy"][0, 1])) > 1.0
+        np.testing.assert_allclose(ad, fd, rtol=1e-5)
+    # The width moves the metrics little (elasticity ~2e-6, far above the differences' noise),
+    # the inertia a lot (3e-2 for the energy).
+    base = run(0.05, 5.0)
+    assert np.all(fd_width != 0) and np.all(np.abs(fd_zeta) * 5.0 > 1e-3 * np.abs(base))

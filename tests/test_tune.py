@@ -16,161 +16,39 @@ from click.testing import CliRunner
 
 import robust_adp as radp
 from robust_adp import learning
+from robust_adp._axes import Grid
+from robust_adp._leaf_path import leaf_path
 from robust_adp.cli import main
-from robust_adp.config import load_config
-from robust_adp.sweep import SpecError
-from robust_adp.tune import ConfigRollout, Parameter, TuneError, read_tune_spec, tune
+from robust_adp.config import MetricSettings, SimulationSettings, load_config
+from robust_adp.tune import (
+    TERMS,
+    MetricObjective,
+    TuneError,
+    TuneParameter,
+    make_optimizer,
+    metric_terms,
+    minimise,
+    read_tune_spec,
+    tune,
+)
+from robust_adp.tune._tune import Rollout
 
 from .conftest import CONFIGS
 
 FORWARD = dfx.ForwardMode()
-REVERSE = dfx.RecursiveCheckpointAdjoint()
-
-SMOOTH_ARM = """
-name = "grad_check"
-base = "{base}"
-set = [{set}]
-sign_width = 0.05
-[objective]
-rmse = 1.0
-energy = 1.0
-critic_weight_error = 0.5
-[[param]]
-path = "error_system.a1.0.0"
-name = "a1_11"
-[[param]]
-path = "controller.ks"
-name = "ks"
-[[param]]
-path = "controller.beta"
-name = "beta"
-[[param]]
-path = "controller.alpha.1"
-name = "alpha_2"
-"""
-
-TIGHT = '"sim.rtol=1e-12", "sim.atol=1e-12"'
-# Covariance resetting with phi1 close to lam(0): several resets in the first 50 ms.
-RESETS = '"learner.covariance_policy=\'reset\'", "learner.phi0=300.0", "learner.phi1=0.5"'
 
 
-def _spec(tmp_path, text, name="spec.toml", **fields):
-    path = tmp_path / name
-    path.write_text(text.format(base=(CONFIGS / "arm_rise.toml").as_posix(), **fields))
-    return path
+# --- Known optima and gradients through whole rollouts ---------------------------------------
 
 
-def _rollout(tmp_path, overrides):
-    spec, base = read_tune_spec(_spec(tmp_path, SMOOTH_ARM, set=overrides))
-    return ConfigRollout(spec, base)
-
-
-def _gradient_check(rollout, rtol, modes=("reverse", "forward")):
-    names = rollout.names
-    x0 = jnp.array([rollout.initial[n] for n in names])
-
-    def loss(x, adjoint):
-        return rollout({n: x[i] for i, n in enumerate(names)}, adjoint)
-
-    plain = jax.jit(lambda x: loss(x, FORWARD))
-    central = []
-    for i in range(len(names)):
-        h = 1e-4 * abs(float(x0[i]))
-        step = jnp.zeros_like(x0).at[i].set(h)
-        central.append((float(plain(x0 + step)) - float(plain(x0 - step))) / (2 * h))
-    central = np.array(central)
-    assert np.all(np.abs(central) > 0), "every gain must matter, or the check is empty"
-    if "reverse" in modes:
-        reverse = jax.jit(jax.grad(lambda x: loss(x, REVERSE)))(x0)
-        np.testing.assert_allclose(reverse, central, rtol=rtol)
-    if "forward" in modes:
-        forward = jax.jit(jax.jacfwd(lambda x: loss(x, FORWARD)))(x0)
-        np.testing.assert_allclose(forward, central, rtol=rtol)
-
-
-def test_gradients_agree_with_central_finite_differences(tmp_path):
-    rollout = _rollout(tmp_path, f'"sim.t1=0.2", {TIGHT}')
-    assert not rollout.has_events
-    _gradient_check(rollout, rtol=1e-4)
-
-
-@pytest.mark.slow
-def test_gradients_through_covariance_resets_agree_with_finite_differences(tmp_path):
-    """Reverse mode goes through the checkpointed loop of solves between events; the event
-    times move with the gains and are differentiated through the root finder."""
-    rollout = _rollout(tmp_path, f'"sim.t1=0.05", {TIGHT}, {RESETS}')
-    assert rollout.has_events
-    traj = radp.simulate(
-        radp.config.build_loop(rollout.config),
-        0.05,
-        settings=radp.config.build_settings(rollout.config.sim),
-    )
-    assert int(traj.num_events) >= 2
-    # Forward mode through events is the plain `lax` loop, as without events.
-    _gradient_check(rollout, rtol=1e-4, modes=("reverse",))
-
-
-def test_reverse_gradient_survives_a_rejected_trial_step_that_overflowed():
-    """The TV-RISE arm at ks0 = 900, alpha0 = (2.7, 400), beta = 2.4: the first trial step
-    overflows (|s| ~ 1e43, the critic's lam' is nan) and is rejected. Reverse mode pulled its
-    zero cotangent back through the overflowed stages (0 * inf) and through the step times
-    into `probing.t_off` (the jump that clips the steps), so the gradient with respect to
-    every leaf was NaN while the loss was finite."""
-    config = load_config(
-        CONFIGS / "arm_tv_rise.toml",
-        [
-            "controller.sign_width=0.05",
-            "controller.ks0=[900.0, 900.0]",
-            "controller.alpha0=[2.7, 400.0]",
-            "controller.beta=2.4",
-            "sim.t1=0.01",
-            "sim.output_dt=0.01",
-        ],
-    )
-    dynamic, static = eqx.partition(radp.config.build_loop(config), eqx.is_inexact_array)
-    settings = radp.config.build_settings(config.sim)
-
-    def energy(dynamic):
-        loop = eqx.combine(dynamic, static)
-        traj = radp.simulate(loop, 0.01, settings=settings, output_dt=0.01, adjoint=REVERSE)
-        return radp.metrics.energy(traj.plant_input), traj.num_rejected_steps
-
-    (value, rejected), grad = jax.jit(jax.value_and_grad(energy, has_aux=True))(dynamic)
-    assert np.isfinite(value) and rejected > 0
-    for path, leaf in jax.tree_util.tree_leaves_with_path(grad):
-        assert np.all(np.isfinite(leaf)), jax.tree_util.keystr(path)
-
-
-@pytest.mark.slow
-@pytest.mark.ci
-def test_unrolled_tsit5_reverse_gradients_equal_diffrax_tsit5s(tmp_path):
-    """Reverse mode recomputes every step on the backward pass and redoes accept/reject from
-    the recomputation. With its stages inline the unrolled Tsit5 was recompiled there with
-    other rounding, flipped borderline steps at these tolerances and gave gradients off by
-    1e-4 to 5e-4; with the stages in a checkpointed loop the two solvers' reverse gradients
-    agree to rounding (the steps are the same; measured 1e-11). Two reverse-mode compiles
-    (2.5 min), so in the CI selection."""
-    gradients = []
-    for solver in ("tsit5", "tsit5_unrolled"):
-        rollout = _rollout(tmp_path, f'"sim.t1=0.2", {TIGHT}, "sim.solver=\'{solver}\'"')
-        names = rollout.names
-        x0 = jnp.array([rollout.initial[n] for n in names])
-
-        def loss(x, rollout=rollout, names=names):
-            return rollout({n: x[i] for i, n in enumerate(names)}, REVERSE)
-
-        gradients.append(np.asarray(jax.jit(jax.grad(loss))(x0)))
-    np.testing.assert_allclose(gradients[1], gradients[0], rtol=1e-8)
-
-
-def _linear_regulator(a=1.0, b=1.0, q=1.0, r=1.0, x0=1.0):
-    """x' = a x + b u with the actor frozen (no learning): u = -2 b Wa x / r, a linear
-    feedback whose cost c * int(q x^2 + r u^2) is minimal at the LQR gain."""
+def _regulator(x0=1.0):
+    """x' = x + u with the actor frozen (ka1 = ka2 = 0; the critic learns but does not act):
+    u = -R^-1 b dpsi' Wa = -2 Wa x / R, a linear feedback u = -K x with K = 2 Wa / R."""
     learner = learning.ActorCritic(
         basis=learning.QuadraticBasis(1),
-        state_weight=jnp.array([[q]]),
-        control_weight=jnp.array([[r]]),
-        kc=0.0,
+        Q=jnp.eye(1),
+        R=jnp.eye(1),
+        kc=1.0,
         normaliser=1.0,
         ka1=0.0,
         ka2=0.0,
@@ -180,42 +58,259 @@ def _linear_regulator(a=1.0, b=1.0, q=1.0, r=1.0, x0=1.0):
         actor_weights0=jnp.ones(1),
         covariance0=jnp.eye(1),
     )
-    return radp.regulator(lambda x: a * x, lambda x: jnp.array([[b]]), learner, x0=[x0])
+    return radp.regulator(lambda x: x, lambda x: jnp.ones((1, 1)), learner, x0=[x0])
 
 
-def _quadratic_cost(loop, t1, q=1.0, r=1.0):
-    settings = radp.SolverSettings(rtol=1e-10, atol=1e-10)
-
-    def loss(values, adjoint):
-        tuned = eqx.tree_at(lambda l: l.learner.actor_weights0, loop, values["w"][None])
-        traj = radp.simulate(tuned, t1, settings=settings, output_dt=t1, adjoint=adjoint)
-        running = q * traj.tracking_error[:, 0] ** 2 + r * traj.plant_input[:, 0] ** 2
-        return jnp.trapezoid(running, traj.sample_ts)
-
-    return loss
+def _quadratic_cost(traj):
+    """int_0^T (x^2 + u^2) dt, the user's cost (its weights are not the learner's R)."""
+    running = traj.tracking_error[:, 0] ** 2 + traj.plant_input[:, 0] ** 2
+    return jnp.trapezoid(running, traj.sample_ts)
 
 
-# Reverse-mode gradients are checked against finite differences above; the closed-form
-# optimum in reverse mode too is a slow test.
-@pytest.mark.parametrize("gradient", [pytest.param("reverse", marks=pytest.mark.slow), "forward"])
-def test_tuning_converges_to_the_lqr_gain(gradient):
-    # a = b = q = r = 1: P = 1 + sqrt(2) solves 2aP - P^2 b^2 / r + q = 0, K* = b P / r,
-    # so Wa* = K* r / (2 b) = P / 2 and the cost from x0 = 1 is P.
+@pytest.fixture(scope="module")
+def regulator_loop():
+    return _regulator()
+
+
+REGULATOR_SIM = SimulationSettings(t1=10.0, rtol=1e-10, atol=1e-10, output_dt=10.0)
+
+
+@pytest.mark.parametrize("gradient", ["forward", "reverse"])
+def test_tune_recovers_the_lqr_gain_through_an_inverted_matrix_gain(regulator_loop, gradient):
+    # a = b = q = r = 1: P = 1 + sqrt(2) solves 2aP - P^2 b^2 / r + q = 0 and K* = b P / r;
+    # the cost from x0 = 1 is P (e^{-2 sqrt 2 T} of it is cut off at T = 10). The tuned leaf is
+    # the learner's R, which enters as R^-1: K = 2 / R, so R* = 2 / K* = 2 (sqrt 2 - 1), and
+    # through the log parameter K = 2 exp(-theta).
     riccati = 1 + math.sqrt(2)
-    loss = _quadratic_cost(_linear_regulator(), t1=20.0)
     result = tune(
-        loss,
-        {"w": Parameter(initial=0.8, lower=0.55, upper=5.0)},
-        optimizer=optax.sgd(0.5),
-        iterations=60,
+        regulator_loop,
+        [TuneParameter("learner.R.0.0", lower=0.2, upper=1.9, log=True, name="R")],
+        _quadratic_cost,
+        optax.sgd(0.2),
+        sim=REGULATOR_SIM,
         gradient=gradient,
+        iterations=40,
         rtol=1e-12,
         gtol=1e-9,
     )
     assert result.status == "converged"
-    assert result.best["w"] == pytest.approx(riccati / 2, rel=1e-5)
-    assert result.best_loss == pytest.approx(riccati, rel=1e-6)
-    assert result.history[0].loss > result.best_loss * 1.05
+    assert result.history[0].values == {"R": 1.0}
+    assert result.best["R"] == pytest.approx(2 / riccati, rel=1e-5)
+    assert result.best_loss == pytest.approx(riccati, rel=2e-6)
+    assert result.history[0].loss > result.best_loss * 1.02
+    assert float(result.loop.learner.R[0, 0]) == result.best["R"]
+    assert float(regulator_loop.learner.R[0, 0]) == 1.0
+
+
+@pytest.mark.parametrize(("aggregate", "expected"), [("mean", 2.5), ("max", 4.0)])
+def test_scenarios_are_variants_of_the_loop_aggregated_by_mean_or_worst_case(
+    regulator_loop, aggregate, expected
+):
+    # x(0)^2 of the scenarios x0 = 1 and x0 = 2 (a scalar into the state vector `initial`).
+    result = tune(
+        regulator_loop,
+        [TuneParameter("learner.R.0.0")],
+        lambda traj: traj.tracking_error[0, 0] ** 2,
+        sim=SimulationSettings(t1=0.1, output_dt=0.1),
+        scenarios=[Grid("initial", (1.0, 2.0))],
+        aggregate=aggregate,
+        gradient="forward",
+        iterations=0,
+    )
+    assert result.initial_loss == pytest.approx(expected, rel=1e-12)
+    assert result.history[0].gradient == {"learner.R.0.0": 0.0}
+
+
+def test_a_normalised_metric_objective_starts_at_the_sum_of_its_weights(regulator_loop):
+    result = tune(
+        regulator_loop,
+        [TuneParameter("learner.R.0.0", log=True)],
+        MetricObjective({"rmse": 1.0, "energy": 0.5}, normalise=True),
+        sim=SimulationSettings(t1=0.1, output_dt=0.1),
+        scenarios=[Grid("initial", (1.0, 2.0))],
+        gradient="forward",
+        iterations=0,
+    )
+    assert result.initial_loss == pytest.approx(1.5, rel=1e-12)
+    # A larger R is a smaller gain: more error, less energy.
+    assert result.history[0].gradient["learner.R.0.0"] != 0
+
+
+def test_a_failed_rollout_at_the_start_is_an_error(regulator_loop):
+    with pytest.raises(TuneError, match="not finite at the initial values"):
+        tune(
+            regulator_loop,
+            [TuneParameter("learner.R.0.0")],
+            _quadratic_cost,
+            sim=SimulationSettings(t1=1.0, output_dt=1.0, max_steps=5),
+            gradient="forward",
+            iterations=3,
+        )
+
+
+def test_a_user_objective_must_return_a_scalar(regulator_loop):
+    with pytest.raises(TuneError, match="must return a scalar, got shape"):
+        tune(
+            regulator_loop,
+            [TuneParameter("learner.R.0.0")],
+            lambda traj: traj.tracking_error[0],
+            sim=SimulationSettings(t1=0.1, output_dt=0.1),
+            iterations=0,
+        )
+
+
+TIGHT = ["sim.rtol=1e-12", "sim.atol=1e-12"]
+TV_RISE_POINT = [
+    "controller.sign_width=0.05",
+    "controller.ks0=[900.0, 900.0]",
+    "controller.alpha0=[2.7, 400.0]",
+    "controller.beta=2.4",
+]
+# ks0 is one value broadcast into both elements; alpha0 one element each.
+TV_RISE_PARAMS = ["controller.ks0", "controller.alpha0.0", "controller.alpha0.1", "controller.beta"]
+TV_RISE_OBJECTIVE = MetricObjective({"rmse": 1.0, "energy": 1e-3})
+
+
+def _independent_loss(loop, sim, objective, adjoint):
+    """The objective of the loop with the values set by `eqx.tree_at` (not `LeafPath`),
+    with the number of rejected steps."""
+
+    def loss(x):
+        ks0, alpha01, alpha02, beta = x
+        moved = eqx.tree_at(
+            lambda l: (l.controller.ks0, l.controller.alpha0, l.controller.beta),
+            loop,
+            (jnp.stack([ks0, ks0]), jnp.stack([alpha01, alpha02]), beta),
+        )
+        options = sim.simulate_options() | {"output_dt": sim.t1}
+        traj = radp.simulate(moved, sim.t1, adjoint=adjoint, **options)
+        return objective(traj, MetricSettings()), traj.num_rejected_steps
+
+    return jax.jit(loss)
+
+
+def _central(loss, x0, relative=1e-5):
+    out = []
+    for i in range(len(x0)):
+        h = relative * abs(float(x0[i]))
+        step = jnp.zeros_like(x0).at[i].set(h)
+        out.append((float(loss(x0 + step)[0]) - float(loss(x0 - step)[0])) / (2 * h))
+    return np.array(out)
+
+
+def test_tv_rise_gradients_through_an_overflowed_rejected_step_agree():
+    """The TV-RISE arm at ks0 = 900, alpha0 = (2.7, 400), beta = 2.4: trial steps overflow
+    (|s| ~ 1e43, the critic's lam' is nan) and are rejected. Reverse mode pulled their zero
+    cotangent back through the overflowed stages (0 * inf) and through the step times into
+    `probing.t_off`, so every gradient was NaN while the loss was finite (as it still is
+    without `simulate`'s protection, with `dfx.DirectAdjoint`). Now `tune`'s reverse mode
+    agrees with its forward mode, and both with central differences of the smoothed loop."""
+    study = load_config(CONFIGS / "arm_tv_rise.toml", TV_RISE_POINT + ["sim.t1=0.01"] + TIGHT)
+    params = [TuneParameter(p) for p in TV_RISE_PARAMS]
+    gradients = {}
+    for gradient in ("forward", "reverse"):
+        result = tune(
+            study.loop,
+            params,
+            TV_RISE_OBJECTIVE,
+            sim=study.sim,
+            gradient=gradient,
+            iterations=0,
+        )
+        gradients[gradient] = np.array([result.history[0].gradient[p] for p in TV_RISE_PARAMS])
+    loss = _independent_loss(study.loop, study.sim, TV_RISE_OBJECTIVE, FORWARD)
+    x0 = jnp.array([900.0, 2.7, 400.0, 2.4])
+    value, rejected = loss(x0)
+    assert int(rejected) > 0
+    assert result.initial_loss == pytest.approx(float(value), rel=1e-12)
+    unprotected = _independent_loss(study.loop, study.sim, TV_RISE_OBJECTIVE, dfx.DirectAdjoint())
+    assert np.all(np.isnan(jax.jit(jax.grad(lambda x: unprotected(x)[0]))(x0)))
+    central = _central(loss, x0, relative=1e-3)
+    assert np.all(np.abs(central) > 0), "every gain must matter, or the check is empty"
+    # tsit5 in reverse mode, tsit5_unrolled in forward mode: measured 1e-5 apart at most.
+    np.testing.assert_allclose(gradients["reverse"], gradients["forward"], rtol=3e-5)
+    # beta moves the loss by 2e-6 of itself in 10 ms, so its difference quotient carries the
+    # solver's noise (about 1e-11 of the loss): measured 7e-3 off, 3e-7 of the gradient's norm.
+    norm = np.linalg.norm(central)
+    np.testing.assert_allclose(gradients["forward"], central, rtol=1e-4, atol=1e-6 * norm)
+
+
+# Covariance resetting with phi1 close to lam(0): several resets in the first 50 ms.
+RESETS = ["learner.covariance_policy={kind = 'reset', phi0 = 300.0, phi1 = 0.5}"]
+ARM_PARAMS = ["error_system.a1.0.0", "controller.ks", "controller.beta", "controller.alpha.1"]
+ARM_OBJECTIVE = MetricObjective({"rmse": 1.0, "energy": 1.0, "critic_weight_error": 0.5})
+
+
+def _arm_gradients(study, gradient):
+    result = tune(
+        study.loop,
+        [TuneParameter(p) for p in ARM_PARAMS],
+        ARM_OBJECTIVE,
+        sim=study.sim,
+        metrics=study.metrics,
+        gradient=gradient,
+        iterations=0,
+    )
+    return result, np.array([result.history[0].gradient[p] for p in ARM_PARAMS])
+
+
+def _arm_central(study, relative=1e-4):
+    paths = [leaf_path(study.loop, p) for p in ARM_PARAMS]
+    options = study.sim.simulate_options() | {"output_dt": study.sim.t1}
+
+    @jax.jit
+    def loss(x):
+        loop = study.loop
+        for path, value in zip(paths, x, strict=True):
+            loop = path.set(loop, value)
+        traj = radp.simulate(loop, study.sim.t1, **options)
+        return ARM_OBJECTIVE(traj, study.metrics), traj.num_events
+
+    x0 = jnp.array([np.ravel(p.get(study.loop))[0] for p in paths])
+    return _central(loss, x0, relative), int(loss(x0)[1])
+
+
+@pytest.mark.slow
+def test_gradients_through_covariance_resets_agree_with_finite_differences():
+    """Reverse mode goes through the checkpointed loop of solves between events; the event
+    times move with the gains and are differentiated through the root finder."""
+    overrides = ["controller.sign_width=0.05", "sim.t1=0.05", "sim.output_dt=0.05"]
+    study = load_config(CONFIGS / "arm_rise.toml", overrides + TIGHT + RESETS)
+    assert study.loop.has_events
+    central, events = _arm_central(study)
+    assert events >= 2
+    _, reverse = _arm_gradients(study, "reverse")
+    np.testing.assert_allclose(reverse, central, rtol=1e-4)
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_unrolled_tsit5_reverse_gradients_equal_diffrax_tsit5s():
+    """Reverse mode recomputes every step on the backward pass and redoes accept/reject from
+    the recomputation. With its stages inline the unrolled Tsit5 was recompiled there with
+    other rounding, flipped borderline steps at these tolerances and gave gradients off by
+    1e-4 to 5e-4; with the stages in a checkpointed loop the two solvers' reverse gradients
+    agree to rounding (the steps are the same; measured 1e-11). Two reverse-mode compiles
+    (2.5 min), so in the CI selection."""
+    gradients = []
+    for solver in ("tsit5", "tsit5_unrolled"):
+        overrides = ["controller.sign_width=0.05", "sim.t1=0.2", f"sim.solver='{solver}'"]
+        study = load_config(CONFIGS / "arm_rise.toml", overrides + TIGHT)
+        gradients.append(_arm_gradients(study, "reverse")[1])
+    np.testing.assert_allclose(gradients[1], gradients[0], rtol=1e-8)
+
+
+def test_arm_gradients_agree_with_central_finite_differences():
+    """Elements of a matrix (a1) and of a vector (alpha) gain, and the critic's weight error."""
+    overrides = ["controller.sign_width=0.05", "sim.t1=0.2", "sim.output_dt=0.2"]
+    study = load_config(CONFIGS / "arm_rise.toml", overrides + TIGHT)
+    central, _ = _arm_central(study)
+    assert np.all(np.abs(central) > 0), "every gain must matter, or the check is empty"
+    for gradient in ("reverse", "forward"):
+        np.testing.assert_allclose(_arm_gradients(study, gradient)[1], central, rtol=1e-4)
+
+
+# --- The optimiser loop ------------------------------------------------------------------------
 
 
 def _outside_the_box(values, adjoint):
@@ -223,20 +318,15 @@ def _outside_the_box(values, adjoint):
 
 
 # The minimum of `_outside_the_box` (w = 5, g = e^3) lies outside this box.
-BOX = {
-    "w": Parameter(initial=0.0, lower=-1.0, upper=2.0),
-    "g": Parameter(initial=1.0, lower=0.5, upper=4.0, log=True),
-}
+BOX = [
+    TuneParameter("w", initial=0.0, lower=-1.0, upper=2.0),
+    TuneParameter("g", initial=1.0, lower=0.5, upper=4.0, log=True),
+]
 
 
 def test_bounds_hold_at_every_iteration():
     # The unconstrained minimum (w = 5) lies outside the box; log parameters stay positive.
-    result = tune(
-        _outside_the_box,
-        BOX,
-        optimizer=optax.adam(0.5),
-        iterations=40,
-    )
+    result = minimise(_outside_the_box, BOX, optimizer=optax.adam(0.5), iterations=40)
     for it in result.history:
         assert -1.0 <= it.values["w"] <= 2.0
         assert 0.5 <= it.values["g"] <= 4.0
@@ -253,7 +343,9 @@ def _cliff(values, adjoint):
 
 
 def test_non_finite_steps_are_rejected_and_halved():
-    result = tune(_cliff, {"w": Parameter(initial=0.0)}, optimizer=optax.sgd(0.4), iterations=30)
+    result = minimise(
+        _cliff, [TuneParameter("w", initial=0.0)], optimizer=optax.sgd(0.4), iterations=30
+    )
     assert result.rejected > 0
     assert any(it.rejected > 0 and it.step_scale < 1 for it in result.history)
     assert all(math.isfinite(it.loss) and it.values["w"] <= 3.0 for it in result.history)
@@ -261,9 +353,9 @@ def test_non_finite_steps_are_rejected_and_halved():
 
 
 def test_a_run_whose_gradient_turns_non_finite_keeps_the_last_good_values():
-    result = tune(
+    result = minimise(
         _cliff,
-        {"w": Parameter(initial=0.0)},
+        [TuneParameter("w", initial=0.0)],
         optimizer=optax.sgd(0.4),
         iterations=30,
         max_halvings=0,
@@ -277,104 +369,12 @@ def test_a_run_whose_gradient_turns_non_finite_keeps_the_last_good_values():
 
 def test_non_finite_at_the_start_is_an_error():
     with pytest.raises(TuneError, match="not finite at the initial values"):
-        tune(_cliff, {"w": Parameter(initial=4.0)}, iterations=3)
-
-
-def test_a_failed_rollout_is_a_non_finite_loss(tmp_path):
-    rollout = _rollout(tmp_path, '"sim.t1=0.3", "sim.max_steps=5"')
-    value = jax.jit(lambda v: rollout(v, FORWARD))(
-        {n: jnp.asarray(v) for n, v in rollout.initial.items()}
-    )
-    assert np.isnan(float(value))
-
-
-@pytest.mark.parametrize(
-    ("edit", "message"),
-    [
-        (("rmse = 1.0", "rmse = 1.0\nbogus = 2.0"), "objective.bogus: unknown key"),
-        (('path = "controller.ks"', 'path = "controller.kss"'), "no such numeric config key"),
-        (('path = "controller.ks"', 'path = "sim.t1"'), "not a parameter of the loop"),
-        (('path = "controller.ks"', 'path = "error_system.a1"'), "a matrix"),
-        (("energy = 1.0", "energy = -1.0"), "objective.energy"),
-    ],
-)
-def test_bad_specs_get_one_line_errors(tmp_path, edit, message):
-    text = SMOOTH_ARM.replace(*edit)
-    with pytest.raises(SpecError, match=message) as error:
-        _rollout_from_text(tmp_path, text)
-    assert "\n" not in str(error.value)
-
-
-def _rollout_from_text(tmp_path, text):
-    spec, base = read_tune_spec(_spec(tmp_path, text, set='"sim.t1=0.3"'))
-    return ConfigRollout(spec, base)
+        minimise(_cliff, [TuneParameter("w", initial=4.0)], iterations=3)
 
 
 def test_unknown_optimiser_is_an_error():
-    from robust_adp.tune import make_optimizer
-
     with pytest.raises(TuneError, match="optax has no optimiser 'adamm'"):
         make_optimizer("adamm", {"learning_rate": 0.1})
-
-
-CLI_SPEC = """
-name = "cli"
-base = "{base}"
-set = ["sim.t1=0.2", "sim.solver='dopri5'"]  # compiles in half the time of unrolled tsit5
-gradient = "forward"
-iterations = 3
-[optimizer]
-name = "adam"
-learning_rate = 0.05
-[objective]
-rmse = 1.0
-energy = 0.5
-[[param]]
-path = "controller.ks"
-log = true
-lower = 1.0
-[[param]]
-path = "controller.beta"
-log = true
-lower = 0.1
-upper = 10.0
-[scenarios]
-[[scenarios.axis]]
-path = "initial.q.0"
-values = [0.3, 0.5]
-"""
-
-
-def test_cli_tune_writes_the_run_directory(tmp_path):
-    out = tmp_path / "run"
-    result = CliRunner().invoke(
-        main, ["tune", str(_spec(tmp_path, CLI_SPEC)), "--out", str(out)], catch_exceptions=False
-    )
-    assert result.exit_code == 0, result.output
-    assert "sgn smoothed to tanh(x / 0.05)" in result.output
-    with (out / "history.csv").open() as f:
-        rows = list(csv.DictReader(f))
-    assert [int(r["iteration"]) for r in rows] == list(range(len(rows)))
-    assert {"loss", "controller.ks", "controller.beta", "gradient_norm"} <= set(rows[0])
-    report = json.loads((out / "result.json").read_text())
-    assert report["scenarios"] == 2
-    assert report["sign_width"] == 0.05
-    assert report["initial_loss"] == pytest.approx(1.5)
-    assert report["best_loss"] <= report["initial_loss"]
-    assert set(report["before"]) == {"rmse", "energy"}
-    tuned = load_config(out / "tuned.toml")
-    assert tuned.controller.sign_width == 0.05
-    assert tuned.controller.beta == pytest.approx(report["tuned"]["controller.beta"])
-    np.testing.assert_allclose(tuned.controller.ks, report["tuned"]["controller.ks"])
-    for name in ("loss.png", "parameters.png", "best.toml", "initial.toml"):
-        assert (out / name).exists()
-
-
-def test_cli_tune_bad_spec_exits_2(tmp_path):
-    text = CLI_SPEC.replace("iterations = 3", "iterations = -1")
-    result = CliRunner().invoke(main, ["tune", str(_spec(tmp_path, text)), "--out", "x"])
-    assert result.exit_code == 2
-    assert result.output.strip().startswith("error: iterations")
 
 
 def _projected_sgd(gradient, z0, lower, upper, lr, steps):
@@ -394,9 +394,9 @@ def test_an_overshooting_step_is_projected_and_the_next_step_leaves_the_bound():
     # bound 2, where the gradient points back inside, so the next iterate is inside again. An
     # iterate kept at 2.7 and only clipped when evaluated follows another path.
     lr, lower, upper = 0.9, -1.0, 2.0
-    result = tune(
+    result = minimise(
         lambda values, adjoint: (values["w"] - 1.5) ** 2,
-        {"w": Parameter(initial=0.0, lower=lower, upper=upper)},
+        [TuneParameter("w", initial=0.0, lower=lower, upper=upper)],
         optimizer=optax.sgd(lr),
         iterations=8,
     )
@@ -422,7 +422,7 @@ def test_the_optimiser_only_sees_projected_coordinates():
         seen.append(np.asarray(params))
         return inner.update(updates, state, params)
 
-    result = tune(
+    result = minimise(
         _outside_the_box,
         BOX,
         optimizer=optax.GradientTransformation(inner.init, update),
@@ -443,16 +443,17 @@ def test_the_gradient_at_a_bound_is_the_loss_gradient():
     # w = 2, and d/dz (e^z - 9)^2 = 2 g (g - 9) = 20 at g = e^z = 10 (exp(log 10) rounds
     # above 10). Neither is pinned, so both count in the free norm, and one sgd step moves
     # each inwards by lr times its own derivative.
-    parameters = {
-        "w": Parameter(initial=2.0, lower=-1.0, upper=2.0),
-        "g": Parameter(initial=10.0, lower=1.0, upper=10.0, log=True),
-    }
+    parameters = [
+        TuneParameter("w", initial=2.0, lower=-1.0, upper=2.0),
+        TuneParameter("g", initial=10.0, lower=1.0, upper=10.0, log=True),
+    ]
 
     def loss(values, adjoint):
         return (values["w"] - 1.5) ** 2 + (values["g"] - 9.0) ** 2
 
     assert float(jnp.exp(jnp.log(10.0))) > 10.0
-    result = tune(loss, parameters, optimizer=optax.sgd(0.01), iterations=1)
+    result = minimise(loss, parameters, optimizer=optax.sgd(0.01), iterations=1)
+    assert result.history[0].gradient == pytest.approx({"w": 1.0, "g": 20.0}, rel=1e-12)
     assert result.history[0].gradient_norm == pytest.approx(math.hypot(1.0, 20.0), rel=1e-12)
     assert result.history[1].values["w"] == pytest.approx(2.0 - 0.01, rel=1e-12)
     assert result.history[1].values["g"] == pytest.approx(10.0 * math.exp(-0.2), rel=1e-12)
@@ -464,9 +465,12 @@ def test_a_log_parameter_takes_relative_steps():
     def loss(values, adjoint):
         return (values["big"] / 10.0 - 1.0) ** 2 + (values["small"] * 1e3 - 5.0) ** 2
 
-    result = tune(
+    result = minimise(
         loss,
-        {"big": Parameter(initial=1e3, log=True), "small": Parameter(initial=1e-3, log=True)},
+        [
+            TuneParameter("big", initial=1e3, log=True),
+            TuneParameter("small", initial=1e-3, log=True),
+        ],
         optimizer=optax.adam(0.05),
         iterations=1,
     )
@@ -479,7 +483,9 @@ def test_best_is_the_lowest_loss_in_the_history():
     def loss(values, adjoint):
         return (values["w"] - 1.0) ** 2
 
-    result = tune(loss, {"w": Parameter(initial=-2.0)}, optimizer=optax.adam(0.3), iterations=30)
+    result = minimise(
+        loss, [TuneParameter("w", initial=-2.0)], optimizer=optax.adam(0.3), iterations=30
+    )
     losses = [it.loss for it in result.history]
     k = int(np.argmin(losses))
     assert 0 < k < len(losses) - 1
@@ -489,27 +495,12 @@ def test_best_is_the_lowest_loss_in_the_history():
     assert result.best_loss == pytest.approx((result.best["w"] - 1.0) ** 2, rel=1e-12)
 
 
-@pytest.mark.parametrize(("aggregate", "expected"), [("mean", 1.75), ("max", 2.0)])
-def test_scenarios_are_aggregated_by_mean_or_worst_case(tmp_path, aggregate, expected):
-    # Weights rmse 1, energy 0.5, divided by the scales 2 and 1: the two scenarios' losses are
-    # 1 / 2 + 0.5 * 2 = 1.5 and 4 / 2 + 0 = 2.
-    text = CLI_SPEC.replace("energy = 0.5", f'energy = 0.5\naggregate = "{aggregate}"')
-    spec, _ = read_tune_spec(_spec(tmp_path, text))
-    assert spec.objective.aggregate == aggregate
-    # Building the loops compiles; the aggregation needs only the spec, weights and scales.
-    rollout = SimpleNamespace(
-        spec=spec, weights=spec.objective.weights(), scale={"rmse": 2.0, "energy": 1.0}
-    )
-    terms = {"rmse": jnp.array([1.0, 4.0]), "energy": jnp.array([2.0, 0.0])}
-    assert float(ConfigRollout.loss_of_terms(rollout, terms)) == pytest.approx(expected)
-
-
 def test_patience_does_not_report_convergence_held_on_a_bound_worse_than_the_best():
     # adam passes close to w = 1 and its momentum then holds the iterate on the bound 1.5
     # (loss 0.25) for several iterations: the loss change there is exactly 0.
-    result = tune(
+    result = minimise(
         lambda values, adjoint: (values["w"] - 1.0) ** 2,
-        {"w": Parameter(initial=-2.0, upper=1.5)},
+        [TuneParameter("w", initial=-2.0, upper=1.5)],
         optimizer=optax.adam(0.3),
         iterations=30,
         rtol=0.0,
@@ -524,16 +515,16 @@ def test_patience_does_not_report_convergence_held_on_a_bound_worse_than_the_bes
     assert result.history[at_bound[-1] + 1].values["w"] < 1.5
 
 
-def _tune_along(path, **settings):
-    """`tune` of the loss 1 + w from w = 0.5 with an optimiser that moves w along `path`."""
+def _minimise_along(path, **settings):
+    """`minimise` of the loss 1 + w from w = 0.5 with an optimiser that moves w along `path`."""
     points = iter(path)
     scripted = optax.GradientTransformation(
         lambda params: optax.EmptyState(),
         lambda updates, state, params: (next(points) - params, state),
     )
-    return tune(
+    return minimise(
         lambda values, adjoint: 1.0 + values["w"],
-        {"w": Parameter(initial=0.5)},
+        [TuneParameter("w", initial=0.5)],
         optimizer=scripted,
         **settings,
     )
@@ -544,7 +535,7 @@ def test_patience_counts_only_iterations_within_rtol_of_the_best():
     # best), 1.15 three times (quiet, but more than rtol = 0.1 above the best), then 1.08
     # (within rtol of the best): the three quiet iterations near the best end at iteration 7.
     path = [0.0, 0.15, 0.15, 0.15, 0.08, 0.08, 0.08, 0.08, 0.08, 0.08]
-    result = _tune_along(path, iterations=9, rtol=0.1, patience=3)
+    result = _minimise_along(path, iterations=9, rtol=0.1, patience=3)
     assert [round(it.loss, 12) for it in result.history[:6]] == [1.5, 1.0, 1.15, 1.15, 1.15, 1.08]
     assert result.status == "converged"
     assert len(result.history) == 8
@@ -555,9 +546,9 @@ def test_a_zero_free_gradient_on_a_bound_worse_than_the_best_is_not_convergence(
     # w^2 exp(-w^2): the start 0.2 has loss 0.038; one long sgd step crosses the hump to the
     # bound -2 (loss 4 e^-4 = 0.073), where the loss decreases outwards: pinned, free gradient
     # norm 0, and sgd stays there.
-    result = tune(
+    result = minimise(
         lambda values, adjoint: values["w"] ** 2 * jnp.exp(-(values["w"] ** 2)),
-        {"w": Parameter(initial=0.2, lower=-2.0)},
+        [TuneParameter("w", initial=0.2, lower=-2.0)],
         optimizer=optax.sgd(10.0),
         iterations=5,
     )
@@ -571,9 +562,9 @@ def test_a_zero_free_gradient_on_a_bound_worse_than_the_best_is_not_convergence(
 def test_a_run_at_its_best_point_converges_by_patience_and_by_gtol():
     # sgd with lr 0.5 on (w - 1)^2 reaches w = 1 exactly in one step, and stays there.
     def run(gtol):
-        return tune(
+        return minimise(
             lambda values, adjoint: (values["w"] - 1.0) ** 2,
-            {"w": Parameter(initial=0.0)},
+            [TuneParameter("w", initial=0.0)],
             optimizer=optax.sgd(0.5),
             iterations=20,
             rtol=0.0,
@@ -593,7 +584,9 @@ def test_a_run_at_its_best_point_converges_by_patience_and_by_gtol():
 def test_non_finite_steps_are_halved_until_finite():
     # sgd on _cliff: each trial w + s u with u = -0.4 * 2 (w - 5) is rejected while w + s u > 3,
     # s halving from 1 for each iteration; after more than 8 halvings the run stops.
-    result = tune(_cliff, {"w": Parameter(initial=0.0)}, optimizer=optax.sgd(0.4), iterations=20)
+    result = minimise(
+        _cliff, [TuneParameter("w", initial=0.0)], optimizer=optax.sgd(0.4), iterations=20
+    )
     w, expected, total = 0.0, [], 0
     while True:
         step, scale, rejected = -0.4 * 2 * (w - 5.0), 1.0, 0
@@ -617,7 +610,7 @@ def test_patience_counts_consecutive_quiet_iterations_only():
     # Losses 1.5, 1, 0.999, 0.5, 0.4995, 0.1, 0.0999: every other change is quiet
     # (relative change 1e-3 <= rtol), never two in a row, so patience 2 is never reached.
     path = [0.0, -0.001, -0.5, -0.5005, -0.9, -0.9001]
-    result = _tune_along(path, iterations=6, rtol=0.01, patience=2)
+    result = _minimise_along(path, iterations=6, rtol=0.01, patience=2)
     assert [round(it.loss, 12) for it in result.history] == [
         1.5,
         1.0,
@@ -630,11 +623,19 @@ def test_patience_counts_consecutive_quiet_iterations_only():
     assert result.status == "iterations"
 
 
+def test_a_parameter_named_twice_is_an_error():
+    with pytest.raises(TuneError, match="'w' appears twice"):
+        minimise(_cliff, [TuneParameter("w", initial=0.0), TuneParameter("w", initial=1.0)])
+
+
+# --- Objective terms -------------------------------------------------------------------------
+
+
 def _terms_trajectory(finite=True, ok=True):
     rng = np.random.default_rng(5)
     weights = rng.normal(size=(2, 8))
     critic = weights[0] if finite else np.full(8, np.nan)
-    traj = SimpleNamespace(
+    return SimpleNamespace(
         tracking_error=jnp.asarray(rng.normal(size=(11, 2))),
         plant_input=jnp.asarray(rng.normal(size=(11, 2))),
         estimation_error=jnp.asarray(rng.normal(size=(11, 3))),
@@ -643,36 +644,206 @@ def _terms_trajectory(finite=True, ok=True):
                 critic_weights=jnp.asarray(critic),
                 actor_weights=jnp.asarray(weights[1]),
                 covariance=jnp.eye(8),
-            )
+            ),
+            observer=SimpleNamespace(),
         ),
         ok=jnp.asarray(ok),
         final_finite=jnp.asarray(finite),
         num_steps=jnp.asarray(7),
     )
-    return traj
 
 
 def test_objective_terms_are_the_metrics_of_the_trajectory():
     traj = _terms_trajectory()
-    ideal = jnp.linspace(-1.0, 1.0, 8)
-    terms = radp.tune.rollout_terms(traj, list(radp.tune.TERMS), jnp.array([1]), ideal)
+    ideal = np.linspace(-1.0, 1.0, 8)
+    settings = MetricSettings(error_components=(1,), ideal_weights=ideal)
+    terms = metric_terms(traj, list(TERMS), settings)
     error = np.asarray(traj.tracking_error)[:, [1]]
     learner = traj.final_state.learner
     expected = {
         "rmse": np.sqrt(np.mean(error**2)),
         "energy": np.abs(np.asarray(traj.plant_input)).sum(),
-        "critic_weight_error": np.linalg.norm(np.asarray(learner.critic_weights - ideal)),
-        "actor_weight_error": np.linalg.norm(np.asarray(learner.actor_weights - ideal)),
+        "critic_weight_error": np.linalg.norm(np.asarray(learner.critic_weights) - ideal),
+        "actor_weight_error": np.linalg.norm(np.asarray(learner.actor_weights) - ideal),
         "terminal_error": abs(error[-1, 0]),
         "observer_error": np.sqrt(np.mean(np.sum(np.asarray(traj.estimation_error) ** 2, 1))),
     }
-    assert set(terms) == set(expected) | {"num_steps"}
+    assert set(terms) == set(expected)
     for key, value in expected.items():
         assert float(terms[key]) == pytest.approx(value, rel=1e-13), key
+    weighted = MetricObjective({"rmse": 2.0, "energy": 0.5}, scale={"rmse": 4.0, "energy": 1.0})
+    total = 2.0 * expected["rmse"] / 4.0 + 0.5 * expected["energy"]
+    assert float(weighted(traj, settings)) == pytest.approx(total, rel=1e-13)
 
 
 @pytest.mark.parametrize("finite, ok", [(False, True), (True, False)])
 def test_a_failed_or_non_finite_rollout_makes_every_term_nan(finite, ok):
     traj = _terms_trajectory(finite=finite, ok=ok)
-    terms = radp.tune.rollout_terms(traj, ["rmse", "energy"], None, jnp.zeros(8))
+    terms = metric_terms(traj, ["rmse", "energy"], MetricSettings())
     assert np.isnan(float(terms["rmse"])) and np.isnan(float(terms["energy"]))
+
+
+@pytest.mark.parametrize(
+    ("weights", "message"),
+    [
+        ({"rmse": 1.0, "bogus": 1.0}, "objective.bogus: unknown term"),
+        ({"rmse": -1.0}, "finite and non-negative"),
+        ({"rmse": 0.0}, "give a positive weight"),
+    ],
+)
+def test_bad_metric_objectives_are_errors(weights, message):
+    with pytest.raises(TuneError, match=message):
+        MetricObjective(weights)
+
+
+def test_weight_error_terms_need_ideal_weights():
+    with pytest.raises(TuneError, match="needs metrics.ideal_weights"):
+        metric_terms(_terms_trajectory(), ["critic_weight_error"], MetricSettings())
+
+
+# --- Specs and the CLI -----------------------------------------------------------------------
+
+SMOOTH_ARM = """
+name = "spec_check"
+base = "{base}"
+set = ["sim.t1=0.3"]
+sign_width = 0.05
+[objective]
+rmse = 1.0
+energy = 1.0
+critic_weight_error = 0.5
+[[param]]
+path = "error_system.a1.0.0"
+name = "a1_11"
+[[param]]
+path = "controller.ks"
+name = "ks"
+[scenarios]
+[[scenarios.axis]]
+path = "initial.q.0"
+values = [0.3, 0.5]
+"""
+
+
+def _spec(tmp_path, text, name="spec.toml", base="arm_rise.toml"):
+    path = tmp_path / name
+    path.write_text(text.replace("{base}", (CONFIGS / base).as_posix()))
+    return path
+
+
+def _rollout_from_text(tmp_path, text, base="arm_rise.toml"):
+    spec, study = read_tune_spec(_spec(tmp_path, text, base=base))
+    return Rollout(study.loop, spec.parameters(), study.sim, spec.scenario_axes(), spec.gradient)
+
+
+def test_a_spec_builds_the_loop_its_parameters_and_scenarios(tmp_path):
+    rollout = _rollout_from_text(tmp_path, SMOOTH_ARM)
+    assert rollout.initial == {"a1_11": 15.6, "ks": 210.0}
+    assert rollout.scenarios == 2
+    assert float(rollout.loop.controller.sign_width) == 0.05
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (("rmse = 1.0", "rmse = 1.0\nbogus = 2.0"), "objective.bogus: unknown key"),
+        (('path = "controller.ks"', 'path = "controller.kss"'), "RISE has no field 'kss'"),
+        (('path = "controller.ks"', 'path = "sim.t1"'), "ClosedLoop has no field 'sim'"),
+        (('path = "controller.ks"', 'path = "error_system.a1"'), "error_system.a1.0.0"),
+        (('path = "controller.ks"', 'path = "initial.q"\ninitial = 0.4'), "overlaps 'initial.q.0'"),
+        (("energy = 1.0", "energy = -1.0"), "objective.energy"),
+        (("sign_width = 0.05", "sign_width = -1.0"), "sign_width"),
+        (("[[scenarios.axis]]", "[[scenarios.axis]]\nlinspace = [0, 1, 3]"), "exactly one"),
+    ],
+)
+def test_bad_specs_get_one_line_errors(tmp_path, edit, message):
+    text = SMOOTH_ARM.replace(*edit)
+    with pytest.raises(TuneError, match=message) as error:
+        _rollout_from_text(tmp_path, text)
+    assert "\n" not in str(error.value)
+
+
+def test_sign_width_needs_a_controller_with_a_sign_term(tmp_path):
+    text = SMOOTH_ARM.replace('path = "controller.ks"', 'path = "error_system.b_eta"')
+    with pytest.raises(TuneError, match="sign_width: needs a controller with a sign term"):
+        _rollout_from_text(tmp_path, text, base="vessel_ndo.toml")
+
+
+@pytest.mark.parametrize("name", ["arm_rise_gains", "arm_tv_rise_robust", "vessel_ndo_gains"])
+def test_the_shipped_specs_build(name):
+    spec, study = read_tune_spec(CONFIGS / "tuning" / f"{name}.toml")
+    rollout = Rollout(study.loop, spec.parameters(), study.sim, spec.scenario_axes())
+    assert len(rollout.initial) == len(spec.param)
+    assert rollout.scenarios == (8 if spec.scenarios else 1)
+
+
+CLI_SPEC = """
+name = "cli"
+base = "{base}"
+set = ["sim.t1=0.2", "sim.solver='dopri5'"]  # compiles in half the time of unrolled tsit5
+sign_width = 0.05
+gradient = "forward"
+iterations = 3
+[optimizer]
+name = "adam"
+learning_rate = 0.05
+[objective]
+rmse = 1.0
+energy = 0.5
+[[param]]
+path = "controller.ks"
+log = true
+lower = 1.0
+[[param]]
+path = "controller.beta"
+log = true
+lower = 0.1
+upper = 10.0
+[[param]]
+path = "error_system.a1.1.1"
+name = "a1_22"
+log = true
+[scenarios]
+[[scenarios.axis]]
+path = "initial.q.0"
+values = [0.3, 0.5]
+"""
+
+
+def test_cli_tune_writes_the_run_directory(tmp_path):
+    out = tmp_path / "run"
+    result = CliRunner().invoke(
+        main, ["tune", str(_spec(tmp_path, CLI_SPEC)), "--out", str(out)], catch_exceptions=False
+    )
+    assert result.exit_code == 0, result.output
+    assert "sgn smoothed to tanh(x / 0.05)" in result.output
+    with (out / "history.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == list(range(len(rows)))
+    assert {"loss", "controller.ks", "controller.beta", "a1_22", "gradient_norm"} <= set(rows[0])
+    report = json.loads((out / "result.json").read_text())
+    assert report["scenarios"] == 2
+    assert report["sign_width"] == 0.05
+    assert report["initial_loss"] == pytest.approx(1.5)
+    assert report["best_loss"] <= report["initial_loss"]
+    assert set(report["before"]) == {"rmse", "energy"}
+    tuned = load_config(out / "tuned.toml").loop
+    assert float(tuned.controller.sign_width) == 0.05
+    assert float(tuned.controller.beta) == pytest.approx(report["tuned"]["controller.beta"])
+    np.testing.assert_allclose(tuned.controller.ks, report["tuned"]["controller.ks"])
+    # One element of the matrix gain is tuned; the others are the base's.
+    base = load_config(CONFIGS / "arm_rise.toml").loop.error_system.a1
+    expected = np.asarray(base).copy()
+    expected[1, 1] = report["tuned"]["a1_22"]
+    np.testing.assert_allclose(tuned.error_system.a1, expected, rtol=1e-15)
+    for name in ("loss.png", "parameters.png", "best.toml", "initial.toml"):
+        assert (out / name).exists()
+
+
+def test_cli_tune_bad_spec_exits_2_and_writes_nothing(tmp_path):
+    text = CLI_SPEC.replace("iterations = 3", "iterations = -1")
+    out = tmp_path / "x"
+    result = CliRunner().invoke(main, ["tune", str(_spec(tmp_path, text)), "--out", str(out)])
+    assert result.exit_code == 2
+    assert result.output.strip().startswith("error: iterations")
+    assert not out.exists()

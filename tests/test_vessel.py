@@ -25,13 +25,14 @@ from scipy.linalg import expm
 
 import robust_adp as radp
 from robust_adp import metrics, observers, plants
-from robust_adp.config import build_loop, build_settings, load_config
+from robust_adp.config import load_config
 
+from . import _arm
 from . import scipy_reference as ref
 from .conftest import CONFIGS
 
 NO_NDO, NDO = "vessel_no_ndo", "vessel_ndo"
-TIGHT = radp.SolverSettings(solver="tsit5", rtol=1e-10, atol=1e-10)
+TIGHT = _arm.solver(solver="tsit5", rtol=1e-10, atol=1e-10)
 SHORT_T1 = 3.0
 SHORT_DT = 1e-3  # states of the short runs every 1 ms, the metric-sample grid
 FULL_DT = 1e-2  # states of the full-length runs every 10 ms
@@ -51,23 +52,21 @@ def config(name: str):
 
 
 def loop(name: str) -> radp.ClosedLoop:
-    return build_loop(config(name))
+    return config(name).loop
 
 
 @functools.cache
 def full_run(name: str, tighten: float = 1.0) -> radp.Trajectory:
     """The shipped config over its full length, tolerances divided by `tighten`."""
-    base = build_settings(config(name).sim)
-    settings = radp.SolverSettings(
-        solver=base.solver, rtol=base.rtol / tighten, atol=base.atol / tighten
-    )
-    traj = simulate(loop(name), config(name).sim.t1, settings=settings, output_dt=FULL_DT)
+    sim = config(name).sim
+    options = _arm.solver(solver=sim.solver, rtol=sim.rtol / tighten, atol=sim.atol / tighten)
+    traj = simulate(loop(name), sim.t1, **options, output_dt=FULL_DT)
     assert bool(traj.ok)
     return traj
 
 
 def short_run_of(loop_: radp.ClosedLoop) -> radp.Trajectory:
-    traj = simulate(loop_, SHORT_T1, settings=TIGHT, output_dt=SHORT_DT)
+    traj = simulate(loop_, SHORT_T1, **TIGHT, output_dt=SHORT_DT)
     assert bool(traj.ok)
     return traj
 

@@ -1,19 +1,19 @@
-"""Study configs: TOML files validated at the boundary and built into closed loops."""
+"""Configs: TOML tables built into Modules through the component registries."""
 
-from ._build import build_loop, build_settings, ideal_weights
-from ._load import ConfigError, apply_overrides, load_config, read_raw, validate
-from ._schema import ArmStudyConfig, StudyConfig, VesselStudyConfig
+from ._build import REGISTRIES, Study, build_component, build_module, build_study
+from ._load import ConfigError, apply_overrides, load_config, read_raw
+from ._settings import MetricSettings, SimulationSettings
 
 __all__ = [
-    "ArmStudyConfig",
-    "VesselStudyConfig",
+    "REGISTRIES",
     "ConfigError",
-    "StudyConfig",
+    "MetricSettings",
+    "SimulationSettings",
+    "Study",
     "apply_overrides",
-    "build_loop",
-    "build_settings",
-    "ideal_weights",
+    "build_component",
+    "build_module",
+    "build_study",
     "load_config",
     "read_raw",
-    "validate",
 ]

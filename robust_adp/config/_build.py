@@ -1,7 +1,22 @@
-"""From a validated config to components: the only place that knows both."""
+"""From TOML tables to Modules: `REGISTRIES[family][kind](**keys)`, recursively.
 
+A table builds the Module its `kind` names in the registry of the family the field belongs to
+(a plain string `"name"` is the table `{kind = "name"}`); every other key is a constructor
+argument of that Module, under the name the constructor gives it. What a key may hold follows
+from the constructor's annotation: an array field takes numbers or nested lists of numbers, a
+`bool` field `true`/`false`, a `str` field a string, a Module field a table. The Modules check
+their own values; this layer adds the key path to their messages.
+"""
+
+import dataclasses
+import inspect
+import types
+import typing
+from typing import Any
+
+import equinox as eqx
 import jax
-import jax.numpy as jnp
+import jaxtyping
 import numpy as np
 
 from .. import (
@@ -15,160 +30,233 @@ from .. import (
     references,
 )
 from .._closed_loop import ClosedLoop
-from .._simulate import SolverSettings
-from . import _schema as schema
+from ._load import ConfigError
+from ._settings import MetricSettings, SimulationSettings
 
-# The named blocks of the learner's state X, per error system, for `learner.Q_on`.
-STATE_BLOCKS = {
-    "sliding_variable": {"e1": (0, 2), "s": (2, 4), "q_ref": (4, 6)},
-    "kinematic": {"e_nu": (0, 3), "e_eta": (3, 6), "eta_d": (6, 9)},
+REGISTRIES: dict[type, dict[str, type]] = {
+    plants.AbstractPlant: plants.PLANTS,
+    references.AbstractReference: references.REFERENCES,
+    disturbances.AbstractDisturbance: disturbances.DISTURBANCES,
+    error_systems.AbstractErrorSystem: error_systems.ERROR_SYSTEMS,
+    controllers.AbstractRobustController: controllers.CONTROLLERS,
+    learning.AbstractLearner: learning.LEARNERS,
+    learning.AbstractBasis: learning.BASES,
+    learning.AbstractCovariancePolicy: learning.COVARIANCE_POLICIES,
+    observers.AbstractObserver: observers.OBSERVERS,
+    observers.AbstractObserverGain: observers.OBSERVER_GAINS,
+    probing.AbstractProbingSignal: probing.PROBING,
 }
 
-
-def build_plant(config) -> plants.AbstractPlant:
-    if isinstance(config, schema.TwoLinkArmConfig):
-        return plants.TwoLinkArm(zeta=config.zeta, viscous_friction=config.viscous_friction)
-    return plants.SurfaceVessel(inertia=config.inertia, damping=config.damping)
+_KIND = "kind"
 
 
-def build_reference(config) -> references.AbstractReference:
-    return references.LinearExosystem(config.generator, config.offset, config.initial)
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
 
 
-def build_disturbance(config, dim: int) -> disturbances.AbstractDisturbance:
-    if isinstance(config, schema.SinusoidalDisturbanceConfig):
-        return disturbances.SinusoidalDisturbance(config.amplitude, config.frequency, config.phase)
-    if isinstance(config, schema.VesselDisturbanceConfig):
-        return disturbances.VesselDisturbance(
-            config.amplitude, config.frequency, config.phase, config.velocity_gain
-        )
-    return disturbances.ZeroDisturbance(dim)
+def _options(annotation) -> tuple:
+    """The members of a union annotation (`X | None` is `(X, None)`), else `(annotation,)`."""
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        return typing.get_args(annotation)
+    return (annotation,)
 
 
-def build_controller(config, dim: int) -> controllers.AbstractRobustController:
-    if isinstance(config, schema.RISEConfig):
-        return controllers.RISE(
-            ks=config.ks,
-            alpha=config.alpha,
-            beta=jnp.broadcast_to(jnp.asarray(config.beta, float), (dim,)),
-            subtract_initial=float(config.subtract_initial),
-            sign_width=config.sign_width,
-        )
-    if isinstance(config, schema.TimeVaryingRISEConfig):
-        return controllers.TimeVaryingRISE(
-            ks0=config.ks0,
-            gamma1=config.gamma1,
-            delta1=config.delta1,
-            alpha0=config.alpha0,
-            gamma2=config.gamma2,
-            delta2=config.delta2,
-            beta=jnp.broadcast_to(jnp.asarray(config.beta, float), (dim,)),
-            alpha_on_integral=1.0 if config.alpha_argument == "integral" else 0.0,
-            subtract_initial=float(config.subtract_initial),
-            sign_width=config.sign_width,
-        )
-    return controllers.NoRobustControl()
-
-
-def state_weight(config: schema.ActorCriticConfig, blocks: dict, state_dim: int) -> np.ndarray:
-    """`Q_T`: `Q` placed on the named blocks of `X`, zero elsewhere (3.15), (4.19)."""
-    index = np.concatenate([np.arange(*blocks[name]) for name in config.Q_on])
-    q_t = np.zeros((state_dim, state_dim))
-    q_t[np.ix_(index, index)] = np.asarray(config.Q)
-    return q_t
-
-
-def build_learner(config, blocks: dict, state_dim: int) -> learning.AbstractLearner:
-    if isinstance(config, schema.NoLearnerConfig):
-        return learning.NoLearner()
-    basis = learning.BASES[config.basis]()
-    lam0 = np.asarray(config.covariance0, dtype=float)
-    if lam0.ndim == 1:
-        lam0 = np.diag(lam0)
-    if config.covariance_policy == "reset":
-        policy = learning.CovarianceReset(phi0=config.phi0, phi1=config.phi1)
-    else:
-        policy = learning.NoCovarianceReset()
-    return learning.ActorCritic(
-        basis=basis,
-        state_weight=state_weight(config, blocks, state_dim),
-        control_weight=config.R,
-        kc=config.kc,
-        normaliser=config.normaliser,
-        ka1=config.ka1,
-        ka2=config.ka2,
-        actor_factor=config.actor_factor,
-        cost_weight=config.cost_weight,
-        critic_weights0=config.critic_weights0,
-        actor_weights0=config.actor_weights0,
-        covariance0=lam0,
-        covariance_policy=policy,
-    )
-
-
-def build_probing(config, dim: int) -> probing.AbstractProbingSignal:
-    if isinstance(config, schema.ThesisArmProbingConfig):
-        return probing.ThesisArmProbing(config.amplitude, config.t_off)
-    return probing.NoProbing(dim)
-
-
-def build_settings(sim: schema.SimConfig) -> SolverSettings:
-    return SolverSettings(
-        solver=sim.solver,
-        adaptive=sim.adaptive,
-        rtol=sim.rtol,
-        atol=sim.atol,
-        dt=sim.dt,
-        max_steps=sim.max_steps,
-        max_events=sim.max_events,
-    )
-
-
-def build_error_system(config) -> error_systems.AbstractErrorSystem:
-    if isinstance(config, schema.SlidingVariableConfig):
-        return error_systems.SlidingVariableErrorSystem(config.a1)
-    return error_systems.KinematicErrorSystem(config.b_eta)
-
-
-def build_observer(config) -> observers.AbstractObserver:
-    if isinstance(config, schema.NDOConfig):
-        gain = observers.LinearObserverGain(scale=config.scale, matrix=config.L, start=0)
-        return observers.NonlinearDisturbanceObserver(gain, config.initial_estimate)
-    return observers.NoObserver()
-
-
-def build_initial_state(config):
-    if isinstance(config, schema.MechanicalInitialConfig):
-        return plants.MechanicalState(
-            q=jnp.asarray(config.q, float), dq=jnp.asarray(config.dq, float)
-        )
-    return plants.VesselState(eta=jnp.asarray(config.eta, float), nu=jnp.asarray(config.nu, float))
-
-
-def build_loop(config: schema.StudyConfig) -> ClosedLoop:
-    """The closed loop a study config describes."""
-    plant = build_plant(config.plant)
-    model = plant if config.model is None else build_plant(config.model)
-    initial = build_initial_state(config.initial)
-    dim = jnp.shape(jax.tree.leaves(initial)[0])[0]
-    blocks = STATE_BLOCKS[config.error_system.kind]
-    state_dim = max(stop for _, stop in blocks.values())
-    return ClosedLoop(
-        plant=plant,
-        model=model,
-        reference=build_reference(config.reference),
-        disturbance=build_disturbance(config.disturbance, dim),
-        error_system=build_error_system(config.error_system),
-        controller=build_controller(config.controller, dim),
-        learner=build_learner(config.learner, blocks, state_dim),
-        observer=build_observer(config.observer),
-        probing=build_probing(config.probing, dim),
-        initial_plant_state=initial,
-    )
-
-
-def ideal_weights(config: schema.StudyConfig):
-    learner = config.learner
-    if isinstance(learner, schema.ActorCriticConfig) and learner.ideal_weights is not None:
-        return np.asarray(learner.ideal_weights)
+def _registry(annotation) -> dict[str, type] | None:
+    for option in _options(annotation):
+        if isinstance(option, type):
+            for base, registry in REGISTRIES.items():
+                if issubclass(option, base):
+                    return registry
     return None
+
+
+def _is_array(annotation) -> bool:
+    return any(
+        isinstance(o, type) and issubclass(o, jaxtyping.AbstractArray) for o in _options(annotation)
+    )
+
+
+def _numbers(path: str, value) -> np.ndarray:
+    """A number or a rectangular nested list of numbers, as a float64 array."""
+
+    def check(item):
+        if isinstance(item, list):
+            for entry in item:
+                check(entry)
+        elif isinstance(item, bool) or not isinstance(item, int | float):
+            raise ConfigError(f"{path}: must be a number or an array of numbers, got {item!r}")
+
+    check(value)
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except ValueError:
+        raise ConfigError(f"{path}: must be a rectangular array of numbers") from None
+
+
+def _plain(path: str, annotation, value):
+    """A `bool`, `int`, `float`, `str` or sequence value, checked strictly against its type."""
+    options = [o for o in _options(annotation) if o is not type(None)]
+    for option in options:
+        origin = typing.get_origin(option)
+        if origin in (tuple, list):
+            (item,) = typing.get_args(option)[:1]
+            if isinstance(value, list):
+                return tuple(_plain(f"{path}.{i}", item, v) for i, v in enumerate(value))
+        elif option is bool and isinstance(value, bool):
+            return value
+        elif option is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        elif option is float and isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        elif option is str and isinstance(value, str):
+            return value
+    names = " or ".join(_describe(o) for o in options)
+    raise ConfigError(f"{path}: must be {names}, got {value!r}")
+
+
+def _describe(annotation) -> str:
+    origin = typing.get_origin(annotation)
+    if origin in (tuple, list):
+        return f"a list of {_describe(typing.get_args(annotation)[0])}s"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
+        annotation, getattr(annotation, "__name__", str(annotation))
+    )
+
+
+def _parameters(cls: type) -> dict[str, inspect.Parameter]:
+    """The constructor's keyword parameters, annotated with the field's declared type (a
+    field with a converter is `Any` in the generated `__init__`)."""
+    fields = {f.name: f.type for f in dataclasses.fields(cls)}
+    return {
+        name: p.replace(annotation=fields.get(name, p.annotation))
+        for name, p in inspect.signature(cls).parameters.items()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    }
+
+
+def build_module(cls: type, table: dict, path: str = ""):
+    """`cls(**keys)` from a TOML table (without `kind`), every value checked and converted."""
+    parameters = _parameters(cls)
+    for key in table:
+        if key not in parameters:
+            raise ConfigError(
+                f"{_join(path, key)}: unknown key ({cls.__name__} takes "
+                f"{', '.join(parameters) or 'no keys'})"
+            )
+    kwargs = {}
+    for name, parameter in parameters.items():
+        key_path = _join(path, name)
+        if name not in table:
+            if parameter.default is inspect.Parameter.empty:
+                raise ConfigError(f"{key_path}: missing required key")
+            continue
+        kwargs[name] = _value(key_path, parameter.annotation, table[name], kwargs)
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as error:
+        message = str(error).strip().splitlines()[0] if str(error).strip() else repr(error)
+        names_a_key = message.split(":")[0].split(".")[0] in parameters
+        if path and not names_a_key:
+            message = f": {message}"
+        elif path:
+            message = f".{message}"
+        raise ConfigError(f"{path}{message}") from None
+
+
+def _value(path: str, annotation, value, built: dict):
+    registry = _registry(annotation)
+    if registry is not None:
+        return build_component(registry, value, path)
+    if annotation is typing.Any or annotation is jaxtyping.PyTree:
+        return _state(path, value, built)
+    if _is_array(annotation):
+        return _numbers(path, value)
+    return _plain(path, annotation, value)
+
+
+def _state(path: str, value, built: dict):
+    """The plant's initial state from its table (`[initial]`: the fields of its state type)."""
+    plant = built.get("plant")
+    state_type = None if plant is None else type(plant).state_type
+    if state_type is None:
+        if not isinstance(value, list):
+            raise ConfigError(f"{path}: must be an array of numbers (the plant's state)")
+        return _numbers(path, value)
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path}: must be a table of {state_type.__name__}'s fields")
+    names = [f.name for f in dataclasses.fields(state_type)]
+    for key in value:
+        if key not in names:
+            raise ConfigError(
+                f"{_join(path, key)}: unknown key ({state_type.__name__} has {', '.join(names)})"
+            )
+    missing = [n for n in names if n not in value]
+    if missing:
+        raise ConfigError(f"{_join(path, missing[0])}: missing required key")
+    return state_type(**{n: jax.numpy.asarray(_numbers(_join(path, n), value[n])) for n in names})
+
+
+def build_component(registry: dict[str, type], value, path: str):
+    """The Module a table (or a bare kind name) describes, from `registry`."""
+    if isinstance(value, str):
+        value = {_KIND: value}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{path}: must be a table with a kind (one of {', '.join(registry)})")
+    if _KIND not in value:
+        raise ConfigError(f"{path}.kind: missing (one of {', '.join(registry)})")
+    kind = value[_KIND]
+    if kind not in registry:
+        raise ConfigError(f"{path}.kind: unknown kind {kind!r} (one of {', '.join(registry)})")
+    keys = {k: v for k, v in value.items() if k != _KIND}
+    return build_module(registry[kind], keys, path)
+
+
+@dataclasses.dataclass(frozen=True)
+class Study:
+    """A config file built: the loop, how to simulate and measure it, and the resolved TOML."""
+
+    loop: ClosedLoop
+    sim: SimulationSettings
+    metrics: MetricSettings
+    description: str
+    raw: dict[str, Any]
+
+
+_STUDY_KEYS = ("description", "sim", "metrics")
+
+
+def build_study(raw: dict) -> Study:
+    """The loop, simulation and metric settings of a resolved config (after `extends`)."""
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        raise ConfigError("description: must be a string")
+    for key in ("sim", "metrics"):
+        if not isinstance(raw.get(key, {}), dict):
+            raise ConfigError(f"{key}: must be a table")
+    loop_table = {k: v for k, v in raw.items() if k not in _STUDY_KEYS}
+    loop = build_module(ClosedLoop, loop_table)
+    if "sim" not in raw:
+        raise ConfigError("sim: missing required table")
+    sim = build_module(SimulationSettings, raw["sim"], "sim")
+    metrics = build_module(MetricSettings, raw.get("metrics", {}), "metrics")
+    _check_metrics(metrics, loop)
+    return Study(loop=loop, sim=sim, metrics=metrics, description=description, raw=raw)
+
+
+def _check_metrics(metrics: MetricSettings, loop: ClosedLoop) -> None:
+    samples = jax.eval_shape(lambda: loop.samples(0.0, loop.init()))
+    size = samples.tracking_error.shape[0]
+    if metrics.error_components and max(metrics.error_components) >= size:
+        raise ConfigError(
+            f"metrics.error_components: the tracking error has {size} components "
+            f"(0 to {size - 1}), got {list(metrics.error_components)}"
+        )
+    if metrics.ideal_weights is not None:
+        learner_state = eqx.filter_eval_shape(loop.learner.init)
+        # A loop without a learner state has no weight error to measure (as in `metrics`).
+        weights = None if learner_state is None else learner_state.critic_weights
+        if weights is not None and np.shape(metrics.ideal_weights) != weights.shape:
+            raise ConfigError(
+                f"metrics.ideal_weights: must have shape {weights.shape} like the critic's "
+                f"weights, got {np.shape(metrics.ideal_weights)}"
+            )

@@ -1,14 +1,10 @@
-"""Reading TOML configs: `extends`, `--set` overrides, validation with one-line errors."""
+"""Reading TOML configs: `extends` and `--set` overrides, with one-line errors."""
 
 import copy
 import math
 import tomllib
 from pathlib import Path
 from typing import Any
-
-import pydantic
-
-from ._schema import StudyConfig
 
 
 class ConfigError(ValueError):
@@ -99,46 +95,20 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             if not last.isdigit() or int(last) >= len(node):
                 raise ConfigError(f"--set {key}: {last} is not a valid index")
             node[int(last)] = parse_value(text)
+        elif last == "kind" and node.get("kind", parse_value(text)) != parse_value(text):
+            # A new kind replaces the table: the old kind's keys do not carry over.
+            node.clear()
+            node[last] = parse_value(text)
         else:
             node[last] = parse_value(text)
     return raw
 
 
-def _format(error: pydantic.ValidationError, raw: dict) -> str:
-    first = error.errors()[0]
-    parts, node = [], raw
-    for part in first["loc"]:
-        # Unions add the tag or the member type to the location; drop them.
-        if isinstance(node, dict) and isinstance(part, str) and part not in node:
-            if part in (node.get("kind"), node.get("study")):
-                continue
-        if not isinstance(node, dict) and isinstance(part, str):
-            continue
-        parts.append(str(part))
-        if isinstance(node, dict):
-            node = node.get(part, {})
-        elif isinstance(node, list) and isinstance(part, int) and part < len(node):
-            node = node[part]
-    message = first["msg"].removeprefix("Value error, ")
-    if first["type"] == "extra_forbidden":
-        message = "unknown key"
-    elif first["type"] == "missing":
-        message = "missing required key"
-    where = ".".join(parts)
-    return f"{where}: {message}" if where else message
+def load_config(path: str | Path, overrides: list[str] = ()):
+    """Read `path` (with `extends`), apply `--set` overrides and build it into a `Study`.
 
+    Raises `ConfigError` with one line naming the key and what is wrong.
+    """
+    from ._build import build_study
 
-_STUDY = pydantic.TypeAdapter(StudyConfig)
-
-
-def validate(raw: dict) -> StudyConfig:
-    try:
-        return _STUDY.validate_python(raw)
-    except pydantic.ValidationError as error:
-        raise ConfigError(_format(error, raw)) from None
-
-
-def load_config(path: str | Path, overrides: list[str] = ()) -> StudyConfig:
-    """Read, override and validate a study config; raises `ConfigError` with one line."""
-    raw = apply_overrides(read_raw(path), list(overrides))
-    return validate(raw)
+    return build_study(apply_overrides(read_raw(path), list(overrides)))

@@ -2,6 +2,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from ._base import AbstractRobustController, sign
 
 
@@ -23,7 +24,7 @@ class RISE(AbstractRobustController):
     - `ks`: proportional gain (per channel; the thesis's `diag(210, 210)`).
     - `alpha`: integral gain (`diag(9.3, 149)`).
     - `beta`: sign gain (5).
-    - `subtract_initial`: `c` above, 1 or 0.
+    - `subtract_initial`: `c = 1` (true) or `c = 0` (false) above.
     - `sign_width`: 0 for the exact `sgn`, positive for `tanh(s / width)`.
 
     Thesis: eq. (2.26), used in (3.29).
@@ -32,14 +33,22 @@ class RISE(AbstractRobustController):
     ks: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
     alpha: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
     beta: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
-    subtract_initial: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=1.0)
+    subtract_initial: bool = eqx.field(static=True, default=True)
     sign_width: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
+
+    def __check_init__(self):
+        for name in ("ks", "alpha", "beta"):
+            _checks.positive(name, getattr(self, name))
+        _checks.boolean("subtract_initial", self.subtract_initial)
+        _checks.shape("sign_width", self.sign_width, ())
+        _checks.non_negative("sign_width", self.sign_width)
 
     def init(self, feedback0):
         return RISEState(rho=jnp.zeros_like(feedback0), feedback0=feedback0)
 
     def __call__(self, t, feedback, state):
         s = feedback
-        estimate = (self.ks + 1) * (s - self.subtract_initial * state.feedback0) + state.rho
+        initial = state.feedback0 if self.subtract_initial else jnp.zeros_like(s)
+        estimate = (self.ks + 1) * (s - initial) + state.rho
         drho = (self.ks + 1) * self.alpha * s + self.beta * sign(s, self.sign_width)
         return estimate, RISEState(rho=drho, feedback0=jnp.zeros_like(s))

@@ -2,6 +2,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from ._base import AbstractRobustController, sign
 
 
@@ -30,17 +31,17 @@ class TimeVaryingRISE(AbstractRobustController):
     `rho' = (ks0 + 1) alpha(a) s + beta sgn(s)`, with `Ks`, `alpha` from (2.30)-(2.31).
 
     The argument `a` of `alpha` is ambiguous in the thesis: (2.31) writes the error itself,
-    the prose after it says the integral of the filtered error. `alpha_on_integral = 1` uses
-    `a = integral of s` (default: it matches the thesis's energy within 1 %; README,
-    "Reproducing Chapter 3"), `0` uses `a = s` as printed.
+    the prose after it says the integral of the filtered error. `alpha_argument = "integral"`
+    uses `a = integral of s` (default: it matches the thesis's energy within 1 %; README,
+    "Reproducing Chapter 3"), `"error"` uses `a = s` as printed.
 
     **Arguments:**
 
     - `ks0`, `gamma1`, `delta1`: proportional gain function (2.30); `(200, 200)`, 0.96, 0.05.
     - `alpha0`, `gamma2`, `delta2`: integral gain function (2.31); `(5, 80)`, 1.6, 2.81.
     - `beta`: sign gain (5).
-    - `alpha_on_integral`: 1 or 0, see above.
-    - `subtract_initial`: `c` above, 1 or 0.
+    - `alpha_argument`: `"integral"` or `"error"`, see above.
+    - `subtract_initial`: `c = 1` (true) or `c = 0` (false) above.
     - `sign_width`: 0 for the exact `sgn`, positive for `tanh(s / width)`.
 
     Thesis: eq. (2.29)-(2.31), (3.27)-(3.28).
@@ -53,9 +54,17 @@ class TimeVaryingRISE(AbstractRobustController):
     gamma2: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     delta2: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     beta: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
-    alpha_on_integral: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=1.0)
-    subtract_initial: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=1.0)
+    alpha_argument: str = eqx.field(static=True, default="integral")
+    subtract_initial: bool = eqx.field(static=True, default=True)
     sign_width: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
+
+    def __check_init__(self):
+        for name in ("ks0", "gamma1", "delta1", "alpha0", "gamma2", "delta2", "beta"):
+            _checks.positive(name, getattr(self, name))
+        _checks.one_of("alpha_argument", self.alpha_argument, ("integral", "error"))
+        _checks.boolean("subtract_initial", self.subtract_initial)
+        _checks.shape("sign_width", self.sign_width, ())
+        _checks.non_negative("sign_width", self.sign_width)
 
     def proportional_gain(self, s: Array) -> Array:
         """`Ks(s)`, (2.30)."""
@@ -73,12 +82,10 @@ class TimeVaryingRISE(AbstractRobustController):
         s, s0 = feedback, state.feedback0
         estimate = (
             (self.proportional_gain(s) + 1) * s
-            - self.subtract_initial * (self.proportional_gain(s0) + 1) * s0
+            - (self.proportional_gain(s0) + 1) * s0 * self.subtract_initial
             + state.rho
         )
-        argument = (
-            self.alpha_on_integral * state.feedback_integral + (1 - self.alpha_on_integral) * s
-        )
+        argument = state.feedback_integral if self.alpha_argument == "integral" else s
         drho = (self.ks0 + 1) * self.integral_gain(argument) * s + self.beta * sign(
             s, self.sign_width
         )

@@ -2,6 +2,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from ._base import AbstractDisturbance
 
 
@@ -17,14 +18,22 @@ class SinusoidalDisturbance(AbstractDisturbance):
     frequency: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
     phase: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
 
+    def __check_init__(self):
+        _checks.shape("amplitude", self.amplitude, (None,))
+        n = jnp.shape(self.amplitude)[0]
+        for name in ("frequency", "phase"):
+            _checks.shape(name, getattr(self, name), (n,), " like amplitude")
+        for name in ("amplitude", "frequency", "phase"):
+            _checks.finite(name, getattr(self, name))
+
     def __call__(self, t, plant_state):
         return self.amplitude * jnp.sin(self.frequency * t + self.phase)
 
 
 class ZeroDisturbance(AbstractDisturbance):
-    """No disturbance."""
+    """No disturbance: zeros of length `dim`, or a scalar zero that broadcasts (`dim = None`)."""
 
-    dim: int = eqx.field(static=True)
+    dim: int | None = eqx.field(static=True, default=None)
 
     def __call__(self, t, plant_state):
-        return jnp.zeros(self.dim)
+        return jnp.zeros(() if self.dim is None else self.dim)

@@ -2,6 +2,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from ..plants import rotation
 from ._base import AbstractDisturbance
 
@@ -20,6 +21,13 @@ class VesselDisturbance(AbstractDisturbance):
     frequency: Float[Array, "3"] = eqx.field(converter=jnp.asarray)
     phase: Float[Array, "3"] = eqx.field(converter=jnp.asarray)
     velocity_gain: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        for name in ("amplitude", "frequency", "phase"):
+            _checks.shape(name, getattr(self, name), (3,))
+            _checks.finite(name, getattr(self, name))
+        _checks.shape("velocity_gain", self.velocity_gain, ())
+        _checks.finite("velocity_gain", self.velocity_gain)
 
     def __call__(self, t, plant_state):
         earth_velocity = rotation(plant_state.eta[2]) @ plant_state.nu

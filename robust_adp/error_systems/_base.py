@@ -23,6 +23,8 @@ class ErrorSignals(eqx.Module):
     feedback: Array  # the error the robust controller acts on
     feedforward: Array  # plant-frame feed-forward input
     input_map: Array  # learner-frame u -> plant-frame input
+    # Named consecutive blocks of X, `(name, start, stop)`, for weights placed on parts of X.
+    state_blocks: tuple[tuple[str, int, int], ...] = eqx.field(static=True, default=())
 
 
 class AbstractErrorSystem(eqx.Module):

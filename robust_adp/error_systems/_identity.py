@@ -24,6 +24,7 @@ class RegulationErrorSystem(AbstractErrorSystem):
             feedback=jnp.zeros(m),
             feedforward=jnp.zeros(m),
             input_map=jnp.eye(m),
+            state_blocks=(("x", 0, plant_state.shape[0]),),
         )
 
     def lumped_uncertainty(self, plant, plant_state, reference, reference_state, disturbance):

@@ -3,6 +3,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from .._linalg import inv_small
 from ..plants import rotation
 from ._base import AbstractErrorSystem, ErrorSignals
@@ -27,6 +28,9 @@ class KinematicErrorSystem(AbstractErrorSystem):
     """
 
     b_eta: Float[Array, "..."] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        _checks.positive("b_eta", self.b_eta)
 
     def desired_velocity(self, reference, eta: Array, reference_state: Array) -> Array:
         """`nu_d = R(psi)^T (h(eta_d) - b_eta (eta - eta_d))` (4.8)."""
@@ -65,6 +69,7 @@ class KinematicErrorSystem(AbstractErrorSystem):
             feedback=e_nu,
             feedforward=m @ nu_d_dot + f_desired,
             input_map=jnp.eye(3),
+            state_blocks=(("e_nu", 0, 3), ("e_eta", 3, 6), ("eta_d", 6, 9)),
         )
 
     def lumped_uncertainty(self, plant, plant_state, reference, reference_state, disturbance):

@@ -1,7 +1,9 @@
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
+from .. import _checks
 from .._linalg import inv_small
 from ._base import AbstractErrorSystem, ErrorSignals
 
@@ -26,6 +28,13 @@ class SlidingVariableErrorSystem(AbstractErrorSystem):
 
     a1: Float[Array, "n n"] = eqx.field(converter=jnp.asarray)
 
+    def __check_init__(self):
+        _checks.square("a1", self.a1)
+        _checks.finite("a1", self.a1)
+        a1 = _checks.concrete(self.a1)
+        if a1 is not None and np.linalg.eigvals(a1).real.min() <= 0:
+            raise ValueError("a1: must have eigenvalues with positive real part")
+
     def __call__(self, model, plant_state, reference, reference_state):
         ref = reference.signals(reference_state)
         e1 = ref.position - plant_state.q
@@ -48,6 +57,7 @@ class SlidingVariableErrorSystem(AbstractErrorSystem):
             feedback=s,
             feedforward=jnp.zeros(n),
             input_map=-jnp.eye(n),
+            state_blocks=(("e1", 0, n), ("s", n, 2 * n), ("q_ref", 2 * n, 2 * n + nz)),
         )
 
     def lumped_uncertainty(self, plant, plant_state, reference, reference_state, disturbance):

@@ -22,10 +22,12 @@ BASES = {
     "quadratic": QuadraticBasis,
 }
 COVARIANCE_POLICIES = {"none": NoCovarianceReset, "reset": CovarianceReset}
+LEARNERS = {"actor_critic": ActorCritic, "none": NoLearner}
 
 __all__ = [
     "BASES",
     "COVARIANCE_POLICIES",
+    "LEARNERS",
     "AbstractBasis",
     "AbstractCovariancePolicy",
     "AbstractLearner",

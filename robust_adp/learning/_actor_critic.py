@@ -4,6 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from .._custom_types import PyTree
 from .._linalg import inv_small
 from ..error_systems import ErrorSignals
@@ -83,7 +84,7 @@ class ActorCritic(AbstractLearner):
     """Synchronous actor-critic with a least-squares critic and a gradient actor.
 
     For `X' = A(X) + B(X) u` and cost `c (X' Q_T X + u' R u)` (`c = 1/2` in Chapter 3, 1 in
-    Chapter 4):
+    Chapter 4), where `Q_T` is `Q` on the named blocks `Q_on` of `X` and zero elsewhere:
 
     - actor: `u = -k R^-1 B' dpsi' Wa`; `k = 1` is optimal for `c = 1/2`, `k = 1/2` for `c = 1`;
     - Bellman error: `sigma = dpsi (A + B u)`, `delta = Wc' sigma + c (X' Q_T X + u' R u)`;
@@ -99,19 +100,22 @@ class ActorCritic(AbstractLearner):
     **Arguments:**
 
     - `basis`: `psi`.
-    - `state_weight`: `Q_T` (`n x n`, positive semidefinite).
-    - `control_weight`: `R` (`m x m`, positive definite).
+    - `Q`: the state weight on the blocks `Q_on` (`k x k`, symmetric positive definite).
+    - `Q_on`: names of the error system's blocks of `X` that `Q` weights, in order (the arm's
+      `("e1", "s")` gives `Q_T = blkdiag(Q, 0)` (3.15)); None weights the whole `X`.
+    - `R`: the control weight (`m x m`, symmetric positive definite).
     - `kc`, `normaliser` (`v`), `ka1`, `ka2`: learning gains.
     - `actor_factor`: `k`; `cost_weight`: `c`.
-    - `critic_weights0`, `actor_weights0`, `covariance0`: initial `Wc`, `Wa`, `lam`.
+    - `critic_weights0`, `actor_weights0`, `covariance0`: initial `Wc`, `Wa`, `lam` (`lam` as
+      an `N x N` matrix or its `N` diagonal entries).
     - `covariance_policy`: `NoCovarianceReset()` or `CovarianceReset(phi0, phi1)`.
 
     Thesis: eq. (3.14), (3.20)-(3.26); (4.18)-(4.22).
     """
 
     basis: AbstractBasis
-    state_weight: Float[Array, "n n"] = eqx.field(converter=jnp.asarray)
-    control_weight: Float[Array, "m m"] = eqx.field(converter=jnp.asarray)
+    Q: Float[Array, "k k"] = eqx.field(converter=jnp.asarray)
+    R: Float[Array, "m m"] = eqx.field(converter=jnp.asarray)
     kc: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     normaliser: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     ka1: Float[Array, ""] = eqx.field(converter=jnp.asarray)
@@ -120,8 +124,49 @@ class ActorCritic(AbstractLearner):
     cost_weight: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     critic_weights0: Float[Array, " N"] = eqx.field(converter=jnp.asarray)
     actor_weights0: Float[Array, " N"] = eqx.field(converter=jnp.asarray)
-    covariance0: Float[Array, "N N"] = eqx.field(converter=jnp.asarray)
+    covariance0: Float[Array, "N N"] | Float[Array, " N"] = eqx.field(converter=jnp.asarray)
     covariance_policy: AbstractCovariancePolicy = NoCovarianceReset()
+    Q_on: tuple[str, ...] | None = eqx.field(
+        static=True, default=None, converter=lambda names: None if names is None else tuple(names)
+    )
+
+    def __check_init__(self):
+        _checks.symmetric_positive_definite("Q", self.Q)
+        _checks.symmetric_positive_definite("R", self.R)
+        for name in ("kc", "normaliser", "actor_factor", "cost_weight"):
+            _checks.shape(name, getattr(self, name), ())
+            _checks.positive(name, getattr(self, name))
+        for name in ("ka1", "ka2"):
+            _checks.shape(name, getattr(self, name), ())
+            _checks.non_negative(name, getattr(self, name))
+        size = self.basis.size
+        for name in ("critic_weights0", "actor_weights0"):
+            _checks.shape(name, getattr(self, name), (size,), f" (the basis has {size} terms)")
+            _checks.finite(name, getattr(self, name))
+        if jnp.ndim(self.covariance0) == 1:
+            _checks.shape(
+                "covariance0", self.covariance0, (size,), f" (the basis has {size} terms)"
+            )
+            _checks.positive("covariance0", self.covariance0)
+        else:
+            _checks.shape(
+                "covariance0", self.covariance0, (size, size), f" (the basis has {size} terms)"
+            )
+            _checks.symmetric_positive_definite("covariance0", self.covariance0)
+        if self.Q_on is not None and not all(isinstance(name, str) for name in self.Q_on):
+            raise ValueError(f"Q_on: must be a list of block names, got {list(self.Q_on)}")
+
+    def weighted_state(self, signals: ErrorSignals) -> Array:
+        """The blocks `Q_on` of `X`, concatenated (the part of `X` that `Q` weights)."""
+        if self.Q_on is None:
+            return signals.state
+        blocks = {name: (start, stop) for name, start, stop in signals.state_blocks}
+        unknown = [name for name in self.Q_on if name not in blocks]
+        if unknown:
+            raise ValueError(
+                f"Q_on: X has no block {unknown[0]!r} (its blocks: {', '.join(blocks) or 'none'})"
+            )
+        return jnp.concatenate([signals.state[slice(*blocks[name])] for name in self.Q_on])
 
     @property
     def has_events(self) -> bool:
@@ -131,7 +176,9 @@ class ActorCritic(AbstractLearner):
         return ActorCriticState(
             critic_weights=self.critic_weights0,
             actor_weights=self.actor_weights0,
-            covariance=self.covariance0,
+            covariance=jnp.diag(self.covariance0)
+            if jnp.ndim(self.covariance0) == 1
+            else self.covariance0,
         )
 
     def bellman_error(
@@ -139,12 +186,20 @@ class ActorCritic(AbstractLearner):
     ) -> tuple[Array, Array, Array, Array]:
         """`(delta, sigma, u, dpsi)`: the Bellman error (3.22) under the actor's policy (3.21)."""
         x, b = signals.state, signals.input_matrix
+        if self.R.shape != (b.shape[1],) * 2:
+            raise ValueError(
+                f"R: must be {b.shape[1]}x{b.shape[1]} (the inputs), got {self.R.shape}"
+            )
         dpsi = self.basis.jacobian(x)
-        control = (
-            -self.actor_factor * inv_small(self.control_weight) @ (b.T @ (dpsi.T @ actor_weights))
-        )
+        control = -self.actor_factor * inv_small(self.R) @ (b.T @ (dpsi.T @ actor_weights))
         sigma = dpsi @ (signals.drift + b @ control)
-        cost = x @ self.state_weight @ x + control @ self.control_weight @ control
+        weighted = self.weighted_state(signals)
+        if self.Q.shape != (weighted.shape[0],) * 2:
+            raise ValueError(
+                f"Q: must be {weighted.shape[0]}x{weighted.shape[0]} for Q_on = "
+                f"{list(self.Q_on) if self.Q_on is not None else 'all of X'}, got {self.Q.shape}"
+            )
+        cost = weighted @ self.Q @ weighted + control @ self.R @ control
         delta = critic_weights @ sigma + self.cost_weight * cost
         return delta, sigma, control, dpsi
 
@@ -157,7 +212,7 @@ class ActorCritic(AbstractLearner):
         d_covariance = -gain * jnp.outer(lam_sigma, lam_sigma)
         dpsi_b = dpsi @ signals.input_matrix
         weight_gap = wa - wc
-        actor_metric = dpsi_b @ (inv_small(self.control_weight) @ (dpsi_b.T @ weight_gap))
+        actor_metric = dpsi_b @ (inv_small(self.R) @ (dpsi_b.T @ weight_gap))
         d_actor = (
             -self.ka1 / jnp.sqrt(1 + sigma @ sigma) * actor_metric * delta - self.ka2 * weight_gap
         )

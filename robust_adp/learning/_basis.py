@@ -8,6 +8,17 @@ import jax.numpy as jnp
 from .._custom_types import Array
 
 
+def _needs(basis, state, size: int, exact: bool = True) -> None:
+    """A basis written for a state of `size` entries refuses another size (JAX would clamp
+    out-of-range indices silently)."""
+    n = state.shape[0]
+    if n < size or (exact and n != size):
+        raise ValueError(
+            f"basis: {type(basis).__name__} needs X of size {'' if exact else 'at least '}"
+            f"{size}, got {n}"
+        )
+
+
 class AbstractBasis(eqx.Module):
     """Basis `psi(X)` of a linearly parametrised value function `V = W' psi(X)`.
 
@@ -45,6 +56,7 @@ class ThesisArmBasis(AbstractBasis):
         return 8
 
     def __call__(self, state):
+        _needs(self, state, 6)
         x1, x2, x3, x4 = state[0], state[1], state[2], state[3]
         c2 = jnp.cos(state[5] - state[1])
         return jnp.stack([x1**2, x1 * x2, x2**2, x3**2, x3**2 * c2, x3 * x4, x3 * x4 * c2, x4**2])
@@ -64,6 +76,7 @@ class ThesisVesselBasis(AbstractBasis):
         return 12
 
     def __call__(self, state):
+        _needs(self, state, 9)
         x = state
         return jnp.stack(
             [
@@ -94,6 +107,7 @@ class QuadraticBasis(AbstractBasis):
         return self.dim * (self.dim + 1) // 2
 
     def __call__(self, state):
+        _needs(self, state, self.dim, exact=False)
         x = state[: self.dim]
         rows, cols = jnp.triu_indices(self.dim)
         return x[rows] * x[cols]

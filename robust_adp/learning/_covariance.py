@@ -5,6 +5,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from .._linalg import definiteness_margin
 
 
@@ -55,6 +56,16 @@ class CovarianceReset(AbstractCovariancePolicy):
     has_events: ClassVar[bool] = True
     phi0: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     phi1: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        for name in ("phi0", "phi1"):
+            _checks.shape(name, getattr(self, name), ())
+            _checks.positive(name, getattr(self, name))
+        phi0, phi1 = _checks.concrete(self.phi0), _checks.concrete(self.phi1)
+        if phi0 is not None and phi1 is not None and not phi1 < phi0:
+            raise ValueError(
+                f"phi1: must be smaller than phi0 = {float(phi0):g}, got {float(phi1):g}"
+            )
 
     def condition(self, covariance):
         """`definiteness_margin(lam - phi1 I)`: it crosses zero where `lambda_min(lam)` crosses

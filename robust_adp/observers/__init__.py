@@ -9,9 +9,11 @@ from ._ndo import (
 )
 
 OBSERVERS = {"none": NoObserver, "ndo": NonlinearDisturbanceObserver}
+OBSERVER_GAINS = {"linear": LinearObserverGain}
 
 __all__ = [
     "OBSERVERS",
+    "OBSERVER_GAINS",
     "AbstractObserver",
     "AbstractObserverGain",
     "LinearObserverGain",

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from .._linalg import inv_small
 from ._base import AbstractObserver
 
@@ -31,6 +32,14 @@ class LinearObserverGain(AbstractObserverGain):
     scale: Float[Array, ""] = eqx.field(converter=jnp.asarray)
     matrix: Float[Array, "l k"] = eqx.field(converter=jnp.asarray)
     start: int = eqx.field(static=True, default=0)
+
+    def __check_init__(self):
+        _checks.shape("scale", self.scale, ())
+        _checks.positive("scale", self.scale)
+        _checks.shape("matrix", self.matrix, (None, None))
+        _checks.finite("matrix", self.matrix)
+        if not (isinstance(self.start, int) and self.start >= 0):
+            raise ValueError(f"start: must be a non-negative integer, got {self.start!r}")
 
     def __call__(self, state):
         k = self.matrix.shape[1]

@@ -1,4 +1,5 @@
 import abc
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -11,7 +12,11 @@ class AbstractPlant(eqx.Module):
     """A controlled plant `x' = vector_field(x, input, disturbance)`.
 
     Each plant documents how its disturbance enters; the composer only passes it through.
+    `state_type` is the Module of its state, built from keyword arrays (a config's `[initial]`
+    table); None where the state is a plain array.
     """
+
+    state_type: ClassVar[type | None]
 
     @abc.abstractmethod
     def vector_field(self, state: PyTree, control_input: Array, disturbance: Array) -> PyTree:
@@ -25,8 +30,8 @@ class AbstractPlant(eqx.Module):
 class MechanicalState(eqx.Module):
     """Generalised coordinates `q` and velocities `dq` of a mechanical plant."""
 
-    q: Array
-    dq: Array
+    q: Array = eqx.field(converter=jnp.asarray)
+    dq: Array = eqx.field(converter=jnp.asarray)
 
 
 class AbstractEulerLagrangePlant(AbstractPlant):
@@ -53,6 +58,8 @@ class AbstractEulerLagrangePlant(AbstractPlant):
     def friction(self, dq: Array) -> Array:
         """Friction torques `F(q')`."""
 
+    state_type: ClassVar[type] = MechanicalState
+
     @property
     @abc.abstractmethod
     def dof(self) -> int:
@@ -77,4 +84,4 @@ class AbstractEulerLagrangePlant(AbstractPlant):
         for name in ("q", "dq"):
             shape = jnp.shape(getattr(state, name))
             if shape != (self.dof,):
-                raise ValueError(f"initial.{name} must have shape ({self.dof},), got {shape}")
+                raise ValueError(f"initial.{name}: must have shape ({self.dof},), got {shape}")

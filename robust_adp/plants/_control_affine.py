@@ -1,4 +1,5 @@
 from collections.abc import Callable
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -26,10 +27,12 @@ class ControlAffineSystem(AbstractPlant):
     input_matrix: Callable[[Array], Array]
     state_dim: int = eqx.field(static=True)
 
+    state_type: ClassVar[type | None] = None
+
     def vector_field(self, state: Array, control_input: Array, disturbance: Array) -> Array:
         return self.drift(state) + self.input_matrix(state) @ (control_input + disturbance)
 
     def check_state(self, state) -> None:
         shape = jnp.shape(state)
         if shape != (self.state_dim,):
-            raise ValueError(f"initial state must have shape ({self.state_dim},), got {shape}")
+            raise ValueError(f"initial: must have shape ({self.state_dim},), got {shape}")

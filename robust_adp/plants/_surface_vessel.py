@@ -1,7 +1,10 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from .._linalg import solve_small
 from ._base import AbstractPlant
 
@@ -9,8 +12,8 @@ from ._base import AbstractPlant
 class VesselState(eqx.Module):
     """Earth-frame pose `eta = [x, y, psi]` and body-frame velocity `nu = [u, v, r]`."""
 
-    eta: Array
-    nu: Array
+    eta: Array = eqx.field(converter=jnp.asarray)
+    nu: Array = eqx.field(converter=jnp.asarray)
 
 
 def rotation(psi: Array) -> Array:
@@ -46,6 +49,14 @@ class SurfaceVessel(AbstractPlant):
 
     inertia: Float[Array, "3 3"] = eqx.field(converter=jnp.asarray)
     damping: Float[Array, "5 3"] = eqx.field(converter=jnp.asarray)
+
+    state_type: ClassVar[type] = VesselState
+
+    def __check_init__(self):
+        _checks.shape("inertia", self.inertia, (3, 3))
+        _checks.symmetric_positive_definite("inertia", self.inertia)
+        _checks.shape("damping", self.damping, (5, 3), " (rows d11, d22, d23, d32, d33)")
+        _checks.finite("damping", self.damping)
 
     def mass_matrix(self) -> Array:
         return self.inertia
@@ -83,4 +94,4 @@ class SurfaceVessel(AbstractPlant):
         for name in ("eta", "nu"):
             shape = jnp.shape(getattr(state, name))
             if shape != (3,):
-                raise ValueError(f"initial.{name} must have shape (3,), got {shape}")
+                raise ValueError(f"initial.{name}: must have shape (3,), got {shape}")

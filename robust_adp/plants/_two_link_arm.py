@@ -2,6 +2,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from ._base import AbstractEulerLagrangePlant
 
 
@@ -25,6 +26,20 @@ class TwoLinkArm(AbstractEulerLagrangePlant):
     viscous_friction: Float[Array, "2"] = eqx.field(
         converter=jnp.asarray, default_factory=lambda: jnp.zeros(2)
     )
+
+    def __check_init__(self):
+        _checks.shape("zeta", self.zeta, (5,))
+        _checks.finite("zeta", self.zeta)
+        _checks.shape("viscous_friction", self.viscous_friction, (2,))
+        _checks.non_negative("viscous_friction", self.viscous_friction)
+        zeta = _checks.concrete(self.zeta)
+        if zeta is not None:
+            z1, z2, z3 = zeta[:3]
+            # M(q2) is positive definite for every q2 iff z3 > 0 and det M > 0 at cos q2 = +-1.
+            if z3 <= 0 or z1 * z3 - z3**2 - z2**2 <= 0 or z1 <= 2 * abs(z2):
+                raise ValueError(
+                    "zeta: gives an inertia matrix that is not positive definite for all q2"
+                )
 
     @property
     def dof(self) -> int:

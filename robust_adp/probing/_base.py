@@ -19,12 +19,12 @@ class AbstractProbingSignal(eqx.Module):
 
 
 class NoProbing(AbstractProbingSignal):
-    """No probing signal."""
+    """No probing signal: zeros of length `dim`, or a scalar zero that broadcasts (`dim = None`)."""
 
-    dim: int = eqx.field(static=True)
+    dim: int | None = eqx.field(static=True, default=None)
 
     def __call__(self, t):
-        return jnp.zeros(self.dim)
+        return jnp.zeros(() if self.dim is None else self.dim)
 
     def jump_times(self):
         return jnp.zeros((0,))

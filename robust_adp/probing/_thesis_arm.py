@@ -2,6 +2,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from ._base import AbstractProbingSignal
 
 
@@ -15,8 +16,13 @@ class ThesisArmProbing(AbstractProbingSignal):
     Thesis: eq. (3.43).
     """
 
-    amplitude: Float[Array, ""] = eqx.field(converter=jnp.asarray)
-    t_off: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    amplitude: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=75.0)
+    t_off: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=25.0)
+
+    def __check_init__(self):
+        for name in ("amplitude", "t_off"):
+            _checks.shape(name, getattr(self, name), ())
+            _checks.non_negative(name, getattr(self, name))
 
     def __call__(self, t):
         n1 = (

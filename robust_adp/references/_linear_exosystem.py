@@ -2,6 +2,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import _checks
 from ._base import AbstractReference, ReferenceSignals
 
 
@@ -24,6 +25,14 @@ class LinearExosystem(AbstractReference):
     generator: Float[Array, "n n"] = eqx.field(converter=jnp.asarray)
     offset: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
     initial: Float[Array, " n"] = eqx.field(converter=jnp.asarray)
+
+    def __check_init__(self):
+        _checks.shape("initial", self.initial, (None,))
+        n = jnp.shape(self.initial)[0]
+        _checks.shape("generator", self.generator, (n, n), " to match initial")
+        _checks.shape("offset", self.offset, (n,), " to match initial")
+        for name in ("generator", "offset", "initial"):
+            _checks.finite(name, getattr(self, name))
 
     def init(self):
         return self.initial

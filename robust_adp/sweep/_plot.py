@@ -7,7 +7,7 @@ import numpy as np
 import xarray as xr
 
 from .._figures import save, subplots
-from ._engine import SCALAR_METRICS
+from ._sweep import SCALAR_METRICS
 
 
 def plot_sweep(results: Path, out_dir: Path) -> list[Path]:

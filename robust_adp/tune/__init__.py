@@ -1,22 +1,24 @@
-"""Gain tuning by gradient descent through the closed-loop rollout (optax)."""
+"""Tuning numeric leaves of a closed loop by gradient descent through its rollouts (optax)."""
 
-from ._objective import TERMS, TERMS_DOC, rollout_terms
-from ._optimise import Iteration, Parameter, TuneError, TuneResult, make_optimizer, tune
-from ._run import ConfigRollout, run_tune
+from ._objective import TERMS, TERMS_DOC, MetricObjective, metric_terms
+from ._optimise import Iteration, TuneError, TuneParameter, TuneResult, make_optimizer, minimise
+from ._run import run_tune
 from ._spec import TuneSpec, read_tune_spec
+from ._tune import tune
 
 __all__ = [
     "TERMS",
     "TERMS_DOC",
-    "ConfigRollout",
     "Iteration",
-    "Parameter",
+    "MetricObjective",
     "TuneError",
+    "TuneParameter",
     "TuneResult",
     "TuneSpec",
     "make_optimizer",
+    "metric_terms",
+    "minimise",
     "read_tune_spec",
-    "rollout_terms",
     "run_tune",
     "tune",
 ]

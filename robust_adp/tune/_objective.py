@@ -1,35 +1,56 @@
-"""Objective terms of a tuning run, from one trajectory."""
+"""Objectives of a tuning run: weighted metric terms of one trajectory."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .. import metrics
-
-
-def _rmse(traj, components, ideal):
-    error = traj.tracking_error if components is None else traj.tracking_error[:, components]
-    return metrics.rmse(error)
-
-
-def _energy(traj, components, ideal):
-    return metrics.energy(traj.plant_input)
+from .. import metrics as _metrics
+from .._simulate import Trajectory
+from ..config import MetricSettings
+from ._optimise import TuneError
 
 
-def _critic(traj, components, ideal):
-    return metrics.weight_error(traj.final_state.learner.critic_weights, ideal)
+def _error(traj, settings):
+    components = settings.error_components
+    return traj.tracking_error if components is None else traj.tracking_error[:, list(components)]
 
 
-def _actor(traj, components, ideal):
-    return metrics.weight_error(traj.final_state.learner.actor_weights, ideal)
+def _ideal(traj, settings, term):
+    if settings.ideal_weights is None:
+        raise TuneError(f"objective.{term}: needs metrics.ideal_weights (the config has none)")
+    if traj.final_state.learner is None:
+        raise TuneError(f"objective.{term}: the loop has no learner")
+    return jnp.asarray(settings.ideal_weights)
 
 
-def _terminal(traj, components, ideal):
-    error = traj.tracking_error if components is None else traj.tracking_error[:, components]
-    return jnp.linalg.norm(error[-1])
+def _rmse(traj, settings):
+    return _metrics.rmse(_error(traj, settings))
 
 
-def _observer(traj, components, ideal):
-    return metrics.rmse(traj.estimation_error)
+def _energy(traj, settings):
+    return _metrics.energy(traj.plant_input)
+
+
+def _critic(traj, settings):
+    ideal = _ideal(traj, settings, "critic_weight_error")
+    return _metrics.weight_error(traj.final_state.learner.critic_weights, ideal)
+
+
+def _actor(traj, settings):
+    ideal = _ideal(traj, settings, "actor_weight_error")
+    return _metrics.weight_error(traj.final_state.learner.actor_weights, ideal)
+
+
+def _terminal(traj, settings):
+    return jnp.linalg.norm(_error(traj, settings)[-1])
+
+
+def _observer(traj, settings):
+    if traj.final_state.observer is None:
+        raise TuneError("objective.observer_error: the loop has no observer")
+    return _metrics.rmse(traj.estimation_error)
 
 
 TERMS = {
@@ -50,11 +71,62 @@ TERMS_DOC = {
 }
 
 
-def rollout_terms(traj, names, components, ideal) -> dict[str, jax.Array]:
-    """The named terms of one trajectory; NaN for all of them if the rollout failed (step
-    limit, non-finite state), so a failed rollout is a non-finite loss. `num_steps` is added
-    (not a term: it sizes the reverse-mode checkpoints)."""
+def masked(traj: Trajectory, value):
+    """`value` (a pytree) where the rollout succeeded, NaN where it failed (step limit,
+    non-finite state), so a failed rollout is a non-finite loss."""
     ok = traj.ok & traj.final_finite
-    out = {k: jnp.where(ok, TERMS[k](traj, components, ideal), jnp.nan) for k in names}
-    out["num_steps"] = jax.lax.stop_gradient(traj.num_steps)
-    return out
+    return jax.tree.map(lambda v: jnp.where(ok, v, jnp.nan), value)
+
+
+def metric_terms(
+    traj: Trajectory, names: list[str], settings: MetricSettings
+) -> dict[str, jax.Array]:
+    """The named terms (keys of `TERMS`) of one trajectory; NaN if the rollout failed."""
+    return masked(traj, {k: TERMS[k](traj, settings) for k in names})
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricObjective:
+    """A weighted sum of metric terms: `sum_k weights[k] term_k / scale[k]`.
+
+    The terms are the keys of `TERMS` (`rmse` (3.44), `energy` (3.45), `critic_weight_error`
+    and `actor_weight_error` (3.46), `terminal_error`, `observer_error`), measured as the
+    `MetricSettings` passed to `tune` say (error components, ideal weights). With
+    `normalise = True` and no `scale`, `tune` divides each term by its value at the initial
+    parameters (aggregated over the scenarios as the loss is), so the weights are relative
+    and the initial loss is their sum.
+    """
+
+    weights: dict[str, float]
+    normalise: bool = False
+    scale: dict[str, float] | None = None
+
+    def __post_init__(self):
+        unknown = sorted(set(self.weights) - set(TERMS))
+        if unknown:
+            raise TuneError(f"objective.{unknown[0]}: unknown term (one of {', '.join(TERMS)})")
+        if any(not (w >= 0 and np.isfinite(w)) for w in self.weights.values()):
+            raise TuneError("objective: the weights must be finite and non-negative")
+        object.__setattr__(self, "weights", {k: w for k, w in self.weights.items() if w > 0})
+        if not self.weights:
+            raise TuneError(f"objective: give a positive weight to one of {', '.join(TERMS)}")
+
+    def terms(self, traj: Trajectory, settings: MetricSettings) -> dict[str, jax.Array]:
+        """The weighted terms of one trajectory, unweighted and unscaled."""
+        return metric_terms(traj, list(self.weights), settings)
+
+    def with_scale(self, terms: dict[str, np.ndarray], aggregate: str) -> "MetricObjective":
+        """This objective normalised by `terms` (per scenario), aggregated as the loss is."""
+        reduce = np.max if aggregate == "max" else np.mean
+        scale = {k: float(reduce(terms[k])) for k in self.weights}
+        zero = [k for k, v in scale.items() if not (v != 0 and np.isfinite(v))]
+        if zero:
+            raise TuneError(
+                f"objective.normalise: {zero[0]} is {scale[zero[0]]:g} at the initial values"
+            )
+        return dataclasses.replace(self, scale=scale)
+
+    def __call__(self, traj: Trajectory, settings: MetricSettings) -> jax.Array:
+        terms = self.terms(traj, settings)
+        scale = self.scale or {}
+        return sum(w * terms[k] / scale.get(k, 1.0) for k, w in self.weights.items())

@@ -4,6 +4,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from typing import Any
 
 import diffrax as dfx
 import jax
@@ -17,22 +18,33 @@ class TuneError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class Parameter:
-    """One tuned parameter: its starting value and bounds.
+class TuneParameter:
+    """One tuned parameter: the leaf it sets, its starting value and bounds.
 
-    With `log = True` the optimiser works on `log(value)`: the value stays positive and the
-    learning rate is a relative step (0.05 is about 5 % per iteration). The box
-    `[lower, upper]` is enforced by projection after every step (in log space for a log
-    parameter), so every iterate satisfies it.
+    `path` is a dotted path to a numeric leaf of the loop (`"controller.ks"`,
+    `"error_system.a1.0.0"`, `"learner.covariance0"`); the value is a scalar, broadcast into
+    every element the path selects. `initial` defaults to the loop's own value (its elements
+    must then be equal). With `log = True` the optimiser works on `log(value)`: the value
+    stays positive and the learning rate is a relative step (0.05 is about 5 % per
+    iteration). The box `[lower, upper]` is enforced by projection after every step (in log
+    space for a log parameter), so every iterate satisfies it. `name` labels the parameter in
+    the history (default: `path`); for `minimise`, `path` is only a name.
     """
 
-    initial: float
+    path: str
+    initial: float | None = None
     lower: float = -math.inf
     upper: float = math.inf
     log: bool = False
+    name: str | None = None
 
-    def check(self, name: str) -> None:
-        if not math.isfinite(self.initial):
+    @property
+    def label(self) -> str:
+        return self.name or self.path
+
+    def check(self) -> None:
+        name = self.label
+        if self.initial is None or not math.isfinite(self.initial):
             raise TuneError(f"{name}: initial value {self.initial} is not finite")
         if not self.lower <= self.initial <= self.upper:
             raise TuneError(
@@ -47,13 +59,15 @@ class Parameter:
 
 @dataclasses.dataclass
 class Iteration:
-    """One accepted iterate: `loss`, `values` by name, the gradient norm in the optimiser's
-    coordinates, the step scale that was accepted (1 unless halved after non-finite trials),
-    the number of rejected trials before it, and the wall time of the iteration."""
+    """One accepted iterate: `loss`, `values` by name, the `gradient` by name and its free norm
+    (both in the optimiser's coordinates: d loss / d log(value) for a log parameter), the step
+    scale that was accepted (1 unless halved after non-finite trials), the number of rejected
+    trials before it, and the wall time of the iteration."""
 
     iteration: int
     loss: float
     values: dict[str, float]
+    gradient: dict[str, float]
     gradient_norm: float
     step_scale: float
     rejected: int
@@ -62,7 +76,7 @@ class Iteration:
 
 @dataclasses.dataclass
 class TuneResult:
-    """What `tune` returns.
+    """What `tune` and `minimise` return.
 
     - `best`: the values with the lowest loss seen (the ones to use), `best_loss`.
     - `history`: every accepted iterate, iteration 0 being the start.
@@ -75,6 +89,7 @@ class TuneResult:
     - `rejected`: the total number of rejected (non-finite) trial steps.
     - `compile_seconds`: the time to compile the gradient; `gradient`: `reverse`/`forward`;
       `temp_bytes`: the compiled gradient's temporary memory (XLA's memory analysis).
+    - `loop`: from `tune`, the loop with the `best` values set (None from `minimise`).
     """
 
     best: dict[str, float]
@@ -85,6 +100,7 @@ class TuneResult:
     compile_seconds: float
     gradient: str
     temp_bytes: int | None = None
+    loop: Any = None
 
     @property
     def initial_loss(self) -> float:
@@ -120,9 +136,9 @@ def _finite(*values) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(v)))) for v in values)
 
 
-def tune(
+def minimise(
     loss: Callable[[dict[str, jax.Array], dfx.AbstractAdjoint], jax.Array],
-    parameters: dict[str, Parameter],
+    parameters: list[TuneParameter],
     *,
     optimizer: optax.GradientTransformation | None = None,
     iterations: int = 50,
@@ -134,14 +150,14 @@ def tune(
     max_halvings: int = 8,
     callback: Callable[[Iteration], None] | None = None,
 ) -> TuneResult:
-    """Minimise `loss` over `parameters` by gradient descent through the rollout.
+    """Minimise `loss` over `parameters` by projected gradient descent with optax.
 
     **Arguments:**
 
     - `loss`: `loss(values, adjoint) -> scalar`, a pure JAX function of the parameter values
-      (a dict of scalars); it must pass `adjoint` to `simulate` (or `diffeqsolve`), which is
-      how the gradient mode reaches the solver. A failed rollout should return NaN.
-    - `parameters`: name -> `Parameter` (start, bounds, log).
+      (a dict of scalars by label); it must pass `adjoint` to `simulate` (or `diffeqsolve`),
+      which is how the gradient mode reaches the solver. A failed rollout should return NaN.
+    - `parameters`: the `TuneParameter`s, each with its `initial` value.
     - `optimizer`: an optax optimiser (default `optax.adam(0.05)`).
     - `iterations`: the most optimiser steps.
     - `gradient`: `"reverse"` (`jax.value_and_grad` with diffrax's recursive checkpointing:
@@ -170,16 +186,18 @@ def tune(
         raise TuneError("no parameters to tune")
     if gradient not in ADJOINTS:
         raise TuneError(f"gradient: {gradient!r} is not one of {sorted(ADJOINTS)}")
-    for name, parameter in parameters.items():
-        parameter.check(name)
-    names = list(parameters)
-    logs = np.array([parameters[n].log for n in names])
-    lower = np.array([parameters[n].lower for n in names], dtype=float)
-    upper = np.array([parameters[n].upper for n in names], dtype=float)
+    names = [p.label for p in parameters]
+    if len(set(names)) < len(names):
+        raise TuneError(f"parameter {next(n for n in names if names.count(n) > 1)!r} appears twice")
+    for parameter in parameters:
+        parameter.check()
+    logs = np.array([p.log for p in parameters])
+    lower = np.array([p.lower for p in parameters], dtype=float)
+    upper = np.array([p.upper for p in parameters], dtype=float)
     with np.errstate(divide="ignore"):
         z_lower = jnp.asarray(np.where(logs, np.log(np.maximum(lower, 0.0)), lower))
         z_upper = jnp.asarray(np.where(logs, np.log(upper), upper))
-    initial = np.array([parameters[n].initial for n in names], dtype=float)
+    initial = np.array([p.initial for p in parameters], dtype=float)
     z = jnp.asarray(np.where(logs, np.log(np.where(logs, initial, 1.0)), initial))
     adjoint = ADJOINTS[gradient](checkpoints)
     jlogs, jlower, jupper = jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper)
@@ -188,7 +206,9 @@ def tune(
         # The clip only removes rounding (exp(log(upper)) can exceed `upper` by an ulp). Its
         # derivative is taken as the identity's: jnp.clip's is halved at a bound and zero past
         # it, which would halve or cancel the gradient of an iterate sitting on a bound.
-        raw = jnp.where(jlogs, jnp.exp(z), z)
+        # exp only of the log coordinates: exp(z) of a plain value above 709 is inf, and
+        # reverse mode pulls the unselected branch's zero cotangent back as 0 * inf = nan.
+        raw = jnp.where(jlogs, jnp.exp(jnp.where(jlogs, z, 0.0)), z)
         theta = raw + jax.lax.stop_gradient(jnp.clip(raw, jlower, jupper) - raw)
         return {n: theta[i] for i, n in enumerate(names)}
 
@@ -217,6 +237,12 @@ def tune(
     def as_values(z):
         return {n: float(v) for n, v in values_of(z).items()}
 
+    def iterate(k, z, value, grad, scale, rejected, began):
+        gradient = {n: float(g) for n, g in zip(names, grad, strict=True)}
+        norm = free_norm(z, grad)
+        seconds = time.perf_counter() - began
+        return Iteration(k, value, as_values(z), gradient, norm, scale, rejected, seconds)
+
     def free_norm(z, grad):
         # Components pinned at a bound with the gradient pushing outwards do not count.
         z = np.asarray(z)
@@ -234,9 +260,7 @@ def tune(
             f"the loss or its gradient is not finite at the initial values {as_values(z)} "
             "(a failed rollout? check the base config runs)"
         )
-    history = [
-        Iteration(0, value, as_values(z), free_norm(z, grad), 1.0, 0, time.perf_counter() - began)
-    ]
+    history = [iterate(0, z, value, grad, 1.0, 0, began)]
     if callback is not None:
         callback(history[-1])
     best_z, best_loss = z, value
@@ -264,17 +288,7 @@ def tune(
                 break
             previous = value
             z, value, grad, state = trial, trial_value, trial_grad, new_state
-            history.append(
-                Iteration(
-                    k,
-                    value,
-                    as_values(z),
-                    free_norm(z, grad),
-                    scale,
-                    rejected,
-                    time.perf_counter() - began,
-                )
-            )
+            history.append(iterate(k, z, value, grad, scale, rejected, began))
             if callback is not None:
                 callback(history[-1])
             if value < best_loss:

@@ -1,4 +1,4 @@
-"""Tuning a study config from a spec: build the rollout loss, optimise, write the run."""
+"""The `robust-adp tune` run: read a spec, tune its base config's loop, write the run."""
 
 import csv
 import json
@@ -7,162 +7,33 @@ import resource
 import time
 from pathlib import Path
 
-import equinox as eqx
+import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from .._simulate import simulate
-from ..config import ConfigError, build_loop, build_settings, ideal_weights, validate
-from ..sweep._directions import affine_directions
-from ..sweep._spec import SpecError, SweepSpec, _get, expand, set_value
-from ._objective import TERMS_DOC, rollout_terms
-from ._optimise import ADJOINTS, Iteration, Parameter, TuneError, make_optimizer, tune
-from ._spec import TuneSpec, read_tune_spec
+from .._leaf_path import leaf_path
+from ..config import ConfigError, apply_overrides
+from ._objective import TERMS_DOC
+from ._optimise import Iteration, TuneError, make_optimizer
+from ._spec import read_tune_spec
+from ._tune import Rollout, tune
 
 
-class ConfigRollout:
-    """The loss of a tuning spec as a function of the tuned values.
-
-    Each scenario's loop is built from its config; a tuned value enters as
-    `leaves = leaves(initial) + (value - initial) * direction`, with the affine direction of
-    its config path (`affine_directions`), so the rollout is differentiable in it. Scenarios
-    run under `vmap` (`lax.map` for loops with events, whose lanes vmap would tie together).
-    """
-
-    def __init__(self, spec: TuneSpec, base: dict):
-        self.spec = spec
-        self.names = [p.name or p.path for p in spec.param]
-        self.paths = {p.name or p.path: p.path for p in spec.param}
-        base = self._with_sign_width(base)
-        self.base_raw = base
-        initial = {}
-        for p in spec.param:
-            name = p.name or p.path
-            if p.path.split(".")[0] in ("sim", "metrics", "study", "description"):
-                raise SpecError(f"param {name!r}: {p.path} is not a parameter of the loop")
-            current = np.asarray(_get(base, p.path), dtype=float)
-            if current.ndim > 1:
-                raise SpecError(f"param {name!r}: a matrix; tune one element ({p.path}.0.0)")
-            if p.initial is not None:
-                initial[name] = float(p.initial)
-            elif current.ndim == 0 or np.all(current == current.ravel()[0]):
-                initial[name] = float(current.ravel()[0])
-            else:
-                raise SpecError(
-                    f"param {name!r}: {p.path} has different elements; tune one "
-                    f"(e.g. {p.path}.0) or give `initial`"
-                )
-        self.initial = initial
-        for name, value in initial.items():
-            base = set_value(base, self.paths[name], value)
-        self.start_raw = base
-        if spec.scenarios is None:
-            raws = [base]
-        else:
-            sweep = SweepSpec(
-                name=spec.name,
-                base="",
-                axis=spec.scenarios.axis,
-                monte_carlo=spec.scenarios.monte_carlo,
-            )
-            for n in self.names:
-                if n in [a.name or a.path for a in spec.scenarios.axis]:
-                    raise SpecError(f"scenarios: {n!r} is both tuned and a scenario axis")
-            raws = [v.raw for v in expand(sweep, {"base": base})]
-        self.scenario_raws = raws
-        try:
-            configs = [validate(r) for r in raws]
-        except ConfigError as error:
-            raise SpecError(f"scenario: {error}") from None
-        self.config = configs[0]
-        loops = [build_loop(c) for c in configs]
-        directions = [affine_directions(r, self.paths, initial) for r in raws]
-        self.has_events = loops[0].has_events
-        dynamic, self.static = eqx.partition(loops, eqx.is_array)
-        self.dynamic = jax.tree.map(lambda *xs: jnp.stack(xs), *dynamic)
-        self.static = self.static[0]
-        self.directions = jax.tree.map(lambda *xs: jnp.stack(xs), *directions)
-        self.scenarios = len(raws)
-        sim = self.config.sim
-        settings = build_settings(sim)
-        if spec.gradient == "forward":
-            settings = settings.without_reverse_mode()
-        self.sim = (sim.t0, sim.t1, settings, sim.sample_dt)
-        ideal = ideal_weights(self.config)
-        self.ideal = None if ideal is None else jnp.asarray(ideal)
-        components = self.config.metrics.error_components
-        self.components = None if components is None else np.asarray(components)
-        self.weights = spec.objective.weights()
-        for term in self.weights:
-            if term.endswith("weight_error") and self.ideal is None:
-                raise SpecError(f"objective.{term}: the base config has no ideal weights")
-            if term == "observer_error" and configs[0].observer.kind == "none":
-                raise SpecError("objective.observer_error: the base config has no observer")
-        self.scale = dict.fromkeys(self.weights, 1.0)
-
-    def _with_sign_width(self, raw: dict) -> dict:
-        """Sets `controller.sign_width` where the controller has an sgn (RISE, TV-RISE)."""
-        try:
-            config = validate(raw)
-        except ConfigError as error:
-            raise SpecError(f"base: {error}") from None
-        self.uses_sign = hasattr(config.controller, "sign_width")
-        if not self.uses_sign:
-            return raw
-        return set_value(raw, "controller.sign_width", self.spec.sign_width)
-
-    def terms(self, values: dict, adjoint) -> dict:
-        """Every weighted term per scenario, `(scenarios,)` each."""
-        t0, t1, settings, sample_dt = self.sim
-        delta = jnp.stack([values[n] - self.initial[n] for n in self.names])
-
-        def one(dynamic, directions):
-            moved = jax.tree.map(
-                lambda leaf, d: leaf + jnp.tensordot(delta, d, axes=1), dynamic, directions
-            )
-            traj = simulate(
-                eqx.combine(moved, self.static),
-                t1,
-                t0=t0,
-                settings=settings,
-                sample_dt=sample_dt,
-                output_dt=t1 - t0,
-                adjoint=adjoint,
-            )
-            return rollout_terms(traj, list(self.weights), self.components, self.ideal)
-
-        if self.has_events:
-            return jax.lax.map(lambda args: one(*args), (self.dynamic, self.directions))
-        return jax.vmap(one)(self.dynamic, self.directions)
-
-    def loss_of_terms(self, terms: dict) -> jax.Array:
-        per_scenario = sum(w * terms[k] / self.scale[k] for k, w in self.weights.items())
-        if self.spec.objective.aggregate == "max":
-            return jnp.max(per_scenario)
-        return jnp.mean(per_scenario)
-
-    def __call__(self, values: dict, adjoint) -> jax.Array:
-        return self.loss_of_terms(self.terms(values, adjoint))
-
-    def parameters(self) -> dict[str, Parameter]:
-        out = {}
-        for p in self.spec.param:
-            name = p.name or p.path
-            out[name] = Parameter(
-                initial=self.initial[name],
-                lower=-math.inf if p.lower is None else p.lower,
-                upper=math.inf if p.upper is None else p.upper,
-                log=p.log,
-            )
-        return out
-
-    def tuned_raw(self, values: dict) -> dict:
-        raw = self.base_raw
-        for name, value in values.items():
-            raw = set_value(raw, self.paths[name], value)
-        return raw
+def _raw_at(raw: dict, rollout: Rollout, values: dict) -> dict:
+    """`raw` with the tuned leaves of `rollout.loop_at(values)` written in (config key paths
+    are the loop's attribute paths; a whole leaf is written, so a scalar into a vector leaf
+    and one element of a matrix both come out as the full array)."""
+    loop = rollout.loop_at(values)
+    overrides = []
+    for path in rollout.paths:
+        key = ".".join(path.attributes)
+        overrides.append(f"{key}={json.dumps(np.asarray(leaf_path(loop, key).get(loop)).tolist())}")
+    try:
+        return apply_overrides(raw, overrides)
+    except ConfigError as error:
+        raise TuneError(f"writing the tuned config: {error}") from None
 
 
 def _write_toml(raw: dict, path: Path, header: str) -> None:
@@ -201,50 +72,49 @@ def _timed(compiled, *args, repeats=3):
 def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -> dict:
     """Run a tuning spec and write `out_dir`: `history.csv` (loss and every parameter per
     iteration, written as it goes), `best.toml` (the best config so far, rewritten on every
-    improvement), `tuned.toml`, `result.json` (before/after metrics, status, costs) and
-    `loss.png`, `parameters.png`. Returns the result dict."""
-    spec, base = read_tune_spec(spec_path, list(overrides))
+    improvement), `tuned.toml`, `initial.toml`, `result.json` (before/after metrics, status,
+    costs) and `loss.png`, `parameters.png`. Returns the result dict. Every spec error is a
+    one-line `TuneError` raised before anything is written."""
+    spec, study = read_tune_spec(spec_path, list(overrides))
     if iterations is not None:
         spec = spec.model_copy(update={"iterations": iterations})
-    rollout = ConfigRollout(spec, base)
     optimizer = make_optimizer(spec.optimizer.name, spec.optimizer.settings())
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    names = rollout.names
-    sign_note = (
-        f"sgn smoothed to tanh(x / {spec.sign_width:g})"
-        if rollout.uses_sign
-        else "no sgn in this loop"
-    )
+    objective, aggregate = spec.objective.objective(), spec.objective.aggregate
+    scenarios = spec.scenario_axes()
+    rollout = Rollout(study.loop, spec.parameters(), study.sim, scenarios, spec.gradient)
+    names = list(rollout.initial)
+    sign_width = None
+    if spec.sign_width is not None:
+        sign_width = float(leaf_path(rollout.loop, "controller.sign_width").get(rollout.loop))
     echo(
         f"tune {spec.name}: {len(names)} parameter(s) {names}, {rollout.scenarios} scenario(s), "
-        f"{spec.gradient} mode, {spec.optimizer.name} lr={spec.optimizer.learning_rate:g}, "
-        f"{sign_note}"
+        f"{spec.gradient} mode, {spec.optimizer.name} lr={spec.optimizer.learning_rate:g}"
+        + ("" if sign_width is None else f", sgn smoothed to tanh(x / {sign_width:g})")
     )
-    _write_toml(rollout.start_raw, out / "initial.toml", "# the config the tuning started from\n")
 
-    forward_adjoint = ADJOINTS["forward"](None)
-    terms_fn = jax.jit(lambda v: rollout.terms(v, forward_adjoint))
+    def terms(traj):
+        return {**objective.terms(traj, study.metrics), "num_steps": traj.num_steps}
+
     began = time.perf_counter()
-    start_values = {n: jnp.asarray(v) for n, v in rollout.initial.items()}
-    forward = terms_fn.lower(start_values).compile()
+    forward = jax.jit(lambda v: rollout.map(terms, v, dfx.ForwardMode()))
+    start = {n: jnp.asarray(v) for n, v in rollout.initial.items()}
+    forward = forward.lower(start).compile()
     forward_compile = time.perf_counter() - began
-    before = {k: np.asarray(v) for k, v in forward(start_values).items()}
+    before = {k: np.asarray(v) for k, v in forward(start).items()}
     steps = int(np.max(before.pop("num_steps")))
+    if not all(np.all(np.isfinite(v)) for v in before.values()):
+        raise TuneError("the rollout fails at the initial values; check the base config runs")
+    if objective.normalise:
+        objective = objective.with_scale(before, aggregate)
     # "auto": a checkpoint for every step of the initial rollout with 50 % headroom, so the
     # backward pass recomputes (almost) nothing; memory is that many copies of the state.
     checkpoints = {"auto": int(1.5 * steps) + 64, "default": None}.get(
         spec.checkpoints, spec.checkpoints
     )
-    if not all(np.all(np.isfinite(v)) for v in before.values()):
-        raise TuneError("the rollout fails at the initial values; check the base config runs")
-    if spec.objective.normalise:
-        rollout.scale = {
-            k: float(np.max(v)) if spec.objective.aggregate == "max" else float(np.mean(v))
-            for k, v in before.items()
-        }
-        if any(s == 0 for s in rollout.scale.values()):
-            raise SpecError("objective.normalise: a term is zero at the initial values")
+    initial_raw = _raw_at(study.raw, rollout, rollout.initial)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_toml(initial_raw, out / "initial.toml", "# the config the tuning started from\n")
 
     history_file = (out / "history.csv").open("w", newline="")
     writer = csv.writer(history_file)
@@ -269,7 +139,7 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         if it.loss < best["loss"]:
             best["loss"] = it.loss
             _write_toml(
-                rollout.tuned_raw(it.values),
+                _raw_at(study.raw, rollout, it.values),
                 out / "best.toml",
                 f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
             )
@@ -280,11 +150,16 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
     echo(f"compiling the {spec.gradient}-mode gradient ...")
     try:
         result = tune(
-            rollout,
-            rollout.parameters(),
-            optimizer=optimizer,
-            iterations=spec.iterations,
+            rollout.loop,
+            rollout.parameters,
+            objective,
+            optimizer,
+            sim=study.sim,
+            metrics=study.metrics,
+            scenarios=scenarios,
+            aggregate=aggregate,
             gradient=spec.gradient,
+            iterations=spec.iterations,
             checkpoints=checkpoints,
             rtol=spec.rtol,
             gtol=spec.gtol,
@@ -304,7 +179,7 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         "iterations": len(result.history) - 1,
         "gradient": spec.gradient,
         "checkpoints": checkpoints if spec.gradient == "reverse" else None,
-        "sign_width": spec.sign_width if rollout.uses_sign else None,
+        "sign_width": sign_width,
         "scenarios": rollout.scenarios,
         "initial_loss": result.initial_loss,
         "best_loss": result.best_loss,
@@ -312,9 +187,9 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         "rejected_steps": result.rejected,
         "initial": rollout.initial,
         "tuned": result.best,
-        "terms": {k: TERMS_DOC[k] for k in rollout.weights},
-        "weights": rollout.weights,
-        "normalised_by": rollout.scale if spec.objective.normalise else None,
+        "terms": {k: TERMS_DOC[k] for k in objective.weights},
+        "weights": objective.weights,
+        "normalised_by": objective.scale,
         "before": {k: _summary(v) for k, v in before.items()},
         "after": {k: _summary(v) for k, v in after.items()},
         "seconds_per_iteration": float(np.median([h.seconds for h in result.history[1:]]))
@@ -327,11 +202,11 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         report.update(_costs(result, forward, tuned_values))
     report["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     _write_toml(
-        rollout.tuned_raw(result.best),
+        _raw_at(study.raw, rollout, result.best),
         out / "tuned.toml",
         f"# tuned by robust-adp tune ({spec.name}): loss {result.initial_loss:.6g} -> "
         f"{result.best_loss:.6g} in {report['iterations']} iterations, {result.status}\n"
-        + (f"# with sgn smoothed to width {spec.sign_width:g}\n" if rollout.uses_sign else ""),
+        + ("" if sign_width is None else f"# with sgn smoothed to width {sign_width:g}\n"),
     )
     (out / "result.json").write_text(json.dumps(report, indent=2) + "\n")
     _plot(result.history, names, out)
@@ -340,7 +215,7 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         f"(x{result.reduction:.3g} lower) in {report['iterations']} iterations; "
         f"tuned config {out / 'tuned.toml'}"
     )
-    for k in rollout.weights:
+    for k in objective.weights:
         echo(f"  {k}: {report['before'][k]['mean']:.6g} -> {report['after'][k]['mean']:.6g}")
     return report
 

@@ -1,23 +1,22 @@
-"""Tuning specs: a base config, the config leaves to tune, an objective, an optimiser."""
+"""Tuning specs: a base config, the loop leaves to tune, an objective, an optimiser."""
 
+import math
 from pathlib import Path
 from typing import Annotated, Literal
 
 import pydantic
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
-from ..config import ConfigError, apply_overrides, read_raw
+from .. import _axes
+from .._axis_tables import AxesTables, StrictTable, one_line
+from ..config import ConfigError, Study, apply_overrides, build_study, read_raw
 from ..config._load import load_toml
-from ..sweep._spec import AxisSpec, MonteCarloSpec, SpecError, _format
-from ._objective import TERMS
+from ._objective import TERMS, MetricObjective
+from ._optimise import TuneError, TuneParameter
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-class ParamSpec(_Strict):
-    """One tuned config leaf. `path` as in sweeps (a scalar into a vector leaf sets every
+class ParamSpec(StrictTable):
+    """One tuned leaf: `path` names it on the loop (a scalar into a vector leaf sets every
     element); `initial` defaults to the base config's value; `log = true` tunes log(value)
     (keeps it positive, relative steps); `lower`/`upper` is a box enforced every iteration."""
 
@@ -36,13 +35,17 @@ class ParamSpec(_Strict):
             raise ValueError("a log parameter needs lower >= 0")
         return self
 
+    def parameter(self) -> TuneParameter:
+        lower = -math.inf if self.lower is None else self.lower
+        upper = math.inf if self.upper is None else self.upper
+        return TuneParameter(self.path, self.initial, lower, upper, self.log, self.name)
 
-class ObjectiveSpec(_Strict):
+
+class ObjectiveSpec(StrictTable):
     """Weights of the metric terms (see `TERMS`); `normalise` divides each term by its value
     at the initial parameters, so the weights are relative and the initial loss is their sum;
     `aggregate` combines the scenarios (`mean`, or `max` for the worst case)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     rmse: Annotated[float, Field(ge=0)] = 0.0
     energy: Annotated[float, Field(ge=0)] = 0.0
     critic_weight_error: Annotated[float, Field(ge=0)] = 0.0
@@ -58,11 +61,11 @@ class ObjectiveSpec(_Strict):
             raise ValueError(f"give a positive weight to at least one of {', '.join(TERMS)}")
         return self
 
-    def weights(self) -> dict[str, float]:
-        return {k: getattr(self, k) for k in TERMS if getattr(self, k) > 0}
+    def objective(self) -> MetricObjective:
+        return MetricObjective({k: getattr(self, k) for k in TERMS}, normalise=self.normalise)
 
 
-class OptimizerSpec(_Strict):
+class OptimizerSpec(StrictTable):
     """An optax optimiser by name; every other key is passed to it (`learning_rate`, `b1`...)."""
 
     model_config = ConfigDict(extra="allow", allow_inf_nan=False)
@@ -73,16 +76,7 @@ class OptimizerSpec(_Strict):
         return {"learning_rate": self.learning_rate, **(self.model_extra or {})}
 
 
-class ScenarioSpec(_Strict):
-    """The robust option: the objective is aggregated over these variants of the base
-    (initial conditions, disturbances, plant perturbations), axes and Monte Carlo as in
-    sweeps; all scenarios are evaluated together with `vmap`."""
-
-    axis: list[AxisSpec] = []
-    monte_carlo: MonteCarloSpec | None = None
-
-
-class TuneSpec(_Strict):
+class TuneSpec(StrictTable):
     name: str
     description: str = ""
     base: str
@@ -93,12 +87,12 @@ class TuneSpec(_Strict):
     iterations: Annotated[int, Field(ge=0)] = 30
     gradient: Literal["reverse", "forward"] = "reverse"
     checkpoints: Annotated[int, Field(gt=0)] | Literal["auto", "default"] = "auto"
-    sign_width: Annotated[float, Field(ge=0)] = 0.05
+    sign_width: Annotated[float, Field(ge=0)] | None = None
     rtol: Annotated[float, Field(ge=0)] = 1e-4
     gtol: Annotated[float, Field(ge=0)] = 0.0
     patience: Annotated[int, Field(gt=0)] = 3
     max_halvings: Annotated[int, Field(ge=0)] = 8
-    scenarios: ScenarioSpec | None = None
+    scenarios: AxesTables | None = None  # the robust option: the objective over variants
     measure_cost: bool = True
 
     @model_validator(mode="after")
@@ -109,18 +103,40 @@ class TuneSpec(_Strict):
             raise ValueError(f"param {sorted(duplicate)[0]!r} appears twice")
         return self
 
+    def parameters(self) -> list[TuneParameter]:
+        return [p.parameter() for p in self.param]
 
-def read_tune_spec(path: str | Path, overrides: list[str] = ()) -> tuple[TuneSpec, dict]:
-    """Read a tuning spec; returns it and the raw base config (its `set` and `overrides`
-    applied)."""
+    def scenario_axes(self) -> list[_axes.Axis] | None:
+        try:
+            return None if self.scenarios is None else self.scenarios.axes()
+        except ValueError as error:
+            raise TuneError(f"scenarios: {error}") from None
+
+
+def read_tune_spec(path: str | Path, overrides: list[str] = ()) -> tuple[TuneSpec, Study]:
+    """Read a tuning spec and build its base config: `sign_width` (as the override
+    `controller.sign_width=...`, after the spec's `set`), then `overrides`. Raises
+    `TuneError` with one line. JAX's float64 must be enabled first."""
     path = Path(path)
-    raw = load_toml(path, SpecError, "tuning spec")
+    raw = load_toml(path, TuneError, "tuning spec")
     try:
         spec = TuneSpec.model_validate(raw)
     except pydantic.ValidationError as error:
-        raise SpecError(_format(error)) from None
+        raise TuneError(one_line(error)) from None
+    sign = [] if spec.sign_width is None else [f"controller.sign_width={spec.sign_width!r}"]
     try:
-        base = apply_overrides(read_raw(path.parent / spec.base), list(spec.set) + list(overrides))
+        base = read_raw(path.parent / spec.base)
     except ConfigError as error:
-        raise SpecError(f"base: {error}") from None
-    return spec, base
+        raise TuneError(f"base: {error}") from None
+    try:
+        return spec, build_study(apply_overrides(base, [*spec.set, *sign, *overrides]))
+    except ConfigError as error:
+        message = f"base: {error}"
+    if sign:
+        try:
+            build_study(apply_overrides(base, [*spec.set, *overrides]))
+        except ConfigError:
+            pass
+        else:
+            message = "sign_width: needs a controller with a sign term (rise, tv_rise)"
+    raise TuneError(message)

@@ -1,0 +1,181 @@
+"""Axes of a batch of variants of one loop: grids, zipped grids and seeded Monte Carlo draws.
+
+Every axis names a numeric leaf of the loop by a dotted path (`"controller.ks0"`,
+`"plant.zeta.0"`); a scalar value into a vector or matrix leaf sets every element. `variants`
+expands axes into one table of values (variants x parameters) and the resolved `LeafPath`s;
+`apply` puts one row of it into the loop (under `jax.vmap` for all rows at once).
+"""
+
+import dataclasses
+import itertools
+
+import jax
+import numpy as np
+
+from ._custom_types import Array, PyTree
+from ._leaf_path import LeafPath, leaf_path
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """One axis over `values` (a product with the other grid axes)."""
+
+    path: str
+    values: tuple[float, ...]
+    name: str | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "values", tuple(float(v) for v in np.ravel(self.values)))
+        if not self.values:
+            raise ValueError(f"{self.label}: values is empty")
+
+    @property
+    def label(self) -> str:
+        return self.name or self.path
+
+
+@dataclasses.dataclass(frozen=True)
+class Zip:
+    """Grid axes that vary together (equal lengths): one factor of the product."""
+
+    axes: tuple[Grid, ...]
+
+    def __post_init__(self):
+        object.__setattr__(self, "axes", tuple(self.axes))
+        lengths = [len(a.values) for a in self.axes]
+        if not self.axes or len(set(lengths)) != 1:
+            raise ValueError(
+                f"zip of {[a.label for a in self.axes]}: axes need equal lengths, got {lengths}"
+            )
+
+
+@dataclasses.dataclass(frozen=True)
+class Uniform:
+    """A Monte Carlo parameter drawn uniformly from `[low, high]`."""
+
+    path: str
+    low: float
+    high: float
+    name: str | None = None
+
+    def __post_init__(self):
+        if not self.low <= self.high:
+            raise ValueError(f"{self.name or self.path}: uniform needs low <= high")
+
+    def draw(self, rng, samples, base) -> np.ndarray:
+        return rng.uniform(self.low, self.high, size=samples)
+
+
+@dataclasses.dataclass(frozen=True)
+class Normal:
+    """A Monte Carlo parameter drawn from `N(mean, std^2)`."""
+
+    path: str
+    mean: float
+    std: float
+    name: str | None = None
+
+    def __post_init__(self):
+        if not self.std >= 0:
+            raise ValueError(f"{self.name or self.path}: normal needs std >= 0")
+
+    def draw(self, rng, samples, base) -> np.ndarray:
+        return rng.normal(self.mean, self.std, size=samples)
+
+
+@dataclasses.dataclass(frozen=True)
+class Percent:
+    """A Monte Carlo parameter uniform within +/- `percent` % of the loop's own value."""
+
+    path: str
+    percent: float
+    name: str | None = None
+
+    def __post_init__(self):
+        if not self.percent > 0:
+            raise ValueError(f"{self.name or self.path}: percent must be positive")
+
+    def draw(self, rng, samples, base) -> np.ndarray:
+        if np.ndim(base) != 0:
+            raise ValueError(
+                f"{self.name or self.path}: percent needs a scalar leaf (e.g. {self.path}.0)"
+            )
+        return float(base) * (1 + rng.uniform(-1, 1, size=samples) * self.percent / 100)
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarlo:
+    """`samples` seeded draws of `params` (a product with the grid factors)."""
+
+    samples: int
+    params: tuple[Uniform | Normal | Percent, ...]
+    seed: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "params", tuple(self.params))
+        if not (isinstance(self.samples, int) and self.samples > 0):
+            raise ValueError(f"monte carlo: samples must be a positive integer, got {self.samples}")
+        if not self.params:
+            raise ValueError("monte carlo: needs at least one parameter")
+
+
+Axis = Grid | Zip | MonteCarlo
+
+
+def _label(item) -> str:
+    return item.name or item.path
+
+
+def labels(axes: list[Axis]) -> list[str]:
+    """The parameters' names, in the column order of `variants`."""
+    out = []
+    for axis in axes:
+        if isinstance(axis, Grid):
+            out.append(axis.label)
+        elif isinstance(axis, Zip):
+            out += [a.label for a in axis.axes]
+        else:
+            out += [_label(p) for p in axis.params]
+    return out
+
+
+def variants(loop: PyTree, axes: list[Axis]) -> tuple[list[str], list[LeafPath], np.ndarray]:
+    """`(names, paths, values)`: every combination of the axes, `values[i, j]` the value of
+    parameter `j` in variant `i`. Grid factors (a zip counts as one) form a product in the order
+    given, the Monte Carlo samples vary fastest. Raises `ValueError` naming a bad path."""
+    names = labels(axes)
+    duplicate = sorted({n for n in names if names.count(n) > 1})
+    if duplicate:
+        raise ValueError(f"{duplicate[0]}: appears twice among the axes")
+    paths, factors = [], []
+    for axis in axes:
+        if isinstance(axis, Grid | Zip):
+            members = (axis,) if isinstance(axis, Grid) else axis.axes
+            paths += [leaf_path(loop, m.path) for m in members]
+            factors.append(np.stack([np.asarray(m.values) for m in members], axis=1))
+        else:
+            resolved = [leaf_path(loop, p.path) for p in axis.params]
+            rng = np.random.default_rng(axis.seed)
+            columns = [
+                p.draw(rng, axis.samples, np.asarray(r.get(loop)))
+                for p, r in zip(axis.params, resolved, strict=True)
+            ]
+            paths += resolved
+            factors.append(np.stack(columns, axis=1))
+    rows = [
+        np.concatenate([factor[i] for factor, i in zip(factors, combo, strict=True)])
+        for combo in itertools.product(*(range(len(f)) for f in factors))
+    ]
+    return names, paths, np.asarray(rows, dtype=float).reshape(len(rows), len(names))
+
+
+def apply(loop: PyTree, paths: list[LeafPath], row: Array) -> PyTree:
+    """`loop` with parameter `j` set to `row[j]` (traced values allowed)."""
+    for j, path in enumerate(paths):
+        loop = path.set(loop, row[j])
+    return loop
+
+
+def stacked(loop: PyTree, paths: list[LeafPath], values) -> PyTree:
+    """The loops of all rows of `values`, stacked along a leading axis."""
+    return jax.vmap(lambda row: apply(loop, paths, row))(jax.numpy.asarray(values))

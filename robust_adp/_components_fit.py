@@ -1,0 +1,130 @@
+"""Whether a closed loop's components fit together, checked before anything is integrated.
+
+Each component is evaluated abstractly (`jax.eval_shape`) on what the one before it produces,
+so a plant, error system, controller, learner or observer that does not fit the rest is named
+with the shapes involved, instead of failing somewhere inside a traced vector field.
+"""
+
+import dataclasses
+import re
+
+import equinox as eqx
+import jax
+import numpy as np
+
+
+def _name(component) -> str:
+    return type(component).__name__
+
+
+def _fields(component) -> set[str]:
+    return {f.name for f in dataclasses.fields(component)}
+
+
+def _abstract(field: str, component, context: str, fn, *args):
+    """`jax.eval_shape(fn, *args)`; a failure names `field` (and the component's own field
+    where its message starts with one) and the `context` it did not fit."""
+    try:
+        return jax.eval_shape(fn, *args)
+    except (ValueError, TypeError, AttributeError, IndexError, KeyError) as error:
+        lines = str(error).strip().splitlines()
+        message = lines[0] if lines else type(error).__name__
+        own = re.match(r"^(\w+): ", message)
+        if own and own.group(1) in _fields(component):
+            raise ValueError(f"{field}.{message} ({_name(component)} {context})") from None
+        raise ValueError(
+            f"{field} ({_name(component)}) does not fit {context}: {message}"
+        ) from None
+
+
+def _check_gain_lengths(loop, feedback) -> None:
+    """A per-channel gain vector of the robust controller has one entry per feedback channel."""
+    controller = loop.controller
+    for name in sorted(_fields(controller)):
+        value = getattr(controller, name)
+        if eqx.is_array(value) and value.ndim == 1 and value.shape != feedback.shape:
+            raise ValueError(
+                f"controller.{name}: has {value.shape[0]} entries, the feedback of "
+                f"{_name(loop.error_system)} has {feedback.shape[0]}"
+            )
+
+
+def check_components(loop) -> None:
+    """Raise `ValueError` naming the components of `loop` that do not fit together."""
+    plant, model, error_system, reference = (
+        loop.plant,
+        loop.model,
+        loop.error_system,
+        loop.reference,
+    )
+    plant.check_state(loop.initial)
+    if type(model).state_type is not type(plant).state_type:
+        raise ValueError(
+            f"model: a {_name(model)} cannot be the nominal model of a {_name(plant)} "
+            "(their states differ)"
+        )
+    reference_state = _abstract("reference", reference, "", reference.init)
+    signals = _abstract(
+        "error_system",
+        error_system,
+        f"plant ({_name(model)}) and reference ({_name(reference)})",
+        lambda x, z: error_system(model, x, reference, z),
+        loop.initial,
+        reference_state,
+    )
+    feedback, state_dim = signals.feedback, signals.state.shape[0]
+    inputs = signals.input_matrix.shape[1]
+
+    controller = loop.controller
+    _check_gain_lengths(loop, feedback)
+    context = f"the feedback of shape {feedback.shape}"
+    controller_state = _abstract("controller", controller, context, controller.init, feedback)
+    robust, _ = _abstract(
+        "controller",
+        controller,
+        context,
+        lambda s, c: controller(0.0, s, c),
+        feedback,
+        controller_state,
+    )
+    if robust.shape not in ((), feedback.shape):
+        raise ValueError(f"controller ({_name(controller)}): gives a term of shape {robust.shape}")
+
+    learner = loop.learner
+    context = f"{_name(error_system)}'s X of size {state_dim} and {inputs} inputs"
+    learner_state = _abstract("learner", learner, context, learner.init)
+    output = _abstract("learner", learner, context, learner, signals, learner_state)
+    if output.control.shape != (inputs,):
+        raise ValueError(
+            f"learner ({_name(learner)}): gives a control of shape {output.control.shape}"
+        )
+
+    observer = loop.observer
+    context = f"{_name(error_system)}'s X of size {state_dim}"
+    observer_state = _abstract("observer", observer, context, observer.init, signals)
+    estimate = _abstract("observer", observer, context, observer.estimate, signals, observer_state)
+    channels = signals.disturbance_matrix.shape[1]
+    if estimate.shape != (channels,):
+        raise ValueError(
+            f"observer ({_name(observer)}): estimates {estimate.shape} for {channels} "
+            f"disturbance channels of {_name(error_system)}"
+        )
+
+    plant_input = signals.feedforward.shape
+    disturbance, probing = loop.disturbance, loop.probing
+    values = {
+        "disturbance": (disturbance, lambda x: disturbance(0.0, x), (loop.initial,)),
+        "probing": (probing, lambda: probing(0.0), ()),
+    }
+    for name, (component, fn, args) in values.items():
+        context = f"plant ({_name(plant)})"
+        shape = _abstract(name, component, context, fn, *args).shape
+        try:
+            fits = np.broadcast_shapes(shape, plant_input) == plant_input
+        except ValueError:
+            fits = False
+        if not fits:
+            raise ValueError(
+                f"{name} ({_name(component)}): has shape {shape}, the plant input {plant_input}"
+            )
+    _abstract("loop", loop, "", lambda: loop.vector_field(0.0, loop.init()))

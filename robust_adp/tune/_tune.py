@@ -1,0 +1,189 @@
+"""`tune`: gradient descent on numeric leaves of a closed loop, through its rollouts."""
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import diffrax as dfx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .._abstract_closed_loop import AbstractClosedLoop
+from .._axes import Axis, apply, variants
+from .._leaf_path import LeafPath, leaf_path
+from .._simulate import Trajectory, simulate
+from ..config import MetricSettings, SimulationSettings
+from ._objective import MetricObjective, masked
+from ._optimise import Iteration, TuneError, TuneParameter, TuneResult, minimise
+
+
+def _overlap(a: LeafPath, b: LeafPath) -> bool:
+    n = min(len(a.index), len(b.index))
+    return a.attributes == b.attributes and a.index[:n] == b.index[:n]
+
+
+def _resolve(loop, parameter: TuneParameter) -> tuple[LeafPath, TuneParameter]:
+    try:
+        path = leaf_path(loop, parameter.path)
+    except ValueError as error:
+        raise TuneError(f"param {parameter.label!r}: {error}") from None
+    if parameter.initial is None:
+        value = np.asarray(path.get(loop), dtype=float)
+        if np.any(value != value.ravel()[0]):
+            element = parameter.path + ".0" * value.ndim
+            raise TuneError(
+                f"param {parameter.label!r}: the elements of {parameter.path} differ; tune one "
+                f"(e.g. {element}) or give `initial`"
+            )
+        parameter = dataclasses.replace(parameter, initial=float(value.ravel()[0]))
+    return path, parameter
+
+
+class Rollout:
+    """The rollouts of a tuning problem as a function of the tuned values.
+
+    Each parameter's path is resolved on `loop` and its initial value taken from it where not
+    given; `loop` with those values is the start. Each scenario (a row of
+    `_axes.variants(start, scenarios)`) is the start with the scenario's values set; the tuned
+    values are set on top with `LeafPath.set`, inside the traced function, so the rollout is
+    differentiated in them wherever they enter. Scenarios run under `jax.vmap` (`lax.map`
+    where the loop has events: vmap would step every lane to the next event of any).
+
+    A forward-mode rollout integrates `tsit5` as `tsit5_unrolled` (the same steps, faster
+    under vmap; `SimulationSettings.without_reverse_mode`).
+    """
+
+    def __init__(
+        self,
+        loop: AbstractClosedLoop,
+        params: list[TuneParameter],
+        sim: SimulationSettings,
+        scenarios: list[Axis] | None = None,
+        gradient: str = "reverse",
+    ):
+        resolved = [_resolve(loop, p) for p in params]
+        self.paths = [path for path, _ in resolved]
+        self.parameters = [p for _, p in resolved]
+        self.loop = apply(loop, self.paths, [p.initial for p in self.parameters])
+        self.scenario_paths, self.rows = [], None
+        if scenarios:
+            try:
+                _, self.scenario_paths, self.rows = variants(self.loop, list(scenarios))
+            except ValueError as error:
+                raise TuneError(f"scenarios: {error}") from None
+        for i, a in enumerate(self.paths):
+            for b in self.paths[i + 1 :] + self.scenario_paths:
+                if _overlap(a, b):
+                    raise TuneError(f"param {a.path!r}: overlaps {b.path!r} (tuned or a scenario)")
+        self.scenarios = 1 if self.rows is None else len(self.rows)
+        self.sim = sim.without_reverse_mode() if gradient == "forward" else sim
+
+    @property
+    def initial(self) -> dict[str, float]:
+        return {p.label: p.initial for p in self.parameters}
+
+    def loop_at(self, values: dict) -> AbstractClosedLoop:
+        """The start loop with the tuned `values` (by label) set."""
+        return apply(self.loop, self.paths, [values[p.label] for p in self.parameters])
+
+    def map(self, fn: Callable[[Trajectory], object], values: dict, adjoint: dfx.AbstractAdjoint):
+        """`fn(trajectory)` of every scenario at `values`, stacked along a leading axis."""
+        start, sim = self.loop_at(values), self.sim
+
+        def one(row):
+            loop = start if row is None else apply(start, self.scenario_paths, row)
+            options = sim.simulate_options() | {"output_dt": sim.t1 - sim.t0}
+            traj = simulate(loop, sim.t1, adjoint=adjoint, **options)
+            return fn(traj)
+
+        if self.rows is None:
+            return jax.tree.map(lambda x: jnp.asarray(x)[None], one(None))
+        rows = jnp.asarray(self.rows)
+        return jax.lax.map(one, rows) if start.has_events else jax.vmap(one)(rows)
+
+
+def tune(
+    loop: AbstractClosedLoop,
+    params: list[TuneParameter],
+    objective: MetricObjective | Callable[[Trajectory], jax.Array],
+    optimizer: optax.GradientTransformation | None = None,
+    *,
+    sim: SimulationSettings,
+    metrics: MetricSettings = MetricSettings(),
+    scenarios: list[Axis] | None = None,
+    aggregate: str = "mean",
+    gradient: str = "reverse",
+    iterations: int = 50,
+    checkpoints: int | None = None,
+    rtol: float = 0.0,
+    gtol: float = 0.0,
+    patience: int = 3,
+    max_halvings: int = 8,
+    callback: Callable[[Iteration], None] | None = None,
+) -> TuneResult:
+    """Tune numeric leaves of a closed loop by gradient descent through its rollouts.
+
+    The loss is `aggregate` over the scenarios of `objective(trajectory)`, each trajectory
+    simulated from `sim.t0` to `sim.t1` with the tuned values set into the loop's leaves
+    (`LeafPath.set`), so any numeric leaf can be tuned however it enters the loop: a gain, one
+    element of a matrix, an initial covariance, an observer gain. A failed rollout (step
+    limit, non-finite state) is a NaN loss, which the optimiser rejects (see `minimise`).
+
+    **Arguments:**
+
+    - `loop`: the closed loop (e.g. `load_config(...).loop` or `regulator(...)`).
+    - `params`: the `TuneParameter`s (path, start, bounds, log).
+    - `objective`: a `MetricObjective` (weighted metric terms, measured as `metrics` says), or
+      any `objective(trajectory) -> scalar`.
+    - `optimizer`: an optax optimiser (default `optax.adam(0.05)`).
+    - `sim`: the time window, sampling and solver (`SimulationSettings`).
+    - `metrics`: the error components and ideal weights of a `MetricObjective`'s terms.
+    - `scenarios`: `_axes` axes (`Grid`, `Zip`, `MonteCarlo`) over other leaves of the loop:
+      the robust option, every variant evaluated together (none: the loop alone).
+    - `aggregate`: `"mean"` or `"max"` (the worst case) over the scenarios.
+    - `gradient`: `"reverse"` (diffrax's recursive checkpointing; `checkpoints` per solve) or
+      `"forward"` (`dfx.ForwardMode`, one tangent per parameter: cheaper for a few).
+    - `iterations`, `checkpoints`, `rtol`, `gtol`, `patience`, `max_halvings`, `callback`:
+      as `minimise`.
+
+    **Returns:**
+
+    A `TuneResult`; its `loop` is `loop` with the best values set.
+    """
+    if aggregate not in ("mean", "max"):
+        raise TuneError(f"aggregate: {aggregate!r} is not one of ['max', 'mean']")
+    rollout = Rollout(loop, params, sim, scenarios, gradient)
+    if isinstance(objective, MetricObjective):
+        if objective.normalise and objective.scale is None:
+            forward = jax.jit(
+                lambda v: rollout.map(lambda t: objective.terms(t, metrics), v, dfx.ForwardMode())
+            )
+            terms = jax.tree.map(np.asarray, forward(rollout.initial))
+            objective = objective.with_scale(terms, aggregate)
+        per_trajectory = functools.partial(objective, settings=metrics)
+    else:
+        per_trajectory = objective
+
+    def scalar(traj):
+        value = jnp.asarray(per_trajectory(traj))
+        if value.shape != ():
+            raise TuneError(f"objective: must return a scalar, got shape {value.shape}")
+        return masked(traj, value)
+
+    reduce = jnp.max if aggregate == "max" else jnp.mean
+    result = minimise(
+        lambda values, adjoint: reduce(rollout.map(scalar, values, adjoint)),
+        rollout.parameters,
+        optimizer=optimizer,
+        iterations=iterations,
+        gradient=gradient,
+        checkpoints=checkpoints,
+        rtol=rtol,
+        gtol=gtol,
+        patience=patience,
+        max_halvings=max_halvings,
+        callback=callback,
+    )
+    return dataclasses.replace(result, loop=rollout.loop_at(result.best))
