@@ -198,6 +198,8 @@ def _central(loss, x0, relative=1e-5):
     return np.array(out)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_tv_rise_gradients_through_an_overflowed_rejected_step_agree():
     """The TV-RISE arm at ks0 = 900, alpha0 = (2.7, 400), beta = 2.4: trial steps overflow
     (|s| ~ 1e43, the critic's lam' is nan) and are rejected. Reverse mode pulled their zero
