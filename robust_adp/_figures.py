@@ -41,10 +41,39 @@ def _weights(ax, t, weights, ideal, title):
 
 
 def plot_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
-    """Write the run's PNG figures to `out_dir`; returns their paths."""
+    """Write the run's PNG figures to `out_dir`; returns their paths. The thesis-style
+    figures need a pose `state.plant.eta` (vessel) or coordinates `state.plant.q` with a
+    reference of the same size (Euler-Lagrange); any other plant gets the errors, the plant
+    input and the weights."""
     if "state.plant.eta" in dataset:
         return plot_vessel_run(dataset, metrics, out_dir)
-    return plot_arm_run(dataset, metrics, out_dir)
+    if "state.plant.q" in dataset and (
+        dataset["state.plant.q"].shape == dataset["state.reference"].shape
+    ):
+        return plot_arm_run(dataset, metrics, out_dir)
+    return plot_generic_run(dataset, metrics, out_dir)
+
+
+def plot_generic_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
+    """The tracking error and the plant input per channel, and the learner's weights."""
+    out_dir = Path(out_dir)
+    t = dataset["time"].values
+    written = []
+    for key, name, title in (
+        ("signals.tracking_error", "errors.png", f"Tracking errors (RMSE {metrics['rmse']:.4g})"),
+        ("signals.plant_input", "input.png", "Plant input"),
+    ):
+        values = dataset[key].values.reshape(t.shape[0], -1)
+        n = values.shape[1]
+        fig, axes = subplots(1, n, figsize=(5 * n, 3.2), squeeze=False)
+        label = key.split(".")[-1].replace("_", " ")
+        _per_channel(axes[0], t, [(values, label, "C0")], None, label)
+        fig.suptitle(title)
+        save(fig, path := out_dir / name)
+        written.append(path)
+    ideal = np.asarray(metrics["ideal_weights"]) if "ideal_weights" in metrics else None
+    numbers = {"actor_weights.png": "actor", "critic_weights.png": "critic"}
+    return written + _weight_figures(dataset, t, ideal, numbers, out_dir)
 
 
 def _weight_figures(dataset, t, ideal, figure_numbers, out_dir):

@@ -110,6 +110,26 @@ def run(config, overrides, out_dir, no_figures, quiet, progress):
 
 
 @main.command()
+@click.argument("table", required=False)
+def kinds(table):
+    """List the kinds a config can name in each TABLE (e.g. controller, learner.basis), with
+    their keys, read from the components' constructors."""
+    from .config import kinds as all_kinds
+
+    tables = all_kinds()
+    if table is not None and table not in tables:
+        _fail(f"table: unknown {table!r} (one of {', '.join(tables)})")
+    for name, entries in tables.items():
+        if table is not None and name != table:
+            continue
+        click.echo(f"[{name}]")
+        for kind, keys in entries.items():
+            click.echo(f"  kind = {kind!r}")
+            for key, text in keys.items():
+                click.echo(f"    {key}: {text}")
+
+
+@main.command()
 @click.option(
     "--configs",
     "config_dir",

@@ -253,6 +253,16 @@ def test_real_process_bad_config_exits_2(configs_dir, tmp_path):
     assert proc.stderr == "error: learner.kc: must be positive, got -1.\n"
 
 
+def test_kinds_lists_a_table_and_refuses_an_unknown_one():
+    result = invoke(["kinds", "controller"])
+    assert result.exit_code == 0, result.output
+    assert "[controller]" in result.output and "kind = 'tv_rise'" in result.output
+    assert "    ks0: a number or an array" in result.output
+    bad = invoke(["kinds", "controler"])
+    assert bad.exit_code == 2
+    assert bad.stderr.startswith("error: table: unknown 'controler'")
+
+
 def test_version():
     result = invoke(["--version"])
     assert result.exit_code == 0

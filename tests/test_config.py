@@ -647,3 +647,20 @@ def test_no_learner_no_controller_builds(configs_dir, tmp_path):
     loop = load_config(child).loop
     assert isinstance(loop.learner, learning.NoLearner)
     assert isinstance(loop.controller, controllers.NoRobustControl)
+
+
+def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
+    from robust_adp.config import REGISTRIES, kinds
+
+    tables = kinds()
+    assert {"controller", "learner.basis", "learner.covariance_policy", "observer.gain"} <= set(
+        tables
+    )
+    listed = {(t, kind) for t, entries in tables.items() for kind in entries}
+    for base, registry in REGISTRIES.items():
+        for kind in registry:
+            assert any(k == kind for _, k in listed), (base, kind)
+    rise = tables["controller"]["rise"]
+    assert list(rise) == ["ks", "alpha", "beta", "subtract_initial", "sign_width"]
+    assert rise["subtract_initial"] == "true or false (default True)"
+    assert tables["learner"]["actor_critic"]["basis"].startswith("a table")

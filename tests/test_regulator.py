@@ -70,3 +70,20 @@ def test_critic_and_actor_converge_to_the_optimal_weights(learned):
 
 def test_the_state_is_regulated_after_exploration_stops(learned):
     assert float(jnp.linalg.norm(learned.final_state.plant)) < 1e-4
+
+
+def test_a_run_of_a_user_system_writes_a_complete_run_directory(tmp_path):
+    """`run_config`/`write_run` take any study, not only a shipped config: the regulator's run
+    directory has its metrics, trajectory and the generic figures (errors, input, weights)."""
+    from robust_adp._run import run_config, write_run
+    from robust_adp.config import MetricSettings, SimulationSettings, Study
+
+    loop = radp.regulator(drift, input_matrix, make_learner(), x0=[1.0, 1.0])
+    sim = SimulationSettings(t1=0.5, rtol=1e-6, atol=1e-6, output_dt=0.05)
+    study = Study(loop=loop, sim=sim, metrics=MetricSettings(), description="regulator", raw={})
+    run = run_config(study)
+    out = write_run(run, tmp_path / "regulator")
+    assert run.metrics["status"] == "ok"
+    names = {p.name for p in out.iterdir()}
+    assert {"metrics.json", "trajectory.nc", "errors.png", "input.png"} <= names
+    assert {"critic_weights.png", "actor_weights.png"} <= names

@@ -1,6 +1,6 @@
 """Configs: TOML tables built into Modules through the component registries."""
 
-from ._build import REGISTRIES, Study, build_component, build_module, build_study
+from ._build import REGISTRIES, Study, build_component, build_module, build_study, kinds
 from ._load import ConfigError, apply_overrides, load_config, read_raw
 from ._settings import MetricSettings, SimulationSettings
 
@@ -14,6 +14,7 @@ __all__ = [
     "build_component",
     "build_module",
     "build_study",
+    "kinds",
     "load_config",
     "read_raw",
 ]

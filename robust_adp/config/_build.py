@@ -117,7 +117,9 @@ def _plain(path: str, annotation, value):
 def _describe(annotation) -> str:
     origin = typing.get_origin(annotation)
     if origin in (tuple, list):
-        return f"a list of {_describe(typing.get_args(annotation)[0])}s"
+        item = typing.get_args(annotation)[0]
+        plural = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
+        return f"a list of {plural.get(item, _describe(item))}"
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(
         annotation, getattr(annotation, "__name__", str(annotation))
     )
@@ -194,6 +196,51 @@ def _state(path: str, value, built: dict):
     if missing:
         raise ConfigError(f"{_join(path, missing[0])}: missing required key")
     return state_type(**{n: jax.numpy.asarray(_numbers(_join(path, n), value[n])) for n in names})
+
+
+def describe_key(annotation) -> str:
+    """What a config key of this constructor annotation takes, in words."""
+    if _registry(annotation) is not None:
+        return "a table (kind = ...)"
+    if annotation is typing.Any or annotation is jaxtyping.PyTree:
+        return "a table of the plant's state"
+    if _is_array(annotation):
+        return "a number or an array"
+    return " or ".join(_describe(o) for o in _options(annotation) if o is not type(None))
+
+
+def _keys(cls: type) -> dict[str, str]:
+    keys = {}
+    for name, parameter in _parameters(cls).items():
+        text = describe_key(parameter.annotation)
+        if parameter.default is not inspect.Parameter.empty:
+            default = parameter.default
+            shown = np.asarray(default).tolist() if eqx.is_array(default) else default
+            text += f" (default {shown!r})"
+        keys[name] = text
+    return keys
+
+
+def kinds() -> dict[str, dict[str, dict[str, str]]]:
+    """The kinds a config can name at each table, with their keys, read from the constructors:
+    table path (`controller`, `learner.basis`, ...) -> kind -> key -> what it takes."""
+    out: dict[str, dict[str, dict[str, str]]] = {}
+
+    def visit(path: str, registry: dict[str, type]) -> None:
+        if path in out:
+            return
+        out[path] = {kind: _keys(cls) for kind, cls in registry.items()}
+        for cls in registry.values():
+            for name, parameter in _parameters(cls).items():
+                inner = _registry(parameter.annotation)
+                if inner is not None:
+                    visit(f"{path}.{name}", inner)
+
+    for name, parameter in _parameters(ClosedLoop).items():
+        registry = _registry(parameter.annotation)
+        if registry is not None:
+            visit(name, registry)
+    return out
 
 
 def build_component(registry: dict[str, type], value, path: str):
