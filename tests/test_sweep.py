@@ -215,6 +215,8 @@ values = [{{values}}]
 """
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_a_diverging_variant_is_flagged_and_spoils_nothing(tmp_path):
     # kc = 1e5 and 1e6 need more than 800 steps (alone: over 3000 and ~1040; kc = 800 and
     # 400 need ~380 and ~300): each device's lockstep batch fails and falls back to
@@ -258,6 +260,8 @@ def _cli(*args):
     return [sys.executable, "-m", "robust_adp.cli", *args], env
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_kill_and_resume_gives_the_uninterrupted_dataset(tmp_path):
     spec = write_spec(tmp_path, RESUMABLE)
     out = tmp_path / "killed"

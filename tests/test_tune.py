@@ -302,6 +302,8 @@ def test_unrolled_tsit5_reverse_gradients_equal_diffrax_tsit5s():
     np.testing.assert_allclose(gradients[1], gradients[0], rtol=1e-8)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_arm_gradients_agree_with_central_finite_differences():
     """Elements of a matrix (a1) and of a vector (alpha) gain, and the critic's weight error."""
     overrides = ["controller.sign_width=0.05", "sim.t1=0.2", "sim.output_dt=0.2"]
