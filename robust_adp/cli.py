@@ -215,7 +215,11 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
-        os.execv(sys.executable, [sys.executable, "-m", "robust_adp.cli", *sys.argv[1:]])
+        # -P: the restarted interpreter does not put the working directory first on the
+        # import path, so a file there named like a module (xarray.py, robust_adp/) is not
+        # imported in place of the installed one.
+        argv = [sys.executable, "-P", "-m", "robust_adp.cli", *sys.argv[1:]]
+        os.execv(sys.executable, argv)
     # float64 before the base configs are built (their arrays are made as they load).
     _setup_jax()
     from .sweep import SpecError, run_sweep

@@ -263,6 +263,30 @@ def test_kinds_lists_a_table_and_refuses_an_unknown_one():
     assert bad.stderr.startswith("error: table: unknown 'controler'")
 
 
+def test_restarted_sweep_does_not_import_from_the_working_directory(tmp_path):
+    """`robust-adp sweep` restarts itself to split the CPU into devices; the restarted
+    interpreter must not take `robust_adp/` (or `xarray.py`) from the working directory."""
+    decoy = tmp_path / "robust_adp"
+    decoy.mkdir()
+    marker = tmp_path / "decoy-ran"
+    (decoy / "__init__.py").write_text("")
+    (decoy / "cli.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    (tmp_path / "xarray.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    script = pathlib.Path(sys.executable).parent / "robust-adp"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # forces the restart
+    proc = subprocess.run(
+        [str(script), "sweep", "missing.toml", "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+        env={**env, "ROBUST_ADP_CACHE": ""},
+    )
+    assert not marker.exists(), "a module from the working directory was imported"
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("error: "), proc.stderr
+
+
 def test_version():
     result = invoke(["--version"])
     assert result.exit_code == 0
