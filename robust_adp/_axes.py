@@ -10,6 +10,7 @@ import dataclasses
 import itertools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._custom_types import Array, PyTree
@@ -178,4 +179,4 @@ def apply(loop: PyTree, paths: list[LeafPath], row: Array) -> PyTree:
 
 def stacked(loop: PyTree, paths: list[LeafPath], values) -> PyTree:
     """The loops of all rows of `values`, stacked along a leading axis."""
-    return jax.vmap(lambda row: apply(loop, paths, row))(jax.numpy.asarray(values))
+    return jax.vmap(lambda row: apply(loop, paths, row))(jnp.asarray(values))

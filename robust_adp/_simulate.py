@@ -68,11 +68,15 @@ class Trajectory(eqx.Module):
         return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
 
 
-def _grid(t0: float, t1: float, dt: float) -> np.ndarray:
+def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:
+    """`t0, t0 + dt, ..., t1`; raises `ValueError` unless `dt` divides `t1 - t0`."""
     count = int(round((t1 - t0) / dt))
     if not np.isclose(t0 + count * dt, t1, rtol=0, atol=1e-9 * max(1.0, abs(t1))):
         raise ValueError(f"the run length {t1 - t0:g} is not a whole number of steps {dt:g}")
-    return t0 + dt * np.arange(count + 1)
+    grid = t0 + dt * np.arange(count + 1)
+    # `t0 + count * dt` can round past `t1` (0.1 * 3 > 0.3), a save time diffrax refuses.
+    grid[-1] = t1
+    return grid
 
 
 def zero_cotangent_safe(fn: Callable) -> Callable:
@@ -232,8 +236,8 @@ def simulate(
     """
     if isinstance(stepsize_controller, dfx.ConstantStepSize) and dt0 is None:
         raise ValueError("dt0: a fixed-step solve (dfx.ConstantStepSize) needs dt0")
-    sample_ts = jnp.asarray(_grid(t0, t1, sample_dt))
-    output_ts = jnp.asarray(_grid(t0, t1, output_dt))
+    sample_ts = jnp.asarray(time_grid(t0, t1, sample_dt))
+    output_ts = jnp.asarray(time_grid(t0, t1, output_dt))
     # Reverse mode (the checkpointed adjoint) gets NaN-safe pullbacks of rejected trial steps.
     reverse_safe = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint)
     sample = zero_cotangent_safe(_sample) if reverse_safe else _sample

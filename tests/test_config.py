@@ -656,10 +656,8 @@ def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
     assert {"controller", "learner.basis", "learner.covariance_policy", "observer.gain"} <= set(
         tables
     )
-    listed = {(t, kind) for t, entries in tables.items() for kind in entries}
     for base, registry in REGISTRIES.items():
-        for kind in registry:
-            assert any(k == kind for _, k in listed), (base, kind)
+        assert any(set(entries) == set(registry) for entries in tables.values()), base
     rise = tables["controller"]["rise"]
     assert list(rise) == ["ks", "alpha", "beta", "subtract_initial", "sign_width"]
     assert rise["subtract_initial"] == "true or false (default True)"

@@ -169,7 +169,7 @@ def _value(path: str, annotation, value, built: dict):
     registry = _registry(annotation)
     if registry is not None:
         return build_component(registry, value, path)
-    if annotation is typing.Any or annotation is jaxtyping.PyTree:
+    if annotation is jaxtyping.PyTree:
         return _state(path, value, built)
     if _is_array(annotation):
         return _numbers(path, value)
@@ -195,14 +195,14 @@ def _state(path: str, value, built: dict):
     missing = [n for n in names if n not in value]
     if missing:
         raise ConfigError(f"{_join(path, missing[0])}: missing required key")
-    return state_type(**{n: jax.numpy.asarray(_numbers(_join(path, n), value[n])) for n in names})
+    return state_type(**{n: _numbers(_join(path, n), value[n]) for n in names})
 
 
 def describe_key(annotation) -> str:
     """What a config key of this constructor annotation takes, in words."""
     if _registry(annotation) is not None:
         return "a table (kind = ...)"
-    if annotation is typing.Any or annotation is jaxtyping.PyTree:
+    if annotation is jaxtyping.PyTree:
         return "a table of the plant's state"
     if _is_array(annotation):
         return "a number or an array"

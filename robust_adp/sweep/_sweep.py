@@ -23,7 +23,7 @@ from .._axes import Axis, MonteCarlo, apply, labels, stacked, variants
 from .._closed_loop import ClosedLoopState
 from .._leaf_path import LeafPath
 from .._lockstep import simulate_lockstep
-from .._simulate import simulate
+from .._simulate import simulate, time_grid
 from ..config import MetricSettings, SimulationSettings
 from ..metrics import energy, rmse, trajectory_metrics
 
@@ -68,10 +68,8 @@ def _measure(traj, settings: MetricSettings, keep_states: bool) -> dict:
 
 
 def _output_dt(sim: SimulationSettings, decimate: int | None) -> float:
-    # `span / count`, not `output_dt * decimate`: 0.1 * 3 overshoots t1 = 0.3 (the solver
-    # rejects a save time after t1), 0.3 / 3 does not.
-    span = sim.t1 - sim.t0
-    return span if decimate is None else span / (round(span / sim.output_dt) // decimate)
+    """The stored states' step: every `decimate` output steps, or only the end."""
+    return sim.t1 - sim.t0 if decimate is None else sim.output_dt * decimate
 
 
 @eqx.filter_jit
@@ -280,8 +278,7 @@ def _dataset(names, grid, values, rows, results, reasons, sim, decimate):
             name = "trajectory." + jax.tree_util.keystr(path, simple=True, separator=".")
             dims = ["variant", "time"] + [f"{name}_dim{k}" for k in range(2, leaf.ndim)]
             data[name] = (dims, leaf)
-        step = _output_dt(sim, decimate)
-        coords["time"] = sim.t0 + step * np.arange(int(round((sim.t1 - sim.t0) / step)) + 1)
+        coords["time"] = time_grid(sim.t0, sim.t1, _output_dt(sim, decimate))
     if "sensitivity" in results:
         coords["parameter"] = np.array(names, dtype=object)
         for key, value in results["sensitivity"].items():
