@@ -163,6 +163,14 @@ def variants(loop: PyTree, axes: list[Axis]) -> tuple[list[str], list[LeafPath],
             ]
             paths += resolved
             factors.append(np.stack(columns, axis=1))
+    for i, a in enumerate(paths):
+        for j in range(i + 1, len(paths)):
+            if a.overlaps(paths[j]):
+                other = names[i] if names[i] == a.path else f"{names[i]} ({a.path})"
+                raise ValueError(
+                    f"{names[j]}: sets {paths[j].path}, which axis {other} also sets; one of "
+                    "them would have no effect"
+                )
     rows = [
         np.concatenate([factor[i] for factor, i in zip(factors, combo, strict=True)])
         for combo in itertools.product(*(range(len(f)) for f in factors))

@@ -84,6 +84,12 @@ class LeafPath(eqx.Module):
         new_leaf = leaf.at[self.index].set(value) if self.index else value
         return eqx.tree_at(lambda t: _walk(t, self.attributes), tree, new_leaf)
 
+    def overlaps(self, other: "LeafPath") -> bool:
+        """Whether the two selections share an element (`controller.ks` and
+        `controller.ks.0` do; `controller.ks.0` and `controller.ks.1` do not)."""
+        n = min(len(self.index), len(other.index))
+        return self.attributes == other.attributes and self.index[:n] == other.index[:n]
+
 
 def _type_name(x) -> str:
     if isinstance(x, jax.Array | np.ndarray):

@@ -268,6 +268,12 @@ BAD_OVERRIDES = [
     ("output-dt-not-dividing", "arm_rise.toml", ["sim.output_dt=0.3"], "sim.output_dt",
      ["divide"]),
     ("fixed-step-without-dt", "arm_rise.toml", ["sim.adaptive=false"], "sim.dt", ["required"]),
+    ("t1-overflows-the-grid", "arm_rise.toml", ["sim.t1=1e308"], "sim.sample_dt",
+     ["inf grid points"]),
+    ("grid-beyond-memory", "arm_rise.toml", ["sim.t1=1e6"], "sim.t1",
+     ["1e+09 samples", "GiB"]),
+    ("fixed-steps-beyond-max-steps", "arm_rise.toml",
+     ["sim.adaptive=false", "sim.dt=1e-6"], "sim.max_steps", ["35000000"]),
     ("reset-without-phi", "arm_rise.toml", ["learner.covariance_policy='reset'"],
      "learner.covariance_policy.phi0", ["missing"]),
     ("reset-without-phi1", "arm_rise.toml",
@@ -316,6 +322,10 @@ def write_bad_file(case: str, directory):
         path = directory / "number.toml"
         path.write_text("extends = 3\n")
         return path, str(path)
+    if case == "symlink-loop":
+        path = directory / "loop.toml"
+        path.symlink_to(path.name)
+        return path, str(path)
     if case == "missing-table":
         path = directory / "empty.toml"
         path.write_text('description = "nothing else"\n')
@@ -331,6 +341,7 @@ BAD_FILES = [
     "extends-missing-parent",
     "extends-not-a-string",
     "missing-table",
+    "symlink-loop",
 ]
 
 

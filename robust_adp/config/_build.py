@@ -10,6 +10,7 @@ their own values; this layer adds the key path to their messages.
 
 import dataclasses
 import inspect
+import os
 import types
 import typing
 from typing import Any
@@ -287,7 +288,42 @@ def build_study(raw: dict) -> Study:
     sim = build_module(SimulationSettings, raw["sim"], "sim")
     metrics = build_module(MetricSettings, raw.get("metrics", {}), "metrics")
     _check_metrics(metrics, loop)
+    _check_fits_in_memory(loop, sim)
     return Study(loop=loop, sim=sim, metrics=metrics, description=description, raw=raw)
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _check_fits_in_memory(loop: ClosedLoop, sim: SimulationSettings) -> None:
+    """Refuse a run whose sample and state grids cannot be held: it keeps one sample (the
+    metrics' signals) every `sample_dt` and one closed-loop state every `output_dt`, and
+    holds them twice while solving (the solver's buffers and the result)."""
+    memory = _physical_memory()
+    if memory is None:
+        return
+    length = sim.t1 - sim.t0
+    samples = round(length / sim.sample_dt) + 1
+    states = round(length / sim.output_dt) + 1
+
+    def size(tree) -> int:
+        return sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves(tree))
+
+    one_sample = jax.eval_shape(lambda: loop.samples(sim.t0, loop.init()))
+    one_state = eqx.filter_eval_shape(loop.init)
+    need = samples * (size(one_sample) + 8) + states * (size(one_state) + 8)
+    if 2 * need > memory:
+        raise ConfigError(
+            f"sim.t1: a run of t1 - t0 = {length:g} s keeps {samples:.3g} samples (every "
+            f"sample_dt = {sim.sample_dt:g} s) and {states:.3g} states (every output_dt = "
+            f"{sim.output_dt:g} s), {need / 2**30:.3g} GiB held twice while solving, more "
+            f"than this machine's {memory / 2**30:.3g} GiB; shorten the run or raise "
+            "sim.sample_dt and sim.output_dt"
+        )
 
 
 def _check_metrics(metrics: MetricSettings, loop: ClosedLoop) -> None:

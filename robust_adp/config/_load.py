@@ -42,9 +42,11 @@ def load_toml(path: Path, error_type: type[Exception], what: str) -> dict:
 def read_raw(path: str | Path, _seen: tuple = ()) -> dict:
     """Read a TOML file, resolving `extends = "other.toml"` (relative to the file)."""
     path = Path(path)
+    # Read first: a missing or unreadable file (a symlink loop among them) is reported by
+    # `load_toml` as one line, where `resolve` would raise on the loop.
+    raw = load_toml(path, ConfigError, "config file")
     if path.resolve() in _seen:
         raise ConfigError(f"{path}: 'extends' forms a cycle")
-    raw = load_toml(path, ConfigError, "config file")
     parent = raw.pop("extends", None)
     if parent is None:
         return raw

@@ -1,6 +1,7 @@
 """The `[sim]` and `[metrics]` tables of a config: how a loop is simulated and measured."""
 
 import dataclasses
+import math
 
 import diffrax as dfx
 import equinox as eqx
@@ -9,6 +10,9 @@ from jaxtyping import Array, Float
 
 from .. import _checks
 from .._simulate import SOLVERS
+
+# Grid indices are 32-bit in parts of XLA; a grid this long is far beyond any memory anyway.
+_MAX_GRID_POINTS = 2**31 - 1
 
 
 class SimulationSettings(eqx.Module):
@@ -56,11 +60,25 @@ class SimulationSettings(eqx.Module):
             raise ValueError(f"t1: must be greater than t0 = {self.t0:g}, got {self.t1:g}")
         for name in ("sample_dt", "output_dt"):
             step = getattr(self, name)
-            count = round(length / step)
+            points = length / step
+            if not points < _MAX_GRID_POINTS:
+                raise ValueError(
+                    f"{name}: t1 - t0 = {length:g} s in steps of {step:g} s is {points:.3g} "
+                    f"grid points, more than the {_MAX_GRID_POINTS:.3g} a run can index; "
+                    f"raise {name} or shorten the run"
+                )
+            count = round(points)
             if count < 1 or abs(count * step - length) > 1e-9 * max(1.0, abs(self.t1)):
                 raise ValueError(f"{name}: must divide the run length t1 - t0 = {length:g}")
-        if not self.adaptive and self.dt is None:
-            raise ValueError("dt: is required when adaptive = false")
+        if not self.adaptive:
+            if self.dt is None:
+                raise ValueError("dt: is required when adaptive = false")
+            if length / self.dt > self.max_steps:
+                raise ValueError(
+                    f"max_steps: {self.max_steps} fixed steps of dt = {self.dt:g} s cover "
+                    f"{self.max_steps * self.dt:g} s, short of t1 - t0 = {length:g} s "
+                    f"(needs {math.ceil(length / self.dt)})"
+                )
 
     def simulate_options(self) -> dict:
         """`simulate`'s keyword arguments for these settings: the solver and step-size

@@ -19,11 +19,6 @@ from ._objective import MetricObjective, masked
 from ._optimise import Iteration, TuneError, TuneParameter, TuneResult, minimise
 
 
-def _overlap(a: LeafPath, b: LeafPath) -> bool:
-    n = min(len(a.index), len(b.index))
-    return a.attributes == b.attributes and a.index[:n] == b.index[:n]
-
-
 def _resolve(loop, parameter: TuneParameter) -> tuple[LeafPath, TuneParameter]:
     try:
         path = leaf_path(loop, parameter.path)
@@ -75,7 +70,7 @@ class Rollout:
                 raise TuneError(f"scenarios: {error}") from None
         for i, a in enumerate(self.paths):
             for b in self.paths[i + 1 :] + self.scenario_paths:
-                if _overlap(a, b):
+                if a.overlaps(b):
                     raise TuneError(f"param {a.path!r}: overlaps {b.path!r} (tuned or a scenario)")
         self.scenarios = 1 if self.rows is None else len(self.rows)
         self.sim = sim.without_reverse_mode() if gradient == "forward" else sim

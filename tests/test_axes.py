@@ -1,0 +1,44 @@
+"""Sweep axes: two axes may not set the same element of a leaf."""
+
+import jax.numpy as jnp
+import pytest
+
+from robust_adp._axes import Grid, MonteCarlo, Uniform, Zip, variants
+
+from .test_leaf_path import Gains
+
+
+def _gains():
+    return Gains(k=jnp.array([1.0, 2.0, 3.0]), m=jnp.arange(6.0).reshape(2, 3))
+
+
+@pytest.mark.parametrize(
+    "axes, message",
+    [
+        ([Grid("k", [1.0, 2.0]), Grid("k", [3.0], name="again")], "again: sets k, which axis k also"),
+        ([Grid("k", [1.0]), Grid("k.0", [2.0])], "k.0: sets k.0, which axis k also sets"),
+        ([Grid("m.1", [1.0]), Grid("m.1.2", [2.0])], "m.1.2: sets m.1.2, which axis m.1 also"),
+        (
+            [Zip((Grid("k.1", [1.0]), Grid("k", [2.0])))],
+            "k: sets k, which axis k.1 also",
+        ),
+        (
+            [Grid("m", [1.0]), MonteCarlo(2, (Uniform("m.0.0", 0.0, 1.0),))],
+            "m.0.0: sets m.0.0, which axis m also",
+        ),
+    ],
+    ids=["same-path", "leaf-and-element", "row-and-element", "within-a-zip", "grid-and-draw"],
+)
+def test_overlapping_axes_are_refused(axes, message):
+    with pytest.raises(ValueError) as info:
+        variants(_gains(), axes)
+    assert str(info.value).startswith(message), str(info.value)
+
+
+def test_disjoint_elements_of_one_leaf_are_accepted():
+    names, paths, values = variants(
+        _gains(),
+        [Grid("k.0", [1.0, 2.0]), Grid("k.1", [3.0]), Grid("m.0", [4.0]), Grid("m.1.2", [5.0])],
+    )
+    assert names == ["k.0", "k.1", "m.0", "m.1.2"]
+    assert values.shape == (2, 4)
