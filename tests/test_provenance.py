@@ -1,0 +1,45 @@
+"""What every output records about the software that produced it; `python -m robust_adp`."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import pytest
+
+from robust_adp._provenance import provenance
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_provenance_names_the_packages_and_the_device():
+    record = provenance()
+    assert set(record["versions"]) == {
+        "python",
+        "robust-adp",
+        "jax",
+        "jaxlib",
+        "diffrax",
+        "equinox",
+        "optax",
+        "numpy",
+    }
+    assert record["versions"]["jax"] == jax.__version__
+    assert record["versions"]["python"] == ".".join(map(str, sys.version_info[:3]))
+    assert record["device"]["platform"] == jax.devices()[0].platform
+
+
+@pytest.mark.skipif(not (ROOT / ".git").exists(), reason="not run from a git checkout")
+def test_provenance_records_the_checkout_commit():
+    head = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    assert provenance()["git_commit"].removesuffix("+dirty") == head
+
+
+def test_python_dash_m_runs_the_command_line():
+    proc = subprocess.run(
+        [sys.executable, "-m", "robust_adp", "--version"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("robust-adp, version ")
