@@ -32,6 +32,7 @@ from .. import (
 )
 from .._closed_loop import ClosedLoop
 from ._load import ConfigError
+from ._plugins import import_kind, is_import_path, load_plugins
 from ._settings import MetricSettings, SimulationSettings
 
 REGISTRIES: dict[type, dict[str, type]] = {
@@ -62,13 +63,19 @@ def _options(annotation) -> tuple:
     return (annotation,)
 
 
-def _registry(annotation) -> dict[str, type] | None:
+def _family(annotation) -> type | None:
+    """The abstract base (a key of `REGISTRIES`) a field's annotation belongs to."""
     for option in _options(annotation):
         if isinstance(option, type):
-            for base, registry in REGISTRIES.items():
+            for base in REGISTRIES:
                 if issubclass(option, base):
-                    return registry
+                    return base
     return None
+
+
+def _registry(annotation) -> dict[str, type] | None:
+    base = _family(annotation)
+    return None if base is None else REGISTRIES[base]
 
 
 def _is_array(annotation) -> bool:
@@ -245,18 +252,27 @@ def kinds() -> dict[str, dict[str, dict[str, str]]]:
 
 
 def build_component(registry: dict[str, type], value, path: str):
-    """The Module a table (or a bare kind name) describes, from `registry`."""
+    """The Module a table (or a bare kind name) describes: `kind` is a key of `registry`, or
+    the import path `"module:Class"` of a subclass of the registry's family."""
     if isinstance(value, str):
         value = {_KIND: value}
+    known = ", ".join(registry)
     if not isinstance(value, dict):
-        raise ConfigError(f"{path}: must be a table with a kind (one of {', '.join(registry)})")
+        raise ConfigError(f"{path}: must be a table with a kind (one of {known})")
     if _KIND not in value:
-        raise ConfigError(f"{path}.kind: missing (one of {', '.join(registry)})")
+        raise ConfigError(f"{path}.kind: missing (one of {known})")
     kind = value[_KIND]
-    if kind not in registry:
-        raise ConfigError(f"{path}.kind: unknown kind {kind!r} (one of {', '.join(registry)})")
+    if not isinstance(kind, str):
+        raise ConfigError(f"{path}.kind: must be a string (one of {known}), got {kind!r}")
+    if is_import_path(kind):
+        base = next(b for b, r in REGISTRIES.items() if r is registry)
+        cls = import_kind(path, kind, base)
+    elif kind in registry:
+        cls = registry[kind]
+    else:
+        raise ConfigError(f"{path}.kind: unknown kind {kind!r} (one of {known}, or 'module:Class')")
     keys = {k: v for k, v in value.items() if k != _KIND}
-    return build_module(registry[kind], keys, path)
+    return build_module(cls, keys, path)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,7 +286,7 @@ class Study:
     raw: dict[str, Any]
 
 
-_STUDY_KEYS = ("description", "sim", "metrics")
+_STUDY_KEYS = ("description", "plugins", "sim", "metrics")
 
 
 def build_study(raw: dict) -> Study:
@@ -281,6 +297,7 @@ def build_study(raw: dict) -> Study:
     for key in ("sim", "metrics"):
         if not isinstance(raw.get(key, {}), dict):
             raise ConfigError(f"{key}: must be a table")
+    load_plugins(raw.get("plugins", []))
     loop_table = {k: v for k, v in raw.items() if k not in _STUDY_KEYS}
     loop = build_module(ClosedLoop, loop_table)
     if "sim" not in raw:

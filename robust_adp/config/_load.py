@@ -40,7 +40,8 @@ def load_toml(path: Path, error_type: type[Exception], what: str) -> dict:
 
 
 def read_raw(path: str | Path, _seen: tuple = ()) -> dict:
-    """Read a TOML file, resolving `extends = "other.toml"` (relative to the file)."""
+    """Read a TOML file, resolving `extends = "other.toml"` (relative to the file); the
+    `plugins` of a config and of the one it extends are both imported."""
     path = Path(path)
     # Read first: a missing or unreadable file (a symlink loop among them) is reported by
     # `load_toml` as one line, where `resolve` would raise on the loop.
@@ -48,12 +49,24 @@ def read_raw(path: str | Path, _seen: tuple = ()) -> dict:
     if path.resolve() in _seen:
         raise ConfigError(f"{path}: 'extends' forms a cycle")
     parent = raw.pop("extends", None)
+    plugins = raw.get("plugins")
+    if isinstance(plugins, list):
+        # Plugin files are relative to the config that names them, like `extends`.
+        raw["plugins"] = [
+            str((path.parent / p).absolute()) if isinstance(p, str) and p.endswith(".py") else p
+            for p in plugins
+        ]
     if parent is None:
         return raw
     if not isinstance(parent, str):
         raise ConfigError(f"{path}: extends must be a file name")
     base = read_raw(path.parent / parent, _seen + (path.resolve(),))
-    return _merge(base, raw)
+    merged = _merge(base, raw)
+    if isinstance(base.get("plugins"), list) and isinstance(plugins, list):
+        merged["plugins"] = base["plugins"] + [
+            p for p in raw["plugins"] if p not in base["plugins"]
+        ]
+    return merged
 
 
 def parse_value(text: str) -> Any:
