@@ -1,10 +1,10 @@
 """Dotted paths to numeric leaves of a tree of Modules, for `sweep` and `tune`.
 
 A path such as `"controller.ks"`, `"plant.zeta.0"` or `"error_system.a1.1.1"` names Module
-fields by attribute and then, optionally, indexes into the array leaf with trailing integer
-parts. A path is resolved and checked once, in Python, by `leaf_path`; the `LeafPath` it
-returns is then applied many times, with concrete or traced values, under `jax.jit`,
-`jax.vmap`, `jax.grad` and `jax.jvp`.
+fields by attribute (and entries of a dict field, as in `"plant.parameters.m"`) and then,
+optionally, indexes into the array leaf with trailing integer parts. A path is resolved and
+checked once, in Python, by `leaf_path`; the `LeafPath` it returns is then applied many
+times, with concrete or traced values, under `jax.jit`, `jax.vmap`, `jax.grad` and `jax.jvp`.
 """
 
 import dataclasses
@@ -19,7 +19,7 @@ from ._custom_types import Array, ArrayLike, PyTree
 
 def _walk(tree, attributes: tuple[str, ...]):
     for name in attributes:
-        tree = getattr(tree, name)
+        tree = tree[name] if isinstance(tree, dict) else getattr(tree, name)
     return tree
 
 
@@ -131,6 +131,16 @@ def leaf_path(tree: PyTree, path: str) -> LeafPath:
     for i, part in enumerate(parts):
         if isinstance(node, jax.Array | np.ndarray):
             break
+        if isinstance(node, dict):
+            # A dict of named parameters (a user plant's `parameters`): its keys are parts.
+            if part not in node:
+                raise ValueError(
+                    f"{path}: {'.'.join(parts[:i])} has no entry {part!r} (entries: "
+                    f"{', '.join(map(str, node))})"
+                )
+            node = node[part]
+            attributes.append(part)
+            continue
         if not isinstance(node, eqx.Module):
             where = ".".join(parts[:i])
             raise ValueError(

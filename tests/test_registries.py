@@ -25,6 +25,7 @@ EYE2 = [[1.0, 0.0], [0.0, 1.0]]
 EXAMPLES = {
     ("plant", "two_link_arm"): ("arm_rise", {"kind": "two_link_arm", "zeta": [5.0, 1.0, 1.0, 1.2, 9.81], "viscous_friction": [0.1, 0.2]}),
     ("plant", "surface_vessel"): ("vessel_ndo", {"kind": "surface_vessel", "inertia": [[20.0, 0.0, 0.0], [0.0, 19.0, 0.72], [0.0, 0.72, 2.7]], "damping": [[0.72, 1.3, 5.8], [0.86, 36.0, 3.0], [-0.1, -2.0, 2.0], [-0.1, -5.0, 3.0], [6.0, 4.0, 4.0]]}),
+    ("plant", "euler_lagrange"): ("arm_rise", {"kind": "euler_lagrange", "dimension": 2, "M": "tests._user_plants:arm_mass_matrix", "G": "tests._user_plants:arm_gravity", "parameters": {"zeta": [5.0, 1.0, 1.0, 1.2, 9.81]}}),
     ("reference", "linear_exosystem"): ("arm_rise", {"kind": "linear_exosystem", "generator": [[0.0, 2.0], [-2.0, 0.0]], "offset": [0.1, 0.0], "initial": [0.0, 1.0]}),
     ("disturbance", "sinusoidal"): ("arm_rise", {"kind": "sinusoidal", "amplitude": [5.0, 3.0], "frequency": [1.0, 2.0], "phase": [0.0, 0.5]}),
     ("disturbance", "vessel"): ("vessel_ndo", {"kind": "vessel", "amplitude": [12.0, 2.0, 0.7], "frequency": [1.0, 1.0, 1.0], "phase": [1.2, 0.5, 1.57], "velocity_gain": 1.5}),
@@ -34,6 +35,10 @@ EXAMPLES = {
     ("controller", "rise"): ("arm_rise", {"kind": "rise", "ks": [210.0, 200.0], "alpha": [9.3, 149.0], "beta": 5.0, "sign_width": 0.05}),
     ("controller", "tv_rise"): ("arm_rise", {"kind": "tv_rise", "ks0": [200.0, 200.0], "gamma1": 0.96, "delta1": 0.05, "alpha0": [5.0, 80.0], "gamma2": 1.6, "delta2": 2.81, "beta": [5.0, 4.0], "sign_width": 0.05}),
     ("controller", "none"): ("arm_rise", {"kind": "none"}),
+    ("controller", "pd"): ("arm_rise", {"kind": "pd", "kp": [1500.0, 1000.0], "kd": [150.0, 60.0]}),
+    ("controller", "pid"): ("arm_rise", {"kind": "pid", "kp": [1500.0, 1000.0], "ki": [100.0, 50.0], "kd": [150.0, 60.0]}),
+    ("controller", "computed_torque"): ("arm_rise", {"kind": "computed_torque", "kp": [900.0, 400.0], "kd": [60.0, 40.0]}),
+    ("controller", "lqr"): ("arm_rise", {"kind": "lqr", "Q": [[100.0, 0.0, 0.0, 0.0], [0.0, 50.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]], "R": [[0.1, 0.0], [0.0, 0.2]], "x_eq": [0.5, 0.2, 0.0, 0.0], "u_eq": [24.0, 9.5]}),
     ("learner", "actor_critic"): ("arm_rise", None),  # the base config's learner
     ("learner", "none"): ("arm_rise", {"kind": "none"}),
     ("observer", "none"): ("vessel_ndo", {"kind": "none"}),

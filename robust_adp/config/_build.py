@@ -8,6 +8,7 @@ from the constructor's annotation: an array field takes numbers or nested lists 
 their own values; this layer adds the key path to their messages.
 """
 
+import collections.abc
 import dataclasses
 import inspect
 import os
@@ -32,7 +33,7 @@ from .. import (
 )
 from .._closed_loop import ClosedLoop
 from ._load import ConfigError
-from ._plugins import import_kind, is_import_path, load_plugins
+from ._plugins import import_function, import_kind, is_import_path, load_plugins
 from ._settings import MetricSettings, SimulationSettings
 
 REGISTRIES: dict[type, dict[str, type]] = {
@@ -181,7 +182,22 @@ def _value(path: str, annotation, value, built: dict):
         return _state(path, value, built)
     if _is_array(annotation):
         return _numbers(path, value)
+    if typing.get_origin(annotation) is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: must be a table of named numbers or arrays")
+        return {key: _numbers(_join(path, key), item) for key, item in value.items()}
+    if _is_function(annotation):
+        if not (isinstance(value, str) and is_import_path(value)):
+            raise ConfigError(f"{path}: must name a function as 'module:function', got {value!r}")
+        return import_function(path, value)
     return _plain(path, annotation, value)
+
+
+def _is_function(annotation) -> bool:
+    return any(
+        o is collections.abc.Callable or typing.get_origin(o) is collections.abc.Callable
+        for o in _options(annotation)
+    )
 
 
 def _state(path: str, value, built: dict):
@@ -214,15 +230,24 @@ def describe_key(annotation) -> str:
         return "a table of the plant's state"
     if _is_array(annotation):
         return "a number or an array"
+    if typing.get_origin(annotation) is dict:
+        return "a table of named numbers or arrays"
+    if _is_function(annotation):
+        return "a function, 'module:function'"
     return " or ".join(_describe(o) for o in _options(annotation) if o is not type(None))
 
 
 def _keys(cls: type) -> dict[str, str]:
     keys = {}
+    factories = {
+        f.name: f.default_factory
+        for f in dataclasses.fields(cls)
+        if f.default_factory is not dataclasses.MISSING
+    }
     for name, parameter in _parameters(cls).items():
         text = describe_key(parameter.annotation)
         if parameter.default is not inspect.Parameter.empty:
-            default = parameter.default
+            default = factories[name]() if name in factories else parameter.default
             shown = np.asarray(default).tolist() if eqx.is_array(default) else default
             text += f" (default {shown!r})"
         keys[name] = text

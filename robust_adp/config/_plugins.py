@@ -70,18 +70,31 @@ def is_import_path(kind: str) -> bool:
     return ":" in kind
 
 
-def import_kind(path: str, kind: str, base: type) -> type:
-    """The class `kind = "module:Class"` names, checked to be a `base`."""
-    module_name, _, attribute = kind.partition(":")
-    key = f"{path}.kind"
+def _resolve(key: str, reference: str):
+    module_name, _, attribute = reference.partition(":")
     if not module_name or not attribute:
-        raise ConfigError(f"{key}: {kind!r} is not of the form 'module:Class'")
+        raise ConfigError(f"{key}: {reference!r} is not of the form 'module:name'")
     module = _import_module(key, module_name)
     target = module
     for part in attribute.split("."):
         if not hasattr(target, part):
             raise ConfigError(f"{key}: module {module_name!r} has no {attribute!r}")
         target = getattr(target, part)
+    return target
+
+
+def import_function(key: str, reference: str):
+    """The function `"module:function"` names (a user plant's `M`, say)."""
+    target = _resolve(key, reference)
+    if not callable(target) or isinstance(target, type):
+        raise ConfigError(f"{key}: {reference} is not a function")
+    return target
+
+
+def import_kind(path: str, kind: str, base: type) -> type:
+    """The class `kind = "module:Class"` names, checked to be a `base`."""
+    key = f"{path}.kind"
+    target = _resolve(key, kind)
     if not (isinstance(target, type) and issubclass(target, base)):
         raise ConfigError(f"{key}: {kind} is not a subclass of {base.__name__}")
     return target

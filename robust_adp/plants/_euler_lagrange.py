@@ -1,0 +1,98 @@
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._custom_types import Array
+from ._base import AbstractEulerLagrangePlant
+
+
+def _as_arrays(parameters) -> dict[str, Array]:
+    return {name: jnp.asarray(value) for name, value in dict(parameters or {}).items()}
+
+
+class EulerLagrangeSystem(AbstractEulerLagrangePlant):
+    """A user's Euler-Lagrange plant `M(q) q'' + C(q, q') q' + G(q) + F(q') + d = tau` of any
+    dimension, from plain JAX functions.
+
+    Every function takes the plant's `parameters` as its last argument; they are array
+    leaves, so a sweep or a tuning run can vary them (`plant.parameters.m`).
+
+    **Arguments:**
+
+    - `dimension`: `n`, the number of generalised coordinates.
+    - `M`: `M(q, parameters) -> (n, n)`, symmetric positive definite.
+    - `parameters`: a dict of named arrays, passed to every function (default none).
+    - `C`: `C(q, q', parameters) -> (n, n)`. None (the default) derives it from
+      `M` by the Christoffel symbols of the first kind, `C_kj = sum_i 1/2 (dM_kj/dq_i +
+      dM_ki/dq_j - dM_ij/dq_k) q'_i` (by forward-mode autodiff), the choice for which
+      `M' - 2C` is skew symmetric.
+    - `G`: `G(q, parameters) -> (n,)`; None: zero.
+    - `F`: `F(q', parameters) -> (n,)`; None: zero.
+
+    Thesis: eq. (3.1), with the properties (3.2).
+    """
+
+    dimension: int = eqx.field(static=True)
+    M: Callable = eqx.field(static=True)
+    parameters: dict[str, Array] = eqx.field(converter=_as_arrays, default_factory=dict)
+    C: Callable | None = eqx.field(static=True, default=None)
+    G: Callable | None = eqx.field(static=True, default=None)
+    F: Callable | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        if isinstance(self.dimension, bool) or not (
+            isinstance(self.dimension, int) and self.dimension > 0
+        ):
+            raise ValueError(f"dimension: must be a positive integer, got {self.dimension!r}")
+        for name in ("M", "C", "G", "F"):
+            fn = getattr(self, name)
+            if not (fn is None and name != "M") and not callable(fn):
+                raise ValueError(f"{name}: must be a function, got {fn!r}")
+        n = self.dimension
+        q = jax.ShapeDtypeStruct((n,), jnp.float64)
+        expected = {
+            "M": ((n, n), lambda q: self.mass_matrix(q)),
+            "C": ((n, n), lambda q: self.coriolis_matrix(q, q)),
+            "G": ((n,), lambda q: self.gravity(q)),
+            "F": ((n,), lambda q: self.friction(q)),
+        }
+        for name, (shape, call) in expected.items():
+            if getattr(self, name) is None:
+                continue
+            try:
+                got = jax.eval_shape(call, q).shape
+            except Exception as error:
+                text = str(error).strip().splitlines()
+                raise ValueError(
+                    f"{name}: failed on q of shape ({n},): {type(error).__name__}"
+                    + (f": {text[0]}" if text else "")
+                ) from None
+            if got != shape:
+                raise ValueError(f"{name}: must return shape {shape}, got {got}")
+
+    @property
+    def dof(self) -> int:
+        return self.dimension
+
+    def mass_matrix(self, q):
+        return self.M(q, self.parameters)
+
+    def coriolis_matrix(self, q, dq):
+        if self.C is not None:
+            return self.C(q, dq, self.parameters)
+        # dM[k, j, i] = dM_kj / dq_i
+        dm = jax.jacfwd(self.mass_matrix)(q)
+        christoffel = 0.5 * (dm + jnp.swapaxes(dm, 1, 2) - jnp.transpose(dm, (2, 1, 0)))
+        return christoffel @ dq
+
+    def gravity(self, q):
+        if self.G is None:
+            return jnp.zeros(self.dimension, q.dtype)
+        return self.G(q, self.parameters)
+
+    def friction(self, dq):
+        if self.F is None:
+            return jnp.zeros(self.dimension, dq.dtype)
+        return self.F(dq, self.parameters)

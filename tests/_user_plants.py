@@ -1,0 +1,41 @@
+"""Plain JAX functions of user plants, importable by configs as `tests._user_plants:name`."""
+
+import jax.numpy as jnp
+
+
+def arm_mass_matrix(q, p):
+    """The two-link arm's `M(q)` (3.30), written as a user would, from its lumped `zeta`."""
+    z1, z2, z3 = p["zeta"][0], p["zeta"][1], p["zeta"][2]
+    c2 = jnp.cos(q[1])
+    return jnp.array([[z1 + 2 * z2 * c2, z3 + z2 * c2], [z3 + z2 * c2, z3]])
+
+
+def arm_gravity(q, p):
+    z4, z5 = p["zeta"][3], p["zeta"][4]
+    return jnp.array([z4 * jnp.cos(q[0]) + z5 * jnp.cos(q[0] + q[1]), z5 * jnp.cos(q[0] + q[1])])
+
+
+def three_link_mass_matrix(q, p):
+    """A planar three-link arm of point masses `m` at the ends of links of lengths `l`:
+    `M = sum_k m_k J_k' J_k`, `J_k` the Jacobian of mass k's position."""
+    m, length = p["m"], p["l"]
+    angles = jnp.cumsum(q)
+    # d(x_k, y_k)/dq_j = sum over links i >= j up to k of l_i (-sin, cos)(angle_i)
+    mass = jnp.zeros((3, 3))
+    for k in range(3):
+        jac = jnp.stack(
+            [
+                jnp.stack(
+                    [
+                        sum(-length[i] * jnp.sin(angles[i]) for i in range(j, k + 1)),
+                        sum(length[i] * jnp.cos(angles[i]) for i in range(j, k + 1)),
+                    ]
+                )
+                if j <= k
+                else jnp.zeros(2)
+                for j in range(3)
+            ],
+            axis=1,
+        )
+        mass = mass + m[k] * jac.T @ jac
+    return mass + 1e-2 * jnp.eye(3)  # link inertias about their joints
