@@ -12,14 +12,25 @@ rest of a cached CLI start. Here the key is computed from what determines the tr
 - every JAX configuration value but the cache's own, the device kind and count, `XLA_FLAGS`,
   and equinox's error mode.
 
-A stored function is a `jax.export.Exported` of the flattened call, with the output's tree
-structure. Anything the key cannot describe faithfully (a function or class from outside
-the versioned packages, whose source could change unseen; an object without a value repr)
-is not cached: the call is traced as usual. So is a function that cannot be exported (host
-callbacks: a progress bar, equinox's checks in their default `raise` mode).
+A stored function is a `jax.export.Exported` of the flattened call (its own flatbuffer
+serialization) with the output's tree structure as JSON: each node's class by module and
+name, its auxiliary data as plain values. Loading reads data only, nothing is unpickled: a
+class is looked up only among the already imported modules of this package and the versioned
+ones, and must be a registered pytree node or a value class the tree held when written.
+Anything the key cannot describe faithfully (a function or class from outside the versioned
+packages, whose source could change unseen; an object without a value repr) is not cached:
+the call is traced as usual. So is a function that cannot be exported (host callbacks: a
+progress bar, equinox's checks in their default `raise` mode), and an output whose tree
+structure holds values JSON cannot give back.
 
-Like JAX's persistent cache beside it, whose entries are machine code, the directory must be
-trusted: loading an entry unpickles its tree structure.
+Each entry records the sha256 of its contents when written (entries are written to a
+temporary file, synced and renamed into place, so a reader sees a whole entry or none). An
+entry that does not match it, or cannot be read back, is reported on stderr in one line and
+traced afresh, as on a miss. The digest lives in the entry, so it detects damage, not a
+forger: like JAX's persistent cache beside it, whose entries are machine code run as they
+are, the directory must be private. `prepare` does not use a directory owned by another user
+or writable by its group or others (`directory_problem`), and the CLI refuses such a cache
+root before doing anything.
 """
 
 from __future__ import annotations
@@ -30,18 +41,21 @@ import functools
 import hashlib
 import importlib.metadata
 import inspect
-import io
+import json
 import os
-import pickle
+import stat
+import sys
+import tempfile
 import types
 from collections.abc import Callable
 from pathlib import Path
 
 import equinox as eqx
 import jax
+import jax.tree_util as jtu
 import numpy as np
 
-_FORMAT = "robust-adp-export-1"
+_FORMAT = "robust-adp-export-2"
 # Packages whose code may run while tracing: a change in any of them changes the key.
 _VERSIONED = (
     "jax",
@@ -150,32 +164,189 @@ def cache_key(function: Callable, args: tuple) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-class _TreePickler(pickle.Pickler):
-    # Equinox marks absent wrapper fields in a module's tree structure with a singleton,
-    # compared by identity: it must come back as that same object.
-    def persistent_id(self, obj):
-        from equinox._module._flatten import MISSING
+def directory_problem(directory: Path) -> str | None:
+    """What makes `directory` unfit to hold code that this process runs: not a directory,
+    owned by another user, or writable by its group or others; None if it is private or
+    does not exist."""
+    try:
+        info = os.stat(directory)
+    except (FileNotFoundError, NotADirectoryError):  # absent: created private when written
+        return None
+    if not stat.S_ISDIR(info.st_mode):
+        return "not a directory"
+    if info.st_uid != os.geteuid():
+        return f"owned by uid {info.st_uid}, not by this user (uid {os.geteuid()})"
+    mode = f"mode {stat.S_IMODE(info.st_mode):04o}"
+    if info.st_mode & stat.S_IWOTH:
+        return f"writable by others ({mode})"
+    if info.st_mode & stat.S_IWGRP:
+        return f"writable by its group ({mode})"
+    return None
 
-        return "equinox.MISSING" if obj is MISSING else None
+
+# The builtin classes a tree structure may name. `NoneType` is not an attribute of
+# `builtins`, and no other builtin is looked up by name.
+_BUILTIN_CLASSES = {
+    cls.__name__: cls for cls in (tuple, list, dict, type(None), bool, int, float, complex, str)
+}
 
 
-class _TreeUnpickler(pickle.Unpickler):
-    def persistent_load(self, pid):
-        from equinox._module._flatten import MISSING
+def _class_name(cls: type) -> str:
+    if cls.__module__ == "builtins":
+        if _BUILTIN_CLASSES.get(cls.__name__) is not cls:
+            raise _NotDescribable(f"builtins.{cls.__name__}")
+        return f"builtins:{cls.__name__}"
+    _qualified_name(cls)  # raises for a class from outside the versioned packages
+    return f"{cls.__module__}:{cls.__qualname__}"
 
-        if pid != "equinox.MISSING":
-            raise pickle.UnpicklingError(f"unknown persistent id {pid!r}")
-        return MISSING
+
+def _find_class(name: str) -> type:
+    """The class that `name` (`module:qualname`) names in an already imported module of this
+    package or a versioned one, or one of `_BUILTIN_CLASSES`; raises `ValueError` for
+    anything else."""
+    module, _, qualname = name.partition(":")
+    if module == "builtins":
+        found = _BUILTIN_CLASSES.get(qualname)
+    elif module.split(".")[0] in _TRUSTED_MODULES and module in sys.modules:
+        # Namespaces are read with `vars`, not `getattr`: nothing (no module `__getattr__`,
+        # no descriptor, no import) runs on the way to the class.
+        found = sys.modules[module]
+        for part in qualname.split("."):
+            if not part.isidentifier() or part.startswith("__"):
+                found = None
+                break
+            found = vars(found).get(part) if hasattr(found, "__dict__") else None
+    else:
+        found = None
+    if not isinstance(found, type):
+        raise ValueError(f"{name!r} is not a class of an imported module of the allowed packages")
+    return found
+
+
+def _missing():
+    from equinox._module._flatten import MISSING
+
+    return MISSING
+
+
+def _encode_value(value):
+    """Auxiliary data as JSON: plain scalars as themselves, everything else tagged."""
+    if value is _missing():
+        # Equinox marks absent wrapper fields with a singleton, compared by identity.
+        return {"missing": True}
+    if value is None or type(value) in (bool, int, float, str):
+        return value
+    if type(value) in (tuple, list):
+        return {type(value).__name__: [_encode_value(item) for item in value]}
+    if type(value) is dict:
+        return {"dict": [[_encode_value(k), _encode_value(v)] for k, v in value.items()]}
+    if isinstance(value, type):
+        return {"class": _class_name(value)}
+    if isinstance(value, enum.Enum):
+        return {"enum": _class_name(type(value)), "name": value.name}
+    if type(value) is np.dtype:
+        return {"dtype": value.str}
+    raise _NotDescribable(f"{type(value).__qualname__} in the output's tree structure")
+
+
+def _decode_value(data):
+    if data is None or type(data) in (bool, int, float, str):
+        return data
+    # A tagged value is an object of one key (an enumeration member's, of two).
+    if type(data) is not dict or len(data) != 1 + ("enum" in data):
+        raise ValueError(f"unexpected {type(data).__name__} in the tree structure")
+    if data.get("missing") is True:
+        return _missing()
+    if type(data.get("tuple")) is list:
+        return tuple(_decode_value(item) for item in data["tuple"])
+    if type(data.get("list")) is list:
+        return [_decode_value(item) for item in data["list"]]
+    if type(data.get("dict")) is list:
+        return {_decode_value(k): _decode_value(v) for k, v in data["dict"]}
+    if type(data.get("class")) is str:
+        return _find_class(data["class"])
+    if type(data.get("enum")) is str and type(data.get("name")) is str:
+        cls = _find_class(data["enum"])
+        if not issubclass(cls, enum.Enum):
+            raise ValueError(f"{data['enum']!r} is not an enumeration")
+        return cls[data["name"]]
+    if type(data.get("dtype")) is str:
+        return np.dtype(data["dtype"])
+    raise ValueError(f"unexpected entry {sorted(data)} in the tree structure")
+
+
+def _encode_tree(treedef) -> dict | str:
+    node = treedef.node_data()
+    if node is None:
+        return "*"
+    cls, aux = node
+    return {
+        "class": _class_name(cls),
+        "aux": _encode_value(aux),
+        "children": [_encode_tree(child) for child in treedef.children()],
+    }
+
+
+def _decode_tree(data):
+    if data == "*":
+        return jtu.tree_structure(0)
+    if type(data) is not dict or set(data) != {"class", "aux", "children"}:
+        raise ValueError("a tree node is not of the stored form")
+    children = [_decode_tree(child) for child in data["children"]]
+    node = (_find_class(data["class"]), _decode_value(data["aux"]))
+    # Fails for a class that is not a registered pytree node.
+    return jtu.PyTreeDef.from_node_data_and_children(jtu.default_registry, node, children)
 
 
 def _dump_tree(treedef) -> bytes:
-    buffer = io.BytesIO()
-    _TreePickler(buffer).dump(treedef)
-    return buffer.getvalue()
+    """The tree structure as one line of JSON; raises `_NotDescribable` where the JSON would
+    not give back the same structure."""
+    text = json.dumps(_encode_tree(treedef), separators=(",", ":"))
+    if _decode_tree(json.loads(text)) != treedef:
+        raise _NotDescribable("the output's tree structure (it does not survive JSON)")
+    return text.encode()
 
 
-def _load_tree(data: bytes):
-    return _TreeUnpickler(io.BytesIO(data)).load()
+# An entry: one header line with the format and the sha256 of the rest, one line of the
+# output's tree structure as JSON, then the serialized `Exported`.
+def _entry(tree: bytes, serialized: bytes) -> bytes:
+    body = tree + b"\n" + serialized
+    return f"{_FORMAT} sha256={hashlib.sha256(body).hexdigest()}\n".encode() + body
+
+
+class _Rejected(Exception):
+    """A stored entry that is not used."""
+
+
+def _read_entry(path: Path):
+    header, _, body = path.read_bytes().partition(b"\n")
+    prefix = f"{_FORMAT} sha256=".encode()
+    if not header.startswith(prefix):
+        raise _Rejected(f"not a {_FORMAT} entry")
+    if header[len(prefix) :] != hashlib.sha256(body).hexdigest().encode():
+        raise _Rejected("its contents do not match the sha256 recorded when it was written")
+    tree, _, serialized = body.partition(b"\n")
+    out_tree = _decode_tree(json.loads(tree))
+    exported = jax.export.deserialize(bytearray(serialized))
+    if out_tree.num_leaves != len(exported.out_avals):
+        raise _Rejected("its tree structure does not fit its function's outputs")
+    return exported, out_tree
+
+
+def _write_entry(path: Path, data: bytes) -> None:
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    # A name of its own per writer: processes storing the same key at once each rename a
+    # whole file into place.
+    fd, partial = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as file:
+            file.write(data)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(partial, path)
+    except BaseException:
+        Path(partial).unlink(missing_ok=True)
+        raise
 
 
 class PreparedCall:
@@ -212,6 +383,15 @@ def _compiled_export(exported, out_tree, leaves, status: str) -> PreparedCall:
     return PreparedCall(run, status)
 
 
+def _first_line(error: BaseException) -> str:
+    return (str(error).splitlines() or [""])[0][:200]
+
+
+def _set_aside(path: Path, reason: str) -> None:
+    print(f"warning: cache entry {path} not used ({reason}); tracing afresh", file=sys.stderr)
+    path.unlink(missing_ok=True)
+
+
 _PREPARED: dict[str, PreparedCall] = {}
 
 
@@ -222,6 +402,9 @@ def prepare(function: Callable, *args, directory: Path | None) -> PreparedCall:
     (in-memory, compiled on first call). Every output leaf must be an array."""
     if directory is None:
         return _traced(function, "off")
+    problem = directory_problem(Path(directory))
+    if problem is not None:
+        return _traced(function, f"uncached: {directory}: {problem}")
     try:
         key = cache_key(function, args)
     except _NotDescribable as error:
@@ -233,14 +416,16 @@ def prepare(function: Callable, *args, directory: Path | None) -> PreparedCall:
     leaves, in_tree = jax.tree.flatten(dynamic)
     if path.exists():
         try:
-            with np.load(path) as stored:
-                exported = jax.export.deserialize(bytearray(stored["exported"].tobytes()))
-                out_tree = _load_tree(stored["out_tree"].tobytes())
+            exported, out_tree = _read_entry(path)
             prepared = _compiled_export(exported, out_tree, leaves, "hit")
+        # A damaged or foreign entry: traced afresh below, and replaced.
+        except _Rejected as error:
+            _set_aside(path, str(error))
+        except Exception as error:
+            _set_aside(path, f"{type(error).__name__}: {_first_line(error)}")
+        else:
             _PREPARED[key] = prepared
             return prepared
-        except Exception:  # a damaged or foreign file: trace afresh and replace it
-            path.unlink(missing_ok=True)
 
     out_trees = []
 
@@ -256,23 +441,14 @@ def prepare(function: Callable, *args, directory: Path | None) -> PreparedCall:
         # which are part of the next call's key), and check that it loads.
         exported = jax.export.deserialize(serialized)
         out_tree = out_trees[-1]
-        tree_bytes = _dump_tree(out_tree)
-        if _load_tree(tree_bytes) != out_tree:
-            raise ValueError("the output's tree structure does not survive pickling")
+        data = _entry(_dump_tree(out_tree), bytes(serialized))
+    except _NotDescribable as error:
+        return _traced(function, f"uncached: cannot describe {error}")
     except Exception as error:
-        reason = f"uncached: {type(error).__name__}: {str(error).splitlines()[0][:200]}"
-        return _traced(function, reason)
+        return _traced(function, f"uncached: {type(error).__name__}: {_first_line(error)}")
     prepared = _compiled_export(exported, out_tree, leaves, "stored")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(f".partial{os.getpid()}")
-        with open(partial, "wb") as file:
-            np.savez(
-                file,
-                exported=np.frombuffer(bytes(serialized), np.uint8),
-                out_tree=np.frombuffer(tree_bytes, np.uint8),
-            )
-        partial.replace(path)
+        _write_entry(path, data)
     except OSError as error:  # an unwritable cache costs the next process a trace, no more
         prepared.status = f"uncached: cannot write {directory}: {error.strerror or error}"
     _PREPARED[key] = prepared

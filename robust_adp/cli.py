@@ -9,13 +9,29 @@ import click
 
 def _setup_jax() -> Path | None:
     """float64, and the compilation caches under `ROBUST_ADP_CACHE`; returns the directory
-    of the traced solves (`_export_cache`), None if caching is off."""
+    of the traced solves (`_export_cache`), None if caching is off. Both caches hold code
+    that is run as it is read, so the directory must be private: one owned by another user
+    or writable by its group or others is refused (exit status 2)."""
     import jax
+
+    from ._export_cache import directory_problem
 
     jax.config.update("jax_enable_x64", True)
     cache = os.environ.get("ROBUST_ADP_CACHE", str(Path.home() / ".cache" / "robust-adp" / "jax"))
     if not cache:
         return None
+    try:
+        Path(cache).mkdir(mode=0o700, parents=True, exist_ok=True)
+        problem = directory_problem(Path(cache))
+    except FileExistsError:
+        problem = "not a directory"
+    except OSError as error:
+        problem = f"cannot create it: {error.strerror or error}"
+    if problem is not None:
+        _fail(
+            f"ROBUST_ADP_CACHE {cache}: {problem}; make it a private directory of your own "
+            '(chmod 700) or set ROBUST_ADP_CACHE="" to turn caching off'
+        )
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     # Equinox's runtime checks compile to host callbacks by default, and JAX's persistent

@@ -1,16 +1,23 @@
 """The on-disk cache of traced functions (`robust_adp._export_cache`): a loaded function
 gives the traced one's results bit for bit for any argument values, its key changes with
 everything that changes the trace, and what it cannot describe or export is traced as usual.
-The CLI's use of it, across processes, is tested in test_cli."""
+Nothing read back runs code: a planted pickle is never loaded, a damaged entry is reported and
+traced afresh, and a cache directory others could write is not used. The CLI's use of it,
+across processes, is tested in test_cli."""
+
+import os
+import pickle
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from robust_adp import _export_cache as export_cache
 from robust_adp._custom_types import Array
+from robust_adp.cli import _setup_jax, main
 
 
 class Gain(eqx.Module):
@@ -153,3 +160,143 @@ def test_unwritable_directory_is_reported_not_raised(trusted, tmp_path):
     prepared = export_cache.prepare(response, gain, x, 1.0, directory=blocker / "cache")
     assert prepared.status.startswith(f"uncached: cannot write {blocker / 'cache'}")
     assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
+
+
+class PlantedPayload:
+    """Unpickling this creates `marker`: what anyone who can write the cache directory could
+    plant in it to run code as its user."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def exported_program(function, *args) -> bytes:
+    """A valid serialized export of `function`'s flattened call, to plant beside a payload."""
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, in_tree = jax.tree.flatten(dynamic)
+
+    def flat_function(*leaves):
+        return jax.tree.leaves(function(*eqx.combine(jax.tree.unflatten(in_tree, leaves), static)))
+
+    return bytes(jax.export.export(jax.jit(flat_function))(*leaves).serialize())
+
+
+def test_planted_pickle_is_not_run(trusted, monkeypatch, tmp_path, capsys):
+    gain, x = small_arguments()
+    path = tmp_path / f"{export_cache.cache_key(response, (gain, x, 1.0))}.jaxexport"
+    marker = tmp_path / "marker"
+    payload = pickle.dumps(PlantedPayload(marker))
+    program = exported_program(response, gain, x, 1.0)
+    # Where a pickled tree structure used to be read: an archive of the program and the
+    # pickle; then where the tree structure is read now, under a valid digest.
+    with open(path, "wb") as file:
+        np.savez(
+            file,
+            exported=np.frombuffer(program, np.uint8),
+            out_tree=np.frombuffer(payload, np.uint8),
+        )
+    prepared = export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
+    assert not marker.exists()
+    assert prepared.status == "stored"
+    assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
+
+    fresh_process(monkeypatch)
+    path.write_bytes(export_cache._entry(payload, program))
+    prepared = export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
+    assert not marker.exists()
+    assert prepared.status == "stored"
+    assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
+    assert len(capsys.readouterr().err.splitlines()) == 2  # one line per planted entry
+
+
+def test_tree_classes_come_only_from_the_allowed_modules():
+    assert export_cache._find_class("builtins:NoneType") is type(None)
+    assert export_cache._find_class("equinox._module._module:Module") is eqx.Module
+    for name in (
+        "subprocess:Popen",  # outside the allowed packages
+        "builtins:eval",  # not a class
+        "builtins:object",  # a builtin that trees do not hold
+        "numpy:testing.__builtins__",  # a dunder name on the way
+        "robust_adp._export_cache:os.system",  # a function reached through a module
+    ):
+        with pytest.raises(ValueError, match="not a class"):
+            export_cache._find_class(name)
+
+
+@pytest.mark.parametrize("where", ["tree", "program"])
+def test_modified_entry_is_not_used(trusted, monkeypatch, tmp_path, capsys, where):
+    gain, x = small_arguments()
+    export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
+    (path,) = tmp_path.glob("*.jaxexport")
+    data = bytearray(path.read_bytes())
+    tree_start = data.index(b"\n") + 1
+    offset = tree_start + 2 if where == "tree" else (data.index(b"\n", tree_start) + len(data)) // 2
+    data[offset] ^= 0x01
+    path.write_bytes(data)
+    capsys.readouterr()
+
+    fresh_process(monkeypatch)
+    prepared = export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
+    assert prepared.status == "stored"  # traced afresh, as on a miss
+    assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith(f"warning: cache entry {path} not used (")
+    assert "sha256" in line
+    fresh_process(monkeypatch)
+    assert export_cache.prepare(response, gain, x, 1.0, directory=tmp_path).status == "hit"
+    assert capsys.readouterr().err == ""
+
+
+def test_directory_others_can_write_is_not_used(trusted, tmp_path):
+    gain, x = small_arguments()
+    tmp_path.chmod(0o777)
+    prepared = export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
+    assert prepared.status == f"uncached: {tmp_path}: writable by others (mode 0777)"
+    assert_same(prepared(gain, x, 1.0), reference(gain, x, 1.0))
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("problem", ["others", "group", "owner"])
+def test_cli_refuses_a_cache_directory_that_is_not_private(
+    problem, configs_dir, tmp_path, monkeypatch
+):
+    cache = tmp_path / "cache"
+    cache.mkdir(mode=0o700)
+    if problem == "others":
+        cache.chmod(0o777)
+        expected = "writable by others (mode 0777)"
+    elif problem == "group":
+        cache.chmod(0o770)
+        expected = "writable by its group (mode 0770)"
+    else:  # as if another user had made it: this process runs as another uid
+        uid = os.geteuid()
+        monkeypatch.setattr(os, "geteuid", lambda: uid + 1)
+        expected = f"owned by uid {uid}, not by this user (uid {uid + 1})"
+    out = tmp_path / "run"
+    args = ["run", str(configs_dir / "arm_rise.toml"), "--set", "sim.t1=0.05", "--out", str(out)]
+    result = CliRunner().invoke(main, args, env={"ROBUST_ADP_CACHE": str(cache)})
+    assert result.exit_code == 2, result.output
+    assert result.stderr.splitlines() == [
+        f"error: ROBUST_ADP_CACHE {cache}: {expected}; make it a private directory of your own "
+        '(chmod 700) or set ROBUST_ADP_CACHE="" to turn caching off'
+    ]
+    # Refused before any work: nothing simulated, nothing cached.
+    assert result.stdout == ""
+    assert not out.exists()
+    assert not list(cache.iterdir())
+    assert jax.config.jax_compilation_cache_dir != str(cache)
+
+
+def test_cli_creates_a_missing_cache_directory_private(tmp_path, monkeypatch):
+    cache = tmp_path / "new" / "cache"
+    settings = {}
+    # Record JAX's settings rather than change them for the rest of the tests.
+    monkeypatch.setattr(jax.config, "update", lambda name, value: settings.update({name: value}))
+    monkeypatch.setenv("ROBUST_ADP_CACHE", str(cache))
+    monkeypatch.setenv("EQX_ON_ERROR", "raise")
+    assert _setup_jax() == cache / "exported"
+    assert settings["jax_compilation_cache_dir"] == str(cache)
+    assert cache.is_dir() and (cache.stat().st_mode & 0o777) == 0o700
