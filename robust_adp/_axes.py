@@ -8,6 +8,7 @@ expands axes into one table of values (variants x parameters) and the resolved `
 
 import dataclasses
 import itertools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,9 @@ import numpy as np
 
 from ._custom_types import Array, PyTree
 from ._leaf_path import LeafPath, leaf_path
+
+# The most variants one batch describes: its table of values alone is this many rows.
+MAX_VARIANTS = 10**8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +33,9 @@ class Grid:
         object.__setattr__(self, "values", tuple(float(v) for v in np.ravel(self.values)))
         if not self.values:
             raise ValueError(f"{self.label}: values is empty")
+        if not np.all(np.isfinite(self.values)):
+            bad = next(v for v in self.values if not np.isfinite(v))
+            raise ValueError(f"{self.label}: values must be finite, got {bad}")
 
     @property
     def label(self) -> str:
@@ -148,6 +155,16 @@ def variants(loop: PyTree, axes: list[Axis]) -> tuple[list[str], list[LeafPath],
     duplicate = sorted({n for n in names if names.count(n) > 1})
     if duplicate:
         raise ValueError(f"{duplicate[0]}: appears twice among the axes")
+    lengths = [
+        len(a.values) if isinstance(a, Grid) else len(a.axes[0].values) if isinstance(a, Zip)
+        else a.samples
+        for a in axes
+    ]  # fmt: skip
+    if math.prod(lengths) > MAX_VARIANTS:
+        raise ValueError(
+            f"{names[0]}: the axes make {math.prod(lengths):.3g} variants, more than the "
+            f"{MAX_VARIANTS:.0e} one batch can hold; split it into several"
+        )
     paths, factors = [], []
     for axis in axes:
         if isinstance(axis, Grid | Zip):

@@ -7,11 +7,17 @@ import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ._axes import Axis, Grid, MonteCarlo, Normal, Percent, Uniform, Zip
+from ._axes import MAX_VARIANTS, Axis, Grid, MonteCarlo, Normal, Percent, Uniform, Zip
 
 
 class StrictTable(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# Numbers as TOML writes them: a quoted "0.5" or a boolean is refused, not converted.
+Number = Annotated[float, pydantic.Strict()]
+Integer = Annotated[int, pydantic.Strict()]
+Count = Annotated[int, pydantic.Strict(), Field(gt=0, le=MAX_VARIANTS)]
 
 
 def one_line(error: pydantic.ValidationError) -> str:
@@ -32,9 +38,9 @@ class AxisTable(StrictTable):
     together (equal lengths); the groups and the other axes form a product."""
 
     path: str
-    values: list[float] | None = None
-    linspace: tuple[float, float, int] | None = None
-    logspace: tuple[float, float, int] | None = None
+    values: list[Number] | None = None
+    linspace: tuple[Number, Number, Count] | None = None
+    logspace: tuple[Number, Number, Count] | None = None
     zip: str | None = None
     name: str | None = None
 
@@ -43,10 +49,6 @@ class AxisTable(StrictTable):
         given = [k for k in ("values", "linspace", "logspace") if getattr(self, k) is not None]
         if len(given) != 1:
             raise ValueError("give exactly one of values, linspace, logspace")
-        for key in ("linspace", "logspace"):
-            spec = getattr(self, key)
-            if spec is not None and spec[2] < 1:
-                raise ValueError(f"{key} needs a positive count, got {spec[2]}")
         if self.values is not None and len(self.values) == 0:
             raise ValueError("values is empty")
         return self
@@ -57,7 +59,8 @@ class AxisTable(StrictTable):
         elif self.linspace is not None:
             values = np.linspace(*self.linspace[:2], self.linspace[2])
         else:
-            values = np.logspace(*self.logspace[:2], self.logspace[2])
+            with np.errstate(over="ignore"):  # an overflow is reported by `Grid`
+                values = np.logspace(*self.logspace[:2], self.logspace[2])
         return Grid(self.path, tuple(values), self.name)
 
 
@@ -66,9 +69,9 @@ class RandomParamTable(StrictTable):
     `normal = [mean, std]`, `percent = p` (uniform within +/- p % of the base value)."""
 
     path: str
-    uniform: tuple[float, float] | None = None
-    normal: tuple[float, float] | None = None
-    percent: Annotated[float, Field(gt=0)] | None = None
+    uniform: tuple[Number, Number] | None = None
+    normal: tuple[Number, Number] | None = None
+    percent: Annotated[Number, Field(gt=0)] | None = None
     name: str | None = None
 
     @model_validator(mode="after")
@@ -91,8 +94,8 @@ class RandomParamTable(StrictTable):
 
 
 class MonteCarloTable(StrictTable):
-    samples: Annotated[int, Field(gt=0)]
-    seed: int = 0
+    samples: Count
+    seed: Integer = 0
     param: list[RandomParamTable] = Field(min_length=1)
 
 

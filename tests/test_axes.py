@@ -15,7 +15,10 @@ def _gains():
 @pytest.mark.parametrize(
     "axes, message",
     [
-        ([Grid("k", [1.0, 2.0]), Grid("k", [3.0], name="again")], "again: sets k, which axis k also"),
+        (
+            [Grid("k", [1.0, 2.0]), Grid("k", [3.0], name="again")],
+            "again: sets k, which axis k also",
+        ),
         ([Grid("k", [1.0]), Grid("k.0", [2.0])], "k.0: sets k.0, which axis k also sets"),
         ([Grid("m.1", [1.0]), Grid("m.1.2", [2.0])], "m.1.2: sets m.1.2, which axis m.1 also"),
         (
@@ -42,3 +45,15 @@ def test_disjoint_elements_of_one_leaf_are_accepted():
     )
     assert names == ["k.0", "k.1", "m.0", "m.1.2"]
     assert values.shape == (2, 4)
+
+
+def test_a_batch_beyond_the_variant_limit_is_refused_before_drawing():
+    """10^11 draws would need 800 GB; the count is checked before anything is allocated."""
+    axes = [Grid("k.0", [1.0, 2.0]), MonteCarlo(10**11, (Uniform("k.1", 0.0, 1.0),))]
+    with pytest.raises(ValueError, match="make 2e\\+11 variants, more than the 1e\\+08"):
+        variants(_gains(), axes)
+
+
+def test_grid_values_must_be_finite():
+    with pytest.raises(ValueError, match="k: values must be finite, got inf"):
+        Grid("k", [1.0, float("inf")])

@@ -207,7 +207,7 @@ def _state(path: str, value, built: dict):
     if state_type is None:
         if not isinstance(value, list):
             raise ConfigError(f"{path}: must be an array of numbers (the plant's state)")
-        return _numbers(path, value)
+        return _finite(path, _numbers(path, value))
     if not isinstance(value, dict):
         raise ConfigError(f"{path}: must be a table of {state_type.__name__}'s fields")
     names = [f.name for f in dataclasses.fields(state_type)]
@@ -219,7 +219,15 @@ def _state(path: str, value, built: dict):
     missing = [n for n in names if n not in value]
     if missing:
         raise ConfigError(f"{_join(path, missing[0])}: missing required key")
-    return state_type(**{n: _numbers(_join(path, n), value[n]) for n in names})
+    return state_type(
+        **{n: _finite(_join(path, n), _numbers(_join(path, n), value[n])) for n in names}
+    )
+
+
+def _finite(path: str, array: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(array)):
+        raise ConfigError(f"{path}: must be finite, got {array.tolist()}")
+    return array
 
 
 def describe_key(annotation) -> str:

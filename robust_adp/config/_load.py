@@ -58,8 +58,8 @@ def read_raw(path: str | Path, _seen: tuple = ()) -> dict:
         ]
     if parent is None:
         return raw
-    if not isinstance(parent, str):
-        raise ConfigError(f"{path}: extends must be a file name")
+    if not isinstance(parent, str) or not parent.strip():
+        raise ConfigError(f"{path}: extends must be a file name, got {parent!r}")
     base = read_raw(path.parent / parent, _seen + (path.resolve(),))
     merged = _merge(base, raw)
     if isinstance(base.get("plugins"), list) and isinstance(plugins, list):
