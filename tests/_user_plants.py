@@ -39,3 +39,16 @@ def three_link_mass_matrix(q, p):
         )
         mass = mass + m[k] * jac.T @ jac
     return mass + 1e-2 * jnp.eye(3)  # link inertias about their joints
+
+
+def circle_reference(t, p):
+    """`q_ref = [a sin t, a cos t]`, the arm study's reference, as a function of time."""
+    return p["a"] * jnp.array([jnp.sin(t), jnp.cos(t)])
+
+
+def chirp_reference(t, p):
+    return jnp.array([p["a"] * jnp.sin(p["w"] * t), jnp.cos(t**2)])
+
+
+def cubic_terms(x):
+    return jnp.array([x[0] ** 2, x[0] * x[1] ** 2, x[1] ** 3])

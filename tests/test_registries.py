@@ -26,6 +26,7 @@ EXAMPLES = {
     ("plant", "two_link_arm"): ("arm_rise", {"kind": "two_link_arm", "zeta": [5.0, 1.0, 1.0, 1.2, 9.81], "viscous_friction": [0.1, 0.2]}),
     ("plant", "surface_vessel"): ("vessel_ndo", {"kind": "surface_vessel", "inertia": [[20.0, 0.0, 0.0], [0.0, 19.0, 0.72], [0.0, 0.72, 2.7]], "damping": [[0.72, 1.3, 5.8], [0.86, 36.0, 3.0], [-0.1, -2.0, 2.0], [-0.1, -5.0, 3.0], [6.0, 4.0, 4.0]]}),
     ("plant", "euler_lagrange"): ("arm_rise", {"kind": "euler_lagrange", "dimension": 2, "M": "tests._user_plants:arm_mass_matrix", "G": "tests._user_plants:arm_gravity", "parameters": {"zeta": [5.0, 1.0, 1.0, 1.2, 9.81]}}),
+    ("reference", "function"): ("arm_pd", {"kind": "function", "function": "tests._user_plants:circle_reference", "parameters": {"a": 3.0}}),
     ("reference", "linear_exosystem"): ("arm_rise", {"kind": "linear_exosystem", "generator": [[0.0, 2.0], [-2.0, 0.0]], "offset": [0.1, 0.0], "initial": [0.0, 1.0]}),
     ("disturbance", "sinusoidal"): ("arm_rise", {"kind": "sinusoidal", "amplitude": [5.0, 3.0], "frequency": [1.0, 2.0], "phase": [0.0, 0.5]}),
     ("disturbance", "vessel"): ("vessel_ndo", {"kind": "vessel", "amplitude": [12.0, 2.0, 0.7], "frequency": [1.0, 1.0, 1.0], "phase": [1.2, 0.5, 1.57], "velocity_gain": 1.5}),
@@ -72,6 +73,8 @@ def _learner(basis, size: int, policy="none"):
 NESTED = {
     (AbstractBasis, "thesis_arm"): ("arm_rise", "learner", _learner("thesis_arm", 8)),
     (AbstractBasis, "quadratic"): ("arm_rise", "learner", _learner({"kind": "quadratic", "dim": 4}, 10)),
+    (AbstractBasis, "polynomial"): ("arm_rise", "learner", _learner({"kind": "polynomial", "variables": [0, 1, 2, 3], "degree": 2}, 10)),
+    (AbstractBasis, "function"): ("arm_rise", "learner", _learner({"kind": "function", "function": "tests._user_plants:cubic_terms", "num_terms": 3}, 3)),
     (AbstractBasis, "thesis_vessel"): ("vessel_ndo", "learner", None),
     (AbstractCovariancePolicy, "none"): ("arm_rise", "learner", _learner("thesis_arm", 8)),
     (AbstractCovariancePolicy, "reset"): ("arm_rise", "learner", _learner("thesis_arm", 8, {"kind": "reset", "phi0": 10.0, "phi1": 5.0})),

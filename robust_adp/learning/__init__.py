@@ -10,6 +10,7 @@ from ._actor_critic import (
 from ._basis import (
     AbstractBasis,
     FunctionBasis,
+    PolynomialBasis,
     QuadraticBasis,
     ThesisArmBasis,
     ThesisVesselBasis,
@@ -20,6 +21,8 @@ BASES = {
     "thesis_arm": ThesisArmBasis,
     "thesis_vessel": ThesisVesselBasis,
     "quadratic": QuadraticBasis,
+    "polynomial": PolynomialBasis,
+    "function": FunctionBasis,
 }
 COVARIANCE_POLICIES = {"none": NoCovarianceReset, "reset": CovarianceReset}
 LEARNERS = {"actor_critic": ActorCritic, "none": NoLearner}
@@ -38,6 +41,7 @@ __all__ = [
     "LearnerOutput",
     "NoCovarianceReset",
     "NoLearner",
+    "PolynomialBasis",
     "QuadraticBasis",
     "ThesisArmBasis",
     "ThesisVesselBasis",

@@ -1,9 +1,11 @@
 import abc
+import itertools
 from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._custom_types import Array
 
@@ -114,14 +116,87 @@ class QuadraticBasis(AbstractBasis):
 
 
 class FunctionBasis(AbstractBasis):
-    """A user's basis: any JAX function `psi(X) -> (N,)`."""
+    """A user's basis: any JAX function `psi(X) -> (N,)`; its Jacobian by autodiff.
 
-    function: Callable[[Array], Array]
+    **Arguments:**
+
+    - `function`: `psi(X) -> (N,)` (a config names it as `"module:function"`).
+    - `num_terms`: `N`.
+    """
+
+    function: Callable[[Array], Array] = eqx.field(static=True)
     num_terms: int = eqx.field(static=True)
+
+    def __check_init__(self):
+        if not callable(self.function):
+            raise ValueError(f"function: must be a function, got {self.function!r}")
+        if isinstance(self.num_terms, bool) or not (
+            isinstance(self.num_terms, int) and self.num_terms > 0
+        ):
+            raise ValueError(f"num_terms: must be a positive integer, got {self.num_terms!r}")
 
     @property
     def size(self) -> int:
         return self.num_terms
 
     def __call__(self, state):
-        return self.function(state)
+        psi = self.function(state)
+        if psi.shape != (self.num_terms,):
+            raise ValueError(
+                f"function: returned shape {psi.shape}, num_terms says ({self.num_terms},)"
+            )
+        return psi
+
+
+class PolynomialBasis(AbstractBasis):
+    """All monomials of total degree `min_degree..degree` in the chosen components of `X`,
+    by degree, then in the order of `itertools.combinations_with_replacement`: for
+    `variables = (0, 1)`, degrees 2..3, `[x0^2, x0 x1, x1^2, x0^3, x0^2 x1, x0 x1^2, x1^3]`.
+
+    A value function `V = W' psi` that is a polynomial in those components is represented
+    exactly (degree 2 over `e` is the quadratic form of a linear-quadratic problem).
+
+    **Arguments:**
+
+    - `variables`: indices into `X` (0-based).
+    - `degree`: the highest total degree.
+    - `min_degree`: the lowest (default 2: `V` has no constant or linear part at an
+      equilibrium where it is minimal).
+    """
+
+    variables: tuple[int, ...] = eqx.field(static=True, converter=tuple)
+    degree: int = eqx.field(static=True)
+    min_degree: int = eqx.field(static=True, default=2)
+
+    def __check_init__(self):
+        if not self.variables or any(
+            isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in self.variables
+        ):
+            raise ValueError(
+                f"variables: must be a non-empty list of indices into X, got {list(self.variables)}"
+            )
+        if len(set(self.variables)) != len(self.variables):
+            raise ValueError(f"variables: lists an index twice, got {list(self.variables)}")
+        for name in ("degree", "min_degree"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+        if self.min_degree > self.degree:
+            raise ValueError(
+                f"min_degree: must be at most degree = {self.degree}, got {self.min_degree}"
+            )
+
+    def _monomials(self) -> list[np.ndarray]:
+        return [
+            np.array(list(itertools.combinations_with_replacement(self.variables, d)))
+            for d in range(self.min_degree, self.degree + 1)
+        ]
+
+    @property
+    def size(self) -> int:
+        return sum(len(m) for m in self._monomials())
+
+    def __call__(self, state):
+        _needs(self, state, max(self.variables) + 1, exact=False)
+        # Products of gathered entries, not powers: d(x^0)/dx at x = 0 would be 0 * inf.
+        return jnp.concatenate([jnp.prod(state[m], axis=1) for m in self._monomials()])

@@ -1,8 +1,15 @@
 """Autonomous reference generators."""
 
 from ._base import AbstractReference, ReferenceSignals
+from ._function import FunctionReference
 from ._linear_exosystem import LinearExosystem
 
-REFERENCES = {"linear_exosystem": LinearExosystem}
+REFERENCES = {"linear_exosystem": LinearExosystem, "function": FunctionReference}
 
-__all__ = ["REFERENCES", "AbstractReference", "LinearExosystem", "ReferenceSignals"]
+__all__ = [
+    "REFERENCES",
+    "AbstractReference",
+    "FunctionReference",
+    "LinearExosystem",
+    "ReferenceSignals",
+]

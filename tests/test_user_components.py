@@ -1,0 +1,118 @@
+"""A user's reference and basis: `FunctionReference`, `PolynomialBasis`, `FunctionBasis`."""
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import robust_adp as radp
+from robust_adp import learning, references
+from robust_adp.config import ConfigError
+
+from . import _arm, _user_plants
+
+
+def test_function_reference_derivatives_are_the_closed_forms():
+    ref = references.FunctionReference(_user_plants.chirp_reference, {"a": 2.0, "w": 3.0})
+    for t in (0.0, 0.4, 1.7):
+        signals = ref.signals(jnp.array([t]))
+        np.testing.assert_allclose(signals.position, [2 * np.sin(3 * t), np.cos(t**2)], atol=1e-15)
+        np.testing.assert_allclose(
+            signals.velocity, [6 * np.cos(3 * t), -2 * t * np.sin(t**2)], atol=1e-14
+        )
+        np.testing.assert_allclose(
+            signals.acceleration,
+            [-18 * np.sin(3 * t), -2 * np.sin(t**2) - 4 * t**2 * np.cos(t**2)],
+            atol=1e-13,
+        )
+    np.testing.assert_array_equal(ref.vector_field(ref.init()), [1.0])
+
+
+def test_the_arm_tracks_a_function_reference_as_it_tracks_the_exosystem():
+    """The arm study without its learner, its exosystem reference replaced by the same circle
+    as a function of time: the plant follows the same trajectory, to the solver's error."""
+    loop = _arm.loop("arm_rise", "learner.kind=none", "probing.kind=none")
+    swapped = eqx.tree_at(
+        lambda l: l.reference,
+        loop,
+        references.FunctionReference(_user_plants.circle_reference, {"a": 3.0}),
+    )
+    options = dict(_arm.solver(rtol=1e-10, atol=1e-10), sample_dt=0.01, output_dt=0.1)
+    ours = _arm.simulate(swapped, 1.0, **options).final_state.plant
+    theirs = _arm.simulate(loop, 1.0, **options).final_state.plant
+    np.testing.assert_allclose(ours.q, theirs.q, rtol=1e-7)
+    np.testing.assert_allclose(ours.dq, theirs.dq, rtol=1e-6)
+
+
+def test_polynomial_basis_lists_every_monomial_once_in_order():
+    basis = learning.PolynomialBasis(variables=(0, 2), degree=3)
+    x = jnp.array([2.0, 100.0, 3.0])
+    a, b = 2.0, 3.0
+    expected = [a * a, a * b, b * b, a**3, a * a * b, a * b * b, b**3]
+    np.testing.assert_array_equal(basis(x), expected)
+    assert basis.size == 7
+    # Degree 2 over the first n components is the quadratic basis.
+    quadratic = learning.QuadraticBasis(dim=3)
+    np.testing.assert_array_equal(
+        learning.PolynomialBasis(variables=(0, 1, 2), degree=2)(x), quadratic(x)
+    )
+
+
+def test_polynomial_basis_size_and_jacobian_at_the_origin():
+    basis = learning.PolynomialBasis(variables=(0, 1, 2, 3), degree=4, min_degree=1)
+    count = sum(
+        len(list(itertools.combinations_with_replacement(range(4), d))) for d in range(1, 5)
+    )
+    assert basis.size == count == 69
+    jac = basis.jacobian(jnp.zeros(4))
+    assert np.all(np.isfinite(jac))
+    np.testing.assert_array_equal(jac[:4], np.eye(4))  # the linear terms
+    np.testing.assert_array_equal(jac[4:], 0.0)
+
+
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        (dict(variables=(), degree=2), "variables: must be a non-empty list"),
+        (dict(variables=(0, 0), degree=2), "variables: lists an index twice"),
+        (dict(variables=(0,), degree=0), "degree: must be a positive integer"),
+        (dict(variables=(0,), degree=2, min_degree=3), "min_degree: must be at most degree"),
+    ],
+    ids=["no-variables", "repeated-variable", "degree-zero", "min-above-degree"],
+)
+def test_bad_polynomial_bases_are_refused(fields, message):
+    with pytest.raises(ValueError, match=message):
+        learning.PolynomialBasis(**fields)
+
+
+def test_a_user_basis_from_a_config(configs_dir):
+    from robust_adp.config import load_config
+
+    basis = (
+        "learner.basis={kind='function', function='tests._user_plants:cubic_terms', num_terms=3}"
+    )
+    loop = load_config(configs_dir / "arm_rise.toml", [basis, "learner.critic_weights0=[0.0, 0.0, 0.0]",
+        "learner.actor_weights0=[0.0, 0.0, 0.0]", "learner.covariance0=[1.0, 1.0, 1.0]",
+        "metrics.ideal_weights=[0.0, 0.0, 0.0]"]).loop  # fmt: skip
+    assert loop.learner.basis.size == 3
+    np.testing.assert_array_equal(loop.learner.basis(jnp.array([2.0, 3.0])), [4.0, 18.0, 27.0])
+    with pytest.raises(ConfigError, match="^learner.basis.function: must name a function"):
+        load_config(
+            configs_dir / "arm_rise.toml",
+            ["learner.basis={kind='function', function=3, num_terms=3}"],
+        )
+    with pytest.raises(ValueError, match="returned shape \\(3,\\), num_terms says \\(2,\\)"):
+        learning.FunctionBasis(_user_plants.cubic_terms, 2)(jnp.ones(2))
+
+
+def test_a_user_basis_vmaps_over_stacked_loops():
+    """Function fields are static, so loops holding them stack under `jax.vmap`."""
+    basis = learning.FunctionBasis(_user_plants.cubic_terms, 3)
+    ref = references.FunctionReference(_user_plants.circle_reference, {"a": 3.0})
+    stacked = jax.vmap(lambda a: eqx.tree_at(lambda r: r.parameters["a"], ref, a))(jnp.arange(2.0))
+    positions = jax.vmap(lambda r: r.signals(jnp.array([0.5])).position)(stacked)
+    np.testing.assert_allclose(positions[1], 1.0 * np.array([np.sin(0.5), np.cos(0.5)]))
+    assert basis.size == 3 and isinstance(radp.learning.FunctionBasis, type)
