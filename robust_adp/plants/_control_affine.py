@@ -11,8 +11,8 @@ from ._base import AbstractPlant
 class ControlAffineSystem(AbstractPlant):
     """A user's control-affine system `x' = f(x) + g(x) (u + d)`.
 
-    `drift` and `input_matrix` are plain JAX functions of the state; the disturbance enters
-    through the input channel.
+    `drift` and `input_matrix` are plain JAX functions of the state (static fields: loops
+    holding them stack under `jax.vmap`); the disturbance enters through the input channel.
 
     **Arguments:**
 
@@ -23,8 +23,8 @@ class ControlAffineSystem(AbstractPlant):
     Thesis: eq. (2.18).
     """
 
-    drift: Callable[[Array], Array]
-    input_matrix: Callable[[Array], Array]
+    drift: Callable[[Array], Array] = eqx.field(static=True)
+    input_matrix: Callable[[Array], Array] = eqx.field(static=True)
     state_dim: int = eqx.field(static=True)
 
     state_type: ClassVar[type | None] = None
