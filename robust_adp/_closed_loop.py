@@ -4,7 +4,7 @@ import jax.numpy as jnp
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._components_fit import check_components
 from ._custom_types import Array, PyTree, ScalarLike
-from .controllers import AbstractRobustController, NoRobustControl
+from .controllers import AbstractRobustController, ControllerInputs, NoRobustControl
 from .disturbances import AbstractDisturbance, ZeroDisturbance
 from .error_systems import AbstractErrorSystem
 from .learning import AbstractLearner, NoLearner
@@ -99,20 +99,33 @@ class ClosedLoop(AbstractClosedLoop):
     def __check_init__(self):
         check_components(self)
 
+    def controller_inputs(
+        self, plant_state: PyTree, reference_state: Array, feedback: Array
+    ) -> ControllerInputs:
+        """What the controller sees at a plant and reference state."""
+        return ControllerInputs(
+            feedback=feedback,
+            plant_state=plant_state,
+            reference=self.reference.signals(reference_state),
+            model=self.model,
+        )
+
     def init(self) -> ClosedLoopState:
         reference_state = self.reference.init()
         signals = self.error_system(self.model, self.initial, self.reference, reference_state)
+        inputs = self.controller_inputs(self.initial, reference_state, signals.feedback)
         return ClosedLoopState(
             plant=self.initial,
             reference=reference_state,
-            controller=self.controller.init(signals.feedback),
+            controller=self.controller.initial_state(inputs),
             learner=self.learner.init(),
             observer=self.observer.init(signals),
         )
 
     def _evaluate(self, t: ScalarLike, state: ClosedLoopState):
         errors = self.error_system(self.model, state.plant, self.reference, state.reference)
-        robust, d_controller = self.controller(t, errors.feedback, state.controller)
+        inputs = self.controller_inputs(state.plant, state.reference, errors.feedback)
+        robust, d_controller = self.controller.control(t, inputs, state.controller)
         learned = self.learner(errors, state.learner)
         estimate = self.observer.estimate(errors, state.observer)
         control = learned.control + self.observer.compensation(errors, estimate)

@@ -12,6 +12,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .controllers import AbstractFeedbackController
+
 
 def _name(component) -> str:
     return type(component).__name__
@@ -38,7 +40,7 @@ def _abstract(field: str, component, context: str, fn, *args):
 
 
 def _check_gain_lengths(loop, feedback) -> None:
-    """A per-channel gain vector of the robust controller has one entry per feedback channel."""
+    """A per-channel gain vector of a feedback controller has one entry per feedback channel."""
     controller = loop.controller
     for name in sorted(_fields(controller)):
         value = getattr(controller, name)
@@ -76,14 +78,26 @@ def check_components(loop) -> None:
     inputs = signals.input_matrix.shape[1]
 
     controller = loop.controller
-    _check_gain_lengths(loop, feedback)
-    context = f"the feedback of shape {feedback.shape}"
-    controller_state = _abstract("controller", controller, context, controller.init, feedback)
+    if isinstance(controller, AbstractFeedbackController):
+        _check_gain_lengths(loop, feedback)
+    context = f"the feedback of shape {feedback.shape} and plant ({_name(model)})"
+
+    controller_state = _abstract(
+        "controller",
+        controller,
+        context,
+        lambda x, z, s: controller.initial_state(loop.controller_inputs(x, z, s)),
+        loop.initial,
+        reference_state,
+        feedback,
+    )
     robust, _ = _abstract(
         "controller",
         controller,
         context,
-        lambda s, c: controller(0.0, s, c),
+        lambda x, z, s, c: controller.control(0.0, loop.controller_inputs(x, z, s), c),
+        loop.initial,
+        reference_state,
         feedback,
         controller_state,
     )

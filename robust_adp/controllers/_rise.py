@@ -3,7 +3,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from ._base import AbstractRobustController, sign
+from ._base import AbstractFeedbackController, sign
 
 
 class RISEState(eqx.Module):
@@ -13,7 +13,7 @@ class RISEState(eqx.Module):
     feedback0: Array
 
 
-class RISE(AbstractRobustController):
+class RISE(AbstractFeedbackController):
     """Robust integral of the sign of the error, elementwise on the filtered error `s`.
 
     `eps = (ks + 1)(s - c s(0)) + rho`, `rho' = (ks + 1) alpha s + beta sgn(s)`, `rho(0) = 0`,

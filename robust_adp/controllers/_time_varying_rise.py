@@ -3,7 +3,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from ._base import AbstractRobustController, sign
+from ._base import AbstractFeedbackController, sign
 
 
 class TimeVaryingRISEState(eqx.Module):
@@ -24,7 +24,7 @@ def saturated_power_gain(x: Array, k0: Array, gamma: Array, delta: Array) -> Arr
     return k0 * magnitude ** (gamma - 1)
 
 
-class TimeVaryingRISE(AbstractRobustController):
+class TimeVaryingRISE(AbstractFeedbackController):
     """RISE with nonlinear gains, elementwise on the filtered error `s`.
 
     `eps = (Ks(s) + 1) s - c (Ks(s(0)) + 1) s(0) + rho`,
