@@ -6,7 +6,8 @@ from pathlib import Path
 import numpy as np
 
 from . import _thesis, metrics
-from ._run import run_config, write_run
+from ._atomic import atomic_directory, foreign_entry
+from ._run import RUN_FILES, run_config, write_files
 from .config import load_config
 
 # (label, config file, thesis column) for Table 3.1.
@@ -128,6 +129,20 @@ NOTES = """Notes:
   milliseconds (its poles are at -780 and faster), not in the 0.5 s the thesis reports."""
 
 
+# What a reproduce directory holds: a run directory per study, the table and the figure.
+REPRODUCE_FILES = ("table.txt", "table.json", "*.png")
+
+
+def replace_problem(out_dir: Path) -> str | None:
+    """Why `reproduce` would refuse to replace `out_dir` (None if it would: absent, empty or
+    an earlier reproduce directory)."""
+    runs = {label: RUN_FILES for label, *_ in ARM_RUNS + VESSEL_RUNS}
+    entry = foreign_entry(out_dir, REPRODUCE_FILES, runs)
+    if entry is None:
+        return None
+    return f"holds {entry}, which reproduce does not write; use another --out or remove it"
+
+
 def reproduce(
     config_dir: Path,
     out_dir: Path,
@@ -138,27 +153,43 @@ def reproduce(
     quiet: bool = False,
 ) -> list[dict]:
     """Run every thesis config, write each run directory and the comparison table (`quiet`:
-    without the per-study messages; `export_cache`: as for `run_config`)."""
+    without the per-study messages; `export_cache`: as for `run_config`).
+
+    Every config is loaded before the first run, and `out_dir` is written whole or not at
+    all, as `write_run` writes a run (a directory holding anything else is not replaced:
+    `ValueError`)."""
     say = (lambda message: None) if quiet else echo
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    problem = replace_problem(out_dir)
+    if problem is not None:
+        raise ValueError(f"{out_dir}: {problem}")
+    files = [(label, file) for label, file, _ in ARM_RUNS] + list(VESSEL_RUNS)
+    configs = {label: load_config(Path(config_dir) / file) for label, file in files}
+    with atomic_directory(out_dir) as tmp:
+        rows = _reproduce(configs, dict(files), tmp, say, progress, export_cache)
+    echo(format_table(rows))
+    echo(NOTES)
+    return rows
+
+
+def _reproduce(configs, files, out_dir, say, progress, export_cache) -> list[dict]:
     rows = []
 
-    def run_one(label, file):
-        config = load_config(Path(config_dir) / file)
-        say(f"[reproduce] {label}: {file} ({config.sim.t1:g} s simulated)")
+    def run_one(label):
+        config = configs[label]
+        say(f"[reproduce] {label}: {files[label]} ({config.sim.t1:g} s simulated)")
         run = run_config(config, progress=progress, export_cache=export_cache)
-        write_run(run, out_dir / label)
+        (out_dir / label).mkdir()
+        write_files(run, out_dir / label)
         say(
             f"[reproduce] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
             f"status {run.metrics['status']}"
         )
         return config, run
 
-    for label, file, column in ARM_RUNS:
-        _, run = run_one(label, file)
+    for label, _, column in ARM_RUNS:
+        _, run = run_one(label)
         rows += arm_rows(label, run.metrics, _thesis.TABLE_3_1[column])
-    vessel = {label: run_one(label, file) for label, file in VESSEL_RUNS}
+    vessel = {label: run_one(label) for label, _ in VESSEL_RUNS}
     config = vessel["vessel_ndo"][0]
     components = config.metrics.error_components or [0, 1, 2]
     definition = f"({', '.join(['x', 'y', 'psi'][c] for c in components)}), 0-{config.sim.t1:g} s"
@@ -187,9 +218,6 @@ def reproduce(
         out_dir / "rmse_vs_length.png",
         marks={"thesis, no NDO (2.38)": 2.38, "thesis, NDO (0.81)": 0.81},
     )
-    table = format_table(rows)
-    (out_dir / "table.txt").write_text(table + "\n\n" + NOTES + "\n")
+    (out_dir / "table.txt").write_text(format_table(rows) + "\n\n" + NOTES + "\n")
     (out_dir / "table.json").write_text(json.dumps(rows, indent=2) + "\n")
-    echo(table)
-    echo(NOTES)
     return rows

@@ -15,6 +15,7 @@ import numpy as np
 import tomli_w
 
 from . import metrics
+from ._atomic import atomic_directory, foreign_entry
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
 from ._simulate import Trajectory, simulate
@@ -202,18 +203,45 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     )
 
 
-def write_run(run: RunResult, out_dir: Path, *, figures: bool = True) -> Path:
-    """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures to `out_dir`."""
+# What a run directory holds (`write_run`, `_figures.plot_run`; `.partial` is the temporary
+# name of earlier versions): a directory holding anything else is not replaced.
+RUN_FILES = ("config.toml", "metrics.json", "trajectory.nc", "*.png", "*.partial")
+
+
+def replace_problem(out_dir: Path) -> str | None:
+    """Why `write_run` would refuse to replace `out_dir` (None if it would: absent, empty or a
+    run directory)."""
+    entry = foreign_entry(out_dir, RUN_FILES)
+    if entry is None:
+        return None
+    return f"holds {entry}, which is not part of a run directory; use another --out or remove it"
+
+
+def write_files(run: RunResult, out_dir: Path, *, figures: bool = True) -> None:
+    """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures into the existing
+    directory `out_dir`."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.toml").write_text(tomli_w.dumps(run.config.raw))
     (out_dir / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
     dataset = trajectory_dataset(run)
-    tmp = out_dir / "trajectory.nc.partial"
-    dataset.to_netcdf(tmp, engine="h5netcdf")
-    tmp.replace(out_dir / "trajectory.nc")
+    dataset.to_netcdf(out_dir / "trajectory.nc", engine="h5netcdf")
     if figures:
         from ._figures import plot_run
 
         plot_run(dataset, run.metrics, out_dir)
-    return out_dir
+
+
+def write_run(run: RunResult, out_dir: Path, *, figures: bool = True) -> Path:
+    """Write the run directory `out_dir`: `config.toml`, `metrics.json`, `trajectory.nc` and
+    the figures.
+
+    The directory is written whole or not at all: its files go into a fresh directory beside
+    it, which then replaces it in one rename (`_atomic.atomic_directory`), so `out_dir` holds
+    either the earlier run or this one at every moment, also after an interruption. A
+    directory holding anything but a run's files is not replaced (`ValueError`)."""
+    problem = replace_problem(out_dir)
+    if problem is not None:
+        raise ValueError(f"{out_dir}: {problem}")
+    with atomic_directory(out_dir) as tmp:
+        write_files(run, tmp, figures=figures)
+    return Path(out_dir)
