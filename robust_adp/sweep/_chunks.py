@@ -7,14 +7,67 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .._atomic import Interrupted, atomic_file, atomic_files, remove_temporaries, write_text
+from .._axes import variants
 from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
-from ._sweep import SCALAR_METRICS, STATUS, sweep
+from ._sweep import SCALAR_METRICS, STATUS, _invalid_reason, sweep
+
+# The keys of `sweep.json` and their types.
+_MANIFEST = {
+    "fingerprint": str,
+    "name": str,
+    "variants": int,
+    "grid_axes": list,
+    "random_axes": list,
+    "bases": list,
+}
 
 
-def _write_atomic(dataset, path: Path) -> None:
-    tmp = path.with_suffix(".nc.partial")
-    dataset.to_netcdf(tmp, engine="h5netcdf")
-    tmp.replace(path)
+def read_manifest(directory: Path) -> dict:
+    """The `sweep.json` of a sweep directory, checked: `SpecError` (one line) where it is
+    missing, is not JSON or lacks one of its keys."""
+    path = Path(directory) / "sweep.json"
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SpecError(f"{directory}: no sweep.json (not a sweep directory)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise SpecError(f"{path}: unreadable ({error}); not a sweep's manifest") from None
+    if not isinstance(manifest, dict):
+        raise SpecError(f"{path}: not a sweep's manifest (a JSON object)")
+    for key, kind in _MANIFEST.items():
+        if not isinstance(manifest.get(key), kind):
+            raise SpecError(f"{path}: not a sweep's manifest (no {kind.__name__} {key!r})")
+    return manifest
+
+
+def _write_dataset(dataset, path: Path) -> None:
+    with atomic_file(path) as tmp:
+        dataset.to_netcdf(tmp, engine="h5netcdf")
+
+
+def _check_variants(spec, studies, tables, axes) -> None:
+    """What `sweep` would refuse in a chunk, checked for every base before anything is written:
+    `decimate` must divide the output steps, and some variant must pass the checks of the
+    Modules its values set (`_sweep._invalid_reason`; the invalid ones are flagged, not run)."""
+    for label, study in studies.items():
+        sim = study.sim
+        steps = round((sim.t1 - sim.t0) / sim.output_dt)
+        decimate = spec.output.decimate
+        if spec.output.trajectories and steps % decimate:
+            raise SpecError(
+                f"base {label!r}: output.decimate: must divide the {steps} output steps "
+                f"(sim.output_dt = {sim.output_dt:g}), got {decimate}"
+            )
+        _, paths, _ = variants(study.loop, axes)
+        first = ""
+        for row in tables[label]:
+            reason = _invalid_reason(study.loop, paths, row)
+            if not reason:
+                break
+            first = first or reason
+        else:
+            raise SpecError(f"base {label!r}: every variant is invalid, e.g. {first}")
 
 
 def run_sweep(spec_path, out_dir, *, overrides=(), shard=(0, 1), devices=None, echo=print):
@@ -30,30 +83,16 @@ def run_sweep(spec_path, out_dir, *, overrides=(), shard=(0, 1), devices=None, e
     spec, studies = read_spec(spec_path, list(overrides))
     tables = expand(spec, studies)
     axes = spec_axes(spec)
+    _check_variants(spec, studies, tables, axes)
     digest = fingerprint(spec, studies)
     out_dir = Path(out_dir)
-    manifest = out_dir / "sweep.json"
-    if manifest.exists():
-        if json.loads(manifest.read_text()).get("fingerprint") != digest:
-            raise SpecError(
-                f"{out_dir} holds a sweep from a different spec or base config; "
-                "use another --out or remove it"
-            )
-    else:
-        grid = [a.name or a.path for a in spec.axis]
-        random = [p.name or p.path for p in (spec.monte_carlo.param if spec.monte_carlo else [])]
-        out_dir.mkdir(parents=True, exist_ok=True)
-        summary = {
-            "fingerprint": digest,
-            "name": spec.name,
-            "variants": sum(len(t) for t in tables.values()),
-            "grid_axes": grid,
-            "random_axes": random,
-            "bases": list(studies),
-        }
-        manifest.write_text(json.dumps(summary) + "\n")
+    resumed = (out_dir / "sweep.json").exists()
+    if resumed and read_manifest(out_dir)["fingerprint"] != digest:
+        raise SpecError(
+            f"{out_dir} holds a sweep from a different spec or base config; "
+            "use another --out or remove it"
+        )
     chunk_dir = out_dir / "chunks"
-    chunk_dir.mkdir(parents=True, exist_ok=True)
     plan, offset = [], 0
     for label, table in tables.items():
         for start in range(0, len(table), spec.chunk_size):
@@ -61,8 +100,37 @@ def run_sweep(spec_path, out_dir, *, overrides=(), shard=(0, 1), devices=None, e
         offset += len(table)
     index, count = shard
     mine = [k for k in range(len(plan)) if k % count == index]
-    todo = [k for k in mine if not (chunk_dir / f"chunk_{k:05d}.nc").exists()]
     devices = jax.local_devices() if devices is None else devices
+    try:
+        if not resumed:
+            grid = [a.name or a.path for a in spec.axis]
+            params = spec.monte_carlo.param if spec.monte_carlo else []
+            out_dir.mkdir(parents=True, exist_ok=True)
+            summary = {
+                "fingerprint": digest,
+                "name": spec.name,
+                "variants": offset,
+                "grid_axes": grid,
+                "random_axes": [p.name or p.path for p in params],
+                "bases": list(studies),
+            }
+            write_text(out_dir / "sweep.json", json.dumps(summary) + "\n")
+        chunk_dir.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(out_dir)
+        remove_temporaries(chunk_dir)
+        return _run_chunks(spec, studies, axes, plan, mine, out_dir, devices, echo)
+    except KeyboardInterrupt:
+        kept = sum((chunk_dir / f"chunk_{k:05d}.nc").exists() for k in range(len(plan)))
+        raise Interrupted(
+            f"{kept} of {len(plan)} chunks kept in {out_dir}; rerun to resume"
+        ) from None
+
+
+def _run_chunks(spec, studies, axes, plan, mine, out_dir, devices, echo):
+    """Run this shard's chunks that are not on disk yet, then merge what is there."""
+    chunk_dir = out_dir / "chunks"
+    todo = [k for k in mine if not (chunk_dir / f"chunk_{k:05d}.nc").exists()]
+    offset = sum(rows.stop - rows.start for _, _, rows in plan)
     echo(
         f"sweep {spec.name}: {offset} variants in {len(plan)} chunks "
         f"({len(mine) - len(todo)} of this shard's {len(mine)} already done), "
@@ -93,7 +161,7 @@ def run_sweep(spec_path, out_dir, *, overrides=(), shard=(0, 1), devices=None, e
             variant=part["variant"].values + first,
             base=("variant", np.array([label] * size, dtype=object)),
         )
-        _write_atomic(part, chunk_dir / f"chunk_{k:05d}.nc")
+        _write_dataset(part, chunk_dir / f"chunk_{k:05d}.nc")
         done += size
         rate = done / (time.perf_counter() - began)
         remaining = sum(plan[j][2].stop - plan[j][2].start for j in todo[n + 1 :])
@@ -106,13 +174,23 @@ def run_sweep(spec_path, out_dir, *, overrides=(), shard=(0, 1), devices=None, e
 
 def merge(sources, out_dir, *, echo=print):
     """Combine the chunk files of one or more (shard) directories into `results.nc`; returns
-    the merged dataset, or None while variants are missing."""
+    the merged dataset, or None while variants are missing.
+
+    `out_dir/results.nc` and `out_dir/sweep.json` are replaced together, atomically; an
+    `out_dir` that holds another sweep is refused (`SpecError`), as are sources whose
+    `sweep.json` is missing or damaged (`read_manifest`)."""
     import xarray as xr
 
     out_dir = Path(out_dir)
-    manifests = [json.loads((Path(s) / "sweep.json").read_text()) for s in sources]
+    manifests = [read_manifest(s) for s in sources]
     if len({m["fingerprint"] for m in manifests}) != 1:
         raise SpecError("the directories hold different sweeps (their fingerprints differ)")
+    if (out_dir / "sweep.json").exists():
+        if read_manifest(out_dir)["fingerprint"] != manifests[0]["fingerprint"]:
+            raise SpecError(
+                f"{out_dir} holds another sweep (its fingerprint differs); "
+                "use another --out or remove it"
+            )
     files = {}
     for source in sources:
         for path in sorted((Path(source) / "chunks").glob("chunk_*.nc")):
@@ -137,8 +215,9 @@ def merge(sources, out_dir, *, echo=print):
         }
     )
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "sweep.json").write_text(json.dumps(manifests[0]) + "\n")
-    _write_atomic(merged, out_dir / "results.nc")
+    with atomic_files() as stage:
+        merged.to_netcdf(stage(out_dir / "results.nc"), engine="h5netcdf")
+        stage(out_dir / "sweep.json").write_text(json.dumps(manifests[0]) + "\n")
     echo(f"wrote {out_dir / 'results.nc'}")
     return merged
 
