@@ -1,8 +1,8 @@
 """The `robust-adp tune` run: read a spec, tune its base config's loop, write the run."""
 
 import csv
+import io
 import json
-import math
 import resource
 import time
 from pathlib import Path
@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
+from .._atomic import Interrupted, LineLog, atomic_files, remove_temporaries, write_text
 from .._leaf_path import leaf_path
 from ..config import ConfigError, apply_overrides
 from ._objective import TERMS_DOC
@@ -36,11 +37,30 @@ def _raw_at(raw: dict, rollout: Rollout, values: dict) -> dict:
         raise TuneError(f"writing the tuned config: {error}") from None
 
 
-def _write_toml(raw: dict, path: Path, header: str) -> None:
-    path.write_text(header + tomli_w.dumps(raw))
+# Every file of a tuning run directory: a new run removes those of an earlier one first.
+TUNE_FILES = (
+    "initial.toml",
+    "history.csv",
+    "best.toml",
+    "tuned.toml",
+    "result.json",
+    "loss.png",
+    "parameters.png",
+)
+_HISTORY_COLUMNS = ("gradient_norm", "step_scale", "rejected", "seconds")
 
 
-def _plot(history: list[Iteration], names: list[str], out: Path) -> None:
+def _toml(raw: dict, header: str) -> str:
+    return header + tomli_w.dumps(raw)
+
+
+def _csv_line(row: list) -> str:
+    line = io.StringIO()
+    csv.writer(line).writerow(row)
+    return line.getvalue()
+
+
+def _plot(history: list[Iteration], names: list[str], out: Path, stage) -> None:
     from .._figures import save, subplots
 
     its = [h.iteration for h in history]
@@ -49,14 +69,14 @@ def _plot(history: list[Iteration], names: list[str], out: Path) -> None:
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)
-    save(fig, out / "loss.png")
+    save(fig, stage(out / "loss.png"))
     fig, axes = subplots(len(names), 1, figsize=(6, 2 + 1.6 * len(names)), squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
         ax.plot(its, [h.values[name] for h in history], "o-", ms=3)
         ax.set_ylabel(name, fontsize=8)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("iteration")
-    save(fig, out / "parameters.png")
+    save(fig, stage(out / "parameters.png"))
 
 
 def _timed(compiled, *args, repeats=3):
@@ -69,19 +89,83 @@ def _timed(compiled, *args, repeats=3):
     return min(times)
 
 
+def _rollout(study, spec, scenarios) -> Rollout:
+    """The spec's `Rollout`, every parameter resolved and checked (`TuneParameter.check`: an
+    initial value, given or the base config's, inside its bounds)."""
+    try:
+        rollout = Rollout(study.loop, spec.parameters(), study.sim, scenarios, spec.gradient)
+    except TuneError:
+        raise
+    except ValueError as error:
+        raise TuneError(f"param: {str(error).strip().splitlines()[0]}") from None
+    for parameter in rollout.parameters:
+        parameter.check()
+    return rollout
+
+
+def _check_optimizer(optimizer, count: int) -> None:
+    """One optax step at zero, so that an optimiser that cannot step on a gradient alone
+    (`lbfgs` wants its line search's value function) is refused before anything compiles."""
+    zero = jnp.zeros(count)
+    try:
+        optimizer.update(zero, optimizer.init(zero), zero)
+    except TypeError as error:
+        raise TuneError(f"optimizer: cannot step with this optimiser ({error})") from None
+
+
+class _Progress:
+    """What a tuning run has written to its directory so far, to report on an interrupt."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.started = False
+        self.iterations = 0
+        self.best: Iteration | None = None
+
+    def kept(self) -> str:
+        if not self.started:
+            return f"{self.out} unchanged"
+        if self.best is None:
+            return f"{self.out} keeps initial.toml and history.csv, no iteration yet"
+        return (
+            f"{self.out} keeps history.csv (iterations 0 to {self.iterations}) and best.toml "
+            f"(loss {self.best.loss:.6g} at iteration {self.best.iteration}); "
+            "no tuned.toml written"
+        )
+
+
 def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -> dict:
     """Run a tuning spec and write `out_dir`: `history.csv` (loss and every parameter per
-    iteration, written as it goes), `best.toml` (the best config so far, rewritten on every
-    improvement), `tuned.toml`, `initial.toml`, `result.json` (before/after metrics, status,
-    costs) and `loss.png`, `parameters.png`. Returns the result dict. Every spec error is a
-    one-line `TuneError` raised before anything is written."""
+    iteration, one whole line appended and synced per iteration), `best.toml` (the best
+    config so far, replaced atomically on every improvement), `tuned.toml`, `initial.toml`,
+    `result.json` (before/after metrics, status, costs) and `loss.png`, `parameters.png`.
+    Returns the result dict.
+
+    Every spec error (a path, a bound, an initial value outside its bounds, an optimiser that
+    cannot step) is a one-line `TuneError` raised before anything is compiled or written; a
+    base config whose rollout fails at the initial values is one after the forward compile,
+    still before anything is written. Then the files of an earlier run in `out_dir` are
+    removed, so that it never mixes two runs. The final files (`tuned.toml`, `result.json`,
+    the figures) appear together once the run has finished. On Ctrl-C, `_atomic.Interrupted`
+    says what the directory keeps."""
     spec, study = read_tune_spec(spec_path, list(overrides))
     if iterations is not None:
         spec = spec.model_copy(update={"iterations": iterations})
     optimizer = make_optimizer(spec.optimizer.name, spec.optimizer.settings())
-    objective, aggregate = spec.objective.objective(), spec.objective.aggregate
     scenarios = spec.scenario_axes()
-    rollout = Rollout(study.loop, spec.parameters(), study.sim, scenarios, spec.gradient)
+    rollout = _rollout(study, spec, scenarios)
+    _check_optimizer(optimizer, len(rollout.parameters))
+    progress = _Progress(Path(out_dir))
+    try:
+        result = _run(spec, study, rollout, optimizer, scenarios, progress, echo)
+    except KeyboardInterrupt:
+        raise Interrupted(progress.kept()) from None
+    return result
+
+
+def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
+    objective, aggregate = spec.objective.objective(), spec.objective.aggregate
+    out = progress.out
     names = list(rollout.initial)
     sign_width = None
     if spec.sign_width is not None:
@@ -112,37 +196,39 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         spec.checkpoints, spec.checkpoints
     )
     initial_raw = _raw_at(study.raw, rollout, rollout.initial)
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    _write_toml(initial_raw, out / "initial.toml", "# the config the tuning started from\n")
-
-    history_file = (out / "history.csv").open("w", newline="")
-    writer = csv.writer(history_file)
-    writer.writerow(
-        ["iteration", "loss", *names, "gradient_norm", "step_scale", "rejected", "seconds"]
-    )
-    best = {"loss": math.inf}
+    remove_temporaries(out)
+    progress.started = True
+    for name in TUNE_FILES:
+        (out / name).unlink(missing_ok=True)
+    write_text(out / "initial.toml", _toml(initial_raw, "# the config the tuning started from\n"))
+    header = _csv_line(["iteration", "loss", *names, *_HISTORY_COLUMNS])
+    history = LineLog(out / "history.csv", header)
 
     def on_iteration(it: Iteration) -> None:
-        writer.writerow(
-            [
-                it.iteration,
-                repr(it.loss),
-                *(repr(it.values[n]) for n in names),
-                repr(it.gradient_norm),
-                it.step_scale,
-                it.rejected,
-                f"{it.seconds:.4f}",
-            ]
-        )
-        history_file.flush()
-        if it.loss < best["loss"]:
-            best["loss"] = it.loss
-            _write_toml(
-                _raw_at(study.raw, rollout, it.values),
-                out / "best.toml",
-                f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
+        history.append(
+            _csv_line(
+                [
+                    it.iteration,
+                    repr(it.loss),
+                    *(repr(it.values[n]) for n in names),
+                    repr(it.gradient_norm),
+                    it.step_scale,
+                    it.rejected,
+                    f"{it.seconds:.4f}",
+                ]
             )
+        )
+        progress.iterations = it.iteration
+        if progress.best is None or it.loss < progress.best.loss:
+            write_text(
+                out / "best.toml",
+                _toml(
+                    _raw_at(study.raw, rollout, it.values),
+                    f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
+                ),
+            )
+            progress.best = it
         shown = "  ".join(f"{n}={it.values[n]:.6g}" for n in names)
         extra = f"  ({it.rejected} non-finite step(s) halved)" if it.rejected else ""
         echo(f"  it {it.iteration:3d}  loss {it.loss:.6g}  {shown}  [{it.seconds:.2f} s]{extra}")
@@ -168,7 +254,9 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
             callback=on_iteration,
         )
     finally:
-        history_file.close()
+        history.close()
+    if result.status == "interrupted":  # `minimise` stops its loop on Ctrl-C
+        raise KeyboardInterrupt
     tuned_values = {n: jnp.asarray(v) for n, v in result.best.items()}
     after = {k: np.asarray(v) for k, v in forward(tuned_values).items()}
     after.pop("num_steps")
@@ -201,15 +289,16 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
     if spec.measure_cost:
         report.update(_costs(result, forward, tuned_values))
     report["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    _write_toml(
+    tuned = _toml(
         _raw_at(study.raw, rollout, result.best),
-        out / "tuned.toml",
         f"# tuned by robust-adp tune ({spec.name}): loss {result.initial_loss:.6g} -> "
         f"{result.best_loss:.6g} in {report['iterations']} iterations, {result.status}\n"
         + ("" if sign_width is None else f"# with sgn smoothed to width {sign_width:g}\n"),
     )
-    (out / "result.json").write_text(json.dumps(report, indent=2) + "\n")
-    _plot(result.history, names, out)
+    with atomic_files() as stage:
+        _plot(result.history, names, out, stage)
+        stage(out / "result.json").write_text(json.dumps(report, indent=2) + "\n")
+        stage(out / "tuned.toml").write_text(tuned)
     echo(
         f"{result.status}: loss {result.initial_loss:.6g} -> {result.best_loss:.6g} "
         f"(x{result.reduction:.3g} lower) in {report['iterations']} iterations; "

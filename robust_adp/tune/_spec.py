@@ -33,6 +33,15 @@ class ParamSpec(StrictTable):
             raise ValueError("lower must not exceed upper")
         if self.log and self.lower is not None and self.lower < 0:
             raise ValueError("a log parameter needs lower >= 0")
+        if self.log and self.upper is not None and self.upper <= 0:
+            raise ValueError("a log parameter needs a positive upper bound")
+        if self.initial is not None:
+            # The same checks as `TuneParameter.check`, here where the spec is read; an
+            # initial value taken from the base config is checked once the loop is built.
+            try:
+                self.parameter().check()
+            except TuneError as error:
+                raise ValueError(str(error).removeprefix(f"{self.name or self.path}: ")) from None
         return self
 
     def parameter(self) -> TuneParameter:
