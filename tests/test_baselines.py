@@ -442,3 +442,23 @@ def test_baseline_configs_run_from_the_cli(name, kind, tmp_path):
     )
     assert result.exit_code == 0, result.output
     assert (out / "metrics.json").is_file()
+
+
+def test_pd_gains_sweep_with_forward_sensitivities():
+    """The gains are array leaves: a sweep over `controller.kp` runs them batched, and its
+    forward-mode `d_rmse` agrees with the finite difference between neighbouring variants."""
+    study = load_config(CONFIGS / "arm_pd.toml", ["sim.t1=0.5"])
+    values = [500.0, 1495.0, 1500.0, 1505.0, 4500.0]
+    data = radp.sweep(
+        study.loop,
+        [radp.Grid("controller.kp", values)],
+        sim=study.sim,
+        metrics=study.metrics,
+        sensitivities=True,
+    )
+    assert list(data["status"].values) == ["ok"] * 5
+    rmse = data["rmse"].values
+    assert np.all(np.diff(rmse[[0, 2, 4]]) < 0)  # stiffer PD, smaller error
+    derivative = float(data["d_rmse"].values[2, 0])
+    assert derivative < 0
+    assert derivative == pytest.approx((rmse[3] - rmse[1]) / 10.0, rel=1e-2)
