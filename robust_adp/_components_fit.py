@@ -80,7 +80,7 @@ def check_components(loop) -> None:
     controller = loop.controller
     if isinstance(controller, AbstractFeedbackController):
         _check_gain_lengths(loop, feedback)
-    context = f"the feedback of shape {feedback.shape} and plant ({_name(model)})"
+    context = f"the feedback of shape {feedback.shape} and the model ({_name(model)})"
 
     controller_state = _abstract(
         "controller",
