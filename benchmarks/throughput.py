@@ -4,10 +4,10 @@ accuracy of the learned weights.
 
     python benchmarks/throughput.py [--quick] [--jsonl results.jsonl]
 
-Every number is wall time on this machine, compile excluded (reported separately). Per-variant
-times divide the wall time of the whole batch by its size. The JAX path is the sweep engine's
-(`robust_adp.sweep._engine._batched_runner`): one jitted lockstep batch per device, one host
-thread each; the headline also times each variant on its own steps (vmapped solves).
+Every number is wall time on the machine it runs on, compile excluded (reported separately).
+Per-variant times divide the wall time of the whole batch by its size. The JAX path is the
+sweep engine's (`robust_adp.sweep`): one jitted lockstep batch per device, one host thread
+each; the headline also times each variant on its own steps (vmapped solves).
 """
 
 import dataclasses
