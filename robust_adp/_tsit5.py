@@ -28,7 +28,7 @@ class UnrolledTsit5(dfx.AbstractERK):
 
     `dfx.Tsit5` runs its stages in an inner loop (one stage per iteration, the tableau indexed
     dynamically, every stage buffer multiplied by a full tableau row); under `vmap` on CPU that
-    loop, not the vector field, dominated the cost of a step (measured: README, Performance).
+    loop, not the vector field, dominated the cost of a step (measured: docs/performance.md).
     Unrolled, XLA sees one straight block per step. Same steps and results as `dfx.Tsit5` to
     rounding (tested).
 

@@ -3,8 +3,8 @@
 This module is a cross-check for the JAX implementation in ``robust_adp``; it deliberately
 imports nothing from it and writes every formula out by hand (no autodiff).
 
-Sources: the thesis, chapters 2.2, 3 and 4, with its typos resolved as the README's
-"Interpretation choices" lists them.  Equation numbers below are the thesis's.
+Sources: the thesis, chapters 2.2, 3 and 4, with its typos resolved as docs/equations.md's
+interpretation choices list them.  Equation numbers below are the thesis's.
 
 * :func:`arm_closed_loop` -- 2-DOF robot arm, RISE / time-varying RISE + actor-critic (Ch. 3).
 * :func:`vessel_closed_loop` -- 3-DOF surface vessel, kinematic + feed-forward + actor-critic,
@@ -104,7 +104,7 @@ S_REF = np.array([[0.0, 1.0], [-1.0, 0.0]])  # q_ref' = S q_ref for q_ref = [3 s
 ARM_DEFAULTS = dict(
     zeta=(5.0, 1.0, 1.0, 1.2, 9.81),  # (3.31), zeta5 = g
     friction=None,  # callable dq -> F(dq); None means F = 0 (not given in the thesis)
-    a1_22=10.4,  # (3.33) prints 10.6; 10.4 makes (3.39) solve the HJB exactly (README)
+    a1_22=10.4,  # (3.33) prints 10.6; 10.4 makes (3.39) solve the HJB exactly (docs/equations.md)
     a1=None,  # full 2x2 override of a1 (takes precedence over a1_22)
     controller="rise",  # "rise" (2.26) or "tv_rise" (3.27)-(3.28)
     subtract_initial=True,  # keep the -(ks+1) s(0) term of (2.26)/(3.27)
@@ -895,7 +895,7 @@ def _check_hjb_and_jacobians(seed=0):
     for _ in range(200):
         X = rng.normal(scale=2.0, size=6)
         worst["hjb"] = max(worst["hjb"], abs(arm_hjb_residual(X, W_STAR, 10.4, 1.0)))
-        # Known non-zero residuals of the printed variants (README, Interpretation choices).
+        # Known non-zero residuals of the printed variants (docs/equations.md).
         e12, s = X[1], X[2:4]
         r106 = arm_hjb_residual(X, W_STAR, 10.6, 1.0)
         worst["hjb_106"] = max(worst["hjb_106"], abs(r106 - (0.8 * X[0] * e12 - 1.2 * e12**2)))

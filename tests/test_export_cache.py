@@ -190,8 +190,8 @@ def test_planted_pickle_is_not_run(trusted, monkeypatch, tmp_path, capsys):
     marker = tmp_path / "marker"
     payload = pickle.dumps(PlantedPayload(marker))
     program = exported_program(response, gain, x, 1.0)
-    # Where a pickled tree structure used to be read: an archive of the program and the
-    # pickle; then where the tree structure is read now, under a valid digest.
+    # A payload in each place a tree structure could be taken from: an archive holding a
+    # program and a pickle, and the tree slot of an entry, under a valid digest.
     with open(path, "wb") as file:
         np.savez(
             file,

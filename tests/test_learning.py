@@ -35,7 +35,7 @@ def test_known_solution_solves_the_hjb_with_the_resolved_readings():
     assert float(jnp.max(jnp.abs(delta))) < 1e-8
 
 
-def test_printed_a1_leaves_the_residual_the_design_notes_derive():
+def test_printed_a1_leaves_the_residual_derived_in_the_equations_doc():
     loop = _arm.loop("arm_rise", "error_system.a1=[[15.6, 10.6], [10.6, 10.6]]")
     delta, e1, _ = hjb_residuals(loop, _arm.W_STAR)
     expected = 0.8 * e1[:, 0] * e1[:, 1] - 1.2 * e1[:, 1] ** 2

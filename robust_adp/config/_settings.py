@@ -101,8 +101,8 @@ class SimulationSettings(eqx.Module):
 
     def without_reverse_mode(self) -> "SimulationSettings":
         """These settings for a run that is not reverse-differentiated: `tsit5` becomes
-        `tsit5_unrolled` (the same method and steps, 1.7x faster per step under vmap, twice
-        the compile time)."""
+        `tsit5_unrolled` (the same method and steps, faster per step under vmap, slower to
+        compile; docs/performance.md)."""
         if self.solver != "tsit5":
             return self
         return dataclasses.replace(self, solver="tsit5_unrolled")
@@ -120,7 +120,7 @@ class MetricSettings(eqx.Module):
 
     - `error_components`: which tracking-error components the RMSE (3.44) sums (None: all).
     - `settle_fraction`: the observer counts as converged once `|Delta - Delta_hat|` stays
-      below this fraction of `max |Delta|`.
+      below this fraction of its initial value (`metrics.settling_time`).
     - `ideal_weights`: the known optimal critic weights, for the weight-error metric (the
       arm's (3.39)); None where no closed form is known.
     """

@@ -21,7 +21,7 @@ class SlidingVariableErrorSystem(AbstractErrorSystem):
 
     - `a1`: the sliding gain matrix `alpha_1` (positive definite). The thesis prints
       `[[15.6, 10.6], [10.6, 10.6]]`; with `a1_22 = 10.4` the stated value function solves the
-      HJB exactly (README, Interpretation choices), so configs default to 10.4.
+      HJB exactly (docs/equations.md, interpretation choices), so configs default to 10.4.
 
     Thesis: eq. (3.3), (3.5)-(3.6), (3.9), (3.11)-(3.13).
     """
