@@ -113,9 +113,12 @@ class LockstepBatch(AbstractClosedLoop):
     benchmarks/RESULTS.md).
 
     Similar variants need similar steps, so little is lost; a variant that needs many more
-    steps than the others (a stiff or diverging one) slows the whole batch, which is why the
-    sweep engine falls back to per-variant solves for a batch that fails. No events: a
-    covariance reset stops the solve, which cannot happen for one variant alone here.
+    steps than the others (a stiff or diverging one) slows the whole batch. A failing variant
+    also leaves its mark: one left out as non-finite first shrank the common steps, which
+    changes the others' values at the level of the solver's error, and it is reported
+    non-finite where on its own steps it would reach the step limit. So the sweep engine reruns
+    any batch with a variant that is not ok as per-variant solves. No events: a covariance
+    reset stops the solve, which cannot happen for one variant alone here.
 
     **Arguments:**
 

@@ -36,6 +36,7 @@ from robust_adp.sweep import (
 )
 from robust_adp.sweep._sweep import _status_code
 
+from . import _arm
 from .conftest import CONFIGS, ROOT
 
 ARM = CONFIGS / "arm_rise.toml"
@@ -221,7 +222,8 @@ def test_a_diverging_variant_is_flagged_and_spoils_nothing(tmp_path):
     # kc = 1e5 and 1e6 need more than 800 steps (alone: over 3000 and ~1040; kc = 800 and
     # 400 need ~380 and ~300): each device's lockstep batch fails and falls back to
     # independent steps per variant; the reference sweep takes those directly. (A variant
-    # that turns non-finite instead is left out of the common step: test_lockstep.)
+    # that turns non-finite instead is left out of the common step, test_lockstep, and its
+    # batch is rerun just the same: the tests below.)
     bad = write_spec(
         tmp_path,
         DIVERGING.format(values="800.0, 1e5, 1e6, 400.0", stepping="lockstep"),
@@ -239,6 +241,91 @@ def test_a_diverging_variant_is_flagged_and_spoils_nothing(tmp_path):
     summary = json.loads(with_bad.attrs["summary"])
     assert summary["status"] == {"ok": 2, "step_limit": 2}
     assert summary["base"]["rmse"]["max"] == pytest.approx(float(np.nanmax(without["rmse"])))
+
+
+# kc = 1e300 (and 1e250) overflows the critic's update at the first step: in a lockstep batch
+# the variant is dropped from the common steps at once, on its own steps every trial is
+# rejected until the step limit. Next to healthy gains, 0.2 s of the arm. The settings, the
+# axis and four variants (two per device) are those of `DIVERGING`, so that test's compiled
+# solves serve these too.
+OVERFLOWING = (1e300, 1e250)
+HEALTHY = (800.0, 400.0, 600.0)
+
+
+@pytest.fixture(scope="module")
+def overflowing():
+    assert len(jax.local_devices()) == 2, "conftest sets two host devices"
+    study = _arm.config("arm_rise", "sim.t1=0.2", "sim.max_steps=800")
+    tight = dataclasses.replace(study.sim, rtol=1e-11, atol=1e-11, max_steps=100_000)
+
+    def run(kc, sim=study.sim, **options):
+        axes = [radp.Grid("learner.kc", list(kc))]
+        return radp.sweep(study.loop, axes, sim=sim, metrics=study.metrics, **options)
+
+    bad, worse = OVERFLOWING
+    healthy_with_bad = (HEALTHY[0], bad, *HEALTHY[1:])  # the first device holds 800 and bad
+    return SimpleNamespace(
+        alone={kc: run([kc]) for kc in OVERFLOWING},
+        with_healthy=run(healthy_with_bad),
+        only_row_of_its_shard=run(healthy_with_bad, subset=slice(1, 2)),
+        with_overflowing=run((bad, worse, *HEALTHY[1:])),
+        without=run(HEALTHY),
+        without_independent=run(HEALTHY, stepping="independent"),
+        without_tight=run(HEALTHY, tight),
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_a_diverging_variant_has_its_own_status_whatever_its_batch_mates(overflowing):
+    """Alone (a sweep of it only), as the only row of its shard (its device batch padded with
+    copies of it), next to a healthy variant and next to another overflowing one: the same
+    status. In lockstep the overflowing variant was dropped from the common steps and reported
+    non_finite; alone, on its own steps, it reaches the step limit."""
+    for kc, alone in overflowing.alone.items():
+        assert list(alone["status"].values) == ["step_limit"], kc
+    expected = "step_limit"
+    cases = {
+        "only row of its shard": overflowing.only_row_of_its_shard["status"].values[0],
+        "with healthy mates": overflowing.with_healthy["status"].values[1],
+        "with an overflowing mate": overflowing.with_overflowing["status"].values[0],
+        "as that mate": overflowing.with_overflowing["status"].values[1],
+    }
+    assert cases == dict.fromkeys(cases, expected)
+    assert np.isnan(overflowing.with_healthy["rmse"].values[1])
+    assert list(overflowing.with_healthy["status"].values[[0, 2, 3]]) == ["ok"] * 3
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_the_batch_mate_of_a_diverging_variant_keeps_its_own_values(overflowing):
+    """kc = 800 shares a device batch with kc = 1e300. Its metrics are those it gets on its
+    own steps in a sweep without the overflowing variant, to within 1e-3 of its solver error
+    (measured: bit for bit; vmapped solves of one shape do not see each other); in lockstep
+    next to the overflowing variant they moved by about the solver error (the common steps
+    shrunk by the dropped variant). Against the default (lockstep) sweep without it they are
+    within the two runs' own errors, each measured against rtol 1e-11: a diverging batch-mate
+    moves a variant by no more than the solver's error."""
+    runs = (
+        overflowing.with_healthy,
+        overflowing.without_independent,
+        overflowing.without,
+        overflowing.without_tight,
+    )
+    assert list(overflowing.without["status"].values) == ["ok"] * 3
+    # On its own steps: the step count of the independent sweep (378), not of lockstep.
+    assert int(runs[0]["num_steps"][0]) == int(runs[1]["num_steps"][0])
+    for key in ("rmse", "energy", "critic_weight_error", "actor_weight_error"):
+        got, own, common, truth = (float(run[key][0]) for run in runs)
+        own_error, common_error = abs(own - truth), abs(common - truth)
+        assert own_error > 0 and common_error > 0, key
+        assert abs(got - own) <= 1e-3 * own_error, (key, got - own, own_error)
+        assert abs(got - common) <= own_error + common_error, key
+    for key in ("final_critic_weights", "final_actor_weights"):
+        got, own, common, truth = (run[key].values[0] for run in runs)
+        own_error, common_error = np.linalg.norm(own - truth), np.linalg.norm(common - truth)
+        assert np.linalg.norm(got - own) <= 1e-3 * own_error, key
+        assert np.linalg.norm(got - common) <= own_error + common_error, key
 
 
 RESUMABLE = f"""

@@ -105,10 +105,16 @@ def _lockstep(loop, paths, values, sim, settings, decimate):
 def _run_piece(loop, paths, values, options) -> dict:
     """One device's rows: in lockstep where that applies, else each on its own steps.
 
-    Lockstep needs no events and no sensitivities, and one row gains nothing from it. A batch
-    that fails as a whole (a row needing far more steps than the rest, e.g. a stiff or
-    diverging one, takes the common step to the step limit) is rerun row by row, so only the
-    failing rows are flagged.
+    Lockstep needs no events and no sensitivities, and one row gains nothing from it. A
+    lockstep batch is kept only if every row in it is ok; otherwise the whole batch is rerun
+    with each row on its own steps. A failing row's lockstep outcome says how the common steps
+    went, not how the row fares: one that turns non-finite is dropped from the common steps
+    and reported `non_finite` (on its own steps it rejects every step until the step limit),
+    and one that needs far more steps than the rest (stiff or diverging) takes the common
+    step to the step limit. Before it is dropped or the batch stops, it has also shrunk the
+    common steps of its healthy batch-mates, moving their values. Each row's vmapped solve is
+    unaffected by its batch-mates (bit for bit on a CPU, for a given number of rows per
+    device), so after the rerun every row's status and values are its own.
     """
     sim, settings, decimate, stepping, sensitivities = options
 
@@ -119,7 +125,7 @@ def _run_piece(loop, paths, values, options) -> dict:
     if len(values) == 1 or stepping == "independent" or loop.has_events or sensitivities:
         return independent()
     out = jax.tree.map(np.asarray, _lockstep(loop, paths, values, sim, settings, decimate))
-    if np.all(out["status"] <= STATUS.index("non_finite")):
+    if np.all(out["status"] == STATUS.index("ok")):
         return out
     return independent()
 
@@ -196,8 +202,17 @@ def sweep(
     `chunk_size` variants run as one compiled call, split over `devices`; with `stepping =
     "lockstep"` the variants on a device share their steps (each variant's error still
     controlled), with "independent" each takes its own. A variant that fails (step limit,
-    non-finite state) is flagged in `status` and leaves the others as they were; one whose
-    values fail the checks of the Module they set (a negative gain) is `invalid` and not run.
+    non-finite state) is flagged in `status`; one whose values fail the checks of the Module
+    they set (a negative gain) is `invalid` and not run.
+
+    A lockstep batch (a device's share of a chunk) in which any variant is not ok is rerun
+    with every variant on its own steps. So a variant's status is the one it gets on its own
+    steps, whatever its batch-mates, and a failing variant does not move its batch-mates:
+    they get the values an `"independent"` sweep gives them, which differ from their lockstep
+    values by the solver's error. The rerun lasts until its slowest variant's solve ends, and
+    a variant whose trial steps are never finite is rejected step after step until
+    `sim.max_steps` (as when it runs alone): a sweep that may hold such variants should set a
+    step limit it can afford.
 
     **Arguments:**
 
