@@ -1,7 +1,10 @@
 """The `robust-adp` command line: run one config, reproduce the thesis."""
 
+import contextlib
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
@@ -65,6 +68,50 @@ def _fail(message: str) -> None:
     sys.exit(2)
 
 
+def _check_out(out: Path, *, inside: bool = True) -> None:
+    """Exit 2 with one line unless `out` can be created and written (`_atomic.unwritable`):
+    checked before any work, so that a run does not fail at its end."""
+    from ._atomic import unwritable
+
+    reason = unwritable(out, inside=inside)
+    if reason is not None:
+        _fail(f"--out {out}: {reason}")
+
+
+@contextlib.contextmanager
+def _writing(out: Path, kept: str, *, inside: bool = True):
+    """Check `out`, hold its `OutputLock` for the block, and turn Ctrl-C into exit status 130
+    after one line saying what is kept: `kept`, or what the interrupted step says
+    (`_atomic.Interrupted`). `inside`: the command writes into `out` (not only beside it)."""
+    from ._atomic import Interrupted, OutputLock, OutputLocked
+
+    lock = OutputLock(out)
+    try:
+        _check_out(out, inside=inside)
+        try:
+            lock.acquire()
+        except OutputLocked as error:
+            _fail(f"--out {out}: {error}")
+        except OSError as error:
+            _fail(f"--out {out}: {error.strerror or error}")
+        yield
+    except KeyboardInterrupt as error:
+        if _Commands.exiting_at_once:
+            # The process ends here: a second Ctrl-C must not cut the report short.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        lock.release()
+        said = str(error) if isinstance(error, Interrupted) else ""
+        click.echo(f"interrupted: {said or kept}", err=True)
+        sys.exit(130)
+    finally:
+        lock.release()
+
+
+def _refuse_replacing(out: Path, problem: str | None) -> None:
+    if problem is not None:
+        _fail(f"--out {out}: {problem}")
+
+
 def _default_configs() -> Path:
     here = Path.cwd() / "configs"
     if here.is_dir():
@@ -72,7 +119,41 @@ def _default_configs() -> Path:
     return Path(__file__).resolve().parent.parent / "configs"
 
 
-@click.group()
+def _redeliver_interrupt(unraisable) -> None:
+    """Python drops a KeyboardInterrupt raised where it cannot propagate (a weakref callback,
+    as importlib and JAX run), and the command would go on: send SIGINT again a moment later,
+    from a thread, so that it reaches the command once the callback has returned."""
+    if unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+        again = threading.Timer(0.01, os.kill, (os.getpid(), signal.SIGINT))
+        again.daemon = True
+        again.start()
+    else:
+        sys.__unraisablehook__(unraisable)
+
+
+class _Commands(click.Group):
+    """The command group; from the command line (`args` None, not a test's `CliRunner`), an
+    interrupted command's exit status 130 ends the process at once: the interpreter's
+    teardown after a trace or compile cut short by Ctrl-C crashes in JAX (SIGSEGV), which
+    would replace the status."""
+
+    exiting_at_once = False
+
+    def main(self, args=None, *rest, **options):
+        if args is None:
+            type(self).exiting_at_once = True
+            sys.unraisablehook = _redeliver_interrupt
+        try:
+            return super().main(args, *rest, **options)
+        except SystemExit as exit:
+            if args is None and exit.code == 130:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(130)
+            raise
+
+
+@click.group(cls=_Commands)
 @click.version_option(package_name="robust-adp")
 def main() -> None:
     """Robust adaptive dynamic programming on JAX: simulate, reproduce, sweep, tune."""
@@ -98,17 +179,22 @@ def main() -> None:
 @click.option("--quiet", is_flag=True, help="No messages but the result line.")
 @_progress_option
 def run(config, overrides, out_dir, no_figures, quiet, progress):
-    """Simulate one study CONFIG and write its run directory."""
+    """Simulate one study CONFIG and write its run directory (whole, or not at all)."""
+    out = Path(out_dir) if out_dir else Path("runs") / Path(config).stem
+    with _writing(out, f"{out} unchanged", inside=False):
+        _simulate_and_write(config, overrides, out, no_figures, quiet, progress)
+
+
+def _simulate_and_write(config, overrides, out, no_figures, quiet, progress):
     export_cache = _setup_jax()  # float64 before the config's arrays are built
+    from ._run import replace_problem, run_config, write_run
     from .config import ConfigError, load_config
 
+    _refuse_replacing(out, replace_problem(out))
     try:
         study = load_config(config, overrides)
     except ConfigError as error:
         _fail(str(error))
-    from ._run import run_config, write_run
-
-    out = Path(out_dir) if out_dir else Path("runs") / Path(config).stem
     if not quiet:
         click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
     result = run_config(study, progress=progress, export_cache=export_cache)
@@ -166,20 +252,23 @@ def reproduce(config_dir, out_dir, quiet, progress):
     """Run the thesis's studies and print the side-by-side table."""
     from .config import ConfigError
 
-    export_cache = _setup_jax()
-    from ._reproduce import reproduce as run_all
+    with _writing(Path(out_dir), f"{out_dir} unchanged", inside=False):
+        export_cache = _setup_jax()
+        from ._reproduce import replace_problem
+        from ._reproduce import reproduce as run_all
 
-    try:
-        run_all(
-            Path(config_dir) if config_dir else _default_configs(),
-            Path(out_dir),
-            progress=progress,
-            export_cache=export_cache,
-            echo=click.echo,
-            quiet=quiet,
-        )
-    except ConfigError as error:
-        _fail(str(error))
+        _refuse_replacing(Path(out_dir), replace_problem(Path(out_dir)))
+        try:
+            run_all(
+                Path(config_dir) if config_dir else _default_configs(),
+                Path(out_dir),
+                progress=progress,
+                export_cache=export_cache,
+                echo=click.echo,
+                quiet=quiet,
+            )
+        except ConfigError as error:
+            _fail(str(error))
     click.echo(f"wrote {out_dir}/table.txt")
 
 
@@ -224,6 +313,8 @@ def _parse_shard(text: str) -> tuple[int, int]:
 def sweep(spec, out_dir, overrides, shard, cpu_devices):
     """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices."""
     shard_ = _parse_shard(shard)
+    out = Path(out_dir) if out_dir else Path("runs") / "sweeps" / Path(spec).stem
+    _check_out(out)  # before the restart below
     # XLA runs a CPU computation on one core unless the batch is split over host devices
     # (README, Performance). The flag is read when JAX is imported, which has
     # happened by now, so restart the process with it set.
@@ -236,15 +327,15 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
         # imported in place of the installed one.
         argv = [sys.executable, "-P", "-m", "robust_adp.cli", *sys.argv[1:]]
         os.execv(sys.executable, argv)
-    # float64 before the base configs are built (their arrays are made as they load).
-    _setup_jax()
-    from .sweep import SpecError, run_sweep
+    with _writing(out, f"{out} unchanged"):
+        # float64 before the base configs are built (their arrays are made as they load).
+        _setup_jax()
+        from .sweep import SpecError, run_sweep
 
-    out = Path(out_dir) if out_dir else Path("runs") / "sweeps" / Path(spec).stem
-    try:
-        result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
-    except SpecError as error:
-        _fail(str(error))
+        try:
+            result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
+        except SpecError as error:
+            _fail(str(error))
     if result is not None:
         status = result["status"].values.astype(str)
         counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
@@ -264,14 +355,15 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
 @click.option("--iterations", type=click.IntRange(min=0), default=None, help="Override the budget.")
 def tune(spec, out_dir, overrides, iterations):
     """Tune loop leaves by gradient descent through the rollout, as the tuning SPEC says."""
-    _setup_jax()  # float64 before the base config's arrays are built
-    from .tune import TuneError, run_tune
-
     out = Path(out_dir) if out_dir else Path("runs") / "tune" / Path(spec).stem
-    try:
-        run_tune(spec, out, overrides=overrides, iterations=iterations, echo=_echo)
-    except TuneError as error:
-        _fail(str(error))
+    with _writing(out, f"{out} unchanged"):
+        _setup_jax()  # float64 before the base config's arrays are built
+        from .tune import TuneError, run_tune
+
+        try:
+            run_tune(spec, out, overrides=overrides, iterations=iterations, echo=_echo)
+        except TuneError as error:
+            _fail(str(error))
 
 
 @main.command()
@@ -285,14 +377,15 @@ def tune(spec, out_dir, overrides, iterations):
 )
 def merge(sources, out_dir):
     """Merge the shard directories SOURCES of one sweep into one results.nc."""
-    from .sweep import SpecError
-    from .sweep import merge as merge_sweep
+    with _writing(Path(out_dir), f"{out_dir} unchanged"):
+        from .sweep import SpecError
+        from .sweep import merge as merge_sweep
 
-    try:
-        if merge_sweep([Path(s) for s in sources], Path(out_dir), echo=click.echo) is None:
-            sys.exit(1)
-    except (SpecError, FileNotFoundError) as error:
-        _fail(str(error))
+        try:
+            if merge_sweep([Path(s) for s in sources], Path(out_dir), echo=click.echo) is None:
+                sys.exit(1)
+        except (SpecError, FileNotFoundError) as error:
+            _fail(str(error))
 
 
 @main.command()
@@ -306,15 +399,22 @@ def merge(sources, out_dir):
 )
 def plot(result, out_dir):
     """Plot a sweep's results.nc (sensitivity curves, heatmaps, histograms)."""
-    from .sweep._plot import plot_sweep
-
     path = Path(result)
     if path.is_dir():
         path = path / "results.nc"
     if not path.is_file():
         _fail(f"{path}: no results.nc (has the sweep finished?)")
-    for written in plot_sweep(path, Path(out_dir) if out_dir else path.parent):
-        click.echo(f"wrote {written}")
+    out = Path(out_dir) if out_dir else path.parent
+    with _writing(out, f"{out} unchanged"):
+        from .sweep import SpecError
+        from .sweep._plot import plot_sweep
+
+        try:
+            written = plot_sweep(path, out)
+        except SpecError as error:
+            _fail(str(error))
+    for figure in written:
+        click.echo(f"wrote {figure}")
 
 
 if __name__ == "__main__":
