@@ -257,6 +257,34 @@ def test_riccati_gain_gradient_in_q_and_r_matches_scipy_finite_differences():
     assert float(forward_r[0, 0]) == pytest.approx(fd, rel=1e-6)
 
 
+def test_riccati_gain_gradient_in_a_and_b_matches_scipy_finite_differences():
+    """Every entry of the reverse-mode gradient with respect to the linearisation `(A, B)`
+    (through which model parameters and the equilibrium reach the gain)."""
+    a, b, q, r = random_problem(4)
+    weights = np.random.default_rng(1).normal(size=(b.shape[1], a.shape[0]))
+
+    def ours(a, b):
+        p = controllers.solve_continuous_are(a, b, jnp.asarray(q), jnp.asarray(r))
+        return jnp.sum(weights * jnp.linalg.solve(r, b.T @ p))
+
+    def theirs(a, b):
+        p = scipy.linalg.solve_continuous_are(a, b, q, r)
+        return np.sum(weights * np.linalg.solve(r, b.T @ p))
+
+    gradients = jax.grad(ours, argnums=(0, 1))(jnp.asarray(a), jnp.asarray(b))
+    h = 1e-6
+    for which, gradient in enumerate(gradients):
+        point = [a, b]
+        expected = np.zeros(point[which].shape)
+        for index in np.ndindex(expected.shape):
+            bump = np.zeros(expected.shape)
+            bump[index] = h
+            up = [x + bump if k == which else x for k, x in enumerate(point)]
+            down = [x - bump if k == which else x for k, x in enumerate(point)]
+            expected[index] = (theirs(*up) - theirs(*down)) / (2 * h)
+        np.testing.assert_allclose(gradient, expected, rtol=1e-5, atol=1e-7)
+
+
 # A pendulum held at 0.3 rad from upright (theta = 0): open-loop unstable there.
 PENDULUM_A, PENDULUM_C, PENDULUM_B, THETA_EQ = 9.81, 0.1, 2.0, 0.3
 U_EQ = -PENDULUM_A * np.sin(THETA_EQ) / PENDULUM_B
