@@ -126,10 +126,69 @@ def _vector_field(t, y, loop):
     return loop.vector_field(t, y)
 
 
-def _clipped_at_jumps(loop: AbstractClosedLoop, controller: dfx.AbstractStepSizeController):
-    """An adaptive controller whose steps end exactly at the loop's jump times."""
+def _all_finite(tree) -> Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
+
+
+class DivergenceStop(dfx.AbstractAdaptiveStepSizeController):
+    """An adaptive controller that ends the solve, as `dt_min_reached`, once a trial step is
+    not finite even at a step of `dead_dt` or less.
+
+    Above `dead_dt` a non-finite trial is rejected and shrunk as usual, so a loop that only
+    needs small steps gets them; below it the solution has left every representable value
+    (an overflowing update law, say), and without this stop the solve would reject trial
+    after trial until `max_steps`. The stop depends on the loop's own trials only, the same
+    rule a lockstep batch applies to each of its variants (`LockstepController`).
+
+    **Arguments:**
+
+    - `controller`: the adaptive controller (a `dfx.PIDController`).
+    - `dead_dt`: the step below which a non-finite trial ends the solve.
+    """
+
+    controller: dfx.AbstractAdaptiveStepSizeController
+    dead_dt: float = eqx.field(static=True)
+
+    @property
+    def rtol(self):
+        return self.controller.rtol
+
+    @property
+    def atol(self):
+        return self.controller.atol
+
+    @property
+    def norm(self):
+        return self.controller.norm
+
+    def wrap(self, direction):
+        return eqx.tree_at(lambda c: c.controller, self, self.controller.wrap(direction))
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        return self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
+
+    def adapt_step_size(
+        self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+    ):
+        keep, next_t0, next_t1, made_jump, state, result = self.controller.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
+        )
+        trial_finite = _all_finite(y1_candidate) & _all_finite(y_error)
+        dead = ~trial_finite & (t1 - t0 <= self.dead_dt)
+        result = dfx.RESULTS.where(dead, dfx.RESULTS.dt_min_reached, result)
+        return keep, next_t0, next_t1, made_jump, state, result
+
+
+def _clipped_at_jumps(
+    loop: AbstractClosedLoop, controller: dfx.AbstractStepSizeController, span: float
+):
+    """An adaptive controller whose steps end exactly at the loop's jump times, stopped on
+    divergence (`DivergenceStop`, at a step of `1e-12 * span`)."""
     if not isinstance(controller, dfx.AbstractAdaptiveStepSizeController):
         return controller
+    if not hasattr(controller, "dead_dt"):  # a lockstep controller stops its own variants
+        controller = DivergenceStop(controller, dead_dt=1e-12 * span)
     # Where the steps stop is not differentiated: with a derivative, every step time depends
     # on the jump times, and the zero cotangent of a rejected trial step pulls `dt * f` back
     # as `0 * inf = nan` where `f` overflowed (see `zero_cotangent_safe`) into `t_off`.
@@ -242,7 +301,7 @@ def simulate(
     reverse_safe = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint)
     sample = zero_cotangent_safe(_sample) if reverse_safe else _sample
     term = dfx.ODETerm(zero_cotangent_safe(_vector_field) if reverse_safe else _vector_field)
-    controller = _clipped_at_jumps(loop, stepsize_controller)
+    controller = _clipped_at_jumps(loop, stepsize_controller, t1 - t0)
     y0 = loop.init()
     meter = dfx.TqdmProgressMeter() if progress else dfx.NoProgressMeter()
 

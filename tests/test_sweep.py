@@ -152,6 +152,7 @@ def test_expand_orders_zip_groups_by_first_appearance_with_every_grid_endpoint(t
         ("successful", False, "non_finite"),
         ("max_steps_reached", True, "step_limit"),
         ("max_steps_reached", False, "non_finite"),
+        ("dt_min_reached", True, "non_finite"),
         ("event_occurred", True, "failed"),
     ],
 )
@@ -244,8 +245,8 @@ def test_a_diverging_variant_is_flagged_and_spoils_nothing(tmp_path):
 
 
 # kc = 1e300 (and 1e250) overflows the critic's update at the first step: in a lockstep batch
-# the variant is dropped from the common steps at once, on its own steps every trial is
-# rejected until the step limit. Next to healthy gains, 0.2 s of the arm. The settings, the
+# the variant is dropped from the common steps at once; on its own steps its trials are
+# rejected until one is not finite even at the smallest step (`DivergenceStop`). Next to healthy gains, 0.2 s of the arm. The settings, the
 # axis and four variants (two per device) are those of `DIVERGING`, so that test's compiled
 # solves serve these too.
 OVERFLOWING = (1e300, 1e250)
@@ -280,11 +281,13 @@ def overflowing():
 def test_a_diverging_variant_has_its_own_status_whatever_its_batch_mates(overflowing):
     """Alone (a sweep of it only), as the only row of its shard (its device batch padded with
     copies of it), next to a healthy variant and next to another overflowing one: the same
-    status. In lockstep the overflowing variant was dropped from the common steps and reported
-    non_finite; alone, on its own steps, it reaches the step limit."""
+    status, non_finite, from the variant's own steps: its lockstep batch is rerun on
+    independent steps, where the solve stops once no trial is finite at the smallest step."""
     for kc, alone in overflowing.alone.items():
-        assert list(alone["status"].values) == ["step_limit"], kc
-    expected = "step_limit"
+        assert list(alone["status"].values) == ["non_finite"], kc
+        # Stopped at the smallest step, long before the step limit (800).
+        assert int(alone["num_steps"].values[0]) < 100, kc
+    expected = "non_finite"
     cases = {
         "only row of its shard": overflowing.only_row_of_its_shard["status"].values[0],
         "with healthy mates": overflowing.with_healthy["status"].values[1],
@@ -427,8 +430,14 @@ def test_monte_carlo_is_seeded_and_percent_stays_in_range(tmp_path):
         ('[[axis]]\npath = "controller.nope"\nvalues = [1.0]', "axis controller.nope: RISE has no"),
         ('[[axis]]\npath = "controller.ks0"\nname = "ks0"\nvalues = [1.0]', "axis ks0: controller"),
         ('[[axis]]\npath = "controller.ks"\nvalues = []', "values is empty"),
-        ('[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, 0]', "positive count"),
-        ('[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, -3]', "positive count"),
+        (
+            '[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, 0]',
+            "axis.0.linspace.2: Input should be greater than 0",
+        ),
+        (
+            '[[axis]]\npath = "controller.ks"\nlinspace = [1.0, 2.0, -3]',
+            "axis.0.linspace.2: Input should be greater than 0",
+        ),
         (
             '[[axis]]\npath = "controller.ks"\nvalues = [1.0]\nlinspace = [1.0, 2.0, 3]',
             "exactly one",

@@ -43,7 +43,9 @@ def _status_code(traj) -> jax.Array:
     finite = traj.final_finite
     ok = traj.result == dfx.RESULTS.successful
     step_limit = traj.result == dfx.RESULTS.max_steps_reached
-    return jnp.where(ok & finite, 0, jnp.where(ok | ~finite, 1, jnp.where(step_limit, 2, 3)))
+    # A solve ended by `DivergenceStop` (no finite trial even at the smallest step) diverged.
+    diverged = ~finite | (traj.result == dfx.RESULTS.dt_min_reached)
+    return jnp.where(ok & finite, 0, jnp.where(ok | diverged, 1, jnp.where(step_limit, 2, 3)))
 
 
 def _measure(traj, settings: MetricSettings, keep_states: bool) -> dict:
