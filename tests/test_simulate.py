@@ -72,7 +72,8 @@ def test_default_tolerances_are_converged(default_and_tight):
 
 @pytest.mark.slow
 def test_fixed_step_rk4_converges_only_below_the_stability_limit():
-    """docs/equations.md, numerics: RK4 at 1 ms gets the learned weights wrong; at 0.125 ms it agrees."""
+    """docs/equations.md, numerics: RK4 at 1 ms gets the learned weights wrong; at 0.125 ms
+    it agrees."""
     loop = _arm.loop("arm_rise")
     reference = _arm.simulate(loop, 35.0, **_arm.settings("arm_rise"), output_dt=35.0)
     w_ref = reference.final_state.learner.critic_weights

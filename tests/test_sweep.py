@@ -246,9 +246,9 @@ def test_a_diverging_variant_is_flagged_and_spoils_nothing(tmp_path):
 
 # kc = 1e300 (and 1e250) overflows the critic's update at the first step: in a lockstep batch
 # the variant is dropped from the common steps at once; on its own steps its trials are
-# rejected until one is not finite even at the smallest step (`DivergenceStop`). Next to healthy gains, 0.2 s of the arm. The settings, the
-# axis and four variants (two per device) are those of `DIVERGING`, so that test's compiled
-# solves serve these too.
+# rejected until one is not finite even at the smallest step (`DivergenceStop`). Next to
+# healthy gains, 0.2 s of the arm. The settings, the axis and four variants (two per device)
+# are those of `DIVERGING`, so that test's compiled solves serve these too.
 OVERFLOWING = (1e300, 1e250)
 HEALTHY = (800.0, 400.0, 600.0)
 
