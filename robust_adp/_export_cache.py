@@ -3,7 +3,8 @@ tracing as JAX's persistent compilation cache lets it skip compiling.
 
 JAX's persistent cache is keyed by the lowered program, so every process still traces and
 lowers before it can look anything up, which for one closed-loop solve takes longer than
-the rest of a cached CLI start (docs/performance.md). Here the key is computed from what determines the trace instead:
+the rest of a cached CLI start (docs/performance.md). Here the key is computed from what
+determines the trace instead:
 
 - the arguments, walked field by field: the shape, dtype and weak type of every array, the
   value of everything else (`eqx.filter_jit`'s split between traced and static);

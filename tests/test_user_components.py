@@ -94,9 +94,13 @@ def test_a_user_basis_from_a_config(configs_dir):
     basis = (
         "learner.basis={kind='function', function='tests._user_plants:cubic_terms', num_terms=3}"
     )
-    loop = load_config(configs_dir / "arm_rise.toml", [basis, "learner.critic_weights0=[0.0, 0.0, 0.0]",
-        "learner.actor_weights0=[0.0, 0.0, 0.0]", "learner.covariance0=[1.0, 1.0, 1.0]",
-        "metrics.ideal_weights=[0.0, 0.0, 0.0]"]).loop  # fmt: skip
+    sizes = [
+        "learner.critic_weights0=[0.0, 0.0, 0.0]",
+        "learner.actor_weights0=[0.0, 0.0, 0.0]",
+        "learner.covariance0=[1.0, 1.0, 1.0]",
+        "metrics.ideal_weights=[0.0, 0.0, 0.0]",
+    ]
+    loop = load_config(configs_dir / "arm_rise.toml", [basis, *sizes]).loop
     assert loop.learner.basis.size == 3
     np.testing.assert_array_equal(loop.learner.basis(jnp.array([2.0, 3.0])), [4.0, 18.0, 27.0])
     with pytest.raises(ConfigError, match="^learner.basis.function: must name a function"):
