@@ -196,7 +196,7 @@ def merge(sources, out_dir, *, echo=print):
         for path in sorted((Path(source) / "chunks").glob("chunk_*.nc")):
             files[path.name] = path
     total = manifests[0]["variants"]
-    datasets = [xr.load_dataset(p, engine="h5netcdf") for p in files.values()]
+    datasets = [_load_chunk(xr, p) for p in files.values()]
     have = sum(d.sizes["variant"] for d in datasets)
     if have < total:
         echo(f"{have} of {total} variants done; merge when every shard has finished")
@@ -220,6 +220,21 @@ def merge(sources, out_dir, *, echo=print):
         stage(out_dir / "sweep.json").write_text(json.dumps(manifests[0]) + "\n")
     echo(f"wrote {out_dir / 'results.nc'}")
     return merged
+
+
+def _load_chunk(xr, path: Path):
+    """A chunk file, or a one-line `SpecError` for one that is damaged or not a chunk."""
+    try:
+        dataset = xr.load_dataset(path, engine="h5netcdf")
+    except (OSError, ValueError) as error:
+        raise SpecError(
+            f"{path}: not a readable sweep chunk ({error}); remove it and rerun the sweep"
+        ) from None
+    if "variant" not in dataset.sizes or "status" not in dataset:
+        raise SpecError(
+            f"{path}: not a sweep chunk (no variant or status); remove it and rerun the sweep"
+        )
+    return dataset
 
 
 def _bases(dataset) -> np.ndarray:

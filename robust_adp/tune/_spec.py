@@ -14,11 +14,16 @@ from ..config._load import load_toml
 from ._objective import TERMS, MetricObjective
 from ._optimise import TuneError, TuneParameter
 
+# Numbers as TOML writes them: a quoted "40" or a boolean is refused, not converted.
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
 
 class ParamSpec(StrictTable):
     """One tuned leaf: `path` names it on the loop (a scalar into a vector leaf sets every
     element); `initial` defaults to the base config's value; `log = true` tunes log(value)
     (keeps it positive, relative steps); `lower`/`upper` is a box enforced every iteration."""
+
+    model_config = _STRICT
 
     path: str
     name: str | None = None
@@ -29,8 +34,11 @@ class ParamSpec(StrictTable):
 
     @model_validator(mode="after")
     def _bounds(self):
-        if self.lower is not None and self.upper is not None and self.lower > self.upper:
-            raise ValueError("lower must not exceed upper")
+        if self.lower is not None and self.upper is not None and self.lower >= self.upper:
+            raise ValueError(
+                f"lower must be below upper, got {self.lower} and {self.upper} (to hold a "
+                "value fixed, set it in the base config)"
+            )
         if self.log and self.lower is not None and self.lower < 0:
             raise ValueError("a log parameter needs lower >= 0")
         if self.log and self.upper is not None and self.upper <= 0:
@@ -55,6 +63,8 @@ class ObjectiveSpec(StrictTable):
     at the initial parameters, so the weights are relative and the initial loss is their sum;
     `aggregate` combines the scenarios (`mean`, or `max` for the worst case)."""
 
+    model_config = _STRICT
+
     rmse: Annotated[float, Field(ge=0)] = 0.0
     energy: Annotated[float, Field(ge=0)] = 0.0
     critic_weight_error: Annotated[float, Field(ge=0)] = 0.0
@@ -77,7 +87,7 @@ class ObjectiveSpec(StrictTable):
 class OptimizerSpec(StrictTable):
     """An optax optimiser by name; every other key is passed to it (`learning_rate`, `b1`...)."""
 
-    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False, strict=True)
     name: str = "adam"
     learning_rate: Annotated[float, Field(gt=0)] = 0.05
 
@@ -86,6 +96,7 @@ class OptimizerSpec(StrictTable):
 
 
 class TuneSpec(StrictTable):
+    model_config = _STRICT
     name: str
     description: str = ""
     base: str
