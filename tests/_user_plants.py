@@ -52,3 +52,41 @@ def chirp_reference(t, p):
 
 def cubic_terms(x):
     return jnp.array([x[0] ** 2, x[0] * x[1] ** 2, x[1] ** 3])
+
+
+def pendulum_mass_matrix(q, p):
+    """A pendulum of a point mass `m` on a massless rod of length `l`: `M = m l^2`."""
+    return jnp.reshape(p["m"] * p["l"] ** 2, (1, 1))
+
+
+def pendulum_gravity(q, p):
+    """`G = m g l sin q`, `q` measured from the hanging position."""
+    return p["m"] * p["g"] * p["l"] * jnp.sin(q)
+
+
+def viscous_friction(dq, p):
+    """`F = b q'`, elementwise."""
+    return p["b"] * dq
+
+
+def three_link_gravity(q, p):
+    """`G = dV/dq` for the point masses of `three_link_mass_matrix` under gravity `g` along
+    `-y`: `V = g sum_k m_k y_k`, `y_k = sum_{i <= k} l_i sin(angle_i)`, so
+    `G_j = g sum_{k >= j} m_k sum_{i = j..k} l_i cos(angle_i)`."""
+    m, length, g = p["m"], p["l"], p["g"]
+    angles = jnp.cumsum(q)
+    return jnp.stack(
+        [
+            g
+            * sum(
+                m[k] * sum(length[i] * jnp.cos(angles[i]) for i in range(j, k + 1))
+                for k in range(j, 3)
+            )
+            for j in range(3)
+        ]
+    )
+
+
+def sine_reference(t, p):
+    """`q_ref = [a sin(w t)]`, a one-joint reference as a function of time."""
+    return jnp.reshape(p["a"] * jnp.sin(p["w"] * t), (1,))
