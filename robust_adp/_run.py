@@ -18,6 +18,7 @@ from . import metrics
 from ._atomic import atomic_directory, foreign_entry
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
+from ._provenance import provenance
 from ._simulate import Trajectory, simulate
 from .config import Study
 
@@ -160,6 +161,7 @@ def run_config(
     result["simulate_time_s"] = wall - result["compile_time_s"]
     result["simulation_started_unix"] = started_at + compile_time.seconds
     result["executable_cache"] = {"solve": solve.status, "metrics": evaluate.status}
+    result["provenance"] = provenance()
     return RunResult(
         config=config, loop=loop, trajectory=trajectory, signals=signals, metrics=result
     )

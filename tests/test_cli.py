@@ -355,3 +355,17 @@ def test_cached_run_in_a_new_process_skips_tracing(configs_dir, tmp_path):
     for key in ("rmse", "energy", "final_critic_weights", "final_actor_weights", "num_steps"):
         assert again[key] == plain[key], key
     assert again["final_critic_weights"] != first["final_critic_weights"]
+
+
+def test_run_records_the_software_that_produced_it(arm_run):
+    """metrics.json (and the trajectory's attributes, which hold the metrics) name the
+    versions of the packages that computed the run, and the device."""
+    import importlib.metadata
+
+    import jax
+
+    _, out = arm_run
+    record = json.loads((out / "metrics.json").read_text())["provenance"]
+    for package in ("robust-adp", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy"):
+        assert record["versions"][package] == importlib.metadata.version(package), package
+    assert record["device"]["kind"] == jax.devices()[0].device_kind

@@ -536,7 +536,7 @@ def test_plot_replaces_its_figures_instead_of_rewriting_them(tmp_path):
     [
         (("lower = 1.0", "lower = 1.0\nupper = 10.0"), "initial value 210 is outside [1, 10]"),
         (("lower = 1.0", "lower = 1.0\ninitial = 0.5"), "initial value 0.5 is outside"),
-        (("lower = 1.0", "lower = 0.0\nupper = 0.0"), "needs a positive upper bound"),
+        (("lower = 1.0", "upper = 0.0"), "needs a positive upper bound"),
         (('path = "controller.ks"', 'path = "controller.kind"'), "RISE has no field 'kind'"),
         (("[objective]", '[optimizer]\nname = "lbfgs"\n[objective]'), "cannot step"),
     ],

@@ -615,3 +615,12 @@ def test_sensitivities_of_nonlinear_leaves_agree_with_central_differences(rise_a
     # the inertia a lot (3e-2 for the energy).
     base = run(0.05, 5.0)
     assert np.all(fd_width != 0) and np.all(np.abs(fd_zeta) * 5.0 > 1e-3 * np.abs(base))
+
+
+def test_sweep_results_record_the_software_that_produced_them(grid_sweep):
+    import importlib.metadata
+
+    _, data = grid_sweep
+    record = json.loads(data.attrs["provenance"])
+    assert record["versions"]["diffrax"] == importlib.metadata.version("diffrax")
+    assert record["device"]["platform"] == jax.devices()[0].platform

@@ -1,6 +1,7 @@
 """Gain tuning: gradients through the rollout, the optimiser loop, bounds, failures, the CLI."""
 
 import csv
+import importlib.metadata
 import json
 import math
 from types import SimpleNamespace
@@ -826,6 +827,7 @@ def test_cli_tune_writes_the_run_directory(tmp_path):
     assert [int(r["iteration"]) for r in rows] == list(range(len(rows)))
     assert {"loss", "controller.ks", "controller.beta", "a1_22", "gradient_norm"} <= set(rows[0])
     report = json.loads((out / "result.json").read_text())
+    assert report["provenance"]["versions"]["optax"] == importlib.metadata.version("optax")
     assert report["scenarios"] == 2
     assert report["sign_width"] == 0.05
     assert report["initial_loss"] == pytest.approx(1.5)

@@ -305,7 +305,14 @@ def test_vector_field_matches_the_reference_at_random_states(name):
         assert _gap(ours["dq"], wrong[:, sl["dq"]]) > 1e-5
 
 
-@pytest.mark.parametrize("name", list(LOOPS))
+# The 3-link trajectories take 10-20 s each: they run in the slow selection that CI runs.
+_TRAJECTORY_CASES = [
+    name if name == "pendulum" else pytest.param(name, marks=[pytest.mark.slow, pytest.mark.ci])
+    for name in LOOPS
+]
+
+
+@pytest.mark.parametrize("name", _TRAJECTORY_CASES)
 def test_closed_loop_agrees_with_the_scipy_integration(name):
     """One second of the whole loop, the initial transient and the probing switch-off included:
     `simulate` (Dopri8, rtol = atol = 1e-12) against `solve_ivp(DOP853)` at 1e-11, every

@@ -9,6 +9,7 @@ import numpy as np
 
 from .._atomic import Interrupted, atomic_file, atomic_files, remove_temporaries, write_text
 from .._axes import variants
+from .._provenance import provenance
 from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
 from ._sweep import SCALAR_METRICS, STATUS, _invalid_reason, sweep
 
@@ -212,6 +213,7 @@ def merge(sources, out_dir, *, echo=print):
             "summary": json.dumps(summarise(merged)),
             "grid_axes": json.dumps(manifests[0]["grid_axes"]),
             "random_axes": json.dumps(manifests[0]["random_axes"]),
+            "provenance": json.dumps(provenance()),
         }
     )
     out_dir.mkdir(parents=True, exist_ok=True)

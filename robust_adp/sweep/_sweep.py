@@ -23,6 +23,7 @@ from .._axes import Axis, MonteCarlo, apply, labels, stacked, variants
 from .._closed_loop import ClosedLoopState
 from .._leaf_path import LeafPath
 from .._lockstep import simulate_lockstep
+from .._provenance import provenance
 from .._simulate import simulate, time_grid
 from ..config import MetricSettings, SimulationSettings
 from ..metrics import energy, rmse, trajectory_metrics
@@ -303,5 +304,9 @@ def _dataset(names, grid, values, rows, results, reasons, sim, decimate):
     data["status"] = ("variant", np.array([STATUS[c] for c in status], dtype=object))
     data["invalid_reason"] = ("variant", reasons.astype(object))
     random = [n for n in names if n not in grid]
-    attrs = {"grid_axes": json.dumps(grid), "random_axes": json.dumps(random)}
+    attrs = {
+        "grid_axes": json.dumps(grid),
+        "random_axes": json.dumps(random),
+        "provenance": json.dumps(provenance()),
+    }
     return xr.Dataset(data, coords=coords, attrs=attrs)

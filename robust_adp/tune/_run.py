@@ -15,6 +15,7 @@ import tomli_w
 
 from .._atomic import Interrupted, LineLog, atomic_files, remove_temporaries, write_text
 from .._leaf_path import leaf_path
+from .._provenance import provenance
 from ..config import ConfigError, apply_overrides
 from ._objective import TERMS_DOC
 from ._optimise import Iteration, TuneError, make_optimizer
@@ -263,6 +264,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
 
     report = {
         "name": spec.name,
+        "provenance": provenance(),
         "status": result.status,
         "iterations": len(result.history) - 1,
         "gradient": spec.gradient,
