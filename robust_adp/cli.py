@@ -1,4 +1,4 @@
-"""The `robust-adp` command line: run one config, reproduce the thesis."""
+"""The `robust-adp` command line: run one config, reproduce the thesis, compare configs."""
 
 import contextlib
 import os
@@ -270,6 +270,55 @@ def reproduce(config_dir, out_dir, quiet, progress):
         except ConfigError as error:
             _fail(str(error))
     click.echo(f"wrote {out_dir}/table.txt")
+
+
+@main.command()
+@click.argument("configs", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="KEY=VALUE",
+    help="Override a value of every config, e.g. --set sim.t1=10 (repeatable).",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False),
+    default="runs/compare",
+    help="Output directory: a run directory per config and the table.",
+)
+@click.option("--no-figures", is_flag=True, help="Skip the figures.")
+@click.option("--quiet", is_flag=True, help="No per-config messages, only the table.")
+@_progress_option
+def compare(configs, overrides, out_dir, no_figures, quiet, progress):
+    """Run each of CONFIGS and print their metrics side by side (status, RMSE, E_T, weight
+    errors where defined); exit status 1 if a run did not succeed."""
+    from .config import ConfigError
+
+    out = Path(out_dir)
+    with _writing(out, f"{out} unchanged", inside=False):
+        export_cache = _setup_jax()
+        from ._compare import compare as run_all
+        from ._compare import labels, replace_problem
+
+        _refuse_replacing(out, replace_problem(out, labels(configs)))
+        try:
+            rows = run_all(
+                configs,
+                out,
+                overrides=overrides,
+                figures=not no_figures,
+                progress=progress,
+                export_cache=export_cache,
+                echo=click.echo,
+                quiet=quiet,
+            )
+        except ConfigError as error:
+            _fail(str(error))
+    click.echo(f"wrote {out}/table.txt")
+    if any(row["status"] != "ok" for row in rows):
+        sys.exit(1)
 
 
 def _parse_shard(text: str) -> tuple[int, int]:
