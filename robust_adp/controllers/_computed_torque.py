@@ -1,6 +1,7 @@
 import equinox as eqx
 from jaxtyping import Array, Float
 
+from .._observables import Observable
 from ..plants import AbstractEulerLagrangePlant
 from ._base import AbstractRobustController, real_array
 from ._joint_errors import check_gain, joint_errors
@@ -33,6 +34,9 @@ class ComputedTorque(AbstractRobustController):
     def __check_init__(self):
         check_gain("kp", self.kp)
         check_gain("kd", self.kd)
+
+    def observables(self, plant, errors):
+        return {"term": Observable("computed torque", plant["input"].units, "tau_CT")}
 
     def initial_state(self, inputs0):
         return None

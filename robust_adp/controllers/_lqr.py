@@ -6,6 +6,7 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float
 
 from .. import _checks
+from .._observables import Observable
 from ..plants import AbstractPlant
 from ._base import AbstractRobustController, real_array
 from ._riccati import solve_continuous_are
@@ -90,6 +91,9 @@ class LQR(AbstractRobustController):
         a, b = self.linearisation(model, plant_state)
         p = solve_continuous_are(a, b, self.Q, self.R)
         return jnp.linalg.solve(self.R, b.T @ p)
+
+    def observables(self, plant, errors):
+        return {"term": Observable("LQR law u_eq - K (x - x_eq)", plant["input"].units, "u_LQR")}
 
     def initial_state(self, inputs0):
         return None

@@ -1,8 +1,11 @@
 import abc
+from collections.abc import Mapping
+from typing import ClassVar
 
 import equinox as eqx
 
 from .._custom_types import Array, PyTree
+from .._observables import Observable
 from ..plants import AbstractPlant
 from ..references import AbstractReference
 
@@ -28,7 +31,12 @@ class ErrorSignals(eqx.Module):
 
 
 class AbstractErrorSystem(eqx.Module):
-    """Maps plant and reference states to error coordinates and the learner's model."""
+    """Maps plant and reference states to error coordinates and the learner's model.
+
+    `tracks` names the field of the plant state that the reference position is compared
+    with (`"q"`); None where the reference is no plant coordinate (regulation)."""
+
+    tracks: ClassVar[str | None] = None
 
     @abc.abstractmethod
     def __call__(
@@ -50,3 +58,15 @@ class AbstractErrorSystem(eqx.Module):
         disturbance: Array,
     ) -> Array:
         """The true term a robust controller or observer estimates (for diagnostics)."""
+
+    def observables(
+        self, plant: Mapping[str, Observable], reference: Mapping[str, Observable]
+    ) -> dict[str, Observable]:
+        """What the error signals are: `"tracking_error"`, `"feedback"`,
+        `"lumped_uncertainty"` and `"state.<block>"` for each block of `X` named in
+        `ErrorSignals.state_blocks`, from the plant's and the reference's observables."""
+        return {
+            "tracking_error": Observable("tracking error", None, "e"),
+            "feedback": Observable("feedback error", None, "s"),
+            "lumped_uncertainty": Observable("lumped uncertainty", None, "f"),
+        }

@@ -1,5 +1,6 @@
 import jax.numpy as jnp
 
+from .._observables import Observable
 from ._base import AbstractErrorSystem, ErrorSignals
 
 
@@ -10,6 +11,15 @@ class RegulationErrorSystem(AbstractErrorSystem):
 
     Thesis: eq. (2.18)-(2.20), the infinite-horizon regulation problem.
     """
+
+    def observables(self, plant, reference):
+        x = plant["state"]
+        return {
+            "tracking_error": x.derived(f"{x.long_name} (regulated to zero)"),
+            "feedback": Observable("feedback (unused)", plant["input"].units, "s"),
+            "lumped_uncertainty": plant["disturbance"],
+            "state.x": x,
+        }
 
     def __call__(self, model, plant_state, reference, reference_state):
         g = model.input_matrix(plant_state)

@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -29,8 +31,22 @@ class KinematicErrorSystem(AbstractErrorSystem):
 
     b_eta: Float[Array, "..."] = eqx.field(converter=jnp.asarray)
 
+    tracks: ClassVar[str] = "eta"
+
     def __check_init__(self):
         _checks.positive("b_eta", self.b_eta)
+
+    def observables(self, plant, reference):
+        e_eta = plant["state.eta"].derived("tracking error e_eta = eta - eta_d", "e_{}")
+        e_nu = plant["state.nu"].derived("velocity error e_nu = nu - nu_d", "e_{}")
+        return {
+            "tracking_error": e_eta,
+            "feedback": e_nu,
+            "lumped_uncertainty": plant["disturbance"],
+            "state.e_nu": e_nu,
+            "state.e_eta": e_eta,
+            "state.eta_d": reference["state"],
+        }
 
     def desired_velocity(self, reference, eta: Array, reference_state: Array) -> Array:
         """`nu_d = R(psi)^T (h(eta_d) - b_eta (eta - eta_d))` (4.8)."""

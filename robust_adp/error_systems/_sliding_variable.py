@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -5,6 +7,7 @@ from jaxtyping import Array, Float
 
 from .. import _checks
 from .._linalg import inv_small
+from .._observables import Observable
 from ._base import AbstractErrorSystem, ErrorSignals
 
 
@@ -28,12 +31,27 @@ class SlidingVariableErrorSystem(AbstractErrorSystem):
 
     a1: Float[Array, "n n"] = eqx.field(converter=jnp.asarray)
 
+    tracks: ClassVar[str] = "q"
+
     def __check_init__(self):
         _checks.square("a1", self.a1)
         _checks.finite("a1", self.a1)
         a1 = _checks.concrete(self.a1)
         if a1 is not None and np.linalg.eigvals(a1).real.min() <= 0:
             raise ValueError("a1: must have eigenvalues with positive real part")
+
+    def observables(self, plant, reference):
+        q = plant["state.q"]
+        e1 = q.derived("tracking error e1 = q_ref - q", "e_{}")
+        s = q.derived("sliding variable s = e1' + a1 e1", "s_{}", plant["state.dq"].units)
+        return {
+            "tracking_error": e1,
+            "feedback": s,
+            "lumped_uncertainty": Observable("uncertainty f + d", plant["input"].units, "f+d"),
+            "state.e1": e1,
+            "state.s": s,
+            "state.q_ref": reference["state"],
+        }
 
     def __call__(self, model, plant_state, reference, reference_state):
         ref = reference.signals(reference_state)

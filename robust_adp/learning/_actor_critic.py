@@ -7,6 +7,7 @@ from jaxtyping import Array, Float
 from .. import _checks
 from .._custom_types import PyTree
 from .._linalg import inv_small
+from .._observables import Observable
 from ..error_systems import ErrorSignals
 from ._basis import AbstractBasis
 from ._covariance import AbstractCovariancePolicy, NoCovarianceReset
@@ -48,6 +49,12 @@ class AbstractLearner(eqx.Module):
     def apply_event(self, state: PyTree) -> PyTree:
         """Learning state after an event."""
 
+    def observables(self) -> dict[str, Observable]:
+        """What each field of the learning state (`"state.<field>"`) and the Bellman error
+        (`"bellman_error"`) are. The figures draw one figure per vector field of the
+        learning state, named after the field."""
+        return {"bellman_error": Observable("Bellman error", "1", "delta")}
+
 
 class NoLearner(AbstractLearner):
     """`u = 0`: the baseline controllers alone."""
@@ -64,6 +71,9 @@ class NoLearner(AbstractLearner):
 
     def init(self):
         return None
+
+    def observables(self):
+        return {"bellman_error": Observable("Bellman error (no learner)", "1", "delta")}
 
     def __call__(self, signals, state):
         m = signals.input_matrix.shape[1]
@@ -171,6 +181,15 @@ class ActorCritic(AbstractLearner):
     @property
     def has_events(self) -> bool:
         return self.covariance_policy.has_events
+
+    def observables(self):
+        # Weights of a value function taken dimensionless, as the cost's weights Q and R are.
+        return {
+            "state.critic_weights": Observable("critic weights Wc", "1", "W"),
+            "state.actor_weights": Observable("actor weights Wa", "1", "W"),
+            "state.covariance": Observable("critic covariance lam", "1", "W"),
+            "bellman_error": Observable("Bellman error delta", "1", "delta"),
+        }
 
     def init(self):
         return ActorCriticState(

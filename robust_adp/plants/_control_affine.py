@@ -5,6 +5,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._custom_types import Array
+from .._observables import Observable
 from ._base import AbstractPlant
 
 
@@ -28,6 +29,13 @@ class ControlAffineSystem(AbstractPlant):
     state_dim: int = eqx.field(static=True)
 
     state_type: ClassVar[type | None] = None
+
+    def observables(self):
+        return {
+            "state": Observable("state", None, "x"),
+            "input": Observable("input", None, "u"),
+            "disturbance": Observable("input disturbance", None, "d"),
+        }
 
     def vector_field(self, state: Array, control_input: Array, disturbance: Array) -> Array:
         return self.drift(state) + self.input_matrix(state) @ (control_input + disturbance)

@@ -5,11 +5,16 @@ import jax
 import jax.numpy as jnp
 
 from .._custom_types import Array
-from ._base import AbstractEulerLagrangePlant
+from .._observables import Observable
+from ._base import AbstractEulerLagrangePlant, mechanical_observables
 
 
 def _as_arrays(parameters) -> dict[str, Array]:
     return {name: jnp.asarray(value) for name, value in dict(parameters or {}).items()}
+
+
+def _as_names(value):
+    return value if value is None or isinstance(value, str) else tuple(value)
 
 
 class EulerLagrangeSystem(AbstractEulerLagrangePlant):
@@ -30,6 +35,11 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
       `M' - 2C` is skew symmetric.
     - `G`: `G(q, parameters) -> (n,)`; None: zero.
     - `F`: `F(q', parameters) -> (n,)`; None: zero.
+    - `labels`: the names of the coordinates for the trajectory and the figures, one per
+      coordinate or a symbol they are numbered after (None: `q1, ..., qn`).
+    - `units`: the unit of the coordinates, one for all or one per coordinate (`"rad"`,
+      `"m"`); the velocities are in that unit per second and the generalised forces in N m
+      (on an angle in rad) or N (on a length in m). None: not stated.
 
     Thesis: eq. (3.1), with the properties (3.2).
     """
@@ -40,6 +50,8 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
     C: Callable | None = eqx.field(static=True, default=None)
     G: Callable | None = eqx.field(static=True, default=None)
     F: Callable | None = eqx.field(static=True, default=None)
+    labels: str | tuple[str, ...] | None = eqx.field(static=True, default=None, converter=_as_names)
+    units: str | tuple[str, ...] | None = eqx.field(static=True, default=None, converter=_as_names)
 
     def __check_init__(self):
         if isinstance(self.dimension, bool) or not (
@@ -71,6 +83,19 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
                 ) from None
             if got != shape:
                 raise ValueError(f"{name}: must return shape {shape}, got {got}")
+        for name, names in (("labels", self.labels), ("units", self.units)):
+            if names is None or isinstance(names, str):
+                continue
+            if not all(isinstance(x, str) for x in names):
+                raise ValueError(f"{name}: must be a list of strings, got {names!r}")
+            if len(names) != n:
+                raise ValueError(
+                    f"{name}: must have {n} entries (one per coordinate), got {len(names)}"
+                )
+
+    def observables(self):
+        labels = "q" if self.labels is None else self.labels
+        return mechanical_observables(Observable("generalised coordinate", self.units, labels))
 
     @property
     def dof(self) -> int:

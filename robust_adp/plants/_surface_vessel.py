@@ -6,6 +6,7 @@ from jaxtyping import Array, Float
 
 from .. import _checks
 from .._linalg import solve_small
+from .._observables import Observable
 from ._base import AbstractPlant
 
 
@@ -57,6 +58,17 @@ class SurfaceVessel(AbstractPlant):
         _checks.symmetric_positive_definite("inertia", self.inertia)
         _checks.shape("damping", self.damping, (5, 3), " (rows d11, d22, d23, d32, d33)")
         _checks.finite("damping", self.damping)
+
+    def observables(self):
+        forces = ("N", "N", "N m")  # surge force, sway force, yaw moment
+        return {
+            "state.eta": Observable("earth-frame pose", ("m", "m", "rad"), ("x", "y", "psi")),
+            "state.nu": Observable("body-frame velocity", ("m/s", "m/s", "rad/s"), ("u", "v", "r")),
+            "input": Observable("thrust", forces, ("tau_u", "tau_v", "tau_r")),
+            "disturbance": Observable(
+                "disturbance Delta", forces, ("Delta_u", "Delta_v", "Delta_r")
+            ),
+        }
 
     def mass_matrix(self) -> Array:
         return self.inertia

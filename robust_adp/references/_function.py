@@ -5,7 +5,8 @@ import jax
 import jax.numpy as jnp
 
 from .._custom_types import Array
-from ._base import AbstractReference, ReferenceSignals
+from .._observables import Observable
+from ._base import AbstractReference, ReferenceSignals, reference_position
 
 
 def _as_arrays(parameters) -> dict[str, Array]:
@@ -64,3 +65,9 @@ class FunctionReference(AbstractReference):
 
         (position, speed), (_, acceleration) = jax.jvp(velocity, (t,), (jnp.ones_like(t),))
         return ReferenceSignals(position=position, velocity=speed, acceleration=acceleration)
+
+    def observables(self, tracked):
+        return {
+            "state": Observable("reference clock", "s", ("t",)),
+            "position": reference_position(tracked),
+        }
