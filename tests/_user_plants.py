@@ -90,3 +90,8 @@ def three_link_gravity(q, p):
 def sine_reference(t, p):
     """`q_ref = [a sin(w t)]`, a one-joint reference as a function of time."""
     return jnp.reshape(p["a"] * jnp.sin(p["w"] * t), (1,))
+
+
+def squared_sine_probing(t, p):
+    """`n(t) = a [sin^2(t) cos(t), sin(3 t)]`."""
+    return p["a"] * jnp.array([jnp.sin(t) ** 2 * jnp.cos(t), jnp.sin(3 * t)])

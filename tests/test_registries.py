@@ -45,6 +45,7 @@ EXAMPLES = {
     ("observer", "none"): ("vessel_ndo", {"kind": "none"}),
     ("observer", "ndo"): ("vessel_ndo", {"kind": "ndo", "initial_estimate": [1.0, 0.0, 0.0], "gain": {"kind": "linear", "scale": 100.0, "matrix": [[100.0, 0.0, 0.0], [0.0, 57.0, 2.0], [0.0, 1.4, 5.4]]}}),
     ("probing", "none"): ("arm_rise", {"kind": "none"}),
+    ("probing", "function"): ("arm_rise", {"kind": "function", "function": "tests._user_plants:squared_sine_probing", "t_off": 5.0, "parameters": {"a": 2.0}}),
     ("probing", "thesis_arm"): ("arm_rise", {"kind": "thesis_arm", "amplitude": 10.0, "t_off": 5.0}),
     ("probing", "sinusoids"): ("arm_rise", {"kind": "sinusoids", "amplitude": [[1.0, 2.0], [0.5, 0.1]], "frequency": [[3.0, 7.0], [5.0, 11.0]], "t_off": 5.0}),
 }  # fmt: skip

@@ -120,3 +120,16 @@ def test_a_user_basis_vmaps_over_stacked_loops():
     positions = jax.vmap(lambda r: r.signals(jnp.array([0.5])).position)(stacked)
     np.testing.assert_allclose(positions[1], 1.0 * np.array([np.sin(0.5), np.cos(0.5)]))
     assert basis.size == 3 and isinstance(radp.learning.FunctionBasis, type)
+
+
+def test_function_probing_is_its_function_until_the_switch_off():
+    from robust_adp import probing
+
+    signal = probing.FunctionProbing(_user_plants.squared_sine_probing, 2.0, {"a": 3.0})
+    for t in (0.0, 0.7, 1.999):
+        expected = 3.0 * np.array([np.sin(t) ** 2 * np.cos(t), np.sin(3 * t)])
+        np.testing.assert_allclose(signal(t), expected, rtol=1e-14, atol=1e-15)
+    np.testing.assert_array_equal(signal(2.0), [0.0, 0.0])
+    np.testing.assert_array_equal(signal.jump_times(), [2.0])
+    with pytest.raises(ValueError, match="t_off: must be non-negative"):
+        probing.FunctionProbing(_user_plants.squared_sine_probing, -1.0, {"a": 3.0})

@@ -1,0 +1,57 @@
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .. import _checks
+from ._base import AbstractProbingSignal
+
+
+def _as_arrays(parameters) -> dict[str, Array]:
+    return {name: jnp.asarray(value) for name, value in dict(parameters or {}).items()}
+
+
+class FunctionProbing(AbstractProbingSignal):
+    """A user's probing signal `n(t) = function(t, parameters)` for `t < t_off`, zero after.
+
+    The switch-off `t_off` is a declared jump time, so adaptive solves step exactly to it.
+
+    **Arguments:**
+
+    - `function`: `n(t, parameters) -> (m,)`, a plain JAX function (a config names it as
+      `"module:function"`).
+    - `t_off`: the switch-off time.
+    - `parameters`: a dict of named arrays passed to it (sweepable as
+      `probing.parameters.<name>`).
+    """
+
+    function: Callable = eqx.field(static=True)
+    t_off: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    parameters: dict[str, Array] = eqx.field(converter=_as_arrays, default_factory=dict)
+
+    def __check_init__(self):
+        if not callable(self.function):
+            raise ValueError(f"function: must be a function, got {self.function!r}")
+        _checks.shape("t_off", self.t_off, ())
+        _checks.non_negative("t_off", self.t_off)
+        try:
+            shape = jax.eval_shape(self._signal, jax.ShapeDtypeStruct((), jnp.float64)).shape
+        except Exception as error:
+            text = str(error).strip().splitlines()
+            raise ValueError(
+                f"function: failed on a scalar t: {type(error).__name__}"
+                + (f": {text[0]}" if text else "")
+            ) from None
+        if len(shape) != 1:
+            raise ValueError(f"function: must return a vector (m,), got shape {shape}")
+
+    def _signal(self, t):
+        return self.function(t, self.parameters)
+
+    def __call__(self, t):
+        return jnp.where(t < self.t_off, self._signal(t), 0.0)
+
+    def jump_times(self):
+        return jnp.reshape(self.t_off, (1,))
