@@ -1,97 +1,211 @@
-"""Figures in the spirit of the thesis's (Figures 3.1-3.5), from a run's dataset."""
+"""A run's figures, drawn from its dataset by what its variables declare (`long_name`,
+`units`, channel labels, `reference_of`, `estimate_of`), and the helpers the sweep and
+tuning figures share."""
 
 from pathlib import Path
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.figure import Figure
+from matplotlib.ticker import ScalarFormatter
+
+FIGURE_FORMATS = ("png", "pdf", "svg")
+
+# Twenty colours, the strong ones of tab20 first, then their light partners; past twenty,
+# the colours repeat with another line style. Dashed lines are kept for the ideal weights.
+_COLOURS = tuple(colormaps["tab20"](i) for i in (*range(0, 20, 2), *range(1, 20, 2)))
+_LINE_STYLES = ("-", "-.", ":")
+# A zoom panel after the first tenth of the run, where a panel's lines span over three times
+# more over the whole run than after that (the t = 0 transient would flatten the rest).
+_TRANSIENT_FRACTION = 0.1
+_TRANSIENT_RATIO = 3.0
+_COLUMNS = 3  # channels per row
 
 
 def subplots(nrows: int = 1, ncols: int = 1, *, figsize, squeeze: bool = True):
     """A figure and its axes without pyplot: no backend is selected and no figure is kept in
     pyplot's registry, so writing figures leaves a user's matplotlib state alone."""
     figure = Figure(figsize=figsize)
-    return figure, figure.subplots(nrows, ncols, squeeze=squeeze)
+    axes = figure.subplots(nrows, ncols, squeeze=squeeze)
+    plain_ticks(figure)
+    return figure, axes
+
+
+def plain_ticks(fig: Figure) -> None:
+    """Tick labels as plain numbers on every linear axis: no offset (`1e-5 + 3.14159`) and no
+    scale factor printed apart from the ticks."""
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            formatter = axis.get_major_formatter()
+            if isinstance(formatter, ScalarFormatter):
+                formatter.set_useOffset(False)
+                formatter.set_scientific(False)
 
 
 def save(fig: Figure, path: Path) -> Path:
+    """Write `fig` to `path`, in the format its suffix names."""
+    plain_ticks(fig)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return path
 
 
-def _per_channel(ax_row, t, series, labels, ylabel):
-    for k, ax in enumerate(ax_row):
-        for values, label, style in series:
-            ax.plot(t, values[:, k], style, label=label, lw=1)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel(f"{ylabel} {k + 1}")
-        ax.grid(alpha=0.3)
-    ax_row[0].legend(loc="best", fontsize=8)
+def line_styles(n: int) -> list[tuple[tuple, str]]:
+    """`n` distinct `(colour, line style)` pairs, none of them dashed."""
+    return [
+        (_COLOURS[k % len(_COLOURS)], _LINE_STYLES[(k // len(_COLOURS)) % len(_LINE_STYLES)])
+        for k in range(n)
+    ]
 
 
-def _weights(ax, t, weights, ideal, title):
-    for k in range(weights.shape[1]):
-        (line,) = ax.plot(t, weights[:, k], lw=1, label=f"W{k + 1}")
-        if ideal is not None:
-            ax.axhline(ideal[k], color=line.get_color(), ls=":", lw=0.8)
-    ax.set_title(title + ("  (dotted: ideal W)" if ideal is not None else ""))
-    ax.set_xlabel("t [s]")
-    ax.grid(alpha=0.3)
-    ax.legend(ncol=4, fontsize=7, loc="best")
+def axis_label(label: str, unit: str | None) -> str:
+    """`label [unit]`; `[-]` for a dimensionless quantity, the label alone without a unit."""
+    if not unit:
+        return label
+    return f"{label} [{'-' if unit == '1' else unit}]"
 
 
-def plot_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
-    """Write the run's PNG figures to `out_dir`; returns their paths. The thesis-style
-    figures need a pose `state.plant.eta` (vessel) or coordinates `state.plant.q` with a
-    reference of the same size (Euler-Lagrange); any other plant gets the errors, the plant
-    input and the weights."""
-    if "state.plant.eta" in dataset:
-        return plot_vessel_run(dataset, metrics, out_dir)
-    if "state.plant.q" in dataset and (
-        dataset["state.plant.q"].shape == dataset["state.reference"].shape
-    ):
-        return plot_arm_run(dataset, metrics, out_dir)
-    return plot_generic_run(dataset, metrics, out_dir)
+def _channels(dataset, name: str) -> tuple[list[str], list[str | None]]:
+    """The channel labels and units of a variable on time (a scalar one is one channel)."""
+    variable = dataset[name]
+    long_name = variable.attrs.get("long_name", name)
+    if variable.ndim < 2:
+        return [long_name], [variable.attrs.get("units")]
+    dim = variable.dims[1]
+    size = variable.shape[1]
+    if dim in dataset.coords:
+        labels = [str(label) for label in dataset[dim].values]
+    else:
+        labels = [f"{name.rsplit('.', 1)[-1]}{k + 1}" for k in range(size)]
+    if f"{name}_units" in dataset.coords:
+        units = [str(unit) or None for unit in dataset[f"{name}_units"].values]
+    else:
+        units = [variable.attrs.get("units")] * size
+    return labels, units
 
 
-def plot_generic_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
-    """The tracking error and the plant input per channel, and the learner's weights."""
-    out_dir = Path(out_dir)
+def _long_name(dataset, name: str) -> str:
+    return dataset[name].attrs.get("long_name", name)
+
+
+def _span(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(np.ptp(finite)) if finite.size else 0.0
+
+
+def _transient_end(t: np.ndarray, panels) -> float | None:
+    """Where the zoom panels start, or None where no panel needs one (`panels`: the lines of
+    each panel, `(time, lines)`)."""
+    cut = t[0] + _TRANSIENT_FRACTION * (t[-1] - t[0])
+    late = t >= cut
+    if late.sum() < 2 or late.all():
+        return None
+    for lines in panels:
+        whole, after = _span(lines), _span(lines[late])
+        if whole > 0 and whole > _TRANSIENT_RATIO * after:
+            return float(cut)
+    return None
+
+
+def _panels(n: int, zoom: bool, *, width: float = 4.6, height: float = 2.9):
+    """A figure with one panel per channel, `_COLUMNS` to a row, each followed by its zoom
+    panel below it when `zoom`; returns the figure and, per channel, its axes (whole run,
+    then zoom)."""
+    columns = min(n, _COLUMNS)
+    rows = -(-n // columns)
+    per = 2 if zoom else 1
+    fig, axes = subplots(
+        rows * per, columns, figsize=(width * columns, height * rows * per), squeeze=False
+    )
+    panels = []
+    for k in range(n):
+        row, column = divmod(k, columns)
+        panels.append([axes[row * per + i, column] for i in range(per)])
+    for k in range(n, rows * columns):
+        row, column = divmod(k, columns)
+        for i in range(per):
+            axes[row * per + i, column].set_visible(False)
+    return fig, panels
+
+
+def _time_figure(dataset, series, title: str) -> Figure:
+    """One panel per channel of the first series' variable, each series a line (`series`:
+    `(variable, legend label, line properties)`), and a zoom panel after the transient."""
     t = dataset["time"].values
-    written = []
-    for key, name, title in (
-        ("signals.tracking_error", "errors.png", f"Tracking errors (RMSE {metrics['rmse']:.4g})"),
-        ("signals.plant_input", "input.png", "Plant input"),
-    ):
-        values = dataset[key].values.reshape(t.shape[0], -1)
-        n = values.shape[1]
-        fig, axes = subplots(1, n, figsize=(5 * n, 3.2), squeeze=False)
-        label = key.split(".")[-1].replace("_", " ")
-        _per_channel(axes[0], t, [(values, label, "C0")], None, label)
-        fig.suptitle(title)
-        save(fig, path := out_dir / name)
-        written.append(path)
-    ideal = np.asarray(metrics["ideal_weights"]) if "ideal_weights" in metrics else None
-    numbers = {"actor_weights.png": "actor", "critic_weights.png": "critic"}
-    return written + _weight_figures(dataset, t, ideal, numbers, out_dir)
+    labels, units = _channels(dataset, series[0][0])
+    values = [dataset[name].values.reshape(t.shape[0], -1) for name, _, _ in series]
+    cut = _transient_end(t, [np.stack([v[:, k] for v in values], 1) for k in range(len(labels))])
+    fig, panels = _panels(len(labels), cut is not None)
+    for k, axes in enumerate(panels):
+        for i, ax in enumerate(axes):
+            keep = t >= cut if i else slice(None)
+            for (_, label, style), value in zip(series, values, strict=True):
+                ax.plot(t[keep], value[keep, k], lw=1, label=label, **style)
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel(axis_label(labels[k], units[k]))
+            ax.grid(alpha=0.3)
+            if i:
+                ax.set_title(f"after t = {cut:g} s", fontsize=8, loc="left")
+    if len(series) > 1:
+        panels[0][0].legend(fontsize=8, loc="best")
+    fig.suptitle(title)
+    return fig
 
 
-def _weight_figures(dataset, t, ideal, figure_numbers, out_dir):
-    written = []
-    for key, title, name in (
-        ("state.learner.actor_weights", "Actor weights", "actor_weights.png"),
-        ("state.learner.critic_weights", "Critic weights", "critic_weights.png"),
-    ):
-        if key in dataset:
-            fig, ax = subplots(figsize=(7, 3.6))
-            _weights(ax, t, dataset[key].values, ideal, f"{title} ({figure_numbers[name]})")
-            save(fig, path := out_dir / name)
-            written.append(path)
-    return written
+def _weights_figure(dataset, name: str, ideal) -> Figure:
+    """Every weight against time, each in its own (colour, line style), the ideal weights as
+    dashed lines of the same colour; a zoom panel after the transient."""
+    t = dataset["time"].values
+    weights = dataset[name].values
+    labels, units = _channels(dataset, name)
+    cut = _transient_end(t, [weights])
+    rows = 1 if cut is None else 2
+    fig, axes = subplots(rows, 1, figsize=(8.5, 3.4 * rows), squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        keep = t >= cut if i else slice(None)
+        for k, (colour, style) in enumerate(line_styles(weights.shape[1])):
+            ax.plot(t[keep], weights[keep, k], color=colour, ls=style, lw=1, label=labels[k])
+            if ideal is not None:
+                ax.axhline(ideal[k], color=colour, ls="--", lw=0.9, label=f"{labels[k]} ideal")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel(axis_label(_long_name(dataset, name), units[0]))
+        ax.grid(alpha=0.3)
+        if i:
+            ax.set_title(f"after t = {cut:g} s", fontsize=8, loc="left")
+    entries = weights.shape[1] * (1 if ideal is None else 2)
+    axes[0, 0].legend(
+        fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), ncol=1 if entries <= 12 else 2
+    )
+    title = _long_name(dataset, name)
+    fig.suptitle(title[:1].upper() + title[1:] + ("  (dashed: ideal)" if ideal is not None else ""))
+    return fig
 
 
-def rmse_length_figure(curves: dict, path: Path, marks: dict | None = None) -> Path:
-    """RMSE (3.44) of the first T seconds against T, one curve per run."""
+def _path_figure(dataset, tracked: str, reference: str) -> Figure | None:
+    """The planar path, for a tracked coordinate with channels `x` and `y` in one unit."""
+    labels, units = _channels(dataset, tracked)
+    if not {"x", "y"} <= set(labels):
+        return None
+    i, j = labels.index("x"), labels.index("y")
+    if units[i] != units[j]:
+        return None
+    actual, target = dataset[tracked].values, dataset[reference].values
+    fig, ax = subplots(figsize=(5, 5))
+    ax.plot(target[:, i], target[:, j], "k--", lw=1, label="reference")
+    ax.plot(actual[:, i], actual[:, j], "C0", lw=1, label="actual")
+    ax.plot(actual[0, i], actual[0, j], "C0o", ms=4, label="start")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel(axis_label("x", units[i]))
+    ax.set_ylabel(axis_label("y", units[j]))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"Planar path: {_long_name(dataset, tracked)}")
+    return fig
+
+
+def rmse_length(curves: dict, marks: dict | None = None, units: str | None = None) -> Figure:
+    """RMSE (3.44) of the first T seconds against T, one curve per run (`units`: those of
+    the tracking error)."""
     fig, ax = subplots(figsize=(6.5, 3.6))
     for label, (t, values) in curves.items():
         ax.plot(t[1:], values[1:], lw=1.2, label=label)
@@ -99,131 +213,119 @@ def rmse_length_figure(curves: dict, path: Path, marks: dict | None = None) -> P
         ax.axhline(value, ls=":", color="k", lw=0.8)
         ax.annotate(label, (ax.get_xlim()[1], value), ha="right", va="bottom", fontsize=8)
     ax.set_xlabel("run length T [s]")
-    ax.set_ylabel("RMSE over [0, T]")
+    ax.set_ylabel(axis_label("RMSE over [0, T]", units))
     ax.set_yscale("log")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title("RMSE depends on the run length")
-    save(fig, path)
-    return path
+    return fig
 
 
-def plot_vessel_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
-    """Figures in the spirit of the thesis's Figures 4.2-4.6."""
-    out_dir = Path(out_dir)
-    t = dataset["time"].values
-    eta = dataset["state.plant.eta"].values
-    eta_d = dataset["state.reference"].values
-    written = []
-    labels = ["x [m]", "y [m]", "psi [rad]"]
+def rmse_length_figure(curves: dict, path: Path, marks: dict | None = None) -> Path:
+    """`rmse_length` written to `path`."""
+    return save(rmse_length(curves, marks), path)
 
-    fig, axes = subplots(1, 3, figsize=(14, 3.2))
-    for k, ax in enumerate(axes):
-        ax.plot(t, eta_d[:, k], "k--", lw=1, label="reference")
-        ax.plot(t, eta[:, k], "C0", lw=1, label="actual")
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel(labels[k])
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle("Tracking per axis (cf. thesis Figs. 4.2-4.3)")
-    save(fig, path := out_dir / "tracking.png")
-    written.append(path)
 
-    fig, ax = subplots(figsize=(5, 5))
-    ax.plot(eta_d[:, 0], eta_d[:, 1], "k--", lw=1, label="reference")
-    ax.plot(eta[:, 0], eta[:, 1], "C0", lw=1, label="vessel")
-    ax.plot(eta[0, 0], eta[0, 1], "C0o", ms=4)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Planar path (cf. thesis Fig. 4.4)")
-    save(fig, path := out_dir / "path.png")
-    written.append(path)
-
-    fig, axes = subplots(1, 3, figsize=(14, 3.2))
-    error = dataset["signals.tracking_error"].values
-    for k, ax in enumerate(axes):
-        ax.plot(t, error[:, k], "C3", lw=1)
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("e " + labels[k])
-        ax.grid(alpha=0.3)
-    fig.suptitle(f"Tracking errors e_eta (RMSE {metrics['rmse']:.4f})")
-    save(fig, path := out_dir / "errors.png")
-    written.append(path)
-
-    fig, axes = subplots(1, 3, figsize=(14, 3.2))
-    delta = dataset["signals.disturbance"].values
-    estimate = dataset["signals.disturbance_estimate"].values
-    for k, ax in enumerate(axes):
-        ax.plot(t, delta[:, k], "k", lw=1, label="true Delta")
-        if "observer_convergence_time" in metrics:
-            ax.plot(t, estimate[:, k], "C1--", lw=1, label="NDO estimate")
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel(f"Delta {k + 1}")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle("Disturbance and its estimate (cf. thesis Fig. 4.5)")
-    save(fig, path := out_dir / "disturbance.png")
-    written.append(path)
-
+def _rmse_curve(dataset, metrics: dict) -> Figure:
     samples = dataset["sample.tracking_error"].values
+    _, units = _channels(dataset, "sample.tracking_error")
     components = metrics.get("rmse_error_components")
     if components is not None:
-        samples = samples[:, components]
+        samples, units = samples[:, components], [units[k] for k in components]
     curve = np.sqrt(np.cumsum(np.sum(samples**2, axis=1)) / np.arange(1, samples.shape[0] + 1))
-    written.append(
-        rmse_length_figure(
-            {"this run": (dataset["sample_time"].values, curve)}, out_dir / "rmse_vs_length.png"
+    unit = units[0] if len(set(units)) == 1 else "mixed: " + ", ".join(u or "?" for u in units)
+    return rmse_length({"this run": (dataset["sample_time"].values, curve)}, units=unit)
+
+
+# The figure of the estimates of each signal (named after what the thesis's figures show).
+_ESTIMATE_FIGURES = {"signals.lumped_uncertainty": "estimate", "signals.disturbance": "disturbance"}
+
+
+def run_figures(dataset, metrics: dict) -> dict[str, Figure]:
+    """A run's figures by name, from its dataset (`trajectory_dataset`) and metrics:
+
+    - `tracking`: each channel of the coordinate the reference is for (`reference_of`)
+      against the reference, and `path` where its channels `x` and `y` make a plane;
+    - `errors`: the tracking error; `input`: the plant input;
+    - `estimate`: the estimates of the lumped uncertainty (`estimate_of`; none without a
+      robust term that estimates it), against it;
+    - `disturbance`: the disturbance and its estimates (where it is not zero or estimated);
+    - one figure per vector of the learning state (`critic_weights`, `actor_weights`), with
+      the ideal weights of `metrics` dashed;
+    - `rmse_vs_length`: the RMSE of the first T seconds against T.
+
+    Every panel has its units in the axis labels and a zoom panel after the transient where
+    that would flatten the rest.
+    """
+    figures = {}
+    references = [name for name in dataset.data_vars if "reference_of" in dataset[name].attrs]
+    for reference in references:
+        tracked = dataset[reference].attrs["reference_of"]
+        if tracked not in dataset:
+            continue
+        figures["tracking"] = _time_figure(
+            dataset,
+            [
+                (tracked, "actual", {"color": "C0"}),
+                (reference, "reference", {"color": "k", "ls": "--"}),
+            ],
+            f"Tracking: {_long_name(dataset, tracked)}",
         )
+        path = _path_figure(dataset, tracked, reference)
+        if path is not None:
+            figures["path"] = path
+    error = "signals.tracking_error"
+    figures["errors"] = _time_figure(
+        dataset,
+        [(error, _long_name(dataset, error), {"color": "C3"})],
+        f"{_long_name(dataset, error)} (RMSE {metrics['rmse']:.4g})",
     )
-    numbers = {"actor_weights.png": "cf. thesis Fig. 4.6", "critic_weights.png": "cf. Fig. 4.6"}
-    return written + _weight_figures(dataset, t, None, numbers, out_dir)
-
-
-def plot_arm_run(dataset, metrics: dict, out_dir: Path) -> list[Path]:
-    """Figures in the spirit of the thesis's Figures 3.1-3.5."""
-    out_dir = Path(out_dir)
-    t = dataset["time"].values
-    written = []
-    position = dataset["state.plant.q"].values
-    reference = dataset["state.reference"].values
-    n = position.shape[1]
-
-    fig, axes = subplots(1, n, figsize=(5 * n, 3.2))
-    _per_channel(
-        np.atleast_1d(axes),
-        t,
-        [(reference, "reference", "k--"), (position, "actual", "C0")],
-        None,
-        "q",
+    figures["input"] = _time_figure(
+        dataset,
+        [("signals.plant_input", _long_name(dataset, "signals.plant_input"), {"color": "C0"})],
+        _long_name(dataset, "signals.plant_input").capitalize(),
     )
-    fig.suptitle("Tracking (cf. thesis Fig. 3.1)")
-    save(fig, path := out_dir / "tracking.png")
-    written.append(path)
-
-    fig, axes = subplots(1, n, figsize=(5 * n, 3.2))
-    error = dataset["signals.tracking_error"].values
-    _per_channel(np.atleast_1d(axes), t, [(error, f"RMSE {metrics['rmse']:.4f}", "C3")], None, "e")
-    fig.suptitle("Tracking errors (cf. thesis Fig. 3.2)")
-    save(fig, path := out_dir / "errors.png")
-    written.append(path)
-
-    fig, axes = subplots(1, n, figsize=(5 * n, 3.2))
-    estimate = dataset["signals.robust_term"].values
-    target = dataset["signals.lumped_uncertainty"].values
-    _per_channel(
-        np.atleast_1d(axes),
-        t,
-        [(target, "true f + d", "k"), (estimate, "RISE estimate", "C1--")],
-        None,
-        "f + d",
-    )
-    fig.suptitle("Estimate of the uncertainty and disturbance (cf. thesis Fig. 3.3)")
-    save(fig, path := out_dir / "estimate.png")
-    written.append(path)
-
+    for target, figure in _ESTIMATE_FIGURES.items():
+        estimates = [
+            name for name in dataset.data_vars if dataset[name].attrs.get("estimate_of") == target
+        ]
+        if target not in dataset or not (estimates or figure == "disturbance"):
+            continue
+        if not estimates and not np.any(dataset[target].values):
+            continue
+        series = [(target, f"true {_long_name(dataset, target)}", {"color": "k"})]
+        series += [
+            (name, _long_name(dataset, name), {"color": f"C{k + 1}", "ls": "--"})
+            for k, name in enumerate(estimates)
+        ]
+        title = _long_name(dataset, target)
+        figures[figure] = _time_figure(
+            dataset,
+            series,
+            title[:1].upper() + title[1:] + (" and its estimate" if estimates else ""),
+        )
     ideal = np.asarray(metrics["ideal_weights"]) if "ideal_weights" in metrics else None
-    numbers = {"actor_weights.png": "cf. thesis Fig. 3.4", "critic_weights.png": "cf. Fig. 3.5"}
-    return written + _weight_figures(dataset, t, ideal, numbers, out_dir)
+    for name in dataset.data_vars:
+        if name.startswith("state.learner.") and dataset[name].ndim == 2:
+            matches = ideal is not None and ideal.shape == (dataset[name].shape[1],)
+            weighted = name in ("state.learner.critic_weights", "state.learner.actor_weights")
+            figure = name.removeprefix("state.learner.").replace(".", "_")
+            figures[figure] = _weights_figure(
+                dataset, name, ideal if matches and weighted else None
+            )
+    figures["rmse_vs_length"] = _rmse_curve(dataset, metrics)
+    return figures
+
+
+def plot_run(dataset, metrics: dict, out_dir: Path, figure_format: str = "png") -> list[Path]:
+    """Write the run's figures (`run_figures`) to `out_dir` as `<name>.<figure_format>`
+    (png, pdf or svg); returns their paths."""
+    if figure_format not in FIGURE_FORMATS:
+        raise ValueError(
+            f"figure_format: one of {', '.join(FIGURE_FORMATS)}, got {figure_format!r}"
+        )
+    out_dir = Path(out_dir)
+    return [
+        save(fig, out_dir / f"{name}.{figure_format}")
+        for name, fig in run_figures(dataset, metrics).items()
+    ]

@@ -18,6 +18,7 @@ from . import metrics
 from ._atomic import atomic_directory, foreign_entry
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
+from ._observables import Observable, Observables, concatenated
 from ._provenance import provenance
 from ._simulate import Trajectory, simulate
 from .config import Study
@@ -170,44 +171,143 @@ def run_config(
 def _named_leaves(tree, prefix: str):
     for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
         name = jax.tree_util.keystr(path, simple=True, separator=".")
-        yield f"{prefix}.{name}", np.asarray(leaf)
+        yield f"{prefix}.{name}", leaf
+
+
+# The component that declares each signal of `Signals`, and its key.
+_SIGNAL_OWNERS = {
+    "tracking_error": ("error_system", "tracking_error"),
+    "plant_input": ("plant", "input"),
+    "robust_term": ("controller", "term"),
+    "lumped_uncertainty": ("error_system", "lumped_uncertainty"),
+    "disturbance_estimate": ("observer", "estimate"),
+    "disturbance": ("plant", "disturbance"),
+    "bellman_error": ("learner", "bellman_error"),
+}
+
+
+def observables(loop) -> dict[str, Observable]:
+    """What each variable of the loop's trajectory dataset is, as its components declare it
+    (`Observable`; empty for a loop that is not a `ClosedLoop`). Each component is asked in
+    turn, given what the components before it declared: the plant; the reference, given the
+    plant coordinate the error system `tracks`; the error system; the controller, the
+    learner and the observer."""
+    if not isinstance(loop, ClosedLoop):
+        return {}
+    plant = Observables(loop.plant.observables())
+    tracks = loop.error_system.tracks
+    reference = Observables(
+        loop.reference.observables(None if tracks is None else plant[f"state.{tracks}"])
+    )
+    errors = Observables(loop.error_system.observables(plant, reference))
+    declared = {
+        "plant": plant,
+        "reference": reference,
+        "error_system": errors,
+        "controller": Observables(loop.controller.observables(plant, errors)),
+        "learner": Observables(loop.learner.observables()),
+        "observer": Observables(loop.observer.observables(plant)),
+    }
+    out = {}
+    for name, _ in _named_leaves(eqx.filter_eval_shape(loop.init), "state"):
+        component, _, field = name.removeprefix("state.").partition(".")
+        out[name] = declared[component]["state" + (f".{field}" if field else "")]
+    for name, (component, key) in _SIGNAL_OWNERS.items():
+        out[f"signals.{name}"] = declared[component][key]
+    out["signals.control"] = Observable("learner's control u", plant["input"].units, "u")
+    signals = eqx.filter_eval_shape(
+        lambda: loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
+    )
+    blocks = [(errors[f"state.{name}"], stop - start) for name, start, stop in signals.state_blocks]
+    out["signals.state"] = concatenated("learner state X", blocks) if blocks else errors["state"]
+    if tracks is not None:
+        out["signals.reference_position"] = reference["position"]
+    out["sample.tracking_error"] = out["signals.tracking_error"]
+    out["sample.plant_input"] = out["signals.plant_input"]
+    return out
+
+
+def _variable(name, dims, value, observable: Observable, coords: dict):
+    """`(dims, value, attrs)` with the CF attributes `long_name` and `units` (one unit, or the
+    channels' units joined by commas where they differ, which then are also the coordinate
+    `<name>_units`), and the channel labels as the coordinates of the channel dimensions."""
+    attrs = {"long_name": observable.long_name}
+    for dim, size in zip(dims[1:], value.shape[1:], strict=True):
+        coords[dim] = (dim, list(observable.channel_labels(size)))
+    units = observable.channel_units(value.shape[1] if value.ndim > 1 else 1)
+    if len(set(units)) == 1 and units[0] is not None:
+        attrs["units"] = units[0]
+    elif value.ndim == 2 and any(unit is not None for unit in units):
+        attrs["units"] = ", ".join(unit or "?" for unit in units)
+        coords[f"{name}_units"] = (dims[1], [unit or "" for unit in units])
+    if observable.estimates is not None:
+        attrs["estimate_of"] = f"signals.{observable.estimates}"
+    return dims, value, attrs
 
 
 def trajectory_dataset(run: RunResult) -> xr.Dataset:
     """The trajectory as a self-describing xarray Dataset (written as netCDF).
 
     Variables on `time` (the output grid): every state leaf (`plant.q`, `learner.critic_weights`,
-    ...) and every algebraic signal (`signals.plant_input`, `signals.robust_term`, ...); on
-    `sample_time` (the metric grid): the sampled tracking error and plant input.
+    ...), every algebraic signal (`signals.plant_input`, `signals.robust_term`, ...) and,
+    where the error system `tracks` a plant coordinate, the reference position
+    `signals.reference_position` (its attribute `reference_of` names that coordinate); on
+    `sample_time` (the metric grid): the sampled tracking error and plant input. Each
+    variable has the `long_name`, `units` and channel labels its component declares
+    (`observables`); an estimate names what it estimates in `estimate_of`.
     """
     import xarray as xr  # imported here: it is slow to import and not needed to simulate
 
-    traj = run.trajectory
-    data = {}
-    for prefix, tree in (("state", traj.states), ("signals", run.signals)):
-        for name, value in _named_leaves(tree, prefix):
-            if value.ndim == 0 or value.shape[0] != traj.ts.shape[0]:
-                continue
-            dims = ["time"] + [f"{name}_dim{k}" for k in range(1, value.ndim)]
-            data[name] = (dims, value)
-    data["sample.tracking_error"] = (["sample_time", "error_dim"], np.asarray(traj.tracking_error))
-    data["sample.plant_input"] = (["sample_time", "input_dim"], np.asarray(traj.plant_input))
+    traj, loop = run.trajectory, run.loop
+    known = observables(loop)
+    generic = Observables()
+    leaves = [*_named_leaves(traj.states, "state"), *_named_leaves(run.signals, "signals")]
+    tracks = loop.error_system.tracks if isinstance(loop, ClosedLoop) else None
+    if tracks is not None:
+        position = jax.vmap(lambda z: loop.reference.signals(z).position)(traj.states.reference)
+        leaves.append(("signals.reference_position", position))
+    data, coords = {}, {}
+    for name, leaf in leaves:
+        value = np.asarray(leaf)
+        if value.ndim == 0 or value.shape[0] != traj.ts.shape[0]:
+            continue
+        dims = ["time"] + [f"{name}_dim{k}" for k in range(1, value.ndim)]
+        observable = known.get(name) or generic[name]
+        data[name] = _variable(name, dims, value, observable, coords)
+    if "signals.reference_position" in data:
+        data["signals.reference_position"][2]["reference_of"] = f"state.plant.{tracks}"
+    for name, dim, value in (
+        ("sample.tracking_error", "error_dim", traj.tracking_error),
+        ("sample.plant_input", "input_dim", traj.plant_input),
+    ):
+        observable = known.get(name) or generic[name]
+        data[name] = _variable(name, ["sample_time", dim], np.asarray(value), observable, coords)
+    coords["time"] = ("time", np.asarray(traj.ts), {"long_name": "time", "units": "s"})
+    coords["sample_time"] = (
+        "sample_time",
+        np.asarray(traj.sample_ts),
+        {"long_name": "time of the metric samples", "units": "s"},
+    )
     attrs = {
         "title": run.config.description,
         "source": "robust-adp",
         "config": json.dumps(run.config.raw),
         "metrics": json.dumps(run.metrics),
     }
-    return xr.Dataset(
-        data,
-        coords={"time": np.asarray(traj.ts), "sample_time": np.asarray(traj.sample_ts)},
-        attrs=attrs,
-    )
+    return xr.Dataset(data, coords=coords, attrs=attrs)
 
 
 # What a run directory holds (`write_run`, `_figures.plot_run`; `.partial` is the temporary
 # name of earlier versions): a directory holding anything else is not replaced.
-RUN_FILES = ("config.toml", "metrics.json", "trajectory.nc", "*.png", "*.partial")
+RUN_FILES = (
+    "config.toml",
+    "metrics.json",
+    "trajectory.nc",
+    "*.png",
+    "*.pdf",
+    "*.svg",
+    "*.partial",
+)
 
 
 def replace_problem(out_dir: Path) -> str | None:
@@ -219,9 +319,11 @@ def replace_problem(out_dir: Path) -> str | None:
     return f"holds {entry}, which is not part of a run directory; use another --out or remove it"
 
 
-def write_files(run: RunResult, out_dir: Path, *, figures: bool = True) -> None:
-    """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures into the existing
-    directory `out_dir`."""
+def write_files(
+    run: RunResult, out_dir: Path, *, figures: bool = True, figure_format: str = "png"
+) -> None:
+    """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures (as
+    `figure_format`: png, pdf or svg) into the existing directory `out_dir`."""
     out_dir = Path(out_dir)
     (out_dir / "config.toml").write_text(tomli_w.dumps(run.config.raw))
     (out_dir / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
@@ -230,12 +332,14 @@ def write_files(run: RunResult, out_dir: Path, *, figures: bool = True) -> None:
     if figures:
         from ._figures import plot_run
 
-        plot_run(dataset, run.metrics, out_dir)
+        plot_run(dataset, run.metrics, out_dir, figure_format)
 
 
-def write_run(run: RunResult, out_dir: Path, *, figures: bool = True) -> Path:
+def write_run(
+    run: RunResult, out_dir: Path, *, figures: bool = True, figure_format: str = "png"
+) -> Path:
     """Write the run directory `out_dir`: `config.toml`, `metrics.json`, `trajectory.nc` and
-    the figures.
+    the figures (as `figure_format`: png, pdf or svg).
 
     The directory is written whole or not at all: its files go into a fresh directory beside
     it, which then replaces it in one rename (`_atomic.atomic_directory`), so `out_dir` holds
@@ -245,5 +349,5 @@ def write_run(run: RunResult, out_dir: Path, *, figures: bool = True) -> Path:
     if problem is not None:
         raise ValueError(f"{out_dir}: {problem}")
     with atomic_directory(out_dir) as tmp:
-        write_files(run, tmp, figures=figures)
+        write_files(run, tmp, figures=figures, figure_format=figure_format)
     return Path(out_dir)

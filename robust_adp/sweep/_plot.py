@@ -8,7 +8,7 @@ import numpy as np
 import xarray as xr
 
 from .._atomic import atomic_files
-from .._figures import save, subplots
+from .._figures import FIGURE_FORMATS, save, subplots
 from ._chunks import _bases
 from ._spec import SpecError
 from ._sweep import SCALAR_METRICS
@@ -37,16 +37,21 @@ def read_results(results: Path) -> xr.Dataset:
     return dataset
 
 
-def plot_sweep(results: Path, out_dir: Path) -> list[Path]:
-    """Write one figure per metric and kind of axis; returns the paths. The figures replace
-    their earlier versions together, once all are drawn (`_atomic.atomic_files`)."""
+def plot_sweep(results: Path, out_dir: Path, *, figure_format: str = "png") -> list[Path]:
+    """Write one figure per metric and kind of axis, as `figure_format` (png, pdf or svg);
+    returns the paths. The figures replace their earlier versions together, once all are
+    drawn (`_atomic.atomic_files`)."""
+    if figure_format not in FIGURE_FORMATS:
+        raise ValueError(
+            f"figure_format: one of {', '.join(FIGURE_FORMATS)}, got {figure_format!r}"
+        )
     dataset = read_results(results)
     out_dir = Path(out_dir)
     created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
         with atomic_files() as stage:
-            return _plot(dataset, out_dir, stage)
+            return _plot(dataset, out_dir, stage, figure_format)
     except BaseException:
         if created:
             with contextlib.suppress(OSError):
@@ -54,7 +59,7 @@ def plot_sweep(results: Path, out_dir: Path) -> list[Path]:
         raise
 
 
-def _plot(dataset: xr.Dataset, out_dir: Path, stage) -> list[Path]:
+def _plot(dataset: xr.Dataset, out_dir: Path, stage, suffix: str) -> list[Path]:
     grid = json.loads(dataset.attrs.get("grid_axes", "[]"))
     random = json.loads(dataset.attrs.get("random_axes", "[]"))
     keys = [k for k in SCALAR_METRICS if k in dataset]
@@ -98,7 +103,7 @@ def _plot(dataset: xr.Dataset, out_dir: Path, stage) -> list[Path]:
                 f"{key} against {axis}"
                 + (f" ({failed} failed variants left out)" if failed else "")
             )
-            written.append(save_staged(fig, out_dir / f"curve_{key}_{axis}.png"))
+            written.append(save_staged(fig, out_dir / f"curve_{key}_{axis}.{suffix}"))
         if len(grid) >= 2:
             first, second = grid[:2]
             for base in bases:
@@ -119,7 +124,7 @@ def _plot(dataset: xr.Dataset, out_dir: Path, stage) -> list[Path]:
                 ax.set_xlabel(first)
                 ax.set_ylabel(second)
                 ax.set_title(f"{key} ({base}; blank: failed)")
-                written.append(save_staged(fig, out_dir / f"heatmap_{key}_{base}.png"))
+                written.append(save_staged(fig, out_dir / f"heatmap_{key}_{base}.{suffix}"))
         if random:
             fig, ax = subplots(figsize=(6, 3.6))
             for base in bases:
@@ -131,5 +136,5 @@ def _plot(dataset: xr.Dataset, out_dir: Path, stage) -> list[Path]:
             ax.set_ylabel("variants")
             ax.legend(fontsize=8)
             ax.set_title(f"Monte Carlo: {key}")
-            written.append(save_staged(fig, out_dir / f"histogram_{key}.png"))
+            written.append(save_staged(fig, out_dir / f"histogram_{key}.{suffix}"))
     return written

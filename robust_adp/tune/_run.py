@@ -62,6 +62,8 @@ def _csv_line(row: list) -> str:
 
 
 def _plot(history: list[Iteration], names: list[str], out: Path, stage) -> None:
+    from matplotlib.ticker import MaxNLocator
+
     from .._figures import save, subplots
 
     its = [h.iteration for h in history]
@@ -69,14 +71,16 @@ def _plot(history: list[Iteration], names: list[str], out: Path, stage) -> None:
     ax.semilogy(its, [h.loss for h in history], "o-", ms=3)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
     save(fig, stage(out / "loss.png"))
     fig, axes = subplots(len(names), 1, figsize=(6, 2 + 1.6 * len(names)), squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
         ax.plot(its, [h.values[name] for h in history], "o-", ms=3)
+        ax.set_xlabel("iteration")
         ax.set_ylabel(name, fontsize=8)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel("iteration")
     save(fig, stage(out / "parameters.png"))
 
 
