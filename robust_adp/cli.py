@@ -50,6 +50,14 @@ def _setup_jax() -> Path | None:
     return Path(cache) / "exported"
 
 
+_figure_format_option = click.option(
+    "--figure-format",
+    type=click.Choice(["png", "pdf", "svg"]),
+    default="png",
+    show_default=True,
+    help="File format of the figures.",
+)
+
 _progress_option = click.option(
     "--progress",
     is_flag=True,
@@ -175,17 +183,18 @@ def main() -> None:
     default=None,
     help="Run directory (default runs/<config name>).",
 )
-@click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
+@click.option("--no-figures", is_flag=True, help="Skip the figures.")
+@_figure_format_option
 @click.option("--quiet", is_flag=True, help="No messages but the result line.")
 @_progress_option
-def run(config, overrides, out_dir, no_figures, quiet, progress):
+def run(config, overrides, out_dir, no_figures, figure_format, quiet, progress):
     """Simulate one study CONFIG and write its run directory (whole, or not at all)."""
     out = Path(out_dir) if out_dir else Path("runs") / Path(config).stem
     with _writing(out, f"{out} unchanged", inside=False):
-        _simulate_and_write(config, overrides, out, no_figures, quiet, progress)
+        _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format)
 
 
-def _simulate_and_write(config, overrides, out, no_figures, quiet, progress):
+def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format):
     export_cache = _setup_jax()  # float64 before the config's arrays are built
     from ._run import replace_problem, run_config, write_run
     from .config import ConfigError, load_config
@@ -198,7 +207,7 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress):
     if not quiet:
         click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
     result = run_config(study, progress=progress, export_cache=export_cache)
-    write_run(result, out, figures=not no_figures)
+    write_run(result, out, figures=not no_figures, figure_format=figure_format)
     m = result.metrics
     line = f"status {m['status']}  RMSE {m['rmse']:.5g}  E_T {m['energy']:.5g}"
     if "critic_weight_error" in m:
@@ -446,7 +455,8 @@ def merge(sources, out_dir):
     default=None,
     help="Where to write the figures (default: next to the results).",
 )
-def plot(result, out_dir):
+@_figure_format_option
+def plot(result, out_dir, figure_format):
     """Plot a sweep's results.nc (sensitivity curves, heatmaps, histograms)."""
     path = Path(result)
     if path.is_dir():
@@ -459,7 +469,7 @@ def plot(result, out_dir):
         from .sweep._plot import plot_sweep
 
         try:
-            written = plot_sweep(path, out)
+            written = plot_sweep(path, out, figure_format=figure_format)
         except SpecError as error:
             _fail(str(error))
     for figure in written:
