@@ -9,7 +9,7 @@ from jax.tree_util import tree_leaves
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._closed_loop import ClosedLoop, ClosedLoopState
 from ._custom_types import Array, ScalarLike
-from ._simulate import Trajectory, simulate
+from ._simulate import AbstractWrappedController, Trajectory, simulate
 
 
 def _lanes_finite(tree) -> Array:
@@ -45,7 +45,7 @@ def _finite_lanes_max_rms_norm(error) -> Array:
     return jnp.max(jnp.where(jnp.isfinite(lanes), lanes, 0.0))
 
 
-class LockstepController(dfx.AbstractAdaptiveStepSizeController):
+class LockstepController(AbstractWrappedController):
     """A PID controller for a batch that shares its steps: a step is accepted only if every
     live variant's own error norm is within tolerance.
 
@@ -64,21 +64,6 @@ class LockstepController(dfx.AbstractAdaptiveStepSizeController):
 
     controller: dfx.PIDController
     dead_dt: float = eqx.field(static=True)
-
-    @property
-    def rtol(self):
-        return self.controller.rtol
-
-    @property
-    def atol(self):
-        return self.controller.atol
-
-    @property
-    def norm(self):
-        return self.controller.norm
-
-    def wrap(self, direction):
-        return eqx.tree_at(lambda c: c.controller, self, self.controller.wrap(direction))
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         guess = eqx.tree_at(lambda c: c.norm, self.controller, _finite_lanes_max_rms_norm)

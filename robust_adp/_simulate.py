@@ -131,7 +131,31 @@ def _all_finite(tree) -> Array:
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
 
 
-class DivergenceStop(dfx.AbstractAdaptiveStepSizeController):
+class AbstractWrappedController(dfx.AbstractAdaptiveStepSizeController):
+    """An adaptive controller that wraps another (a `dfx.PIDController`): its tolerances,
+    norm and direction are the wrapped one's; subclasses adjust its step decisions, stopping
+    what is not finite below `dead_dt`."""
+
+    controller: eqx.AbstractVar[dfx.AbstractAdaptiveStepSizeController]
+    dead_dt: eqx.AbstractVar[float]
+
+    @property
+    def rtol(self):
+        return self.controller.rtol
+
+    @property
+    def atol(self):
+        return self.controller.atol
+
+    @property
+    def norm(self):
+        return self.controller.norm
+
+    def wrap(self, direction):
+        return eqx.tree_at(lambda c: c.controller, self, self.controller.wrap(direction))
+
+
+class DivergenceStop(AbstractWrappedController):
     """An adaptive controller that ends the solve, as `dt_min_reached`, once a trial step is
     not finite even at a step of `dead_dt` or less.
 
@@ -149,21 +173,6 @@ class DivergenceStop(dfx.AbstractAdaptiveStepSizeController):
 
     controller: dfx.AbstractAdaptiveStepSizeController
     dead_dt: float = eqx.field(static=True)
-
-    @property
-    def rtol(self):
-        return self.controller.rtol
-
-    @property
-    def atol(self):
-        return self.controller.atol
-
-    @property
-    def norm(self):
-        return self.controller.norm
-
-    def wrap(self, direction):
-        return eqx.tree_at(lambda c: c.controller, self, self.controller.wrap(direction))
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         return self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
@@ -187,7 +196,7 @@ def _clipped_at_jumps(
     divergence (`DivergenceStop`, at a step of `1e-12 * span`)."""
     if not isinstance(controller, dfx.AbstractAdaptiveStepSizeController):
         return controller
-    if not hasattr(controller, "dead_dt"):  # a lockstep controller stops its own variants
+    if not isinstance(controller, AbstractWrappedController):  # e.g. lockstep's own rule
         controller = DivergenceStop(controller, dead_dt=1e-12 * span)
     # Where the steps stop is not differentiated: with a derivative, every step time depends
     # on the jump times, and the zero cotangent of a rejected trial step pulls `dt * f` back

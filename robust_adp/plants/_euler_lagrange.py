@@ -6,11 +6,8 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
+from .._user_functions import as_arrays, output_shape
 from ._base import AbstractEulerLagrangePlant, mechanical_observables
-
-
-def _as_arrays(parameters) -> dict[str, Array]:
-    return {name: jnp.asarray(value) for name, value in dict(parameters or {}).items()}
 
 
 def _as_names(value):
@@ -46,7 +43,7 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
 
     dimension: int = eqx.field(static=True)
     M: Callable = eqx.field(static=True)
-    parameters: dict[str, Array] = eqx.field(converter=_as_arrays, default_factory=dict)
+    parameters: dict[str, Array] = eqx.field(converter=as_arrays, default_factory=dict)
     C: Callable | None = eqx.field(static=True, default=None)
     G: Callable | None = eqx.field(static=True, default=None)
     F: Callable | None = eqx.field(static=True, default=None)
@@ -73,14 +70,7 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
         for name, (shape, call) in expected.items():
             if getattr(self, name) is None:
                 continue
-            try:
-                got = jax.eval_shape(call, q).shape
-            except Exception as error:
-                text = str(error).strip().splitlines()
-                raise ValueError(
-                    f"{name}: failed on q of shape ({n},): {type(error).__name__}"
-                    + (f": {text[0]}" if text else "")
-                ) from None
+            got = output_shape(name, call, q, f"q of shape ({n},)")
             if got != shape:
                 raise ValueError(f"{name}: must return shape {shape}, got {got}")
         for name, names in (("labels", self.labels), ("units", self.units)):

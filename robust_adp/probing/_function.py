@@ -1,16 +1,12 @@
 from collections.abc import Callable
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
+from .._user_functions import SCALAR_TIME, as_arrays, output_shape
 from ._base import AbstractProbingSignal
-
-
-def _as_arrays(parameters) -> dict[str, Array]:
-    return {name: jnp.asarray(value) for name, value in dict(parameters or {}).items()}
 
 
 class FunctionProbing(AbstractProbingSignal):
@@ -29,21 +25,14 @@ class FunctionProbing(AbstractProbingSignal):
 
     function: Callable = eqx.field(static=True)
     t_off: Float[Array, ""] = eqx.field(converter=jnp.asarray)
-    parameters: dict[str, Array] = eqx.field(converter=_as_arrays, default_factory=dict)
+    parameters: dict[str, Array] = eqx.field(converter=as_arrays, default_factory=dict)
 
     def __check_init__(self):
         if not callable(self.function):
             raise ValueError(f"function: must be a function, got {self.function!r}")
         _checks.shape("t_off", self.t_off, ())
         _checks.non_negative("t_off", self.t_off)
-        try:
-            shape = jax.eval_shape(self._signal, jax.ShapeDtypeStruct((), jnp.float64)).shape
-        except Exception as error:
-            text = str(error).strip().splitlines()
-            raise ValueError(
-                f"function: failed on a scalar t: {type(error).__name__}"
-                + (f": {text[0]}" if text else "")
-            ) from None
+        shape = output_shape("function", self._signal, SCALAR_TIME, "a scalar t")
         if len(shape) != 1:
             raise ValueError(f"function: must return a vector (m,), got shape {shape}")
 

@@ -6,11 +6,8 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
+from .._user_functions import SCALAR_TIME, as_arrays, output_shape
 from ._base import AbstractReference, ReferenceSignals, reference_position
-
-
-def _as_arrays(parameters) -> dict[str, Array]:
-    return {name: jnp.asarray(value) for name, value in dict(parameters or {}).items()}
 
 
 class FunctionReference(AbstractReference):
@@ -31,20 +28,13 @@ class FunctionReference(AbstractReference):
     """
 
     function: Callable = eqx.field(static=True)
-    parameters: dict[str, Array] = eqx.field(converter=_as_arrays, default_factory=dict)
+    parameters: dict[str, Array] = eqx.field(converter=as_arrays, default_factory=dict)
     t0: float = eqx.field(static=True, default=0.0)
 
     def __check_init__(self):
         if not callable(self.function):
             raise ValueError(f"function: must be a function, got {self.function!r}")
-        try:
-            shape = jax.eval_shape(self._position, jax.ShapeDtypeStruct((), jnp.float64)).shape
-        except Exception as error:
-            text = str(error).strip().splitlines()
-            raise ValueError(
-                f"function: failed on a scalar t: {type(error).__name__}"
-                + (f": {text[0]}" if text else "")
-            ) from None
+        shape = output_shape("function", self._position, SCALAR_TIME, "a scalar t")
         if len(shape) != 1:
             raise ValueError(f"function: must return a vector (n,), got shape {shape}")
 
