@@ -231,17 +231,20 @@ def test_the_arm_tracks(arm_run):
 
 
 def test_the_arm_sweep_spec_runs(tmp_path):
-    """The sweep spec, cut to two values of its axis and 0.5 s."""
+    """The sweep spec, cut to four values of its axis and 0.5 s. (Two variants would cost more:
+    on two devices a device's single variant runs on its own steps, whose compile is longer.)"""
     spec = tomllib.loads((EXAMPLES / "three_link_arm_sweep.toml").read_text())
     (axis,) = spec["axis"]
     assert axis["path"] == "controller.ks0"
     spec["base"] = str(EXAMPLES / spec["base"])
-    spec["axis"] = [{"path": axis["path"], "name": axis["name"], "values": [50.0, 200.0]}]
+    spec["axis"] = [
+        {"path": axis["path"], "name": axis["name"], "values": [50.0, 100.0, 200.0, 300.0]}
+    ]
     short = tmp_path / "sweep.toml"
     short.write_text(tomli_w.dumps(spec))
     result = invoke(["sweep", short, "--out", tmp_path / "out", "--set", f"sim.t1={T1}"])
     succeeded(result)
-    assert "2 variants: ok 2" in result.stdout
+    assert "4 variants: ok 4" in result.stdout
 
 
 @pytest.mark.slow
