@@ -99,14 +99,16 @@ def compare(
     *,
     overrides=(),
     figures: bool = True,
+    figure_format: str = "png",
     progress: bool = False,
     export_cache: Path | None = None,
     echo=print,
     quiet: bool = False,
 ) -> list[dict]:
     """Run every config (each with `overrides`), write a run directory per config into
-    `out_dir`, named by `labels`, with `table.txt` and `table.json`, and echo the table.
-    Returns one row per config: its metrics under the keys of `metrics.json`.
+    `out_dir`, named by `labels` (figures in `figure_format`), with `table.txt` and
+    `table.json`, and echo the table. Returns one row per config: its metrics under the keys
+    of `metrics.json`.
 
     Every config is loaded before the first run (a bad one is a `ConfigError` before
     anything is simulated), and `out_dir` is written whole or not at all, as
@@ -124,7 +126,7 @@ def compare(
             say(f"[compare] {label}: {config} ({study.sim.t1 - study.sim.t0:g} s simulated)")
             run = run_config(study, progress=progress, export_cache=export_cache)
             (tmp / label).mkdir()
-            write_files(run, tmp / label, figures=figures)
+            write_files(run, tmp / label, figures=figures, figure_format=figure_format)
             say(
                 f"[compare] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
                 f"status {run.metrics['status']}"

@@ -298,9 +298,10 @@ def reproduce(config_dir, out_dir, quiet, progress):
     help="Output directory: a run directory per config and the table.",
 )
 @click.option("--no-figures", is_flag=True, help="Skip the figures.")
+@_figure_format_option
 @click.option("--quiet", is_flag=True, help="No per-config messages, only the table.")
 @_progress_option
-def compare(configs, overrides, out_dir, no_figures, quiet, progress):
+def compare(configs, overrides, out_dir, no_figures, figure_format, quiet, progress):
     """Run each of CONFIGS and print their metrics side by side (status, RMSE, E_T, weight
     errors where defined); exit status 1 if a run did not succeed."""
     from .config import ConfigError
@@ -318,6 +319,7 @@ def compare(configs, overrides, out_dir, no_figures, quiet, progress):
                 out,
                 overrides=overrides,
                 figures=not no_figures,
+                figure_format=figure_format,
                 progress=progress,
                 export_cache=export_cache,
                 echo=click.echo,
