@@ -133,3 +133,15 @@ def test_function_probing_is_its_function_until_the_switch_off():
     np.testing.assert_array_equal(signal.jump_times(), [2.0])
     with pytest.raises(ValueError, match="t_off: must be non-negative"):
         probing.FunctionProbing(_user_plants.squared_sine_probing, -1.0, {"a": 3.0})
+
+
+def test_an_integer_switch_off_time_is_a_floating_jump_time():
+    """diffrax refuses integer jump times: a `t_off` given as 4 is kept as 4.0."""
+    from robust_adp import probing
+
+    for signal in (
+        probing.FunctionProbing(_user_plants.squared_sine_probing, 4, {"a": 1.0}),
+        probing.SumOfSinusoidsProbing([[1.0]], [[2.0]], 4),
+        probing.ThesisArmProbing(t_off=4),
+    ):
+        assert jnp.issubdtype(signal.jump_times().dtype, jnp.floating), type(signal).__name__

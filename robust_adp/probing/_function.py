@@ -24,7 +24,8 @@ class FunctionProbing(AbstractProbingSignal):
     """
 
     function: Callable = eqx.field(static=True)
-    t_off: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    # A float whatever is given: diffrax refuses integer jump times.
+    t_off: Float[Array, ""] = eqx.field(converter=lambda t: jnp.asarray(t, float))
     parameters: dict[str, Array] = eqx.field(converter=as_arrays, default_factory=dict)
 
     def __check_init__(self):

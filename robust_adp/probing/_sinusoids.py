@@ -49,7 +49,7 @@ class SumOfSinusoidsProbing(AbstractProbingSignal):
 
     amplitude: Float[Array, "m k"] = eqx.field(converter=_real)
     frequency: Float[Array, "m k f"] = eqx.field(converter=_real)
-    t_off: Float[Array, ""] = eqx.field(converter=jnp.asarray)
+    t_off: Float[Array, ""] = eqx.field(converter=_real)
     phase: Float[Array, "m k f"] = eqx.field(converter=_real)
     power: Int[Array, "m k f"] = eqx.field(converter=_powers)
 

@@ -17,7 +17,7 @@ class ThesisArmProbing(AbstractProbingSignal):
     """
 
     amplitude: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=75.0)
-    t_off: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=25.0)
+    t_off: Float[Array, ""] = eqx.field(converter=lambda t: jnp.asarray(t, float), default=25.0)
 
     def __check_init__(self):
         for name in ("amplitude", "t_off"):
