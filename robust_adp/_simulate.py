@@ -161,7 +161,7 @@ class DivergenceStop(AbstractWrappedController):
 
     Above `dead_dt` a non-finite trial is rejected and shrunk as usual, so a loop that only
     needs small steps gets them; below it the solution has left every representable value
-    (an overflowing update law, say), and without this stop the solve would reject trial
+    (an overflowing update law, say), and the solve ends there instead of rejecting trial
     after trial until `max_steps`. The stop depends on the loop's own trials only, the same
     rule a lockstep batch applies to each of its variants (`LockstepController`).
 
