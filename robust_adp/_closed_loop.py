@@ -1,9 +1,11 @@
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._components_fit import check_components
 from ._custom_types import Array, PyTree, ScalarLike
+from ._linalg import inv_small
 from .controllers import AbstractRobustController, ControllerInputs, NoRobustControl
 from .disturbances import AbstractDisturbance, ZeroDisturbance
 from .error_systems import AbstractErrorSystem
@@ -45,7 +47,10 @@ class ClosedLoop(AbstractClosedLoop):
     model `X' = A(X) + B(X) u + G_d(X) Delta`; the learner gives `u_r`; the observer adds its
     compensation `d(X) Delta_hat`, so `u = u_r + d(X) Delta_hat`; the plant receives
     `tau = robust + feedforward + input_map u + n(t)`. For the arm that is `tau = eps - u + n`
-    (3.29); for the vessel `tau = tau_ff + u` (4.11), (4.17).
+    (3.29); for the vessel `tau = tau_ff + u` (4.11), (4.17). The observer is told every input
+    the plant receives besides the feed-forward, in the learner's frame
+    (`u + input_map^+ (robust + n)`), so what it estimates is the uncertainty alone and it
+    neither cancels the probing nor undoes a robust term beside it.
 
     **Arguments:**
 
@@ -129,8 +134,10 @@ class ClosedLoop(AbstractClosedLoop):
         learned = self.learner(errors, state.learner)
         estimate = self.observer.estimate(errors, state.observer)
         control = learned.control + self.observer.compensation(errors, estimate)
-        d_observer = self.observer.vector_field(errors, control, state.observer)
-        plant_input = robust + errors.feedforward + errors.input_map @ control + self.probing(t)
+        probing = self.probing(t)
+        plant_input = robust + errors.feedforward + errors.input_map @ control + probing
+        applied = control + _left_inverse(errors.input_map) @ (robust + probing)
+        d_observer = self.observer.vector_field(errors, applied, state.observer)
         disturbance = self.disturbance(t, state.plant)
         derivative = ClosedLoopState(
             plant=self.plant.vector_field(state.plant, plant_input, disturbance),
@@ -150,18 +157,40 @@ class ClosedLoop(AbstractClosedLoop):
             bellman_error=learned.bellman_error,
             state=errors.state,
         )
-        return derivative, signals
+        return derivative, signals, errors, applied
 
     def vector_field(self, t: ScalarLike, state: ClosedLoopState, args=None) -> ClosedLoopState:
         """The closed-loop right-hand side, in diffrax's `(t, y, args)` convention."""
         return self._evaluate(t, state)[0]
 
+    def observed_uncertainty(self, t: ScalarLike, state: ClosedLoopState) -> Array:
+        """The `Delta` the observer's model leaves unexplained along the true motion:
+        `G_d^+ (X' - F(X) - G_u(X) u)`, with `X'` the exact rate of the error coordinates
+        (a JVP of the error system along the plant's and reference's vector fields) and `u`
+        every input the plant receives in the learner's frame. It is the disturbance for the
+        vessel and the lumped `f + d` (3.6) for a sliding variable when the model is the plant,
+        and includes any mismatch between model and plant when it is not (2.35)."""
+        derivative, _, errors, applied = self._evaluate(t, state)
+
+        def coordinates(plant_state, reference_state):
+            return self.error_system(self.model, plant_state, self.reference, reference_state).state
+
+        _, rate = jax.jvp(
+            coordinates, (state.plant, state.reference), (derivative.plant, derivative.reference)
+        )
+        unexplained = rate - errors.drift - errors.input_matrix @ applied
+        return _left_inverse(errors.disturbance_matrix) @ unexplained
+
     def samples(self, t: ScalarLike, state: ClosedLoopState) -> Samples:
         signals = self._evaluate(t, state)[1]
+        if isinstance(self.observer, NoObserver):
+            estimation_error = jnp.zeros_like(signals.disturbance_estimate)
+        else:
+            estimation_error = self.observed_uncertainty(t, state) - signals.disturbance_estimate
         return Samples(
             tracking_error=signals.tracking_error,
             plant_input=signals.plant_input,
-            estimation_error=signals.disturbance - signals.disturbance_estimate,
+            estimation_error=estimation_error,
         )
 
     def signals(self, t: ScalarLike, state: ClosedLoopState) -> Signals:
@@ -184,3 +213,8 @@ class ClosedLoop(AbstractClosedLoop):
 
     def jump_times(self) -> Array:
         return self.probing.jump_times()
+
+
+def _left_inverse(matrix: Array) -> Array:
+    """`(A^T A)^-1 A^T` of a full-column-rank `A`."""
+    return inv_small(matrix.T @ matrix) @ matrix.T

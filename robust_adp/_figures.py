@@ -238,7 +238,16 @@ def _rmse_curve(dataset, metrics: dict) -> Figure:
 
 
 # The figure of the estimates of each signal (named after what the thesis's figures show).
-_ESTIMATE_FIGURES = {"signals.lumped_uncertainty": "estimate", "signals.disturbance": "disturbance"}
+_LUMPED = "signals.lumped_uncertainty"
+_ESTIMATE_FIGURES = {_LUMPED: "estimate", "signals.disturbance": "disturbance"}
+
+
+def _same(dataset, first: str, second: str) -> bool:
+    return (
+        first in dataset
+        and second in dataset
+        and np.array_equal(dataset[first].values, dataset[second].values)
+    )
 
 
 def run_figures(dataset, metrics: dict) -> dict[str, Figure]:
@@ -249,7 +258,8 @@ def run_figures(dataset, metrics: dict) -> dict[str, Figure]:
     - `errors`: the tracking error; `input`: the plant input;
     - `estimate`: the estimates of the lumped uncertainty (`estimate_of`; none without a
       robust term that estimates it), against it;
-    - `disturbance`: the disturbance and its estimates (where it is not zero or estimated);
+    - `disturbance`: the disturbance and its estimates (where it is not zero, and not the
+      lumped uncertainty already drawn with its estimates);
     - one figure per vector of the learning state (`critic_weights`, `actor_weights`), with
       the ideal weights of `metrics` dashed;
     - `rmse_vs_length`: the RMSE of the first T seconds against T.
@@ -293,6 +303,8 @@ def run_figures(dataset, metrics: dict) -> dict[str, Figure]:
             continue
         if not estimates and not np.any(dataset[target].values):
             continue
+        if not estimates and "estimate" in figures and _same(dataset, target, _LUMPED):
+            continue  # the lumped uncertainty is the disturbance, already drawn
         series = [(target, f"true {_long_name(dataset, target)}", {"color": "k"})]
         series += [
             (name, _long_name(dataset, name), {"color": f"C{k + 1}", "ls": "--"})

@@ -57,9 +57,11 @@ class NonlinearDisturbanceObserver(AbstractObserver):
 
     `Delta_hat = y + P(X)`, `y' = -dP/dX (G_u u + G_d y + G_d P(X) + F(X))`; with
     `H = dP/dX G_d` positive definite the error `Delta - Delta_hat` decays at least like
-    `exp(-lambda_min(H) t)` for constant `Delta` (Theorem 2.2). The compensation is
-    `d(X) Delta_hat` with `d = -G_u^+ G_d` (Theorem 4.1; `-I` when `G_u = G_d`), `G_u^+` the
-    left pseudo-inverse of a full-column-rank `G_u`.
+    `exp(-lambda_min(H) t)` for constant `Delta` (Theorem 2.2). `u` is every input the plant
+    receives besides the feed-forward (`ClosedLoop`), so `Delta` is the error system's
+    uncertainty: the disturbance for the vessel, `f + d` (3.6) for a sliding variable. The
+    compensation is `d(X) Delta_hat` with `d = -G_u^+ G_d` (Theorem 4.1; `-I` when
+    `G_u = G_d`), `G_u^+` the left pseudo-inverse of a full-column-rank `G_u`.
 
     The thesis prints `d/dt Delta_hat = y + P` and a transpose on `dP/dX`; both are typos (the
     proof (2.38)-(2.39) needs `Delta_hat = y + P` and `dP/dX` as an `l x n` Jacobian).
@@ -80,7 +82,7 @@ class NonlinearDisturbanceObserver(AbstractObserver):
         delta = plant["disturbance"]
         estimate = delta.derived("NDO estimate Delta_hat", "{}_hat")
         return {
-            "estimate": estimate._replace(estimates="disturbance"),
+            "estimate": estimate._replace(estimates="lumped_uncertainty"),
             "state.y": delta.derived("observer variable y = Delta_hat - P(X)", "y_{}"),
         }
 
