@@ -230,6 +230,8 @@ def test_the_arm_tracks(arm_run):
     assert np.sqrt(np.mean(np.sum(error**2, axis=1))) < 0.02
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_the_arm_sweep_spec_runs(tmp_path):
     """The sweep spec, cut to four values of its axis and 0.5 s. (Two variants would cost more:
     on two devices a device's single variant runs on its own steps, whose compile is longer.)"""
@@ -275,6 +277,8 @@ def test_the_arm_tune_spec_runs(tmp_path):
 # The notebook.
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_the_notebook_executes(monkeypatch):
     """examples/regulator.ipynb builds the regulator in Python, runs it, sweeps kc and plots;
     at a 0.5 s horizon (ROBUST_ADP_EXAMPLE_T1), in a fresh kernel."""

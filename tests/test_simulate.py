@@ -20,9 +20,10 @@ TIGHT = _arm.solver(solver="tsit5", rtol=1e-10, atol=1e-10)
     [
         ("arm_rise", {"controller": "rise"}),
         ("arm_tv_rise", {"controller": "tv_rise"}),
-        (
+        pytest.param(
             "arm_tv_rise_printed",
             {"controller": "tv_rise", "a1_22": 10.6, "actor_factor": 0.5, "alpha_argument": "s"},
+            marks=[pytest.mark.slow, pytest.mark.ci],
         ),
     ],
 )
@@ -220,6 +221,8 @@ def test_running_out_of_events_before_t1_is_reported():
     assert traj.result == dfx.RESULTS.max_steps_reached
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_covariance_reset_under_vmap_matches_single_runs():
     settings = _arm.solver(rtol=1e-8, atol=1e-8)
     loops = [_reset_loop(p) for p in (0.5, 2.0)]
@@ -242,6 +245,8 @@ def test_metric_grid_is_exact_and_includes_both_ends():
     assert traj.result == dfx.RESULTS.successful
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_unrolled_tsit5_takes_the_same_steps_as_diffrax_tsit5():
     """`tsit5_unrolled` is diffrax's Tsit5 with its stages written out (for speed under
     vmap); same tableau, error estimate and interpolation. One step agrees to rounding; over a

@@ -76,6 +76,8 @@ def regulator_loop():
 REGULATOR_SIM = SimulationSettings(t1=10.0, rtol=1e-10, atol=1e-10, output_dt=10.0)
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("gradient", ["forward", "reverse"])
 def test_tune_recovers_the_lqr_gain_through_an_inverted_matrix_gain(regulator_loop, gradient):
     # a = b = q = r = 1: P = 1 + sqrt(2) solves 2aP - P^2 b^2 / r + q = 0 and K* = b P / r;
@@ -103,6 +105,8 @@ def test_tune_recovers_the_lqr_gain_through_an_inverted_matrix_gain(regulator_lo
     assert float(regulator_loop.learner.R[0, 0]) == 1.0
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize(("aggregate", "expected"), [("mean", 2.5), ("max", 4.0)])
 def test_scenarios_are_variants_of_the_loop_aggregated_by_mean_or_worst_case(
     regulator_loop, aggregate, expected
@@ -815,6 +819,8 @@ values = [0.3, 0.5]
 """
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_cli_tune_writes_the_run_directory(tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(

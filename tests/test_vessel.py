@@ -339,6 +339,8 @@ def test_observer_gain_matrix_of_the_thesis_and_of_a_second_design():
 # rtol |y| per step, so at rtol = 1e-10 the estimate carries an integration floor of about
 # 1e-4 (measured 6e-5), far above roundoff. The design with 50 A M has |P| ~ 1e3 and a floor
 # of about 1e-6 (measured 4e-7).
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize(
     "scale, matrix, floor",
     [(390.0, np.diag([5.0, 3.0, 2.0]) @ M, 5e-4), (SECOND_SCALE, SECOND_A @ M, 1e-5)],
@@ -453,6 +455,8 @@ def test_agrees_with_independent_scipy_implementation(name, ndo):
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.parametrize("name", [NO_NDO, NDO])
 def test_shipped_tolerances_are_converged(name):
     """Tightening rtol/atol tenfold changes the final critic weights by < 1e-3 and the RMSE
