@@ -126,6 +126,8 @@ def test_scenarios_are_variants_of_the_loop_aggregated_by_mean_or_worst_case(
     assert result.history[0].gradient == {"learner.R.0.0": 0.0}
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_a_normalised_metric_objective_starts_at_the_sum_of_its_weights(regulator_loop):
     result = tune(
         regulator_loop,

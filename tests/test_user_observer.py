@@ -145,6 +145,8 @@ def test_the_observer_compensation_shrinks_the_tracking_error(name):
     with_ndo = radp.metrics.rmse(run(name).tracking_error[half])
     without = radp.metrics.rmse(run(name, observed=False).tracking_error[half])
     assert float(with_ndo) < 0.7 * float(without)
+    # Without an observer there is no estimate, and no estimation error either.
+    np.testing.assert_array_equal(run(name, observed=False).estimation_error, 0.0)
 
 
 def test_the_vessels_observed_uncertainty_is_its_disturbance():

@@ -472,6 +472,8 @@ def test_shipped_tolerances_are_converged(name):
     assert abs(float(a - b)) < 1e-3 * abs(float(b))
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_observer_reduces_the_tracking_error():
     """The thesis reports a 66 % RMSE reduction with the NDO (2.38 -> 0.81). Over the shipped
     run length (31.42 s) we measure 2.2824 -> 0.8140 (-64 %). The RMSE over the first 10 s
