@@ -58,19 +58,30 @@ _COMPILE_EVENTS = (
 
 
 class _CompileTimer:
-    """Sums JAX's reported tracing/lowering/compilation durations while active."""
+    """The time JAX spent tracing, lowering and compiling while active: the union of the
+    intervals of its reported durations (a trace nested in another, as a user function's
+    own `jit` inside the loop's, is reported inside its parent's interval)."""
 
     def __enter__(self):
-        self.seconds = 0.0
+        self._intervals = []
         jax.monitoring.register_event_duration_secs_listener(self._listen)
         return self
 
     def _listen(self, event, duration, **kwargs):
         if event in _COMPILE_EVENTS:
-            self.seconds += duration
+            end = time.perf_counter()
+            self._intervals.append((end - duration, end))
 
     def __exit__(self, *exc):
         jax.monitoring.unregister_event_duration_listener(self._listen)
+
+    @property
+    def seconds(self) -> float:
+        total, reached = 0.0, -float("inf")
+        for begin, end in sorted(self._intervals):
+            total += max(0.0, end - max(begin, reached))
+            reached = max(reached, end)
+        return total
 
 
 def _solve(loop, sim, progress):

@@ -1,7 +1,7 @@
 """Shared by the components built from a user's plain JAX functions: their parameters and the
 abstract evaluation that checks a function before it is traced into a solve."""
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +25,39 @@ def output_shape(name: str, function: Callable, argument, what: str) -> tuple[in
         raise ValueError(
             f"{name}: failed on {what}: {type(error).__name__}" + (f": {text[0]}" if text else "")
         ) from None
+
+
+class _ReadParameters(Mapping):
+    """A component's parameters, recording which of them a function reads."""
+
+    def __init__(self, parameters: dict[str, Array]):
+        self._parameters, self.read = parameters, set()
+
+    def __getitem__(self, name):
+        value = self._parameters[name]
+        self.read.add(name)
+        return value
+
+    def __iter__(self) -> Iterator[str]:
+        self.read.update(self._parameters)  # iterated over: taken as all read
+        return iter(self._parameters)
+
+    def __len__(self) -> int:
+        return len(self._parameters)
+
+
+def check_parameters_read(parameters: dict[str, Array], functions: str, evaluate) -> None:
+    """`evaluate(parameters)` runs the component's functions abstractly on a stand-in for
+    `parameters`; a parameter none of them reads is a `ValueError` (a misspelt name would
+    otherwise do nothing, silently)."""
+    read = _ReadParameters(parameters)
+    evaluate(read)
+    unread = [name for name in parameters if name not in read.read]
+    if unread:
+        raise ValueError(
+            f"parameters: {unread[0]!r} is read by none of {functions} "
+            f"(they read: {', '.join(sorted(read.read)) or 'none'})"
+        )
 
 
 SCALAR_TIME = jax.ShapeDtypeStruct((), jnp.float64)

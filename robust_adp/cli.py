@@ -235,9 +235,10 @@ def kinds(table):
             continue
         click.echo(f"[{name}]")
         for kind, keys in entries.items():
-            click.echo(f"  kind = {kind!r}")
+            if kind:
+                click.echo(f"  kind = {kind!r}")
             for key, text in keys.items():
-                click.echo(f"    {key}: {text}")
+                click.echo(f"{'    ' if kind else '  '}{key}: {text}")
 
 
 @main.command()

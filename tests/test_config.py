@@ -3,6 +3,7 @@
 Nothing here simulates.
 """
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -673,3 +674,8 @@ def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
     assert list(rise) == ["ks", "alpha", "beta", "subtract_initial", "sign_width"]
     assert rise["subtract_initial"] == "true or false (default True)"
     assert tables["learner"]["actor_critic"]["basis"].startswith("a table")
+    # The settings tables, under no kind: every field of SimulationSettings and MetricSettings.
+    from robust_adp.config import MetricSettings, SimulationSettings
+
+    assert set(tables["sim"][""]) == {f.name for f in dataclasses.fields(SimulationSettings)}
+    assert set(tables["metrics"][""]) == {f.name for f in dataclasses.fields(MetricSettings)}

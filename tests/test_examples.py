@@ -222,6 +222,9 @@ def test_the_arm_tracks(arm_run):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "ok"
     assert metrics["rmse"] < 0.45
+    # A plugin config is traced in the run: nested traces inside the solve's count once.
+    assert 0 < metrics["compile_time_s"] <= metrics["wall_time_s"]
+    assert metrics["simulate_time_s"] >= 0
     import xarray as xr
 
     with xr.open_dataset(out / "trajectory.nc", engine="h5netcdf") as data:

@@ -84,6 +84,9 @@ def test_a_run_of_a_user_system_writes_a_complete_run_directory(tmp_path):
     run = run_config(study)
     out = write_run(run, tmp_path / "regulator")
     assert run.metrics["status"] == "ok"
+    # Traced and compiled in this call: the nested traces inside the solve's count once.
+    assert 0 < run.metrics["compile_time_s"] <= run.metrics["wall_time_s"]
+    assert run.metrics["simulate_time_s"] >= 0
     names = {p.name for p in out.iterdir()}
     assert {"metrics.json", "trajectory.nc", "errors.png", "input.png"} <= names
     assert {"critic_weights.png", "actor_weights.png"} <= names

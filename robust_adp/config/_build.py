@@ -264,7 +264,8 @@ def _keys(cls: type) -> dict[str, str]:
 
 def kinds() -> dict[str, dict[str, dict[str, str]]]:
     """The kinds a config can name at each table, with their keys, read from the constructors:
-    table path (`controller`, `learner.basis`, ...) -> kind -> key -> what it takes."""
+    table path (`controller`, `learner.basis`, ...) -> kind -> key -> what it takes; the
+    settings tables `sim` and `metrics` have one entry, under the kind `""`."""
     out: dict[str, dict[str, dict[str, str]]] = {}
 
     def visit(path: str, registry: dict[str, type]) -> None:
@@ -281,6 +282,9 @@ def kinds() -> dict[str, dict[str, dict[str, str]]]:
         registry = _registry(parameter.annotation)
         if registry is not None:
             visit(name, registry)
+    # The settings tables have no kind: their keys under the empty kind.
+    out["sim"] = {"": _keys(SimulationSettings)}
+    out["metrics"] = {"": _keys(MetricSettings)}
     return out
 
 

@@ -165,6 +165,8 @@ class ActorCritic(AbstractLearner):
             _checks.symmetric_positive_definite("covariance0", self.covariance0)
         if self.Q_on is not None and not all(isinstance(name, str) for name in self.Q_on):
             raise ValueError(f"Q_on: must be a list of block names, got {list(self.Q_on)}")
+        if self.Q_on is not None and not self.Q_on:
+            raise ValueError("Q_on: must name at least one block of X (leave it out for all of X)")
 
     def weighted_state(self, signals: ErrorSignals) -> Array:
         """The blocks `Q_on` of `X`, concatenated (the part of `X` that `Q` weights)."""

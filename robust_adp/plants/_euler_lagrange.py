@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
-from .._user_functions import as_arrays, output_shape
+from .._user_functions import as_arrays, check_parameters_read, output_shape
 from ._base import AbstractEulerLagrangePlant, mechanical_observables
 
 
@@ -73,6 +73,17 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
             got = output_shape(name, call, q, f"q of shape ({n},)")
             if got != shape:
                 raise ValueError(f"{name}: must return shape {shape}, got {got}")
+        used = [name for name in ("M", "C", "G", "F") if getattr(self, name) is not None]
+
+        def evaluate(parameters):
+            jax.eval_shape(lambda q: self.M(q, parameters), q)
+            if self.C is not None:
+                jax.eval_shape(lambda q: self.C(q, q, parameters), q)
+            for fn in (self.G, self.F):
+                if fn is not None:
+                    jax.eval_shape(lambda q, fn=fn: fn(q, parameters), q)
+
+        check_parameters_read(self.parameters, ", ".join(used), evaluate)
         for name, names in (("labels", self.labels), ("units", self.units)):
             if names is None or isinstance(names, str):
                 continue

@@ -1,11 +1,12 @@
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._user_functions import SCALAR_TIME, as_arrays, output_shape
+from .._user_functions import SCALAR_TIME, as_arrays, check_parameters_read, output_shape
 from ._base import AbstractProbingSignal
 
 
@@ -36,6 +37,11 @@ class FunctionProbing(AbstractProbingSignal):
         shape = output_shape("function", self._signal, SCALAR_TIME, "a scalar t")
         if len(shape) != 1:
             raise ValueError(f"function: must return a vector (m,), got shape {shape}")
+        check_parameters_read(
+            self.parameters,
+            "function",
+            lambda p: jax.eval_shape(lambda t: self.function(t, p), SCALAR_TIME),
+        )
 
     def _signal(self, t):
         return self.function(t, self.parameters)

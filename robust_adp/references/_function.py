@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
-from .._user_functions import SCALAR_TIME, as_arrays, output_shape
+from .._user_functions import SCALAR_TIME, as_arrays, check_parameters_read, output_shape
 from ._base import AbstractReference, ReferenceSignals, reference_position
 
 
@@ -37,6 +37,11 @@ class FunctionReference(AbstractReference):
         shape = output_shape("function", self._position, SCALAR_TIME, "a scalar t")
         if len(shape) != 1:
             raise ValueError(f"function: must return a vector (n,), got shape {shape}")
+        check_parameters_read(
+            self.parameters,
+            "function",
+            lambda p: jax.eval_shape(lambda t: self.function(t, p), SCALAR_TIME),
+        )
 
     def _position(self, t):
         return self.function(t, self.parameters)
