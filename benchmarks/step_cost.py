@@ -8,6 +8,11 @@ switch-off, the full `simulate` (metric samples on the 1 ms grid), and the locks
 Arm RISE, rtol = atol = 1e-7, batch 128 on one device (`--quick`: batch 16, 1 s). Then the
 vessel with the NDO (`configs/vessel_ndo.toml`, 5 s, `--quick` 0.5 s): its vector field, its
 covariance-reset condition against the `eigvalsh` it replaced, and `simulate` per lane-step.
+
+The floor: XLA's own count of the floating-point operations of one batched vector-field
+evaluation per lane (`cost_analysis`), against the rate one device of this CPU reaches on
+fused elementwise multiply-adds (a jitted chain of `x * a + b` on a cache-resident vector):
+the time an evaluation would take if it ran at that rate, and how far the measured one is.
 """
 
 from _common import CONFIGS, Reporter, parser, setup_jax, steady
@@ -89,9 +94,64 @@ def main():
             ),
         }
     )
-    vessel(report, args, n)
+    peak = peak_flops(args.repeats)
+    report.emit({"case": "peak", "what": "fused multiply-add chain, one device", "gflops": peak})
+    floor(report, "arm RISE", loops, ys, peak, args.repeats)
+    vessel(report, args, n, peak)
     report.table(
         ["what", "batch", "steps", "us_per_lane_step"], "Cost per lane and step", cases={"step"}
+    )
+    report.table(
+        ["what", "flops_per_eval", "floor_us", "us_per_lane_eval", "times_floor"],
+        f"Vector field against the floor ({peak:.3g} GFLOP/s per device, measured)",
+        cases={"floor"},
+    )
+
+
+def peak_flops(repeats: int) -> float:
+    """GFLOP/s of one device on a fused chain of multiply-adds over a cache-resident vector."""
+    size, chain, count = 4096, 64, 2000
+
+    def many(x):
+        def body(i, x):
+            for _ in range(chain):
+                x = x * 0.999999 + 1e-7
+            return x
+
+        return jax.lax.fori_loop(0, count, body, x)
+
+    f = jax.jit(many)
+    x = jnp.ones(size)
+    jax.block_until_ready(f(x))
+    seconds, _ = steady(lambda: jax.block_until_ready(f(x)), repeats)
+    return 2 * size * chain * count / seconds / 1e9
+
+
+def floor(report, name, loops, ys, peak, repeats):
+    """XLA's FLOP count of one lane's evaluation of the vector field, its time at `peak`, and the
+    measured time per lane (`per_evaluation`)."""
+    lanes = jax.tree.leaves(ys)[0].shape[0]
+    params, static = eqx.partition(loops, eqx.is_array)
+
+    def field(params, ys):
+        batch = eqx.combine(params, static)
+        return jax.vmap(lambda loop, y: loop.vector_field(0.1, y))(batch, ys)
+
+    cost = jax.jit(field).lower(params, ys).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    flops = float(cost["flops"]) / lanes
+    measured = per_evaluation(lambda l, y: l.vector_field(0.1, y), loops, ys, repeats)
+    floor_us = flops / (peak * 1e3)
+    report.emit(
+        {
+            "case": "floor",
+            "what": f"{name}: vector field",
+            "batch": lanes,
+            "flops_per_eval": flops,
+            "floor_us": floor_us,
+            "us_per_lane_eval": measured,
+            "times_floor": measured / floor_us,
+        }
     )
 
 
@@ -113,13 +173,14 @@ def per_evaluation(fn, loops, ys, repeats):
     return 1e6 * seconds / count / jax.tree.leaves(ys)[0].shape[0]
 
 
-def vessel(report, args, n):
+def vessel(report, args, n, peak):
     t1 = 0.5 if args.quick else 5.0
     config = load_config(CONFIGS / "vessel_ndo.toml", [f"sim.t1={t1}"])
     loop = config.loop
     loops = jax.tree.map(lambda *x: jnp.stack(x), *[loop] * n)
     ys = jax.vmap(lambda l: l.init())(loops)
     phi1 = loop.learner.covariance_policy.phi1
+    floor(report, "vessel+NDO", loops, ys, peak, args.repeats)
     cases = {
         "vessel+NDO: vector field alone (per evaluation)": lambda l, y: l.vector_field(0.1, y),
         "vessel+NDO: reset condition, LDL' margin (per evaluation)": (

@@ -1,13 +1,16 @@
 """Sweep throughput of the arm study against batch size, and the headline comparison of a
-256-variant arm sweep with a plain SciPy loop and a compiled (numba) scalar loop at equal
-accuracy of the learned weights.
+256-variant arm sweep with what a speed-conscious user would run instead, at equal accuracy of
+the learned weights: compiled adaptive solvers per trajectory over all cores (numba
+Dormand-Prince 5(4), CyRK's Tsit5 driven by the same numba right-hand side), a compiled
+fixed-step numba RK4 loop, and a plain SciPy loop.
 
-    python benchmarks/throughput.py [--quick] [--jsonl results.jsonl]
+    python benchmarks/throughput.py [--quick] [--rounds 5] [--only headline] [--jsonl f]
 
 Every number is wall time on the machine it runs on, compile excluded (reported separately).
 Per-variant times divide the wall time of the whole batch by its size. The JAX path is the
 sweep engine's (`robust_adp.sweep`): one jitted lockstep batch per device, one host thread
-each; the headline also times each variant on its own steps (vmapped solves).
+each; the headline also times each variant on its own steps (vmapped solves). The headline's
+methods are timed in interleaved rounds and compared round by round.
 """
 
 import dataclasses
@@ -129,46 +132,131 @@ def scipy_run(ks, beta, t1, rtol):
     return wall, w, rmse, energy, int(out["nfev"])
 
 
-def headline(report, args):
-    t1 = 5.0 if args.quick else 35.0
-    n = 16 if args.quick else 256
-    pairs = gains(n)
-    base = (210.0, 5.0)
-    reference = study(t1, 1e-11, solver="dopri8")
-    _, _, ref_out = run_batch(
-        reference, gain_axes([base]), [jax.local_devices()[0]], 1, "independent"
+def _ours(study_, axes, count, stepping):
+    """A call of the sweep engine on all devices over `count` variants in one chunk."""
+    return lambda: sweep(
+        study_.loop,
+        axes,
+        sim=study_.sim,
+        metrics=study_.metrics,
+        chunk_size=count,
+        devices=jax.local_devices(),
+        stepping=stepping,
     )
+
+
+def _baselines(system: str):
+    """The importable compiled baselines of `system` ("arm" or "vessel"): name -> (batch
+    function of (params, t1, setting), the settings to try, loosest first, a label of a
+    setting, the warm-up); and `_numba_loops` (None without numba)."""
+    out = {}
+    try:
+        import _numba_loops as nb
+    except ImportError:
+        return out, None
+    tolerances = [1e-5, 3e-6, 1e-6, 3e-7, 1e-7, 3e-8, 1e-8, 3e-9, 1e-9]
+    rk4 = nb.arm_batch if system == "arm" else nb.vessel_batch
+    out["numba RK4 (prange)"] = (
+        lambda params, t1, dt: rk4(params, t1, dt),
+        [1e-3 / k for k in (1, 2, 4, 5, 6, 7, 8, 10, 12, 16)],
+        lambda dt: f"dt={dt:g}",
+        nb.warmup,
+    )
+    try:
+        import _numba_adaptive as nba
+
+        dp5 = nba.arm_batch_adaptive if system == "arm" else nba.vessel_batch_adaptive
+        out["numba Dormand-Prince 5(4) (prange)"] = (
+            lambda params, t1, tol: dp5(params, t1, tol, tol),
+            tolerances,
+            lambda tol: f"rtol=atol={tol:g}",
+            nba.warmup,
+        )
+    except ImportError:
+        pass
+    try:
+        import _cyrk_loops as cy
+
+        tsit5 = cy.arm_batch_cyrk if system == "arm" else cy.vessel_batch_cyrk
+        out[f"CyRK {cy.CYRK_VERSION} Tsit5 (prange)"] = (
+            lambda params, t1, tol: tsit5(params, t1, tol, tol, "Tsit5"),
+            tolerances,
+            lambda tol: f"rtol=atol={tol:g}",
+            cy.warmup,
+        )
+    except ImportError:
+        pass
+    return out, nb
+
+
+def _system(system: str, quick: bool):
+    """What the headline of `system` sweeps: (t1, the config, our tolerance, the axes, the
+    numba parameters of each variant as a function of `_numba_loops`, the state slices)."""
+    if system == "arm":
+        t1, n = (5.0, 16) if quick else (35.0, 256)
+        pairs = [(210.0, 5.0)] + gains(n)[1:]  # the thesis variant first
+
+        def numba_params(nb):
+            return [nb.arm_params(ks=(ks, ks), beta=b) for ks, b in pairs]
+
+        return t1, "arm_rise", 1e-7, gain_axes(pairs), numba_params, ref.ARM_SLICES
+    t1, n = (2.0, 8) if quick else (31.42, 64)
+    scales = [390.0] + list(np.linspace(300.0, 480.0, n - 1))  # the thesis's P gain first
+
+    def numba_params(nb):
+        return [nb.vessel_params(ndo=True, p_gain=g) for g in scales]
+
+    axes = [Grid("observer.gain.scale", scales)]
+    return t1, "vessel_ndo", 1e-8, axes, numba_params, ref.VESSEL_SLICES
+
+
+def headline(report, args, system: str = "arm"):
+    """A sweep of `system` against the baselines at equal accuracy of the final weights
+    (the arm: 256 variants over 35 s; the vessel with the observer: 64 over 31.42 s).
+
+    Each method's setting is its loosest at least as accurate as the mode of ours it is set
+    against (the first variant alone, against a Dopri8 1e-11 reference). Then `rounds`
+    rounds time every (method, setting) once each, in an order rotated round by round, so
+    that the machine's drift falls on all of them alike; each ratio is formed within a round,
+    and its median and range over the rounds are reported."""
+    t1, name, tolerance, axes, numba_params, slices = _system(system, args.quick)
+    rounds = 1 if args.quick else args.rounds
+    first = [Grid(a.path, a.values[:1]) for a in axes] if system == "vessel" else None
+    reference = study(t1, 1e-11, solver="dopri8", name=name)
+    ref_axes = first if first is not None else gain_axes([(210.0, 5.0)])
+    _, _, ref_out = run_batch(reference, ref_axes, [jax.local_devices()[0]], 1, "independent")
     w_ref = weights(ref_out)
     if not np.all(np.isfinite(w_ref)):
         raise SystemExit("the Dopri8 reference run failed; no accuracy to compare at")
+    n = len(axes[0].axes[0].values) if isinstance(axes[0], Zip) else len(axes[0].values)
 
-    batch = (study(t1, 1e-7), gain_axes([base] + pairs[1:]))
-    # The sweep default (lockstep: the variants on a device share their steps), and each
-    # variant on its own steps (`stepping = "independent"`: tsit5 unrolled, vmapped solves).
-    # The thesis variant's weights error is measured inside its batch in both cases, and each
-    # is compared with the baselines at its own accuracy.
-    ours = {}
-    for stepping in ("independent", "lockstep"):
-        compile_s, wall, out = run_batch(*batch, jax.local_devices(), args.repeats, stepping)
-        ours[stepping] = (wall / n, rel(weights(out, 0), w_ref))
+    # Ours: the sweep default (lockstep: the variants on a device share their steps) and each
+    # variant on its own steps (vmapped solves); the first variant's error inside its batch.
+    runs, errors, steps = {}, {}, {}
+    for stepping in ("lockstep", "independent"):
+        call = _ours(study(t1, tolerance, name=name), axes, n, stepping)
+        began = time.perf_counter()
+        out = call()
+        compile_s = time.perf_counter() - began
+        runs[stepping] = call
+        errors[stepping] = rel(weights(out, 0), w_ref)
+        steps[stepping] = EVALS_PER_STEP * float(np.mean(out["num_steps"]))
         report.emit(
             {
-                "case": "headline",
-                "method": f"robust-adp tsit5 rtol=1e-7, {stepping} (all devices)",
-                "variants": n,
-                "t1": t1,
-                "compile_s": compile_s,
-                "s_per_variant": wall / n,
-                "s_per_variant_repeats": [t / n for t in run_batch.last_times],
-                "weights_rel_error": ours[stepping][1],
-                "rhs_evals_per_variant": EVALS_PER_STEP * float(np.mean(out["num_steps"])),
+                "case": "headline_setting",
+                "system": system,
+                "method": f"robust-adp tsit5 rtol={tolerance:g}, {stepping}",
+                "first_call_s": compile_s,
+                "weights_rel_error": errors[stepping],
+                "rhs_evals_per_variant": steps[stepping],
             }
         )
 
-    # SciPy: per mode of ours, the loosest tolerance whose weights are as accurate.
+    # SciPy (the arm only): too slow for the whole batch; its loosest accurate tolerance on a
+    # few variants.
     scipy_errors = {}
-    for rtol in [1e-6, 1e-7] if args.quick else [1e-6, 1e-7, 1e-8]:
-        s_wall, w, _, _, nfev = scipy_run(*base, t1, rtol)
+    for rtol in [] if system != "arm" else [1e-6, 1e-7] if args.quick else [1e-6, 1e-7, 1e-8]:
+        s_wall, w, _, _, nfev = scipy_run(210.0, 5.0, t1, rtol)
         scipy_errors[rtol] = (rel(w, w_ref), s_wall)
         report.emit(
             {
@@ -180,89 +268,127 @@ def headline(report, args):
                 "rhs_evals_per_variant": nfev,
             }
         )
+
+    # The compiled baselines: accuracy of each setting on the thesis variant alone, loosest
+    # first, until one is as accurate as the more accurate mode of ours.
+    baselines, nb = _baselines(system)
+    if nb is None:
+        report.emit({"case": "headline", "method": "numba", "skipped": "numba not installed"})
+    params = None if nb is None else numba_params(nb)
+    params_one = None if nb is None else params[:1]
+    chosen = {}  # (method, setting) -> the modes of ours it is set against
+    for method, (batch, settings, label, warmup) in baselines.items():
+        report.emit({"case": "compile", "method": method, "seconds": warmup()})
+        accuracy = {}
+        for setting in settings:
+            res = batch(params_one, t1, setting)
+            w = res["final_state"][0][slices["Wc"].start : slices["Wa"].stop]
+            accuracy[setting] = rel(w, w_ref) if res["ok"][0] else float("inf")
+            report.emit(
+                {
+                    "case": "baseline_accuracy",
+                    "system": system,
+                    "method": f"{method} {label(setting)}",
+                    "t1": t1,
+                    "weights_rel_error": accuracy[setting],
+                    "rhs_evals_per_variant": float(np.mean(res["num_rhs"]))
+                    if "num_rhs" in res
+                    else None,
+                }
+            )
+            if accuracy[setting] <= min(errors.values()):
+                break
+        for stepping, error in errors.items():
+            good = [x for x in accuracy if accuracy[x] <= error]
+            setting = good[0] if good else list(accuracy)[-1]
+            chosen.setdefault((method, setting), []).append(stepping)
+
+    # Interleaved rounds.
+    calls = {("ours", stepping): call for stepping, call in runs.items()}
+    for method, setting in chosen:
+        batch = baselines[method][0]
+        calls[(method, setting)] = lambda b=batch, x=setting: b(params, t1, x)
+    order = list(calls)
+    times = {key: [] for key in order}
+    for r in range(rounds):
+        for key in order[r % len(order) :] + order[: r % len(order)]:
+            began = time.perf_counter()
+            calls[key]()
+            times[key].append((time.perf_counter() - began) / n)
+    for stepping in runs:
+        per = times[("ours", stepping)]
+        report.emit(
+            {
+                "case": "headline",
+                "system": system,
+                "method": f"robust-adp tsit5 rtol={tolerance:g}, {stepping} (all devices)",
+                "variants": n,
+                "t1": t1,
+                "s_per_variant": float(np.median(per)),
+                "s_per_variant_rounds": per,
+                "weights_rel_error": errors[stepping],
+                "rhs_evals_per_variant": steps[stepping],
+            }
+        )
+    for (method, setting), modes in chosen.items():
+        per = times[(method, setting)]
+        for stepping in modes:
+            ratios = [b / o for b, o in zip(per, times[("ours", stepping)], strict=True)]
+            report.emit(
+                {
+                    "case": "headline",
+                    "system": system,
+                    "method": f"{method} {baselines[method][2](setting)}",
+                    "against": stepping,
+                    "variants": n,
+                    "t1": t1,
+                    "s_per_variant": float(np.median(per)),
+                    "s_per_variant_rounds": per,
+                    "speedup_of_ours": float(np.median(ratios)),
+                    "speedup_range": [min(ratios), max(ratios)],
+                    "spread": f"{min(ratios):.3g}-{max(ratios):.3g}",
+                }
+            )
+
     samples = 1 if args.quick else 3
     scipy_times = {}
-    for stepping, (ours_per, ours_error) in ours.items():
-        good = [r for r, (e, _) in scipy_errors.items() if e <= ours_error]
+    for stepping, error in errors.items() if scipy_errors else ():
+        good = [r for r, (e, _) in scipy_errors.items() if e <= error]
         rtol = max(good) if good else min(scipy_errors)
         if rtol not in scipy_times:
             scipy_times[rtol] = [scipy_errors[rtol][1]] + [
-                scipy_run(*p, t1, rtol)[0] for p in pairs[1:samples]
+                scipy_run(*p, t1, rtol)[0] for p in gains(samples)[1:]
             ]
-        times = scipy_times[rtol]
+        per = scipy_times[rtol]
+        ours_per = float(np.median(times[("ours", stepping)]))
         report.emit(
             {
                 "case": "headline",
                 "method": f"scipy RK45 rtol={rtol:g} (plain loop, 1 core)",
                 "against": stepping,
-                "variants": len(times),
+                "variants": len(per),
                 "t1": t1,
-                "s_per_variant": float(np.mean(times)),
-                "s_per_variant_samples": times,
-                "speedup_of_ours": float(np.mean(times)) / ours_per,
-                "speedup_range": [min(times) / ours_per, max(times) / ours_per],
-            }
-        )
-
-    try:
-        import _numba_loops as nb
-    except ImportError as error:
-        report.emit({"case": "headline", "method": "numba", "skipped": str(error)})
-        return
-    compile_nb = nb.warmup()
-    numba_errors = {}
-    # dt = 1 ms / k (the metric samples must fall on steps), coarsest first, until one is as
-    # accurate as the more accurate of ours.
-    for dt in [1e-3 / k for k in (1, 2, 4, 5, 6, 7, 8, 10, 12, 16)]:
-        params = [nb.arm_params(ks=(base[0], base[0]), beta=base[1])]
-        began = time.perf_counter()
-        res = nb.arm_batch(params, t1, dt)
-        one = time.perf_counter() - began
-        w = res["final_state"][0][ref.ARM_SLICES["Wc"].start : ref.ARM_SLICES["Wa"].stop]
-        numba_errors[dt] = rel(w, w_ref) if res["ok"][0] else float("inf")
-        report.emit(
-            {
-                "case": "numba_accuracy",
-                "method": f"numba rk4 dt={dt:g}",
-                "t1": t1,
-                "s_per_variant_single": one,
-                "weights_rel_error": numba_errors[dt],
-            }
-        )
-        if numba_errors[dt] <= min(e for _, e in ours.values()):
-            break
-    params = [nb.arm_params(ks=(ks, ks), beta=b) for ks, b in pairs]
-    numba_times = {}
-    for stepping, (ours_per, ours_error) in ours.items():
-        good = [dt for dt, e in numba_errors.items() if e <= ours_error]
-        dt = max(good) if good else min(numba_errors)
-        if dt not in numba_times:
-            numba_times[dt] = steady(lambda dt=dt: nb.arm_batch(params, t1, dt), args.repeats)
-        nb_wall, nb_times = numba_times[dt]
-        report.emit(
-            {
-                "case": "headline",
-                "method": f"numba rk4 dt={dt:g} (prange, all cores)",
-                "against": stepping,
-                "variants": n,
-                "t1": t1,
-                "compile_s": compile_nb,
-                "s_per_variant": nb_wall / n,
-                "s_per_variant_repeats": [t / n for t in nb_times],
-                "speedup_of_ours": nb_wall / n / ours_per,
+                "s_per_variant": float(np.mean(per)),
+                "s_per_variant_samples": per,
+                "speedup_of_ours": float(np.mean(per)) / ours_per,
+                "speedup_range": [min(per) / ours_per, max(per) / ours_per],
+                "spread": f"{min(per) / ours_per:.3g}-{max(per) / ours_per:.3g}",
             }
         )
 
 
 def main():
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--only", choices=["scan", "headline"], default=None)
+    p.add_argument("--only", choices=["scan", "headline", "vessel"], default=None)
+    p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the headline")
     args = p.parse_args()
     report = Reporter("throughput", args)
-    if args.only != "headline":
+    if args.only in (None, "scan"):
         scan(report, args)
-    if args.only != "scan":
-        headline(report, args)
+    if args.only in (None, "headline"):
+        headline(report, args, "arm")
+    if args.only in (None, "vessel"):
+        headline(report, args, "vessel")
     report.table(
         [
             "devices",
@@ -279,6 +405,7 @@ def main():
     report.table(
         [
             "case",
+            "system",
             "method",
             "against",
             "variants",
@@ -286,9 +413,10 @@ def main():
             "s_per_variant",
             "weights_rel_error",
             "speedup_of_ours",
+            "spread",
         ],
         "Headline: per-variant time at equal accuracy of the final weights",
-        cases={"headline", "scipy_accuracy", "numba_accuracy"},
+        cases={"headline", "scipy_accuracy", "baseline_accuracy", "headline_setting"},
     )
 
 

@@ -1,6 +1,7 @@
 """Work-precision: error of the final learned weights and of the RMSE against a tight
 reference, versus time per variant, for our solver choices and the baselines (plain SciPy,
-numba fixed-step RK4), on the arm (RISE) and on the vessel with the NDO.
+numba fixed-step RK4, and the compiled adaptive numba Dormand-Prince 5(4) and CyRK Tsit5), on
+the arm (RISE) and on the vessel with the NDO.
 
     python benchmarks/work_precision.py [--quick] [--only arm|vessel] [--jsonl results.jsonl]
 
@@ -21,6 +22,14 @@ try:
     import _numba_loops as nb
 except ImportError:
     nb = None
+try:
+    import _numba_adaptive as nba
+except ImportError:
+    nba = None
+try:
+    import _cyrk_loops as cy
+except ImportError:
+    cy = None
 
 
 def config(name, t1, solver, rtol=None, dt=None):
@@ -105,6 +114,44 @@ def numba_case(report, study, t1, w_ref, rmse_ref, dt, batch=64):
     )
 
 
+def adaptive_case(report, study, t1, w_ref, rmse_ref, method, tol, batch=64):
+    """A compiled adaptive baseline (`"dp5"`: numba Dormand-Prince 5(4); `"cyrk"`: CyRK's
+    Tsit5) at rtol = atol = `tol`."""
+    if method == "dp5":
+        run = nba.arm_batch_adaptive if study == "arm" else nba.vessel_batch_adaptive
+        label = f"numba dopri5 rtol={tol:g}"
+    else:
+        run = cy.arm_batch_cyrk if study == "arm" else cy.vessel_batch_cyrk
+        label = f"cyrk {cy.CYRK_VERSION} tsit5 rtol={tol:g}"
+    params = nb.arm_params() if study == "arm" else nb.vessel_params(ndo=True)
+    sl = ref.ARM_SLICES if study == "arm" else ref.VESSEL_SLICES
+    began = time.perf_counter()
+    one = run([params], t1, tol, tol)
+    single = time.perf_counter() - began
+    wall, _ = steady(lambda: run([params] * batch, t1, tol, tol), 1)
+    w = one["final_state"][0][sl["Wc"].start : sl["Wa"].stop]
+    report.emit(
+        {
+            "case": "work_precision",
+            "study": study,
+            "method": label,
+            "t1": t1,
+            "weights_rel_error": rel(w, w_ref) if one["ok"][0] else float("inf"),
+            "rmse_rel_error": abs(float(one["rmse"][0]) - rmse_ref) / rmse_ref,
+            "s_single": single,
+            "s_per_variant_batched": wall / batch,
+            "rhs_evals": float(one["num_rhs"][0]),
+        }
+    )
+
+
+def adaptive_baselines(report, study, t1, w_ref, rmse_ref, tolerances, batch=64):
+    for method, module in (("dp5", nba), ("cyrk", cy)):
+        if module is not None and nb is not None:
+            for tol in tolerances:
+                adaptive_case(report, study, t1, w_ref, rmse_ref, method, tol, batch)
+
+
 def arm(report, args):
     t1 = 1.0 if args.quick else 10.0
     reference = ours(report, "arm", "arm_rise", t1, None, 1.0, "dopri8", 1e-12, batch=0)
@@ -124,6 +171,9 @@ def arm(report, args):
     if nb is not None:
         for dt in [2.5e-4] if args.quick else [2.5e-4, 1.25e-4, 6.25e-5, 3.125e-5]:
             numba_case(report, "arm", t1, w_ref, rmse_ref, dt)
+    adaptive_baselines(
+        report, "arm", t1, w_ref, rmse_ref, [1e-6] if args.quick else [1e-5, 1e-6, 1e-7, 1e-8]
+    )
 
 
 def vessel(report, args):
@@ -140,6 +190,15 @@ def vessel(report, args):
     if nb is not None:
         for dt in [1e-3] if args.quick else [1e-3, 5e-4, 2.5e-4]:
             numba_case(report, "vessel_ndo", t1, w_ref, rmse_ref, dt, batch=16)
+    adaptive_baselines(
+        report,
+        "vessel_ndo",
+        t1,
+        w_ref,
+        rmse_ref,
+        [1e-6] if args.quick else [1e-6, 1e-7, 1e-8, 1e-9],
+        batch=16,
+    )
 
 
 def main():
@@ -149,6 +208,9 @@ def main():
     report = Reporter("work_precision", args)
     if nb is not None:
         report.emit({"case": "numba_compile", "seconds": nb.warmup()})
+    for module in (nba, cy):
+        if module is not None:
+            report.emit({"case": "compile", "what": module.__name__, "seconds": module.warmup()})
     if args.only != "vessel":
         arm(report, args)
     if args.only != "arm":
