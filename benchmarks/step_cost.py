@@ -12,7 +12,8 @@ covariance-reset condition against the `eigvalsh` it replaced, and `simulate` pe
 The floor: XLA's own count of the floating-point operations of one batched vector-field
 evaluation per lane (`cost_analysis`), against the rate one device of this CPU reaches on
 fused elementwise multiply-adds (a jitted chain of `x * a + b` on a cache-resident vector):
-the time an evaluation would take if it ran at that rate, and how far the measured one is.
+the time an evaluation would take if it ran at that rate, and how far the measured one is;
+and the arm's vector field in parts (error system, actor-critic, RISE, plant).
 """
 
 from _common import CONFIGS, Reporter, parser, setup_jax, steady
@@ -94,6 +95,7 @@ def main():
             ),
         }
     )
+    ablation(report, loops, ys, args.repeats)
     peak = peak_flops(args.repeats)
     report.emit({"case": "peak", "what": "fused multiply-add chain, one device", "gflops": peak})
     floor(report, "arm RISE", loops, ys, peak, args.repeats)
@@ -102,10 +104,56 @@ def main():
         ["what", "batch", "steps", "us_per_lane_step"], "Cost per lane and step", cases={"step"}
     )
     report.table(
+        ["what", "batch", "us_per_lane_eval"],
+        "The arm's vector field in parts (per lane)",
+        cases={"ablation"},
+    )
+    report.table(
         ["what", "flops_per_eval", "floor_us", "us_per_lane_eval", "times_floor"],
         f"Vector field against the floor ({peak:.3g} GFLOP/s per device, measured)",
         cases={"floor"},
     )
+
+
+def ablation(report, loops, ys, repeats):
+    """The arm's batched vector field in parts, per lane: what each component costs with
+    the error signals it needs (XLA prunes the rest), interleaved over three rounds."""
+
+    def errors(loop, y):
+        return loop.error_system(loop.model, y.plant, loop.reference, y.reference)
+
+    def learner(loop, y):
+        return loop.learner(errors(loop, y), y.learner)
+
+    def controller(loop, y):
+        feedback = errors(loop, y).feedback
+        inputs = loop.controller_inputs(y.plant, y.reference, feedback)
+        return loop.controller.control(0.1, inputs, y.controller)
+
+    def plant(loop, y):
+        return loop.plant.vector_field(y.plant, jnp.ones(2), jnp.zeros(2))
+
+    parts = {
+        "whole vector field": lambda loop, y: loop.vector_field(0.1, y),
+        "error system": errors,
+        "error system + actor-critic (3.20)-(3.26)": learner,
+        "error system + RISE": controller,
+        "plant alone": plant,
+    }
+    times = {name: [] for name in parts}
+    for _ in range(3):
+        for name, fn in parts.items():
+            times[name].append(per_evaluation(fn, loops, ys, repeats))
+    for name, values in times.items():
+        report.emit(
+            {
+                "case": "ablation",
+                "what": f"arm: {name}",
+                "batch": jax.tree.leaves(ys)[0].shape[0],
+                "us_per_lane_eval": min(values),
+                "us_per_lane_eval_rounds": values,
+            }
+        )
 
 
 def peak_flops(repeats: int) -> float:
