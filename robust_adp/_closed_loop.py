@@ -5,7 +5,7 @@ import jax.numpy as jnp
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._components_fit import check_components
 from ._custom_types import Array, PyTree, ScalarLike
-from ._linalg import inv_small
+from ._linalg import left_inverse
 from .controllers import AbstractRobustController, ControllerInputs, NoRobustControl
 from .disturbances import AbstractDisturbance, ZeroDisturbance
 from .error_systems import AbstractErrorSystem
@@ -136,7 +136,7 @@ class ClosedLoop(AbstractClosedLoop):
         control = learned.control + self.observer.compensation(errors, estimate)
         probing = self.probing(t)
         plant_input = robust + errors.feedforward + errors.input_map @ control + probing
-        applied = control + _left_inverse(errors.input_map) @ (robust + probing)
+        applied = control + left_inverse(errors.input_map) @ (robust + probing)
         d_observer = self.observer.vector_field(errors, applied, state.observer)
         disturbance = self.disturbance(t, state.plant)
         derivative = ClosedLoopState(
@@ -171,7 +171,9 @@ class ClosedLoop(AbstractClosedLoop):
         vessel and the lumped `f + d` (3.6) for a sliding variable when the model is the plant,
         and includes any mismatch between model and plant when it is not (2.35)."""
         derivative, _, errors, applied = self._evaluate(t, state)
+        return self._unexplained(state, derivative, errors, applied)
 
+    def _unexplained(self, state, derivative, errors, applied) -> Array:
         def coordinates(plant_state, reference_state):
             return self.error_system(self.model, plant_state, self.reference, reference_state).state
 
@@ -179,14 +181,15 @@ class ClosedLoop(AbstractClosedLoop):
             coordinates, (state.plant, state.reference), (derivative.plant, derivative.reference)
         )
         unexplained = rate - errors.drift - errors.input_matrix @ applied
-        return _left_inverse(errors.disturbance_matrix) @ unexplained
+        return left_inverse(errors.disturbance_matrix) @ unexplained
 
     def samples(self, t: ScalarLike, state: ClosedLoopState) -> Samples:
-        signals = self._evaluate(t, state)[1]
+        derivative, signals, errors, applied = self._evaluate(t, state)
         if isinstance(self.observer, NoObserver):
             estimation_error = jnp.zeros_like(signals.disturbance_estimate)
         else:
-            estimation_error = self.observed_uncertainty(t, state) - signals.disturbance_estimate
+            observed = self._unexplained(state, derivative, errors, applied)
+            estimation_error = observed - signals.disturbance_estimate
         return Samples(
             tracking_error=signals.tracking_error,
             plant_input=signals.plant_input,
@@ -213,8 +216,3 @@ class ClosedLoop(AbstractClosedLoop):
 
     def jump_times(self) -> Array:
         return self.probing.jump_times()
-
-
-def _left_inverse(matrix: Array) -> Array:
-    """`(A^T A)^-1 A^T` of a full-column-rank `A`."""
-    return inv_small(matrix.T @ matrix) @ matrix.T

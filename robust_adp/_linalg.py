@@ -54,6 +54,11 @@ def solve_small(matrix: Array, rhs: Array) -> Array:
     return jnp.linalg.solve(matrix, rhs)
 
 
+def left_inverse(matrix: Array) -> Array:
+    """`(A' A)^-1 A'` of a tall full-column-rank `A` (the inverse where `A` is square)."""
+    return inv_small(matrix.T @ matrix) @ matrix.T
+
+
 def definiteness_margin(matrix: Array) -> Array:
     """A cheap stand-in for `eigvalsh(matrix)[0]` of a symmetric matrix in an event condition.
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._linalg import inv_small
+from .._linalg import left_inverse
 from ._base import AbstractObserver
 
 
@@ -94,8 +94,7 @@ class NonlinearDisturbanceObserver(AbstractObserver):
 
     def compensation(self, signals, estimate):
         g_u, g_d = signals.input_matrix, signals.disturbance_matrix
-        left_inverse = inv_small(g_u.T @ g_u) @ g_u.T
-        return -left_inverse @ (g_d @ estimate)
+        return -left_inverse(g_u) @ (g_d @ estimate)
 
     def vector_field(self, signals, control, state):
         p = self.gain(signals.state)
