@@ -27,8 +27,9 @@ def output_shape(name: str, function: Callable, argument, what: str) -> tuple[in
         ) from None
 
 
-class _ReadParameters(Mapping):
-    """A component's parameters, recording which of them a function reads."""
+class ReadParameters(Mapping):
+    """A component's parameters, recording which of them its functions read: passed in place
+    of `parameters` to the abstract evaluations that check the functions."""
 
     def __init__(self, parameters: dict[str, Array]):
         self._parameters, self.read = parameters, set()
@@ -45,19 +46,15 @@ class _ReadParameters(Mapping):
     def __len__(self) -> int:
         return len(self._parameters)
 
-
-def check_parameters_read(parameters: dict[str, Array], functions: str, evaluate) -> None:
-    """`evaluate(parameters)` runs the component's functions abstractly on a stand-in for
-    `parameters`; a parameter none of them reads is a `ValueError` (a misspelt name would
-    otherwise do nothing, silently)."""
-    read = _ReadParameters(parameters)
-    evaluate(read)
-    unread = [name for name in parameters if name not in read.read]
-    if unread:
-        raise ValueError(
-            f"parameters: {unread[0]!r} is read by none of {functions} "
-            f"(they read: {', '.join(sorted(read.read)) or 'none'})"
-        )
+    def refuse_unread(self, functions: str) -> None:
+        """A parameter none of the `functions` read is a `ValueError` (a misspelt name
+        would otherwise do nothing, silently)."""
+        unread = [name for name in self._parameters if name not in self.read]
+        if unread:
+            raise ValueError(
+                f"parameters: {unread[0]!r} is read by none of {functions} "
+                f"(they read: {', '.join(sorted(self.read)) or 'none'})"
+            )
 
 
 SCALAR_TIME = jax.ShapeDtypeStruct((), jnp.float64)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
-from .._user_functions import as_arrays, check_parameters_read, output_shape
+from .._user_functions import ReadParameters, as_arrays, output_shape
 from ._base import AbstractEulerLagrangePlant, mechanical_observables
 
 
@@ -61,11 +61,12 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
                 raise ValueError(f"{name}: must be a function, got {fn!r}")
         n = self.dimension
         q = jax.ShapeDtypeStruct((n,), jnp.float64)
+        read = ReadParameters(self.parameters)
         expected = {
-            "M": ((n, n), lambda q: self.mass_matrix(q)),
-            "C": ((n, n), lambda q: self.coriolis_matrix(q, q)),
-            "G": ((n,), lambda q: self.gravity(q)),
-            "F": ((n,), lambda q: self.friction(q)),
+            "M": ((n, n), lambda q: self.M(q, read)),
+            "C": ((n, n), lambda q: self.C(q, q, read)),
+            "G": ((n,), lambda q: self.G(q, read)),
+            "F": ((n,), lambda q: self.F(q, read)),
         }
         for name, (shape, call) in expected.items():
             if getattr(self, name) is None:
@@ -73,17 +74,7 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
             got = output_shape(name, call, q, f"q of shape ({n},)")
             if got != shape:
                 raise ValueError(f"{name}: must return shape {shape}, got {got}")
-        used = [name for name in ("M", "C", "G", "F") if getattr(self, name) is not None]
-
-        def evaluate(parameters):
-            jax.eval_shape(lambda q: self.M(q, parameters), q)
-            if self.C is not None:
-                jax.eval_shape(lambda q: self.C(q, q, parameters), q)
-            for fn in (self.G, self.F):
-                if fn is not None:
-                    jax.eval_shape(lambda q, fn=fn: fn(q, parameters), q)
-
-        check_parameters_read(self.parameters, ", ".join(used), evaluate)
+        read.refuse_unread(", ".join(name for name in expected if getattr(self, name)))
         for name, names in (("labels", self.labels), ("units", self.units)):
             if names is None or isinstance(names, str):
                 continue

@@ -1,12 +1,11 @@
 from collections.abc import Callable
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._user_functions import SCALAR_TIME, as_arrays, check_parameters_read, output_shape
+from .._user_functions import SCALAR_TIME, ReadParameters, as_arrays, output_shape
 from ._base import AbstractProbingSignal
 
 
@@ -34,14 +33,13 @@ class FunctionProbing(AbstractProbingSignal):
             raise ValueError(f"function: must be a function, got {self.function!r}")
         _checks.shape("t_off", self.t_off, ())
         _checks.non_negative("t_off", self.t_off)
-        shape = output_shape("function", self._signal, SCALAR_TIME, "a scalar t")
+        read = ReadParameters(self.parameters)
+        shape = output_shape(
+            "function", lambda t: self.function(t, read), SCALAR_TIME, "a scalar t"
+        )
         if len(shape) != 1:
             raise ValueError(f"function: must return a vector (m,), got shape {shape}")
-        check_parameters_read(
-            self.parameters,
-            "function",
-            lambda p: jax.eval_shape(lambda t: self.function(t, p), SCALAR_TIME),
-        )
+        read.refuse_unread("function")
 
     def _signal(self, t):
         return self.function(t, self.parameters)

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
-from .._user_functions import SCALAR_TIME, as_arrays, check_parameters_read, output_shape
+from .._user_functions import SCALAR_TIME, ReadParameters, as_arrays, output_shape
 from ._base import AbstractReference, ReferenceSignals, reference_position
 
 
@@ -34,14 +34,13 @@ class FunctionReference(AbstractReference):
     def __check_init__(self):
         if not callable(self.function):
             raise ValueError(f"function: must be a function, got {self.function!r}")
-        shape = output_shape("function", self._position, SCALAR_TIME, "a scalar t")
+        read = ReadParameters(self.parameters)
+        shape = output_shape(
+            "function", lambda t: self.function(t, read), SCALAR_TIME, "a scalar t"
+        )
         if len(shape) != 1:
             raise ValueError(f"function: must return a vector (n,), got shape {shape}")
-        check_parameters_read(
-            self.parameters,
-            "function",
-            lambda p: jax.eval_shape(lambda t: self.function(t, p), SCALAR_TIME),
-        )
+        read.refuse_unread("function")
 
     def _position(self, t):
         return self.function(t, self.parameters)
