@@ -65,18 +65,7 @@ def run_batch(study_, axes, devices, repeats, stepping="lockstep"):
     count = 1
     for axis in axes:
         count *= len(axis.axes[0].values) if isinstance(axis, Zip) else len(axis.values)
-
-    def run():
-        return sweep(
-            study_.loop,
-            axes,
-            sim=study_.sim,
-            metrics=study_.metrics,
-            chunk_size=count,
-            devices=devices,
-            stepping=stepping,
-        )
-
+    run = _ours(study_, axes, count, stepping, devices)
     began = time.perf_counter()
     out = run()
     first = time.perf_counter() - began
@@ -132,15 +121,16 @@ def scipy_run(ks, beta, t1, rtol):
     return wall, w, rmse, energy, int(out["nfev"])
 
 
-def _ours(study_, axes, count, stepping):
-    """A call of the sweep engine on all devices over `count` variants in one chunk."""
+def _ours(study_, axes, count, stepping, devices=None):
+    """A call of the sweep engine over `count` variants in one chunk (all devices by
+    default)."""
     return lambda: sweep(
         study_.loop,
         axes,
         sim=study_.sim,
         metrics=study_.metrics,
         chunk_size=count,
-        devices=jax.local_devices(),
+        devices=devices or jax.local_devices(),
         stepping=stepping,
     )
 

@@ -59,8 +59,8 @@ _COMPILE_EVENTS = (
 
 class _CompileTimer:
     """The time JAX spent tracing, lowering and compiling while active: the union of the
-    intervals of its reported durations (a trace nested in another, as a user function's
-    own `jit` inside the loop's, is reported inside its parent's interval)."""
+    intervals of its reported durations, which can overlap (added up, they exceeded the wall
+    time of an uncached plugin run)."""
 
     def __enter__(self):
         self._intervals = []
