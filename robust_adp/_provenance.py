@@ -1,14 +1,19 @@
-"""What produced an output: the versions of the software that computed it and the device."""
+"""What produced an output: the versions of the software that computed it, the device, the
+checkout's commit and the seeds of the random draws."""
 
 import importlib.metadata
 import platform
+import re
 import subprocess
+from collections.abc import Mapping
 from pathlib import Path
 
 import jax
 
 _PACKAGES = ("robust-adp", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy")
 _SOURCE = Path(__file__).resolve().parent.parent
+
+PROVENANCE_PREFIX = "provenance_"
 
 
 def _version(package: str) -> str | None:
@@ -39,9 +44,11 @@ def _git_commit() -> str | None:
         return None
 
 
-def provenance() -> dict:
-    """The versions of robust-adp, Python and the numerical packages, the device kind, and the
-    git commit when run from a checkout: recorded in every output the command line writes."""
+def provenance(seeds: Mapping[str, int] | None = None) -> dict:
+    """The versions of robust-adp, Python and the numerical packages, the device kind, the
+    git commit when run from a checkout, and `seeds` (the seed of each random draw of the
+    output, by where it is set: `{"scenarios.monte_carlo.seed": 7}`; empty where nothing is
+    drawn): recorded in every output the command line writes."""
     device = jax.devices()[0]
     return {
         "versions": {"python": platform.python_version()}
@@ -49,4 +56,35 @@ def provenance() -> dict:
         "device": {"platform": device.platform, "kind": device.device_kind},
         "machine": platform.machine(),
         "git_commit": _git_commit(),
+        "seeds": {key: int(seed) for key, seed in (seeds or {}).items()},
     }
+
+
+def _attribute_name(key: str) -> str:
+    return re.sub(r"[^0-9A-Za-z]+", "_", key).strip("_").lower()
+
+
+def provenance_attrs(seeds: Mapping[str, int] | None = None) -> dict[str, str]:
+    """`provenance(seeds)` as flat string attributes for a netCDF or zarr file, every name
+    starting with `provenance_`:
+
+    - `provenance_<package>_version` for `python`, `robust_adp`, `jax`, `jaxlib`,
+      `diffrax`, `equinox`, `optax`, `numpy` (`"not installed"` for a missing package);
+    - `provenance_device_platform`, `provenance_device_kind`, `provenance_machine`;
+    - `provenance_git_commit`, only when run from a git checkout;
+    - `provenance_seed_<where>` for each seed, `<where>` its key with every run of
+      characters other than letters and digits made one `_` (`scenarios.monte_carlo.seed`:
+      `provenance_seed_scenarios_monte_carlo_seed`)."""
+    record = provenance(seeds)
+    attrs = {
+        f"{PROVENANCE_PREFIX}{_attribute_name(package)}_version": version or "not installed"
+        for package, version in record["versions"].items()
+    }
+    attrs[f"{PROVENANCE_PREFIX}device_platform"] = record["device"]["platform"]
+    attrs[f"{PROVENANCE_PREFIX}device_kind"] = record["device"]["kind"]
+    attrs[f"{PROVENANCE_PREFIX}machine"] = record["machine"]
+    if record["git_commit"] is not None:
+        attrs[f"{PROVENANCE_PREFIX}git_commit"] = record["git_commit"]
+    for key, seed in record["seeds"].items():
+        attrs[f"{PROVENANCE_PREFIX}seed_{_attribute_name(key)}"] = str(seed)
+    return attrs
