@@ -307,7 +307,11 @@ def simulate(
     sample_ts = jnp.asarray(time_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(time_grid(t0, t1, output_dt))
     # Reverse mode (the checkpointed adjoint) gets NaN-safe pullbacks of rejected trial steps.
-    reverse_safe = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint)
+    # An implicit solver differentiates the vector field forwards (its Newton Jacobian), which
+    # a custom VJP does not allow, so it gets the plain vector field.
+    reverse_safe = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint) and not isinstance(
+        solver, dfx.AbstractImplicitSolver
+    )
     sample = zero_cotangent_safe(_sample) if reverse_safe else _sample
     term = dfx.ODETerm(zero_cotangent_safe(_vector_field) if reverse_safe else _vector_field)
     controller = _clipped_at_jumps(loop, stepsize_controller, t1 - t0)

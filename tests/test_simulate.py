@@ -271,3 +271,20 @@ def test_unrolled_tsit5_takes_the_same_steps_as_diffrax_tsit5():
     # The two differ by less than either's own error at this tolerance.
     for a, b, exact in zip(unrolled, tsit5, reference, strict=True):
         assert np.linalg.norm(a - b) <= np.linalg.norm(b - exact) + 1e-13
+
+
+@pytest.mark.parametrize("adjoint", [dfx.RecursiveCheckpointAdjoint(), dfx.ForwardMode()])
+def test_implicit_solver_solves_the_loop(adjoint):
+    """An implicit solver differentiates the vector field forwards (its Newton Jacobian): with
+    either adjoint, Kvaerno3 on a user pendulum with an observer ends where tight Tsit5 does."""
+    from .test_user_observer import pendulum_with_observer
+
+    loop = pendulum_with_observer()
+    kvaerno = _arm.solver(solver="kvaerno3", rtol=1e-8, atol=1e-8)
+    implicit = _arm.simulate(loop, 0.2, **kvaerno, adjoint=adjoint)
+    exact = _arm.simulate(loop, 0.2, **TIGHT)
+    assert bool(implicit.ok)
+    for a, b in zip(
+        jax.tree.leaves(implicit.final_state), jax.tree.leaves(exact.final_state), strict=True
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
