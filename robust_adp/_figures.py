@@ -65,22 +65,37 @@ def axis_label(label: str, unit: str | None) -> str:
     return f"{label} [{'-' if unit == '1' else unit}]"
 
 
+# The units of a signal whose component declares none (`_run.UNKNOWN_UNITS`): no unit shown.
+_UNKNOWN_UNITS = "unknown"
+
+
+def _unit(unit) -> str | None:
+    unit = None if unit is None else str(unit)
+    return None if not unit or unit == _UNKNOWN_UNITS else unit
+
+
 def _channels(dataset, name: str) -> tuple[list[str], list[str | None]]:
-    """The channel labels and units of a variable on time (a scalar one is one channel)."""
+    """The channel labels and units of a variable on time (a scalar one is one channel): its
+    `channel_labels` (a netCDF file gives a single one back as a string), else the labels of
+    its channel dimension, and its `<name>_units` coordinate, else its `units`."""
     variable = dataset[name]
     long_name = variable.attrs.get("long_name", name)
     if variable.ndim < 2:
-        return [long_name], [variable.attrs.get("units")]
+        return [long_name], [_unit(variable.attrs.get("units"))]
     dim = variable.dims[1]
     size = variable.shape[1]
-    if dim in dataset.coords:
+    declared = variable.attrs.get("channel_labels")
+    declared = [declared] if isinstance(declared, str) else declared
+    if declared is not None and len(declared) == size:
+        labels = [str(label) for label in declared]
+    elif dim in dataset.coords:
         labels = [str(label) for label in dataset[dim].values]
     else:
         labels = [f"{name.rsplit('.', 1)[-1]}{k + 1}" for k in range(size)]
     if f"{name}_units" in dataset.coords:
-        units = [str(unit) or None for unit in dataset[f"{name}_units"].values]
+        units = [_unit(unit) for unit in dataset[f"{name}_units"].values]
     else:
-        units = [variable.attrs.get("units")] * size
+        units = [_unit(variable.attrs.get("units"))] * size
     return labels, units
 
 

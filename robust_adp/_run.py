@@ -18,8 +18,8 @@ from . import metrics
 from ._atomic import atomic_directory, foreign_entry
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
-from ._observables import Observable, Observables, concatenated
-from ._provenance import provenance
+from ._observables import WEIGHT, Dimension, Observable, Observables, concatenated
+from ._provenance import provenance, provenance_attrs
 from ._simulate import Trajectory, simulate
 from .config import Study
 
@@ -225,12 +225,20 @@ def observables(loop) -> dict[str, Observable]:
         out[name] = declared[component]["state" + (f".{field}" if field else "")]
     for name, (component, key) in _SIGNAL_OWNERS.items():
         out[f"signals.{name}"] = declared[component][key]
-    out["signals.control"] = Observable("learner's control u", plant["input"].units, "u")
+    inputs = plant["input"]
+    out["signals.control"] = Observable(
+        "learner's control u", inputs.units, "u", dimension=inputs.dimension
+    )
     signals = eqx.filter_eval_shape(
         lambda: loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
     )
     blocks = [(errors[f"state.{name}"], stop - start) for name, start, stop in signals.state_blocks]
-    out["signals.state"] = concatenated("learner state X", blocks) if blocks else errors["state"]
+    if blocks:
+        state = concatenated("learner state X", blocks)
+        dimension = Dimension("learner_state", "component of the learner state X", state.labels)
+        out["signals.state"] = state._replace(dimension=dimension)
+    else:
+        out["signals.state"] = errors["state"]
     if tracks is not None:
         out["signals.reference_position"] = reference["position"]
     out["sample.tracking_error"] = out["signals.tracking_error"]
@@ -238,34 +246,112 @@ def observables(loop) -> dict[str, Observable]:
     return out
 
 
-def _variable(name, dims, value, observable: Observable, coords: dict):
-    """`(dims, value, attrs)` with the CF attributes `long_name` and `units` (one unit, or the
-    channels' units joined by commas where they differ, which then are also the coordinate
-    `<name>_units`), and the channel labels as the coordinates of the channel dimensions."""
+# The `units` of a variable whose component declares none (and of each such channel).
+UNKNOWN_UNITS = "unknown"
+CONVENTIONS = "CF-1.10"
+
+
+def _axis_names(dimension: str, count: int) -> list[str]:
+    """The names of the `count` channel axes of a signal on `dimension`: `dimension`, then
+    `<dimension>_column` for a matrix, or `<dimension>_2`, `<dimension>_3`, ... beyond."""
+    if count == 2:
+        return [dimension, f"{dimension}_column"]
+    return [dimension] + [f"{dimension}_{k}" for k in range(2, count + 1)]
+
+
+class _Layout:
+    """The dimensions of the trajectory's variables and their label coordinates: a signal
+    whose component declares a `Dimension` goes on it, shared with the other signals on it,
+    unless its size or labels disagree with those the dimension already has, where it gets
+    dimensions of its own (`<variable>_dim1`, ...), as a signal that declares none."""
+
+    def __init__(self):
+        self.labels: dict[str, tuple[str, ...]] = {}
+        self.coords: dict[str, tuple] = {}
+
+    def channel_dims(self, name: str, shape: tuple[int, ...], observable: Observable) -> list:
+        """The names of the channel axes of variable `name` (of channel shape `shape`),
+        adding their coordinates where they are new."""
+        dimension = observable.dimension
+        if dimension is not None and shape:
+            names = _axis_names(dimension.name, len(shape))
+            labels = [dimension.coordinate_labels(n) for n in shape]
+            if all(self.labels.get(d, ls) == ls for d, ls in zip(names, labels, strict=True)):
+                for k, (dim, dim_labels) in enumerate(zip(names, labels, strict=True)):
+                    long_name = dimension.long_name + (" (column)" if k else "")
+                    self._add(dim, dim_labels, long_name)
+                return names
+        names = [f"{name}_dim{k}" for k in range(1, len(shape) + 1)]
+        for dim, n in zip(names, shape, strict=True):
+            self._add(dim, observable.channel_labels(n), f"channel of {observable.long_name}")
+        return names
+
+    def _add(self, dim: str, labels: tuple[str, ...], long_name: str) -> None:
+        if dim not in self.labels:
+            self.labels[dim] = labels
+            self.coords[dim] = (dim, list(labels), {"long_name": long_name, "units": "1"})
+
+
+def _variable(name, leading, value, observable: Observable, layout: _Layout):
+    """`(dims, value, attrs)` of variable `name` on the dimensions `leading` (`time`) and its
+    channel dimensions (`_Layout`), with the CF attributes `long_name` and `units` (one unit;
+    the channels' units joined by commas where they differ, which then are also the
+    coordinate `<name>_units`; `unknown` where not declared), its channel labels
+    (`channel_labels`), and `sign_convention` and `estimate_of` where declared."""
+    shape = value.shape[len(leading) :]
+    dims = [*leading, *layout.channel_dims(name, shape, observable)]
     attrs = {"long_name": observable.long_name}
-    for dim, size in zip(dims[1:], value.shape[1:], strict=True):
-        coords[dim] = (dim, list(observable.channel_labels(size)))
-    units = observable.channel_units(value.shape[1] if value.ndim > 1 else 1)
-    if len(set(units)) == 1 and units[0] is not None:
-        attrs["units"] = units[0]
-    elif value.ndim == 2 and any(unit is not None for unit in units):
-        attrs["units"] = ", ".join(unit or "?" for unit in units)
-        coords[f"{name}_units"] = (dims[1], [unit or "" for unit in units])
+    units = [unit or UNKNOWN_UNITS for unit in observable.channel_units(shape[0] if shape else 1)]
+    if len(set(units)) <= 1:  # one unit, or no channels
+        attrs["units"] = units[0] if units else UNKNOWN_UNITS
+    else:
+        attrs["units"] = ", ".join(units)
+        if len(shape) == 1:
+            layout.coords[f"{name}_units"] = (
+                dims[len(leading)],
+                units,
+                {"long_name": f"units of each channel of {name}", "units": "1"},
+            )
+    if len(shape) == 1 and shape[0] > 0:
+        attrs["channel_labels"] = list(observable.channel_labels(shape[0]))
+    if observable.sign_convention is not None:
+        attrs["sign_convention"] = observable.sign_convention
     if observable.estimates is not None:
         attrs["estimate_of"] = f"signals.{observable.estimates}"
     return dims, value, attrs
 
 
+def _ideal_weights(run: RunResult, known: dict[str, Observable]):
+    """The ideal weights of the metric settings as `(name, value, observable)`, on the critic
+    weights' dimension; None without them or without critic weights (as in `metrics.json`)."""
+    ideal = run.config.metrics.ideal_weights
+    critic = known.get("state.learner.critic_weights")
+    if ideal is None or critic is None:
+        return None
+    dimension = WEIGHT if critic.dimension is None else critic.dimension
+    observable = Observable(
+        "ideal weights W* ([metrics] ideal_weights)", "1", "W", dimension=dimension
+    )
+    return "ideal_weights", np.asarray(ideal, dtype=float), observable
+
+
 def trajectory_dataset(run: RunResult) -> xr.Dataset:
-    """The trajectory as a self-describing xarray Dataset (written as netCDF).
+    """The trajectory as a self-describing xarray Dataset (written as netCDF), following the
+    CF conventions (`Conventions = "CF-1.10"`).
 
     Variables on `time` (the output grid): every state leaf (`plant.q`, `learner.critic_weights`,
     ...), every algebraic signal (`signals.plant_input`, `signals.robust_term`, ...) and,
     where the error system `tracks` a plant coordinate, the reference position
     `signals.reference_position` (its attribute `reference_of` names that coordinate); on
-    `sample_time` (the metric grid): the sampled tracking error and plant input. Each
-    variable has the `long_name`, `units` and channel labels its component declares
-    (`observables`); an estimate names what it estimates in `estimate_of`.
+    `sample_time` (the metric grid): the sampled tracking error and plant input (on
+    `error_dim` and `input_dim`); with the metric settings' ideal weights and a learner with
+    critic weights, `ideal_weights`. Each variable has the `long_name`,
+    `units` and channel labels its component declares (`observables`), and lies on the
+    `Dimension` it declares, shared with the signals of the same meaning (`joint`, `axis`,
+    `weight`, ...; see `_Layout`), every dimension with its labels as a coordinate; an
+    estimate names what it estimates in `estimate_of`, an error its sign in
+    `sign_convention`. The attributes hold the config, the metrics and the provenance
+    (`provenance_attrs`).
     """
     import xarray as xr  # imported here: it is slow to import and not needed to simulate
 
@@ -277,22 +363,29 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     if tracks is not None:
         position = jax.vmap(lambda z: loop.reference.signals(z).position)(traj.states.reference)
         leaves.append(("signals.reference_position", position))
-    data, coords = {}, {}
+    data, layout = {}, _Layout()
     for name, leaf in leaves:
         value = np.asarray(leaf)
         if value.ndim == 0 or value.shape[0] != traj.ts.shape[0]:
             continue
-        dims = ["time"] + [f"{name}_dim{k}" for k in range(1, value.ndim)]
         observable = known.get(name) or generic[name]
-        data[name] = _variable(name, dims, value, observable, coords)
+        data[name] = _variable(name, ["time"], value, observable, layout)
     if "signals.reference_position" in data:
         data["signals.reference_position"][2]["reference_of"] = f"state.plant.{tracks}"
+    # The metric samples keep dimensions of their own, `error_dim` and `input_dim`.
     for name, dim, value in (
         ("sample.tracking_error", "error_dim", traj.tracking_error),
         ("sample.plant_input", "input_dim", traj.plant_input),
     ):
         observable = known.get(name) or generic[name]
-        data[name] = _variable(name, ["sample_time", dim], np.asarray(value), observable, coords)
+        channels = Dimension(dim, f"channel of the {observable.long_name}", observable.labels)
+        observable = observable._replace(dimension=channels)
+        data[name] = _variable(name, ["sample_time"], np.asarray(value), observable, layout)
+    ideal = _ideal_weights(run, known)
+    if ideal is not None:
+        name, value, observable = ideal
+        data[name] = _variable(name, [], value, observable, layout)
+    coords = dict(layout.coords)
     coords["time"] = ("time", np.asarray(traj.ts), {"long_name": "time", "units": "s"})
     coords["sample_time"] = (
         "sample_time",
@@ -300,10 +393,12 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
         {"long_name": "time of the metric samples", "units": "s"},
     )
     attrs = {
+        "Conventions": CONVENTIONS,
         "title": run.config.description,
         "source": "robust-adp",
         "config": json.dumps(run.config.raw),
         "metrics": json.dumps(run.metrics),
+        **provenance_attrs(),
     }
     return xr.Dataset(data, coords=coords, attrs=attrs)
 

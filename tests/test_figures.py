@@ -108,9 +108,10 @@ def test_a_user_systems_figures_carry_its_labels_and_units(user):
 def test_a_user_systems_trajectory_carries_its_labels_and_units(user):
     dataset, _, _ = user
     q, dq = dataset["state.plant.q"], dataset["state.plant.dq"]
-    assert list(q[q.dims[1]].values) == ["shoulder", "slider"]
+    assert q.dims == dq.dims == ("time", "joint")
+    assert list(dataset["joint"].values) == ["shoulder", "slider"]
     assert list(dataset["state.plant.q_units"].values) == ["rad", "m"]
-    assert list(dq[dq.dims[1]].values) == ["dshoulder", "dslider"]
+    assert dq.attrs["channel_labels"] == ["dshoulder", "dslider"]
     assert list(dataset["state.plant.dq_units"].values) == ["rad/s", "m/s"]
     assert dataset["signals.reference_position"].attrs["reference_of"] == "state.plant.q"
 
@@ -236,10 +237,8 @@ def test_trajectory_variables_carry_units_and_long_names(arm_pd_dir, arm):
         assert saved["state.plant.q"].attrs["units"] == "rad"
         assert saved["state.plant.dq"].attrs["units"] == "rad/s"
         assert saved["signals.plant_input"].attrs["units"] == "N m"
-        assert list(saved["signals.plant_input"].coords["signals.plant_input_dim1"].values) == [
-            "tau1",
-            "tau2",
-        ]
+        assert saved["signals.plant_input"].attrs["channel_labels"] == ["tau1", "tau2"]
+        assert list(saved["signals.plant_input"].coords["joint"].values) == ["q1", "q2"]
     assert arm[0]["signals.robust_term"].attrs["estimate_of"] == "signals.lumped_uncertainty"
 
 

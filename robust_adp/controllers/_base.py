@@ -58,7 +58,8 @@ class AbstractRobustController(eqx.Module):
         (`"state.<field>"`) are, from the plant's and the error system's observables. A term
         that estimates the error system's lumped uncertainty (RISE) says so
         (`estimates="lumped_uncertainty"`), and the figures draw it against that."""
-        return {"term": Observable("robust term", plant["input"].units, "eps")}
+        inputs = plant["input"]
+        return {"term": Observable("robust term", inputs.units, "eps", dimension=inputs.dimension)}
 
 
 class AbstractFeedbackController(AbstractRobustController):
@@ -88,7 +89,9 @@ class NoRobustControl(AbstractFeedbackController):
     """Contributes nothing (the null object for loops without a robust term)."""
 
     def observables(self, plant, errors):
-        return {"term": Observable("no robust term (zero)", plant["input"].units, "eps")}
+        inputs = plant["input"]
+        term = Observable("no robust term (zero)", inputs.units, "eps", dimension=inputs.dimension)
+        return {"term": term}
 
     def init(self, feedback0):
         return None

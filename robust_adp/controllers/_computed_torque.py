@@ -36,7 +36,9 @@ class ComputedTorque(AbstractRobustController):
         check_gain("kd", self.kd)
 
     def observables(self, plant, errors):
-        return {"term": Observable("computed torque", plant["input"].units, "tau_CT")}
+        inputs = plant["input"]
+        torque = Observable("computed torque", inputs.units, "tau_CT", dimension=inputs.dimension)
+        return {"term": torque}
 
     def initial_state(self, inputs0):
         return None

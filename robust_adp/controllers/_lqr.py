@@ -93,7 +93,11 @@ class LQR(AbstractRobustController):
         return jnp.linalg.solve(self.R, b.T @ p)
 
     def observables(self, plant, errors):
-        return {"term": Observable("LQR law u_eq - K (x - x_eq)", plant["input"].units, "u_LQR")}
+        inputs = plant["input"]
+        law = Observable(
+            "LQR law u_eq - K (x - x_eq)", inputs.units, "u_LQR", dimension=inputs.dimension
+        )
+        return {"term": law}
 
     def initial_state(self, inputs0):
         return None

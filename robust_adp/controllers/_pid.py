@@ -32,7 +32,9 @@ class PD(AbstractRobustController):
         check_gain("kd", self.kd)
 
     def observables(self, plant, errors):
-        return {"term": Observable("PD law kp e + kd e'", plant["input"].units, "tau_PD")}
+        inputs = plant["input"]
+        law = Observable("PD law kp e + kd e'", inputs.units, "tau_PD", dimension=inputs.dimension)
+        return {"term": law}
 
     def initial_state(self, inputs0):
         return None
@@ -81,7 +83,12 @@ class PID(AbstractRobustController):
     def observables(self, plant, errors):
         error = errors["tracking_error"]
         return {
-            "term": Observable("PID law kp e + ki int e + kd e'", plant["input"].units, "tau_PID"),
+            "term": Observable(
+                "PID law kp e + ki int e + kd e'",
+                plant["input"].units,
+                "tau_PID",
+                dimension=plant["input"].dimension,
+            ),
             "state.error_integral": error.derived(
                 "integral of the joint error", "int_{}", times_second(error.units)
             ),

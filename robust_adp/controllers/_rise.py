@@ -45,12 +45,16 @@ class RISE(AbstractFeedbackController):
         _checks.non_negative("sign_width", self.sign_width)
 
     def observables(self, plant, errors):
-        units = plant["input"].units
+        units, dimension = plant["input"].units, plant["input"].dimension
         return {
             "term": Observable(
-                "RISE estimate of f + d", units, "eps", estimates="lumped_uncertainty"
+                "RISE estimate of f + d",
+                units,
+                "eps",
+                estimates="lumped_uncertainty",
+                dimension=dimension,
             ),
-            "state.rho": Observable("RISE integral term rho", units, "rho"),
+            "state.rho": Observable("RISE integral term rho", units, "rho", dimension=dimension),
             "state.feedback0": errors["feedback"].derived("initial feedback error", "{}(0)"),
         }
 

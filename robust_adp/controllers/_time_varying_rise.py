@@ -76,12 +76,17 @@ class TimeVaryingRISE(AbstractFeedbackController):
         return saturated_power_gain(argument, self.alpha0, self.gamma2, self.delta2)
 
     def observables(self, plant, errors):
-        units, feedback = plant["input"].units, errors["feedback"]
+        units, dimension = plant["input"].units, plant["input"].dimension
+        feedback = errors["feedback"]
         return {
             "term": Observable(
-                "time-varying RISE estimate of f + d", units, "eps", estimates="lumped_uncertainty"
+                "time-varying RISE estimate of f + d",
+                units,
+                "eps",
+                estimates="lumped_uncertainty",
+                dimension=dimension,
             ),
-            "state.rho": Observable("RISE integral term rho", units, "rho"),
+            "state.rho": Observable("RISE integral term rho", units, "rho", dimension=dimension),
             "state.feedback_integral": feedback.derived(
                 "integral of the feedback error", "int_{}", times_second(feedback.units)
             ),

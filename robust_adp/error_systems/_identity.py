@@ -15,8 +15,12 @@ class RegulationErrorSystem(AbstractErrorSystem):
     def observables(self, plant, reference):
         x = plant["state"]
         return {
-            "tracking_error": x.derived(f"{x.long_name} (regulated to zero)"),
-            "feedback": Observable("feedback (unused)", plant["input"].units, "s"),
+            "tracking_error": x.derived(
+                f"{x.long_name} (regulated to zero)", sign_convention="e = x (the plant state)"
+            ),
+            "feedback": Observable(
+                "feedback (unused)", plant["input"].units, "s", dimension=plant["input"].dimension
+            ),
             "lumped_uncertainty": plant["disturbance"],
             "state.x": x,
         }

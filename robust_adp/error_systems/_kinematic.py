@@ -37,8 +37,16 @@ class KinematicErrorSystem(AbstractErrorSystem):
         _checks.positive("b_eta", self.b_eta)
 
     def observables(self, plant, reference):
-        e_eta = plant["state.eta"].derived("tracking error e_eta = eta - eta_d", "e_{}")
-        e_nu = plant["state.nu"].derived("velocity error e_nu = nu - nu_d", "e_{}")
+        e_eta = plant["state.eta"].derived(
+            "tracking error e_eta = eta - eta_d",
+            "e_{}",
+            sign_convention="e_eta = eta - eta_d (the pose minus the reference pose)",
+        )
+        e_nu = plant["state.nu"].derived(
+            "velocity error e_nu = nu - nu_d",
+            "e_{}",
+            sign_convention="e_nu = nu - nu_d (the velocity minus the kinematic law's nu_d)",
+        )
         return {
             "tracking_error": e_eta,
             "feedback": e_nu,

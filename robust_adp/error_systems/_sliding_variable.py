@@ -42,12 +42,24 @@ class SlidingVariableErrorSystem(AbstractErrorSystem):
 
     def observables(self, plant, reference):
         q = plant["state.q"]
-        e1 = q.derived("tracking error e1 = q_ref - q", "e_{}")
-        s = q.derived("sliding variable s = e1' + a1 e1", "s_{}", plant["state.dq"].units)
+        e1 = q.derived(
+            "tracking error e1 = q_ref - q",
+            "e_{}",
+            sign_convention=f"e1 = q_ref - q (the reference minus the {q.long_name})",
+        )
+        s = q.derived(
+            "sliding variable s = e1' + a1 e1",
+            "s_{}",
+            plant["state.dq"].units,
+            sign_convention="s = e1' + a1 e1, e1 = q_ref - q",
+        )
+        uncertainty = Observable(
+            "uncertainty f + d", plant["input"].units, "f+d", dimension=plant["input"].dimension
+        )
         return {
             "tracking_error": e1,
             "feedback": s,
-            "lumped_uncertainty": Observable("uncertainty f + d", plant["input"].units, "f+d"),
+            "lumped_uncertainty": uncertainty,
             "state.e1": e1,
             "state.s": s,
             "state.q_ref": reference["state"],

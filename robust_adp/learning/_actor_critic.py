@@ -7,7 +7,7 @@ from jaxtyping import Array, Float
 from .. import _checks
 from .._custom_types import PyTree
 from .._linalg import inv_small
-from .._observables import Observable
+from .._observables import WEIGHT, Observable
 from ..error_systems import ErrorSignals
 from ._basis import AbstractBasis
 from ._covariance import AbstractCovariancePolicy, NoCovarianceReset
@@ -187,9 +187,9 @@ class ActorCritic(AbstractLearner):
     def observables(self):
         # Weights of a value function taken dimensionless, as the cost's weights Q and R are.
         return {
-            "state.critic_weights": Observable("critic weights Wc", "1", "W"),
-            "state.actor_weights": Observable("actor weights Wa", "1", "W"),
-            "state.covariance": Observable("critic covariance lam", "1", "W"),
+            "state.critic_weights": Observable("critic weights Wc", "1", "W", dimension=WEIGHT),
+            "state.actor_weights": Observable("actor weights Wa", "1", "W", dimension=WEIGHT),
+            "state.covariance": Observable("critic covariance lam", "1", "W", dimension=WEIGHT),
             "bellman_error": Observable("Bellman error delta", "1", "delta"),
         }
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 
 from .._custom_types import Array, PyTree
 from .._linalg import solve_small
-from .._observables import Observable, per_second
+from .._observables import Observable, joint, per_second
 
 
 class AbstractPlant(eqx.Module):
@@ -44,8 +44,11 @@ _FORCE_UNITS = {"rad": "N m", "m": "N"}
 def mechanical_observables(coordinates: Observable, names=None) -> dict[str, Observable]:
     """The observables of a mechanical plant from those of its coordinates `q`: the
     velocities `dq` (`d` before each label, units per second), the generalised forces `tau`
-    and the disturbance `d` (N m on an angle in rad, N on a length in m). `names`: the long
-    names of `dq`, `tau` and `d`."""
+    and the disturbance `d` (N m on an angle in rad, N on a length in m), all on the
+    coordinates' dimension (`joint`, labelled as `q`, where they declare none). `names`: the
+    long names of `dq`, `tau` and `d`."""
+    if coordinates.dimension is None:
+        coordinates = coordinates._replace(dimension=joint(coordinates))
     velocity, force, disturbance = names or (
         "generalised velocity",
         "generalised force",
@@ -60,8 +63,8 @@ def mechanical_observables(coordinates: Observable, names=None) -> dict[str, Obs
     return {
         "state.q": coordinates,
         "state.dq": coordinates.derived(velocity, "d{}", per_second(units)),
-        "input": Observable(force, forces, "tau"),
-        "disturbance": Observable(disturbance, forces, "d"),
+        "input": Observable(force, forces, "tau", dimension=coordinates.dimension),
+        "disturbance": Observable(disturbance, forces, "d", dimension=coordinates.dimension),
     }
 
 

@@ -5,7 +5,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._custom_types import Array
-from .._observables import Observable
+from .._observables import Dimension, Observable
 from ._base import AbstractPlant
 
 
@@ -31,10 +31,12 @@ class ControlAffineSystem(AbstractPlant):
     state_type: ClassVar[type | None] = None
 
     def observables(self):
+        state = Dimension("state_component", "component of the state x", "x")
+        inputs = Dimension("input_channel", "channel of the input u", "u")
         return {
-            "state": Observable("state", None, "x"),
-            "input": Observable("input", None, "u"),
-            "disturbance": Observable("input disturbance", None, "d"),
+            "state": Observable("state", None, "x", dimension=state),
+            "input": Observable("input", None, "u", dimension=inputs),
+            "disturbance": Observable("input disturbance", None, "d", dimension=inputs),
         }
 
     def vector_field(self, state: Array, control_input: Array, disturbance: Array) -> Array:

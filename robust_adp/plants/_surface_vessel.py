@@ -6,7 +6,7 @@ from jaxtyping import Array, Float
 
 from .. import _checks
 from .._linalg import solve_small
-from .._observables import Observable
+from .._observables import VESSEL_AXIS, Observable
 from ._base import AbstractPlant
 
 
@@ -61,12 +61,17 @@ class SurfaceVessel(AbstractPlant):
 
     def observables(self):
         forces = ("N", "N", "N m")  # surge force, sway force, yaw moment
+        axis = VESSEL_AXIS
         return {
-            "state.eta": Observable("earth-frame pose", ("m", "m", "rad"), ("x", "y", "psi")),
-            "state.nu": Observable("body-frame velocity", ("m/s", "m/s", "rad/s"), ("u", "v", "r")),
-            "input": Observable("thrust", forces, ("tau_u", "tau_v", "tau_r")),
+            "state.eta": Observable(
+                "earth-frame pose", ("m", "m", "rad"), ("x", "y", "psi"), dimension=axis
+            ),
+            "state.nu": Observable(
+                "body-frame velocity", ("m/s", "m/s", "rad/s"), ("u", "v", "r"), dimension=axis
+            ),
+            "input": Observable("thrust", forces, ("tau_u", "tau_v", "tau_r"), dimension=axis),
             "disturbance": Observable(
-                "disturbance Delta", forces, ("Delta_u", "Delta_v", "Delta_r")
+                "disturbance Delta", forces, ("Delta_u", "Delta_v", "Delta_r"), dimension=axis
             ),
         }
 
