@@ -46,18 +46,20 @@ def _git_commit() -> str | None:
 
 def provenance(seeds: Mapping[str, int] | None = None) -> dict:
     """The versions of robust-adp, Python and the numerical packages, the device kind, the
-    git commit when run from a checkout, and `seeds` (the seed of each random draw of the
-    output, by where it is set: `{"scenarios.monte_carlo.seed": 7}`; empty where nothing is
-    drawn): recorded in every output the command line writes."""
+    git commit when run from a checkout, and, where given, `seeds` (the seed of each random
+    draw of the output, by where it is set: `{"scenarios.monte_carlo.seed": 7}`; `{}` for
+    an output that draws nothing): recorded in every output the command line writes."""
     device = jax.devices()[0]
-    return {
+    record = {
         "versions": {"python": platform.python_version()}
         | {package: _version(package) for package in _PACKAGES},
         "device": {"platform": device.platform, "kind": device.device_kind},
         "machine": platform.machine(),
         "git_commit": _git_commit(),
-        "seeds": {key: int(seed) for key, seed in (seeds or {}).items()},
     }
+    if seeds is not None:
+        record["seeds"] = {key: int(seed) for key, seed in seeds.items()}
+    return record
 
 
 def _attribute_name(key: str) -> str:
@@ -85,6 +87,6 @@ def provenance_attrs(seeds: Mapping[str, int] | None = None) -> dict[str, str]:
     attrs[f"{PROVENANCE_PREFIX}machine"] = record["machine"]
     if record["git_commit"] is not None:
         attrs[f"{PROVENANCE_PREFIX}git_commit"] = record["git_commit"]
-    for key, seed in record["seeds"].items():
+    for key, seed in record.get("seeds", {}).items():
         attrs[f"{PROVENANCE_PREFIX}seed_{_attribute_name(key)}"] = str(seed)
     return attrs

@@ -173,7 +173,7 @@ def run_config(
     result["simulate_time_s"] = wall - result["compile_time_s"]
     result["simulation_started_unix"] = started_at + compile_time.seconds
     result["executable_cache"] = {"solve": solve.status, "metrics": evaluate.status}
-    result["provenance"] = provenance()
+    result["provenance"] = provenance(seeds={})  # a run draws nothing at random
     return RunResult(
         config=config, loop=loop, trajectory=trajectory, signals=signals, metrics=result
     )

@@ -29,7 +29,9 @@ def test_provenance_names_the_packages_and_the_device():
     assert record["versions"]["jax"] == jax.__version__
     assert record["versions"]["python"] == ".".join(map(str, sys.version_info[:3]))
     assert record["device"]["platform"] == jax.devices()[0].platform
-    assert record["seeds"] == {}
+    assert "seeds" not in record  # not stated where the caller does not know them
+    assert provenance({})["seeds"] == {}
+    assert provenance({"monte_carlo.seed": 3})["seeds"] == {"monte_carlo.seed": 3}
 
 
 PACKAGES = ("robust-adp", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy")
