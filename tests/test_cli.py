@@ -106,7 +106,11 @@ NETCDF_CHECK = textwrap.dedent(
             "q_shape": list(ds["state.plant.q"].shape),
             "finite": bool(np.isfinite(ds["state.plant.q"]).all()),
             "rmse": float(
-                np.sqrt((ds["sample.tracking_error"] ** 2).sum("error_dim").mean("sample_time"))
+                np.sqrt(
+                    (ds["sample.tracking_error"] ** 2)
+                    .sum(ds["sample.tracking_error"].dims[1])
+                    .mean("sample_time")
+                )
             ),
             "metrics": json.loads(ds.attrs["metrics"]),
             "robust_adp_imported": any(m.startswith("robust_adp") for m in sys.modules),
