@@ -19,7 +19,7 @@ from . import (
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip
 from ._closed_loop import ClosedLoop, ClosedLoopState, Signals
-from ._observables import Observable
+from ._observables import Dimension, Observable
 from ._regulator import regulator
 from ._simulate import Trajectory, simulate
 from .sweep import sweep
@@ -31,6 +31,7 @@ __all__ = [
     "AbstractClosedLoop",
     "ClosedLoop",
     "ClosedLoopState",
+    "Dimension",
     "Grid",
     "MetricObjective",
     "MonteCarlo",

@@ -2,6 +2,7 @@
 `units`, channel labels, `reference_of`, `estimate_of`), and the helpers the sweep and
 tuning figures share."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -42,11 +43,20 @@ def plain_ticks(fig: Figure) -> None:
                 formatter.set_scientific(False)
 
 
-def save(fig: Figure, path: Path) -> Path:
-    """Write `fig` to `path`, in the format its suffix names."""
+# Where each format keeps the provenance of a figure: a png text chunk of its own, the pdf's
+# `Subject` and the svg's `Description` (the metadata keys those formats define).
+_PROVENANCE_KEYS = {"png": "provenance", "pdf": "Subject", "svg": "Description"}
+
+
+def save(fig: Figure, path: Path, *, provenance: dict | None = None) -> Path:
+    """Write `fig` to `path`, in the format its suffix names; `provenance`
+    (`_provenance.provenance`), where given, as JSON in the file's metadata (`_PROVENANCE_KEYS`:
+    the png text chunk `provenance`)."""
     plain_ticks(fig)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    key = _PROVENANCE_KEYS.get(Path(path).suffix.lstrip(".").lower())
+    metadata = None if provenance is None or key is None else {key: json.dumps(provenance)}
+    fig.savefig(path, dpi=110, metadata=metadata)
     return path
 
 
@@ -236,9 +246,11 @@ def rmse_length(curves: dict, marks: dict | None = None, units: str | None = Non
     return fig
 
 
-def rmse_length_figure(curves: dict, path: Path, marks: dict | None = None) -> Path:
-    """`rmse_length` written to `path`."""
-    return save(rmse_length(curves, marks), path)
+def rmse_length_figure(
+    curves: dict, path: Path, marks: dict | None = None, *, provenance: dict | None = None
+) -> Path:
+    """`rmse_length` written to `path` (with `provenance` in its metadata, as `save`)."""
+    return save(rmse_length(curves, marks), path, provenance=provenance)
 
 
 def _rmse_curve(dataset, metrics: dict) -> Figure:

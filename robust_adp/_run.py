@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import json
 import time
 from pathlib import Path
@@ -21,7 +23,9 @@ from ._export_cache import prepare
 from ._observables import WEIGHT, Dimension, Observable, Observables, concatenated
 from ._provenance import provenance, provenance_attrs
 from ._simulate import Trajectory, simulate
-from .config import Study
+from .config import MetricSettings, SimulationSettings, Study
+from .config._build import _STUDY_KEYS, REGISTRIES, _parameters, _registry
+from .config._plugins import import_kind, is_import_path
 
 if TYPE_CHECKING:
     import xarray as xr
@@ -246,6 +250,75 @@ def observables(loop) -> dict[str, Observable]:
     return out
 
 
+def _plain_default(value):
+    """A constructor's default as a JSON value: a Module as its table (its `kind` and its
+    fields), an array as nested lists, a function as its import path `module:name`."""
+    if isinstance(value, eqx.Module):
+        cls = type(value)
+        kinds = {c: kind for registry in REGISTRIES.values() for kind, c in registry.items()}
+        kind = kinds.get(cls, f"{cls.__module__}:{cls.__qualname__}")
+        fields = {name: _plain_default(getattr(value, name)) for name in _parameters(cls)}
+        return {"kind": kind, **fields}
+    if eqx.is_array(value) or isinstance(value, np.ndarray | np.generic):
+        return np.asarray(value).tolist()
+    if isinstance(value, tuple | list):
+        return [_plain_default(item) for item in value]
+    if callable(value):
+        return f"{value.__module__}:{value.__qualname__}"
+    return value
+
+
+def _resolved_table(cls: type, table: dict) -> dict:
+    """`table` as `cls`'s constructor receives it from the config builder, every key it leaves
+    out filled in with the constructor's default (None: the component's own choice, such as
+    diffrax's first step), every component table resolved in turn."""
+    factories = {
+        f.name: f.default_factory
+        for f in dataclasses.fields(cls)
+        if f.default_factory is not dataclasses.MISSING
+    }
+    out = {}
+    for name, parameter in _parameters(cls).items():
+        registry = _registry(parameter.annotation)
+        if name in table:
+            value = table[name]
+            out[name] = value if registry is None else _resolved_component(registry, value)
+        elif name in factories:
+            out[name] = _plain_default(factories[name]())
+        elif parameter.default is not inspect.Parameter.empty:
+            out[name] = _plain_default(parameter.default)
+    return out
+
+
+def _resolved_component(registry: dict[str, type], value) -> dict:
+    """A component's table (or bare kind name) with every default, its `kind` as written."""
+    table = {"kind": value} if isinstance(value, str) else value
+    kind = table["kind"]
+    if is_import_path(kind):
+        base = next(b for b, r in REGISTRIES.items() if r is registry)
+        cls = import_kind("kind", kind, base)
+    else:
+        cls = registry[kind]
+    return {"kind": kind, **_resolved_table(cls, {k: v for k, v in table.items() if k != "kind"})}
+
+
+def resolved_config(config: Study) -> dict:
+    """The config as the builder resolved it: the tables of `config.raw` (`extends` and
+    `--set` applied) with every key a table leaves out filled in with the default its
+    constructor took (`sim.max_steps`, `metrics.settle_fraction`, the loop components' gains,
+    the absent components' `kind = "none"` tables); None where the default is to leave the
+    choice to the component. Keys as in a config file."""
+    raw = config.raw
+    loop = _resolved_table(ClosedLoop, {k: v for k, v in raw.items() if k not in _STUDY_KEYS})
+    return {
+        "description": config.description,
+        "plugins": list(raw.get("plugins", [])),
+        **loop,
+        "sim": _resolved_table(SimulationSettings, raw["sim"]),
+        "metrics": _resolved_table(MetricSettings, raw.get("metrics", {})),
+    }
+
+
 # The `units` of a variable whose component declares none (and of each such channel).
 UNKNOWN_UNITS = "unknown"
 CONVENTIONS = "CF-1.10"
@@ -343,15 +416,16 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     ...), every algebraic signal (`signals.plant_input`, `signals.robust_term`, ...) and,
     where the error system `tracks` a plant coordinate, the reference position
     `signals.reference_position` (its attribute `reference_of` names that coordinate); on
-    `sample_time` (the metric grid): the sampled tracking error and plant input (on
-    `error_dim` and `input_dim`); with the metric settings' ideal weights and a learner with
-    critic weights, `ideal_weights`. Each variable has the `long_name`,
-    `units` and channel labels its component declares (`observables`), and lies on the
-    `Dimension` it declares, shared with the signals of the same meaning (`joint`, `axis`,
-    `weight`, ...; see `_Layout`), every dimension with its labels as a coordinate; an
-    estimate names what it estimates in `estimate_of`, an error its sign in
-    `sign_convention`. The attributes hold the config, the metrics and the provenance
-    (`provenance_attrs`).
+    `sample_time` (the metric grid): the sampled tracking error and plant input, on the
+    channel dimensions of `signals.tracking_error` and `signals.plant_input`; with the metric
+    settings' ideal weights and a learner with critic weights, `ideal_weights`. Each variable
+    has the `long_name`, `units` and channel labels its component declares (`observables`),
+    and lies on the `Dimension` it declares, shared with the signals of the same meaning
+    (`joint`, `axis`, `weight`, ...; see `_Layout`), every dimension with its labels as a
+    coordinate; an estimate names what it estimates in `estimate_of`, an error its sign in
+    `sign_convention`. The attributes hold the config as given (`config`, as in
+    `config.toml`), the config with every default filled in (`resolved_config`), the metrics
+    and the provenance (`provenance_attrs`).
     """
     import xarray as xr  # imported here: it is slow to import and not needed to simulate
 
@@ -372,15 +446,20 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
         data[name] = _variable(name, ["time"], value, observable, layout)
     if "signals.reference_position" in data:
         data["signals.reference_position"][2]["reference_of"] = f"state.plant.{tracks}"
-    # The metric samples keep dimensions of their own, `error_dim` and `input_dim`.
-    for name, dim, value in (
-        ("sample.tracking_error", "error_dim", traj.tracking_error),
-        ("sample.plant_input", "input_dim", traj.plant_input),
+    # The metric samples lie on the channel dimensions of the signals they sample, so that
+    # `sample.tracking_error` aligns with `signals.tracking_error` by label.
+    for name, value in (
+        ("sample.tracking_error", traj.tracking_error),
+        ("sample.plant_input", traj.plant_input),
     ):
+        value = np.asarray(value)
         observable = known.get(name) or generic[name]
-        channels = Dimension(dim, f"channel of the {observable.long_name}", observable.labels)
-        observable = observable._replace(dimension=channels)
-        data[name] = _variable(name, ["sample_time"], np.asarray(value), observable, layout)
+        signal = data.get(name.replace("sample.", "signals.", 1))
+        if signal is not None and signal[1].shape[1:] == value.shape[1:]:
+            dims, _, attrs = _variable(name, ["sample_time"], value, observable, _Layout())
+            data[name] = (["sample_time", *signal[0][1:]], value, attrs)
+        else:
+            data[name] = _variable(name, ["sample_time"], value, observable, layout)
     ideal = _ideal_weights(run, known)
     if ideal is not None:
         name, value, observable = ideal
@@ -397,6 +476,7 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
         "title": run.config.description,
         "source": "robust-adp",
         "config": json.dumps(run.config.raw),
+        "resolved_config": json.dumps(resolved_config(run.config)),
         "metrics": json.dumps(run.metrics),
         **provenance_attrs(),
     }

@@ -12,13 +12,15 @@ import importlib.metadata
 import json
 import tomllib
 
+import equinox as eqx
+import jax
 import numpy as np
 import pytest
 import xarray as xr
 
 from robust_adp._observables import Dimension, Observable
 from robust_adp._run import _Layout, _variable, run_config, trajectory_dataset, write_files
-from robust_adp.config import load_config
+from robust_adp.config import build_study, load_config
 
 from .conftest import CONFIGS
 
@@ -150,7 +152,30 @@ def test_joint_signals_align_and_the_error_is_the_reference_minus_the_angle(arm)
     np.testing.assert_allclose(difference.transpose(*error.dims), error, rtol=0, atol=1e-12)
     for name in ("state.plant.dq", "signals.plant_input", "signals.robust_term"):
         assert dataset[name].dims[1] == "joint", name
-    assert dataset["sample.tracking_error"].dims == ("sample_time", "error_dim")
+    for name in ("sample.tracking_error", "sample.plant_input"):
+        assert dataset[name].dims == ("sample_time", "joint"), name
+
+
+def test_the_metric_samples_align_with_the_signals_they_sample(arm):
+    """The output grid (`output_dt`) is every tenth sample (`sample_dt`): there the samples and
+    the signals are the same values, on the same dimension and labels."""
+    _, dataset = arm
+    for signal, sample in [
+        ("signals.tracking_error", "sample.tracking_error"),
+        ("signals.plant_input", "sample.plant_input"),
+    ]:
+        samples = dataset[sample].sel(sample_time=dataset["time"].values, method="nearest")
+        samples = samples.rename(sample_time="time").assign_coords(time=dataset["time"])
+        assert samples.dims == dataset[signal].dims, sample
+        difference = samples - dataset[signal]  # aligned by label, not broadcast
+        assert difference.dims == dataset[signal].dims
+        np.testing.assert_allclose(difference, 0.0, atol=1e-9)
+
+
+def test_dimension_is_public():
+    import robust_adp
+
+    assert robust_adp.Dimension is Dimension and "Dimension" in robust_adp.__all__
 
 
 def test_the_ideal_weights_are_a_variable_on_the_weight_dimension(arm):
@@ -176,6 +201,39 @@ def test_the_attributes_hold_the_conventions_the_resolved_config_and_the_provena
         key = f"provenance_{package.replace('-', '_')}_version"
         assert dataset.attrs[key] == importlib.metadata.version(package), key
     assert dataset.attrs["provenance_device_kind"]
+
+
+def _without_none(value):
+    if isinstance(value, dict):
+        return {k: _without_none(v) for k, v in value.items() if v is not None}
+    return value
+
+
+def test_the_resolved_config_fills_in_the_defaults_and_builds_the_same_study(arm):
+    run, dataset = arm
+    given, resolved = (
+        json.loads(dataset.attrs["config"]),
+        json.loads(dataset.attrs["resolved_config"]),
+    )
+    # Defaults the config files leave out (SimulationSettings and ClosedLoop's documented ones):
+    assert "max_events" not in given["sim"] and resolved["sim"]["max_events"] == 256
+    assert "observer" not in given and resolved["observer"] == {"kind": "none"}
+    assert resolved["sim"]["t1"] == T1  # the --set override
+    assert resolved["controller"]["ks0"] == given["controller"]["ks0"]
+    # Nothing is made up: a study built from it (TOML has no null: those keys left out) is
+    # the one the run simulated.
+    study = build_study(_without_none(resolved))
+    assert study.sim == run.config.sim
+    same = jax.tree.map(
+        lambda a, b: bool(np.array_equal(a, b)),
+        eqx.filter(study.loop, eqx.is_array),
+        eqx.filter(run.config.loop, eqx.is_array),
+    )
+    assert all(jax.tree.leaves(same))
+    assert eqx.tree_equal(
+        eqx.filter(study.loop, eqx.is_array, inverse=True),
+        eqx.filter(run.config.loop, eqx.is_array, inverse=True),
+    )
 
 
 def test_the_attributes_survive_a_netcdf_round_trip(arm, tmp_path):

@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from matplotlib.colors import to_hex
 from matplotlib.ticker import ScalarFormatter
 
-from robust_adp._figures import run_figures
+from robust_adp._figures import run_figures, save, subplots
 from robust_adp._run import observables, run_config, trajectory_dataset
 from robust_adp.cli import main
 from robust_adp.config import load_config
@@ -165,7 +165,7 @@ def _weights_dataset(n: int, offset: float = 0.0) -> xr.Dataset:
         {
             "signals.tracking_error": (("time", "e"), np.zeros((11, 1)), {"units": "rad"}),
             "signals.plant_input": (("time", "u"), np.zeros((11, 1)), {"units": "N m"}),
-            "sample.tracking_error": (("sample_time", "error_dim"), np.ones((11, 1))),
+            "sample.tracking_error": (("sample_time", "e"), np.ones((11, 1))),
             "state.learner.critic_weights": (
                 ("time", "w"),
                 weights,
@@ -200,6 +200,24 @@ def test_tick_labels_are_plain_numbers():
     assert ax.yaxis.get_offset_text().get_text() == ""
     ticks = [float(tick.get_text()) for tick in ax.get_yticklabels() if tick.get_text()]
     assert ticks and all(999 < tick < 1001 for tick in ticks)  # not 0.00002 + an offset
+
+
+@pytest.mark.parametrize("suffix", ["png", "svg"])
+def test_a_saved_figure_carries_the_provenance_it_is_given(tmp_path, suffix):
+    from xml.etree import ElementTree
+
+    from PIL import Image
+
+    record = {"versions": {"robust-adp": "0.1.0"}, "seeds": {"scenarios.monte_carlo.seed": 7}}
+    path = save(subplots(figsize=(2, 2))[0], tmp_path / f"f.{suffix}", provenance=record)
+    if suffix == "png":  # a text chunk of its own
+        with Image.open(path) as image:
+            assert json.loads(image.text["provenance"]) == record
+    else:  # the Dublin Core description, escaped as XML
+        found = ElementTree.parse(path).find(".//{http://purl.org/dc/elements/1.1/}description")
+        assert json.loads(found.text) == record
+    with Image.open(save(subplots(figsize=(2, 2))[0], tmp_path / "g.png")) as image:
+        assert "provenance" not in image.text
 
 
 def test_the_transient_gets_a_zoom_panel_that_leaves_it_out():
