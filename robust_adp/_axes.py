@@ -9,6 +9,8 @@ expands axes into one table of values (variants x parameters) and the resolved `
 import dataclasses
 import itertools
 import math
+from collections.abc import Iterable
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -44,9 +46,11 @@ class Grid:
 
 @dataclasses.dataclass(frozen=True)
 class Zip:
-    """Grid axes that vary together (equal lengths): one factor of the product."""
+    """Grid axes that vary together (equal lengths): one factor of the product, one dimension
+    of the results named `name` (default: the members' names joined by `_`)."""
 
     axes: tuple[Grid, ...]
+    name: str | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "axes", tuple(self.axes))
@@ -144,6 +148,73 @@ def labels(axes: list[Axis]) -> list[str]:
             out += [a.label for a in axis.axes]
         else:
             out += [_label(p) for p in axis.params]
+    return out
+
+
+def short_name(path: str) -> str:
+    """The name of a swept leaf whose axis gives none: the last attribute of `path`, then its
+    element indices (`"controller.ks0"`: `ks0`, `"plant.zeta.0"`: `zeta_0`)."""
+    parts = path.split(".")
+    indices = []
+    while len(parts) > 1 and parts[-1].isdigit():
+        indices.insert(0, parts.pop())
+    return "_".join([parts[-1], *indices])
+
+
+def _short(item) -> str:
+    return item.name or short_name(item.path)
+
+
+@dataclasses.dataclass(frozen=True)
+class Dimension:
+    """One dimension of a batch's results: a grid axis, a zip group or the Monte Carlo
+    samples. `coordinates` names the parameters that vary along it (columns of the table of
+    `variants`, in order), `paths` their leaves."""
+
+    name: str
+    size: int
+    coordinates: tuple[str, ...]
+    paths: tuple[str, ...]
+    kind: Literal["grid", "zip", "sample"]
+
+
+def dimensions(axes: list[Axis], reserved: Iterable[str] = ()) -> list[Dimension]:
+    """The dimensions of the results of `axes`, one per factor in the order given: a grid axis
+    is named by its `name` or its leaf (`short_name`), a zip group by its `name`, the Monte
+    Carlo draws are `sample`, with the drawn values as coordinates named like grid axes.
+    Raises `ValueError` (one line) where two of these names are equal or one is in
+    `reserved` (the names of the results' own variables)."""
+    out = []
+    for axis in axes:
+        if isinstance(axis, Grid):
+            name = _short(axis)
+            out.append(Dimension(name, len(axis.values), (name,), (axis.path,), "grid"))
+        elif isinstance(axis, Zip):
+            members = tuple(_short(a) for a in axis.axes)
+            paths = tuple(a.path for a in axis.axes)
+            name = axis.name or "_".join(members)
+            out.append(Dimension(name, len(axis.axes[0].values), members, paths, "zip"))
+        else:
+            members = tuple(_short(p) for p in axis.params)
+            paths = tuple(p.path for p in axis.params)
+            out.append(Dimension("sample", axis.samples, members, paths, "sample"))
+    owners: dict[str, str] = {}
+    reserved = set(reserved)
+    for dimension in out:
+        named = [(dimension.name, "/".join(dimension.paths))]
+        if dimension.kind != "grid":
+            named += list(zip(dimension.coordinates, dimension.paths, strict=True))
+        for name, path in named:
+            if name in owners:
+                raise ValueError(
+                    f"{name}: names two axes ({owners[name]} and {path}); set `name` on one of them"
+                )
+            if name in reserved:
+                raise ValueError(
+                    f"{name}: axis {path} is named like a variable of the results; set `name` "
+                    "to another name"
+                )
+            owners[name] = path
     return out
 
 

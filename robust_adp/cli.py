@@ -343,14 +343,27 @@ def _parse_shard(text: str) -> tuple[int, int]:
     return index, count
 
 
+class _SweepOut(click.Path):
+    """A sweep directory, or a netCDF file to write at the end (a path ending in .nc)."""
+
+    def convert(self, value, param, ctx):
+        kind = (
+            click.Path(dir_okay=False)
+            if str(value).endswith(".nc")
+            else click.Path(file_okay=False)
+        )
+        return kind.convert(value, param, ctx)
+
+
 @main.command()
 @click.argument("spec", type=click.Path(dir_okay=False))
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_SweepOut(),
     default=None,
-    help="Sweep directory (default runs/sweeps/<spec name>). Rerun to resume.",
+    help="Sweep directory (default runs/sweeps/<spec name>); rerun to resume. A path ending "
+    "in .nc writes that netCDF file at the end, the sweep directory beside it as <name>.sweep.",
 )
 @click.option(
     "--set",
@@ -363,18 +376,38 @@ def _parse_shard(text: str) -> tuple[int, int]:
     "--shard",
     default="0/1",
     metavar="I/N",
-    help="Run only the I-th of N disjoint slices of the chunks (for clusters).",
+    help="Run only the chunks numbered I modulo N (for clusters; shards may share --out).",
 )
 @click.option(
     "--cpu-devices",
     type=click.IntRange(min=1),
     default=None,
-    help="Host devices to split a CPU batch over (default: one per core).",
+    help="Host devices to split a CPU batch over (default: one per core; with --dask "
+    "local:N, each worker's share of the cores).",
 )
-def sweep(spec, out_dir, overrides, shard, cpu_devices):
-    """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices."""
+@click.option(
+    "--dask",
+    "dask_address",
+    default=None,
+    metavar="ADDRESS",
+    help="Run the chunks as tasks of a Dask cluster: a scheduler address (tcp://host:8786), "
+    "or local:N for N local worker processes.",
+)
+def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
+    """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices,
+    written into one zarr store (OUT/results.zarr)."""
     shard_ = _parse_shard(shard)
+    if dask_address is not None:
+        from .sweep._dask import parse_address
+
+        try:
+            parse_address(dask_address)
+        except ValueError as error:
+            _fail(str(error))
     out = Path(out_dir) if out_dir else Path("runs") / "sweeps" / Path(spec).stem
+    netcdf = None
+    if out.suffix == ".nc":
+        netcdf, out = out, out.with_suffix(".sweep")
     _check_out(out)  # before the restart below
     # XLA runs a CPU computation on one core unless the batch is split over host devices
     # (README, Performance). The flag is read when JAX is imported, which has
@@ -388,19 +421,51 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices):
         # imported in place of the installed one.
         argv = [sys.executable, "-P", "-m", "robust_adp.cli", *sys.argv[1:]]
         os.execv(sys.executable, argv)
-    with _writing(out, f"{out} unchanged"):
+    index, shards = shard_
+    # Shards of one sweep may write into one directory: each holds a lock of its own.
+    lock = out if shards == 1 else out / f"shard-{index}-of-{shards}"
+    with _writing(lock, f"{out} unchanged"):
         # float64 before the base configs are built (their arrays are made as they load).
-        _setup_jax()
-        from .sweep import SpecError, run_sweep
+        cache = _setup_jax()
+        from .sweep import SpecError, export, run_sweep
 
         try:
-            result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
+            if dask_address is None:
+                result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
+            else:
+                result = _sweep_on_dask(
+                    spec, out, overrides, shard_, dask_address, cpu_devices, cache
+                )
+            if result is not None and netcdf is not None:
+                export(out, netcdf)
+                _echo(f"wrote {netcdf}")
         except SpecError as error:
             _fail(str(error))
     if result is not None:
-        status = result["status"].values.astype(str)
+        status = result["status"].values.astype(str).ravel()
         counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
-        click.echo(f"{result.sizes['variant']} variants: {counts}")
+        click.echo(f"{status.size} variants: {counts}")
+
+
+def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
+    """`run_sweep` with its chunks as tasks of the Dask cluster at `address`, once the spec
+    has been checked (before any cluster is started or reached)."""
+    from .sweep._dask import WorkerFailed, dask_client
+    from .sweep._tasks import prepare
+
+    prepare(spec, overrides)
+    from .sweep import run_sweep
+
+    cache = None if cache is None else cache.parent
+    try:
+        with dask_client(
+            address, cpu_devices=cpu_devices, equinox_errors="nan", cache=cache
+        ) as client:
+            return run_sweep(spec, out, overrides=overrides, shard=shard, echo=_echo, client=client)
+    except WorkerFailed as error:
+        _fail(str(error))
+    except OSError as error:
+        _fail(f"--dask {address}: {error}")
 
 
 @main.command()
@@ -434,10 +499,10 @@ def tune(spec, out_dir, overrides, iterations):
     "out_dir",
     type=click.Path(file_okay=False),
     required=True,
-    help="Where to write the merged results.nc.",
+    help="The sweep directory to merge into (may be one of SOURCES).",
 )
 def merge(sources, out_dir):
-    """Merge the shard directories SOURCES of one sweep into one results.nc."""
+    """Merge the shard directories SOURCES of one sweep into one store (OUT/results.zarr)."""
     with _writing(Path(out_dir), f"{out_dir} unchanged"):
         from .sweep import SpecError
         from .sweep import merge as merge_sweep
@@ -447,6 +512,24 @@ def merge(sources, out_dir):
                 sys.exit(1)
         except (SpecError, FileNotFoundError) as error:
             _fail(str(error))
+
+
+@main.command()
+@click.argument("source", type=click.Path(exists=True))
+@click.argument("netcdf", type=click.Path(dir_okay=False))
+def export(source, netcdf):
+    """Write the results of the finished sweep SOURCE (its directory or results.zarr) to the
+    netCDF file NETCDF (whole, or not at all)."""
+    path = Path(netcdf)
+    with _writing(path, f"{path} unchanged", inside=False):
+        from .sweep import SpecError
+        from .sweep import export as export_results
+
+        try:
+            export_results(Path(source), path)
+        except SpecError as error:
+            _fail(str(error))
+    click.echo(f"wrote {path}")
 
 
 @main.command()
@@ -460,12 +543,14 @@ def merge(sources, out_dir):
 )
 @_figure_format_option
 def plot(result, out_dir, figure_format):
-    """Plot a sweep's results.nc (sensitivity curves, heatmaps, histograms)."""
+    """Plot a sweep's results (its directory, results.zarr or a netCDF export): sensitivity
+    curves, heatmaps, histograms."""
     path = Path(result)
-    if path.is_dir():
-        path = path / "results.nc"
-    if not path.is_file():
-        _fail(f"{path}: no results.nc (has the sweep finished?)")
+    if path.is_dir() and path.suffix != ".zarr":
+        found = [path / name for name in ("results.zarr", "results.nc") if (path / name).exists()]
+        if not found:
+            _fail(f"{path}: no results.zarr or results.nc (has the sweep finished?)")
+        path = found[0]
     out = Path(out_dir) if out_dir else path.parent
     with _writing(out, f"{out} unchanged"):
         from .sweep import SpecError

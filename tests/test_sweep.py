@@ -1,5 +1,5 @@
-"""Sweeps: batched equals single runs, sensitivities, sharding, failure isolation, resume,
-spec errors."""
+"""Sweeps: batched equals single runs, grid-shaped results, sensitivities, sharding, failure
+isolation, resume, spec errors."""
 
 import dataclasses
 import json
@@ -72,34 +72,49 @@ def grid_sweep(tmp_path_factory):
 
 
 def test_sweep_equals_a_loop_of_single_runs(grid_sweep):
-    _, data = grid_sweep
-    assert data.sizes["variant"] == 6
-    assert list(data["status"].values) == ["ok"] * 6
+    """Each point of the grid, selected by its values on the results read back from the
+    store (`ds.sel` on both axes, and the nearest value of one), holds the metrics of that
+    variant run alone."""
+    spec, _ = grid_sweep
+    with xr.open_zarr(spec.parent / "out" / "results.zarr", consolidated=False) as stored:
+        data = stored.load()
+    assert dict(data["status"].sizes) == {"ks": 3, "beta": 2}
+    assert (data["status"].values == "ok").all()
     simulate = eqx.filter_jit(radp.simulate)
-    for i in range(6):
-        ks, beta = float(data["controller.ks"][i]), float(data["controller.beta"][i])
-        study = load_config(
-            ARM, ["sim.t1=0.3", f"controller.ks=[{ks}, {ks}]", f"controller.beta={beta}"]
-        )
-        options = study.sim.without_reverse_mode().simulate_options()
-        traj = simulate(study.loop, 0.3, **(options | {"output_dt": 0.3}))
-        # The sweep integrates its variants in lockstep (common steps), a single run on its
-        # own steps: both are within tolerance of the truth (tests/test_lockstep.py), and the
-        # ill-conditioned learning turns the different step sequences into ~1e-4 relative
-        # differences of the weights at 0.3 s. The variants differ from each other by far more
-        # (this test would catch a variant landing in the wrong place).
-        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-5)
-        np.testing.assert_allclose(data["energy"][i], metrics.energy(traj.plant_input), rtol=1e-5)
-        weights = traj.final_state.learner.critic_weights
-        assert np.linalg.norm(data["final_critic_weights"][i] - weights) < 1e-3 * np.linalg.norm(
-            weights
-        )
+    for ks in (150.0, 210.0, 260.0):
+        for beta in (2.0, 5.0):
+            study = load_config(
+                ARM, ["sim.t1=0.3", f"controller.ks=[{ks}, {ks}]", f"controller.beta={beta}"]
+            )
+            options = study.sim.without_reverse_mode().simulate_options()
+            traj = simulate(study.loop, 0.3, **(options | {"output_dt": 0.3}))
+            point = data.sel(ks=ks, beta=beta)
+            # The sweep integrates its variants in lockstep (common steps), a single run on its
+            # own steps: both are within tolerance of the truth (tests/test_lockstep.py), and
+            # the ill-conditioned learning turns the different step sequences into ~1e-4
+            # relative differences of the weights at 0.3 s. The variants differ from each other
+            # by far more (this test would catch a variant landing in the wrong place).
+            rmse, energy = metrics.rmse(traj.tracking_error), metrics.energy(traj.plant_input)
+            np.testing.assert_allclose(point["rmse"], rmse, rtol=1e-5)
+            np.testing.assert_allclose(point["energy"], energy, rtol=1e-5)
+            weights = traj.final_state.learner.critic_weights
+            gap = np.linalg.norm(point["final_critic_weights"] - weights)
+            assert gap < 1e-3 * np.linalg.norm(weights)
+            if ks == 210.0:
+                nearest = data.sel(ks=200.0, method="nearest").sel(beta=beta)
+                np.testing.assert_allclose(nearest["energy"], energy, rtol=1e-5)
 
 
 def test_grid_coordinates_are_the_product_of_the_axes(grid_sweep):
+    """One dimension per axis, named after its leaf, holding the axis's values; every
+    variable of a variant spans both."""
     _, data = grid_sweep
-    pairs = set(zip(data["controller.ks"].values, data["controller.beta"].values, strict=True))
-    assert pairs == {(k, b) for k in (150.0, 210.0, 260.0) for b in (2.0, 5.0)}
+    np.testing.assert_array_equal(data["ks"].values, [150.0, 210.0, 260.0])
+    np.testing.assert_array_equal(data["beta"].values, [2.0, 5.0])
+    for name in ("rmse", "energy", "num_steps", "status", "invalid_reason"):
+        assert data[name].dims == ("ks", "beta"), name
+    assert data["final_critic_weights"].dims == ("ks", "beta", "weight")
+    assert data["ideal_weights"].dims == ("weight",)
 
 
 def test_expand_orders_zip_groups_by_first_appearance_with_every_grid_endpoint(tmp_path):
@@ -164,13 +179,13 @@ def test_status_of_a_variant(result, finite, status):
 
 
 def test_paired_comparison_counts_where_the_second_base_is_lower():
-    status = ["ok", "ok", "ok", "ok", "ok", "ok", "ok", "non_finite"]
+    status = [["ok", "ok", "ok", "ok"], ["ok", "ok", "ok", "non_finite"]]
     data = xr.Dataset(
         {
-            "rmse": ("variant", [1.0, 2.0, 3.0, 4.0, 0.5, 3.0, 2.0, 0.1]),
-            "status": ("variant", np.array(status, dtype=object)),
+            "rmse": (("base", "sample"), [[1.0, 2.0, 3.0, 4.0], [0.5, 3.0, 2.0, 0.1]]),
+            "status": (("base", "sample"), np.array(status, dtype=object)),
         },
-        coords={"base": ("variant", np.array(["a"] * 4 + ["b"] * 4, dtype=object))},
+        coords={"base": np.array(["a", "b"], dtype=object)},
     )
     out = paired_comparison(data, "a", "b")
     # The fourth pair is left out (b failed); b is lower in pairs 1 and 3 of the other three.
@@ -185,7 +200,7 @@ def test_plot_writes_curves_and_heatmaps_of_a_grid(grid_sweep, tmp_path):
     )
     assert result.exit_code == 0, result.output
     names = {p.name for p in tmp_path.iterdir()}
-    assert "curve_rmse_controller.ks.png" in names, names
+    assert {"curve_rmse_ks.png", "curve_rmse_beta.png"} <= names, names
     assert any(name.startswith("heatmap_rmse_") for name in names), names
     for name in names:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
@@ -268,7 +283,9 @@ def overflowing():
     return SimpleNamespace(
         alone={kc: run([kc]) for kc in OVERFLOWING},
         with_healthy=run(healthy_with_bad),
-        only_row_of_its_shard=run(healthy_with_bad, subset=slice(1, 2)),
+        # The last block of a sweep in blocks of 3 holds the overflowing variant only, padded
+        # with copies of it to the compiled size.
+        only_row_of_its_block=run((*HEALTHY, bad), chunk_size=3, block=1),
         with_overflowing=run((bad, worse, *HEALTHY[1:])),
         without=run(HEALTHY),
         without_independent=run(HEALTHY, stepping="independent"),
@@ -279,7 +296,7 @@ def overflowing():
 @pytest.mark.slow
 @pytest.mark.ci
 def test_a_diverging_variant_has_its_own_status_whatever_its_batch_mates(overflowing):
-    """Alone (a sweep of it only), as the only row of its shard (its device batch padded with
+    """Alone (a sweep of it only), as the only row of its block (its device batch padded with
     copies of it), next to a healthy variant and next to another overflowing one: the same
     status, non_finite, from the variant's own steps: its lockstep batch is rerun on
     independent steps, where the solve stops once no trial is finite at the smallest step."""
@@ -289,7 +306,7 @@ def test_a_diverging_variant_has_its_own_status_whatever_its_batch_mates(overflo
         assert int(alone["num_steps"].values[0]) < 100, kc
     expected = "non_finite"
     cases = {
-        "only row of its shard": overflowing.only_row_of_its_shard["status"].values[0],
+        "only row of its block": overflowing.only_row_of_its_block["status"].values[0],
         "with healthy mates": overflowing.with_healthy["status"].values[1],
         "with an overflowing mate": overflowing.with_overflowing["status"].values[0],
         "as that mate": overflowing.with_overflowing["status"].values[1],
@@ -353,6 +370,9 @@ def _cli(*args):
 @pytest.mark.slow
 @pytest.mark.ci
 def test_kill_and_resume_gives_the_uninterrupted_dataset(tmp_path):
+    """The driving process killed (SIGKILL) once some blocks are marked done and before all
+    are; the same command again runs only the others, and the store ends as an uninterrupted
+    sweep's (its netCDF export too)."""
     spec = write_spec(tmp_path, RESUMABLE)
     out = tmp_path / "killed"
     command, env = _cli("sweep", str(spec), "--out", str(out))
@@ -360,22 +380,27 @@ def test_kill_and_resume_gives_the_uninterrupted_dataset(tmp_path):
         command, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )
     deadline = time.time() + 240
-    while not (out / "chunks" / "chunk_00001.nc").exists() and time.time() < deadline:
+    while not (out / "done" / "block_000001.json").exists() and time.time() < deadline:
         time.sleep(0.02)
     process.send_signal(signal.SIGKILL)
     process.wait()
-    finished = sorted((out / "chunks").glob("chunk_*.nc"))
+    finished = sorted((out / "done").glob("block_*.json"))
     assert 2 <= len(finished) < 8, "the kill must land mid-sweep"
-    assert not (out / "results.nc").exists()
     resumed = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
     assert f"({len(finished)} of this shard's 8 already done)" in resumed.stdout
     whole = run_sweep(
         spec, tmp_path / "whole", devices=jax.local_devices()[:1], echo=lambda m: None
     )
-    again = xr.load_dataset(out / "results.nc", engine="h5netcdf")
+    with xr.open_zarr(out / "results.zarr", consolidated=False) as stored:
+        again = stored.load()
     xr.testing.assert_allclose(again.drop_attrs(), whole.drop_attrs(), rtol=1e-12)
     assert again.attrs["fingerprint"] == whole.attrs["fingerprint"]
+    assert list(again["status"].values) == ["ok"] * 8
+    exported = tmp_path / "results.nc"
+    result = CliRunner().invoke(main, ["export", str(out), str(exported)])
+    assert result.exit_code == 0, result.output
+    xr.testing.assert_identical(xr.load_dataset(exported, engine="h5netcdf"), again)
 
 
 def test_a_changed_spec_is_refused(tmp_path, grid_sweep):
@@ -568,14 +593,19 @@ def test_python_sweep_equals_single_runs_within_the_solver_error(rise_arm, singl
         radp.MonteCarlo(2, [radp.Uniform("initial.q.0", 0.2, 0.8)], seed=1),
     ]
     data = radp.sweep(rise_arm, axes, sim=SIM)
-    assert data.sizes["variant"] == 6
-    assert list(data["status"].values) == ["invalid"] * 2 + ["ok"] * 4
-    assert data["invalid_reason"].values[0].startswith("controller.ks: must be positive")
-    assert np.all(np.isnan(data["rmse"].values[:2]))
+    assert dict(data["status"].sizes) == {"ks": 3, "sample": 2}
+    assert list(data["status"].values.ravel()) == ["invalid"] * 2 + ["ok"] * 4
+    assert data["invalid_reason"].values[0, 0].startswith("controller.ks: must be positive")
+    assert np.all(np.isnan(data["rmse"].values[0]))
+    np.testing.assert_array_equal(data["ks"], [-5.0, 150.0, 260.0])
+    # The draws on `sample`, drawn again by the documented rule: numpy's default_rng(seed),
+    # `samples` values per parameter in the order given.
+    np.testing.assert_array_equal(
+        data["q_0"].values, np.random.default_rng(1).uniform(0.2, 0.8, size=2)
+    )
+    assert data["q_0"].dims == ("sample",) and data["q_0"].attrs["units"] == "rad"
     _, paths, values = variants(rise_arm, axes)
-    np.testing.assert_array_equal(values[:, 0], data["controller.ks"])
-    np.testing.assert_array_equal(values[:, 1], data["initial.q.0"])
-    got = np.stack([data["rmse"].values, data["energy"].values], axis=1)[2:]
+    got = np.stack([data["rmse"].values.ravel(), data["energy"].values.ravel()], axis=1)[2:]
     single, tight = (
         np.array([single_run(apply(rise_arm, paths, row), sim) for row in values[2:]])
         for sim in (SIM, TIGHT)
@@ -599,7 +629,7 @@ def test_sensitivities_of_nonlinear_leaves_agree_with_central_differences(rise_a
         radp.Grid("plant.zeta.0", [5.0]),
     ]
     data = radp.sweep(rise_arm, axes, sim=TIGHT, sensitivities=True)
-    assert list(data["parameter"].values) == ["controller.sign_width", "plant.zeta.0"]
+    assert list(data["parameter"].values) == ["sign_width", "zeta_0"]
     _, paths, _ = variants(rise_arm, axes)
 
     def run(width, zeta0):
@@ -609,7 +639,7 @@ def test_sensitivities_of_nonlinear_leaves_agree_with_central_differences(rise_a
     fd_zeta = (run(0.05, 5.0 + 1e-3) - run(0.05, 5.0 - 1e-3)) / 2e-3
     # Measured: agreement to 4e-7 (width) and 1e-7 (zeta.0) relative.
     for k, fd in enumerate((fd_width, fd_zeta)):
-        ad = np.array([data["d_rmse"][0, k], data["d_energy"][0, k]])
+        ad = np.array([data["d_rmse"].values[0, 0, k], data["d_energy"].values[0, 0, k]])
         np.testing.assert_allclose(ad, fd, rtol=1e-5)
     # The width moves the metrics little (elasticity ~2e-6, far above the differences' noise),
     # the inertia a lot (3e-2 for the energy).
@@ -621,6 +651,6 @@ def test_sweep_results_record_the_software_that_produced_them(grid_sweep):
     import importlib.metadata
 
     _, data = grid_sweep
-    record = json.loads(data.attrs["provenance"])
-    assert record["versions"]["diffrax"] == importlib.metadata.version("diffrax")
-    assert record["device"]["platform"] == jax.devices()[0].platform
+    assert data.attrs["provenance_diffrax_version"] == importlib.metadata.version("diffrax")
+    assert data.attrs["provenance_device_platform"] == jax.devices()[0].platform
+    assert data.attrs["Conventions"] == "CF-1.10"

@@ -2,6 +2,7 @@
 
 import contextlib
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -9,32 +10,51 @@ import xarray as xr
 
 from .._atomic import atomic_files
 from .._figures import FIGURE_FORMATS, save, subplots
-from ._chunks import _bases
+from ._results import SCALAR_METRICS
 from ._spec import SpecError
-from ._sweep import SCALAR_METRICS
+from ._summary import base_labels, of_base
 
 
 def read_results(results: Path) -> xr.Dataset:
-    """A sweep's results dataset (`results.nc`, or a `sweep` dataset written to netCDF),
-    checked: `SpecError` (one line) for a file that is not netCDF or not a sweep's results
-    (no `variant` dimension and `status`, or axes that are not among its variables)."""
-    try:
-        dataset = xr.load_dataset(results, engine="h5netcdf")
-    except (OSError, ValueError) as error:
-        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise SpecError(f"{results}: not a netCDF file ({reason})") from None
-    if "variant" not in dataset.dims or "status" not in dataset:
-        raise SpecError(f"{results}: not a sweep's results (no variant dimension and status)")
+    """A sweep's results, loaded: a store (`results.zarr`, whose sweep must have finished) or
+    a netCDF export of it. `SpecError` (one line) for a file that is neither, or not a
+    sweep's results (no `status`, or axes that are not among its dimensions and variables)."""
+    results = Path(results)
+    if results.is_dir():
+        dataset = _read_store(results)
+    else:
+        try:
+            dataset = xr.load_dataset(results, engine="h5netcdf")
+        except (OSError, ValueError) as error:
+            text = str(error).strip()
+            reason = text.splitlines()[0] if text else type(error).__name__
+            raise SpecError(f"{results}: not a netCDF file ({reason})") from None
+    if "status" not in dataset:
+        raise SpecError(f"{results}: not a sweep's results (no status)")
     try:
         axes = [json.loads(dataset.attrs.get(k, "[]")) for k in ("grid_axes", "random_axes")]
     except (TypeError, json.JSONDecodeError):
         axes = None
     if axes is None or not all(isinstance(a, list) for a in axes):
         raise SpecError(f"{results}: not a sweep's results (grid_axes, random_axes unreadable)")
-    missing = [name for name in axes[0] + axes[1] if name not in dataset.variables]
+    missing = [name for name in axes[0] if name not in dataset.dims]
+    missing += [name for name in axes[1] if name not in dataset.variables]
     if missing:
         raise SpecError(f"{results}: not a sweep's results (no values of its axis {missing[0]!r})")
     return dataset
+
+
+def _read_store(path: Path) -> xr.Dataset:
+    from . import _store
+
+    directory = path.parent if path.name == _store.STORE else path
+    attrs = _store.read_attributes(directory)
+    total, finished = int(attrs.get("num_blocks", -1)), len(_store.done(directory))
+    if finished < total:
+        raise SpecError(
+            f"{path}: {finished} of {total} chunks done; plot once the sweep has finished"
+        )
+    return _store.open_results(directory)
 
 
 def plot_sweep(results: Path, out_dir: Path, *, figure_format: str = "png") -> list[Path]:
@@ -59,13 +79,23 @@ def plot_sweep(results: Path, out_dir: Path, *, figure_format: str = "png") -> l
         raise
 
 
+def _along(dataset: xr.Dataset, dimension: str) -> np.ndarray:
+    """The values that label `dimension`: its coordinate, or a zip's first member."""
+    if dimension in dataset.coords:
+        return dataset[dimension].values
+    return next(c.values for c in dataset.coords.values() if c.dims == (dimension,))
+
+
+def _ok_values(part: xr.Dataset, key: str) -> xr.DataArray:
+    return part[key].where(part["status"] == "ok")
+
+
 def _plot(dataset: xr.Dataset, out_dir: Path, stage, suffix: str) -> list[Path]:
     grid = json.loads(dataset.attrs.get("grid_axes", "[]"))
     random = json.loads(dataset.attrs.get("random_axes", "[]"))
     keys = [k for k in SCALAR_METRICS if k in dataset]
-    base_of = _bases(dataset)
-    bases = list(dict.fromkeys(base_of))
-    ok = dataset["status"].values.astype(str) == "ok"
+    bases = base_labels(dataset)
+    failed = int((dataset["status"] != "ok").sum())
     written = []
 
     def save_staged(fig, path: Path) -> Path:
@@ -75,21 +105,22 @@ def _plot(dataset: xr.Dataset, out_dir: Path, stage, suffix: str) -> list[Path]:
     for key in keys:
         for axis in grid:
             fig, ax = subplots(figsize=(6, 3.6))
+            levels = _along(dataset, axis)
             for base in bases:
-                select = (base_of == base) & ok
-                x = dataset[axis].values[select]
-                y = dataset[key].values[select]
-                levels = np.unique(x)
-                groups = [y[x == level] for level in levels]
-                median = np.array([np.median(g) for g in groups])
-                low = np.array([np.quantile(g, 0.1) for g in groups])
-                high = np.array([np.quantile(g, 0.9) for g in groups])
-                (line,) = ax.plot(levels, median, marker=".", label=f"{base} (median)")
-                if any(len(g) > 1 for g in groups):
+                values = _ok_values(of_base(dataset, base), key)
+                rows = values.transpose(axis, ...).values.reshape(levels.size, -1)
+                groups = [row[np.isfinite(row)] for row in rows]
+                have = [k for k, g in enumerate(groups) if g.size]
+                if not have:
+                    continue
+                x = levels[have]
+                median = np.array([np.median(groups[k]) for k in have])
+                (line,) = ax.plot(x, median, marker=".", label=f"{base} (median)")
+                if any(groups[k].size > 1 for k in have):
                     ax.fill_between(
-                        levels,
-                        low,
-                        high,
+                        x,
+                        [np.quantile(groups[k], 0.1) for k in have],
+                        [np.quantile(groups[k], 0.9) for k in have],
                         color=line.get_color(),
                         alpha=0.2,
                         label=f"{base} 10-90 %",
@@ -98,7 +129,6 @@ def _plot(dataset: xr.Dataset, out_dir: Path, stage, suffix: str) -> list[Path]:
             ax.set_ylabel(key)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
-            failed = int((~ok).sum())
             ax.set_title(
                 f"{key} against {axis}"
                 + (f" ({failed} failed variants left out)" if failed else "")
@@ -107,19 +137,20 @@ def _plot(dataset: xr.Dataset, out_dir: Path, stage, suffix: str) -> list[Path]:
         if len(grid) >= 2:
             first, second = grid[:2]
             for base in bases:
-                select = base_of == base
-                x = dataset[first].values[select]
-                y = dataset[second].values[select]
-                z = np.where(ok[select], dataset[key].values[select], np.nan)
-                xs, ys = np.unique(x), np.unique(y)
-                image = np.full((ys.size, xs.size), np.nan)
-                for i, yv in enumerate(ys):
-                    for j, xv in enumerate(xs):
-                        cell = z[(x == xv) & (y == yv)]
-                        if cell.size and np.isfinite(cell).any():
-                            image[i, j] = np.nanmedian(cell)
+                values = _ok_values(of_base(dataset, base), key)
+                others = [d for d in values.dims if d not in (first, second)]
+                with np.errstate(all="ignore"), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN cells stay blank
+                    image = np.nanmedian(
+                        values.transpose(second, first, *others).values.reshape(
+                            values.sizes[second], values.sizes[first], -1
+                        ),
+                        axis=-1,
+                    )
                 fig, ax = subplots(figsize=(6, 4.5))
-                mesh = ax.pcolormesh(xs, ys, image, shading="nearest")
+                mesh = ax.pcolormesh(
+                    _along(dataset, first), _along(dataset, second), image, shading="nearest"
+                )
                 fig.colorbar(mesh, ax=ax, label=key)
                 ax.set_xlabel(first)
                 ax.set_ylabel(second)
@@ -128,8 +159,7 @@ def _plot(dataset: xr.Dataset, out_dir: Path, stage, suffix: str) -> list[Path]:
         if random:
             fig, ax = subplots(figsize=(6, 3.6))
             for base in bases:
-                select = (base_of == base) & ok
-                values = dataset[key].values[select]
+                values = _ok_values(of_base(dataset, base), key).values.ravel()
                 values = values[np.isfinite(values)]
                 ax.hist(values, bins=30, alpha=0.5, label=f"{base} (n = {values.size})")
             ax.set_xlabel(key)

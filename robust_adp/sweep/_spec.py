@@ -1,5 +1,6 @@
 """Sweep specs: base configs plus `[[axis]]` and `[monte_carlo]` tables, read into axes."""
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -8,7 +9,7 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
-from .._axes import Axis, variants
+from .._axes import Axis, Zip, variants
 from .._axis_tables import AxesTables, StrictTable, one_line
 from .._leaf_path import leaf_path
 from ..config import ConfigError, Study, apply_overrides, build_study, read_raw
@@ -65,11 +66,15 @@ def read_spec(path: str | Path, overrides: list[str] = ()) -> tuple[SweepSpec, d
 
 
 def spec_axes(spec: SweepSpec) -> list[Axis]:
-    """The spec's axes (`AxesTables.axes`), as `SpecError` where a zip group is uneven."""
+    """The spec's axes (`AxesTables.axes`), each zip named by its group (the dimension the
+    group's axes share); `SpecError` where a zip group is uneven."""
     try:
-        return spec.axes()
+        axes = spec.axes()
     except ValueError as error:
         raise SpecError(str(error)) from None
+    # `axes` holds one Zip per group, in the order the groups first appear.
+    groups = iter(dict.fromkeys(item.zip for item in spec.axis if item.zip is not None))
+    return [dataclasses.replace(a, name=next(groups)) if isinstance(a, Zip) else a for a in axes]
 
 
 def expand(spec: SweepSpec, studies: dict[str, Study]) -> dict[str, np.ndarray]:

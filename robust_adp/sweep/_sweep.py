@@ -1,13 +1,15 @@
-"""`sweep`: many variants of one closed loop, run as batched, device-split chunks.
+"""`sweep`: many variants of one closed loop, run as batched, device-split blocks.
 
-The axes are resolved once into a table of values (variants x parameters). Each chunk of rows
-is put into the loop with `LeafPath.set` under `jax.vmap`, so any numeric leaf of any
-`AbstractClosedLoop` can be swept, and sensitivities are forward-mode derivatives through the
-same `set`: they hold for leaves that enter the loop nonlinearly too.
+The axes are resolved once into a table of values (variants x parameters) on a grid of one
+dimension per factor (`_grid.SweepGrid`). Each block of the grid is put into the loop with
+`LeafPath.set` under `jax.vmap`, so any numeric leaf of any `AbstractClosedLoop` can be swept,
+and sensitivities are forward-mode derivatives through the same `set`: they hold for leaves
+that enter the loop nonlinearly too.
 """
 
 import dataclasses
 import json
+import math
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
@@ -19,22 +21,34 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._abstract_closed_loop import AbstractClosedLoop
-from .._axes import Axis, MonteCarlo, apply, labels, stacked, variants
+from .._axes import Axis, MonteCarlo, apply, dimensions, stacked, variants
 from .._closed_loop import ClosedLoopState
 from .._leaf_path import LeafPath
 from .._lockstep import simulate_lockstep
-from .._provenance import provenance
+from .._provenance import provenance_attrs
 from .._simulate import simulate, time_grid
 from ..config import MetricSettings, SimulationSettings
 from ..metrics import energy, rmse, trajectory_metrics
+from ._grid import SweepGrid
+from ._metadata import result_attributes
+from ._results import SCALAR_METRICS, STATUS, WEIGHTS, ResultsLayout, results_dataset
 
-STATUS = ("ok", "non_finite", "step_limit", "failed", "invalid")
-SCALAR_METRICS = (
-    "rmse",
-    "energy",
-    "critic_weight_error",
-    "actor_weight_error",
-    "observer_convergence_time",
+# Names the results use for their own variables and dimensions, which an axis may not take.
+RESERVED = (
+    *SCALAR_METRICS,
+    *WEIGHTS,
+    *(f"d_{key}" for key in SCALAR_METRICS),
+    "num_steps",
+    "num_events",
+    "status",
+    "invalid_reason",
+    "ideal_weights",
+    "weight",
+    "critic_weight",
+    "actor_weight",
+    "parameter",
+    "time",
+    "base",
 )
 # The convergence time is piecewise constant in the parameters: no useful derivative.
 _DIFFERENTIABLE = ("rmse", "energy", "critic_weight_error", "actor_weight_error")
@@ -183,6 +197,133 @@ def _invalid_reason(loop, paths: list[LeafPath], row) -> str:
     return ""
 
 
+@dataclasses.dataclass(frozen=True)
+class SweepPlan:
+    """Everything a block of a sweep needs, resolved and checked before anything is traced:
+    the loop, the leaves its parameters set, the grid of values, what each block's dataset
+    holds (`layout`) and the engine's options."""
+
+    loop: AbstractClosedLoop
+    paths: tuple[LeafPath, ...]
+    grid: SweepGrid
+    layout: ResultsLayout
+    options: tuple
+    ideal_weights: np.ndarray | None
+    seed: int | None
+
+    @property
+    def block_size(self) -> int:
+        """The rows of one compiled call: a whole block, smaller edge blocks padded to it."""
+        return math.prod(self.grid.block)
+
+
+def plan_sweep(
+    loop: AbstractClosedLoop,
+    axes: Sequence[Axis],
+    *,
+    sim: SimulationSettings,
+    metrics: MetricSettings = MetricSettings(),
+    chunk_size: int = 256,
+    stepping: str = "lockstep",
+    sensitivities: bool = False,
+    trajectories: bool = False,
+    decimate: int = 10,
+) -> SweepPlan:
+    """The checked `SweepPlan` of `sweep`'s arguments; `ValueError` (one line) for a bad one."""
+    if stepping not in ("lockstep", "independent"):
+        raise ValueError(f"stepping: must be 'lockstep' or 'independent', got {stepping!r}")
+    for name, value in (("chunk_size", chunk_size), ("decimate", decimate)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name}: must be a positive integer, got {value!r}")
+    steps = round((sim.t1 - sim.t0) / sim.output_dt)
+    if trajectories and steps % decimate:
+        raise ValueError(f"decimate: must divide the {steps} output steps, got {decimate}")
+    axes = list(axes)
+    dims = dimensions(axes, RESERVED)
+    _, paths, values = variants(loop, axes)
+    grid = SweepGrid.of(dims, values, chunk_size)
+    times = None
+    if trajectories:
+        times = np.asarray(time_grid(sim.t0, sim.t1, _output_dt(sim, decimate)))
+    parameters = tuple(name for d in dims for name in d.coordinates)
+    layout = ResultsLayout(grid, times, parameters, result_attributes(loop, metrics, dims))
+    options = (sim, metrics, decimate if trajectories else None, stepping, sensitivities)
+    ideal = metrics.ideal_weights
+    seeds = [a.seed for a in axes if isinstance(a, MonteCarlo)]
+    return SweepPlan(
+        loop,
+        tuple(paths),
+        grid,
+        layout,
+        options,
+        None if ideal is None else np.asarray(ideal, dtype=float),
+        seeds[0] if seeds else None,
+    )
+
+
+def run_block(plan: SweepPlan, block: int, devices=None) -> tuple[dict, np.ndarray]:
+    """`(results, reasons)` of the variants of block `block` (C order over its region): the
+    engine's outputs per variant, and why each is invalid ("" where it is not).
+
+    Invalid variants run with the values of a valid one (their results are dropped), so that
+    they cannot slow or fail their batch; `ValueError` if no variant of the sweep is valid."""
+    loop, paths, values = plan.loop, list(plan.paths), plan.grid.values
+    rows = plan.grid.rows(block)
+    reasons = np.array([_invalid_reason(loop, paths, values[i]) for i in rows])
+    run_values = values[rows].copy()
+    if np.any(reasons != ""):
+        others = np.setdiff1d(np.arange(len(values)), rows)
+        candidates = (i for i in [*rows[reasons == ""], *others])
+        fill = next((i for i in candidates if not _invalid_reason(loop, paths, values[i])), None)
+        if fill is None:
+            raise ValueError(f"every variant is invalid, e.g. {reasons[0]}")
+        run_values[reasons != ""] = values[fill]
+    devices = list(jax.local_devices() if devices is None else devices)[: plan.block_size]
+    # One compiled shape for every block: a whole number of rows per device.
+    size = -(-plan.block_size // len(devices)) * len(devices)
+    padded = np.concatenate([run_values, np.repeat(run_values[:1], size - len(rows), axis=0)])
+    out = _run_chunk(loop, tuple(paths), padded, devices, plan.options)
+    return jax.tree.map(lambda x: x[: len(rows)], out), reasons
+
+
+def block_dataset(plan: SweepPlan, block: int | None, results: dict, reasons):
+    """The dataset of block `block` (None: of the whole grid) from its `run_block` outputs,
+    with the ideal weights and the sweep's attributes."""
+    grid = plan.grid
+    region = (
+        {name: slice(0, n) for name, n in zip(grid.names, grid.shape, strict=True)}
+        if block is None
+        else grid.region(block)
+    )
+    dataset = results_dataset(plan.layout, region, results, reasons)
+    if plan.ideal_weights is not None and "weight" in dataset.dims:
+        dataset["ideal_weights"] = (
+            "weight",
+            plan.ideal_weights,
+            plan.layout.attributes["ideal_weights"],
+        )
+    dataset.attrs.update(sweep_attributes(plan))
+    return dataset
+
+
+def sweep_attributes(plan: SweepPlan, seed_key: str = "MonteCarlo.seed") -> dict[str, str | int]:
+    """The global attributes of a sweep's results: conventions, what the axes are, the Monte
+    Carlo seed (also among the provenance, under `seed_key`) and the provenance
+    (`_provenance.provenance_attrs`)."""
+    grid = [d.name for d in plan.grid.dimensions if d.kind != "sample"]
+    random = [n for d in plan.grid.dimensions if d.kind == "sample" for n in d.coordinates]
+    attrs = {
+        "Conventions": "CF-1.10",
+        "source": "robust-adp sweep",
+        "grid_axes": json.dumps(grid),
+        "random_axes": json.dumps(random),
+    }
+    if plan.seed is not None:
+        attrs["monte_carlo_seed"] = int(plan.seed)
+    seeds = None if plan.seed is None else {seed_key: int(plan.seed)}
+    return attrs | provenance_attrs(seeds)
+
+
 def sweep(
     loop: AbstractClosedLoop,
     axes: Sequence[Axis],
@@ -195,20 +336,22 @@ def sweep(
     trajectories: bool = False,
     decimate: int = 10,
     devices: Sequence[jax.Device] | None = None,
-    subset: slice | None = None,
+    block: int | None = None,
+    client=None,
 ):
     """Simulate every variant of `loop` that `axes` describe, and measure each.
 
-    The axes give a table of values (grid factors form a product in the order given, a `Zip`
-    counting as one, Monte Carlo samples vary fastest); each variant is `loop` with one row of
-    it set (`LeafPath.set`: a scalar into a vector leaf sets every element). Chunks of
-    `chunk_size` variants run as one compiled call, split over `devices`; with `stepping =
-    "lockstep"` the variants on a device share their steps (each variant's error still
-    controlled), with "independent" each takes its own. A variant that fails (step limit,
-    non-finite state) is flagged in `status`; one whose values fail the checks of the Module
-    they set (a negative gain) is `invalid` and not run.
+    The axes give a grid of values: one dimension per factor in the order given (a grid axis,
+    a `Zip` of axes that vary together, the samples of a `MonteCarlo`), each variant `loop`
+    with one point of it set (`LeafPath.set`: a scalar into a vector leaf sets every
+    element). Blocks of at most `chunk_size` variants (hyper-rectangles of the grid, filled
+    along the last dimensions first) run as one compiled call each, split over `devices`;
+    with `stepping = "lockstep"` the variants on a device share their steps (each variant's
+    error still controlled), with "independent" each takes its own. A variant that fails
+    (step limit, non-finite state) is flagged in `status`; one whose values fail the checks
+    of the Module they set (a negative gain) is `invalid` and not run.
 
-    A lockstep batch (a device's share of a chunk) in which any variant is not ok is rerun
+    A lockstep batch (a device's share of a block) in which any variant is not ok is rerun
     with every variant on its own steps. So a variant's status is the one it gets on its own
     steps, whatever its batch-mates, and a failing variant does not move its batch-mates:
     they get the values an `"independent"` sweep gives them, which differ from their lockstep
@@ -221,92 +364,86 @@ def sweep(
 
     - `loop`: any `AbstractClosedLoop` (from a config or built in Python).
     - `axes`: `Grid`, `Zip` and at most one `MonteCarlo`, over numeric leaves by dotted path.
+      A dimension is named by the axis's `name`, else by its leaf (`"plant.zeta.0"`:
+      `zeta_0`); the samples are `sample`. Two equal names are refused: set `name`.
     - `sim`: the time window, sampling and solver; `metrics`: what the metrics measure.
-    - `sensitivities`: also `d_<metric>` on `(variant, parameter)`: the derivative of each
-      metric with respect to each swept value, by forward-mode autodiff (`dfx.ForwardMode`)
-      through the whole rollout. An exact `sgn` (`sign_width = 0`) has zero derivative.
+    - `sensitivities`: also `d_<metric>` on `parameter`: the derivative of each metric with
+      respect to each swept value, by forward-mode autodiff (`dfx.ForwardMode`) through the
+      whole rollout. An exact `sgn` (`sign_width = 0`) has zero derivative.
     - `trajectories`: also keep the states every `decimate` output steps (`sim.output_dt`).
-    - `devices`: default all local devices. `subset`: run only these rows of the table (their
-      `variant` indices stay those of the whole table), for chunked or sharded runs.
+    - `devices`: default all local devices. `block`: run only this block (numbered in C
+      order over the grid of blocks), for chunked or distributed runs.
+    - `client`: a `dask.distributed.Client`; each block then runs as a task on a worker
+      (on its local devices), and the arrays come back to this process.
 
     **Returns:**
 
-    An `xarray.Dataset` on a `variant` dimension, one coordinate per parameter (the values),
-    the metrics (NaN where the status is not `ok`), step and event counts, `status` and
-    `invalid_reason`.
+    An `xarray.Dataset` on the grid's dimensions (of the block's region with `block`): the
+    swept values as coordinates, the metrics (NaN where the status is not `ok`), step and
+    event counts, `status` and `invalid_reason`, the final weights on `weight`, each with
+    `units` and `long_name`.
     """
-    if stepping not in ("lockstep", "independent"):
-        raise ValueError(f"stepping: must be 'lockstep' or 'independent', got {stepping!r}")
-    for name, value in (("chunk_size", chunk_size), ("decimate", decimate)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name}: must be a positive integer, got {value!r}")
-    steps = round((sim.t1 - sim.t0) / sim.output_dt)
-    if trajectories and steps % decimate:
-        raise ValueError(f"decimate: must divide the {steps} output steps, got {decimate}")
-    names, paths, values = variants(loop, list(axes))
-    rows = np.arange(len(values))[slice(None) if subset is None else subset]
-    if rows.size == 0:
-        raise ValueError(f"subset {subset}: selects none of the {len(values)} variants")
-    reasons = np.array([_invalid_reason(loop, paths, values[i]) for i in rows])
-    run_values = values.copy()
-    if np.any(reasons != ""):
-        # Invalid variants run as a valid one (their results are dropped), so that they
-        # cannot slow or fail their batch.
-        others = np.setdiff1d(np.arange(len(values)), rows)
-        candidates = (i for i in [*rows[reasons == ""], *others])
-        fill = next((i for i in candidates if not _invalid_reason(loop, paths, values[i])), None)
-        if fill is None:
-            raise ValueError(f"every variant is invalid, e.g. {reasons[0]}")
-        run_values[rows[reasons != ""]] = values[fill]
-    devices = list(jax.local_devices() if devices is None else devices)
-    # One compiled shape for every chunk: each is padded to a whole number of rows per device.
-    size = min(chunk_size, len(values))
-    devices = devices[:size]
-    size = -(-size // len(devices)) * len(devices)
-    options = (sim, metrics, decimate if trajectories else None, stepping, sensitivities)
-    pieces = []
-    for start in range(0, rows.size, size):
-        chunk = run_values[rows[start : start + size]]
-        padded = np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk), axis=0)])
-        out = _run_chunk(loop, tuple(paths), padded, devices, options)
-        pieces.append(jax.tree.map(lambda x, n=len(chunk): x[:n], out))
-    results = jax.tree.map(lambda *xs: np.concatenate(xs), *pieces)
-    grid = labels([a for a in axes if not isinstance(a, MonteCarlo)])
-    return _dataset(names, grid, values[rows], rows, results, reasons, sim, options[2])
+    plan = plan_sweep(
+        loop,
+        axes,
+        sim=sim,
+        metrics=metrics,
+        chunk_size=chunk_size,
+        stepping=stepping,
+        sensitivities=sensitivities,
+        trajectories=trajectories,
+        decimate=decimate,
+    )
+    if block is not None:
+        plan.grid.region(block)  # checks the number
+    blocks = list(range(plan.grid.num_blocks)) if block is None else [block]
+    if client is None:
+        pieces = {k: run_block(plan, k, devices) for k in blocks}
+    else:
+        from ._dask import run_blocks_on
+
+        pieces = run_blocks_on(client, plan, blocks)
+    if block is not None:
+        return block_dataset(plan, block, *pieces[block])
+    total = len(plan.grid.values)
+    results, reasons = None, np.empty(total, dtype=object)
+    for k, (out, why) in pieces.items():
+        rows = plan.grid.rows(k)
+        if results is None:
+            results = jax.tree.map(lambda x: np.empty((total, *x.shape[1:]), x.dtype), out)
+        for full, part in zip(jax.tree.leaves(results), jax.tree.leaves(out), strict=True):
+            full[rows] = part
+        reasons[rows] = why
+    return block_dataset(plan, None, results, reasons.astype(str))
 
 
-def _dataset(names, grid, values, rows, results, reasons, sim, decimate):
-    import xarray as xr  # slow to import, and not needed to define or run a sweep
-
-    status = np.where(reasons != "", STATUS.index("invalid"), results["status"])
-    good = status == 0
-    coords = {"variant": rows}
-    coords.update({name: ("variant", values[:, j]) for j, name in enumerate(names)})
-    data = {}
-    for key in SCALAR_METRICS:
-        if key in results:
-            data[key] = ("variant", np.where(good, results[key].astype(float), np.nan))
-    for key in ("num_steps", "num_events"):
-        data[key] = ("variant", results[key])
-    for key in ("final_critic_weights", "final_actor_weights"):
-        if key in results:
-            data[key] = (("variant", "basis"), np.where(good[:, None], results[key], np.nan))
-    if "trajectory" in results:
-        for path, leaf in jax.tree_util.tree_flatten_with_path(results["trajectory"])[0]:
-            name = "trajectory." + jax.tree_util.keystr(path, simple=True, separator=".")
-            dims = ["variant", "time"] + [f"{name}_dim{k}" for k in range(2, leaf.ndim)]
-            data[name] = (dims, leaf)
-        coords["time"] = time_grid(sim.t0, sim.t1, _output_dt(sim, decimate))
-    if "sensitivity" in results:
-        coords["parameter"] = np.array(names, dtype=object)
-        for key, value in results["sensitivity"].items():
-            data[f"d_{key}"] = (("variant", "parameter"), np.where(good[:, None], value, np.nan))
-    data["status"] = ("variant", np.array([STATUS[c] for c in status], dtype=object))
-    data["invalid_reason"] = ("variant", reasons.astype(object))
-    random = [n for n in names if n not in grid]
-    attrs = {
-        "grid_axes": json.dumps(grid),
-        "random_axes": json.dumps(random),
-        "provenance": json.dumps(provenance()),
-    }
-    return xr.Dataset(data, coords=coords, attrs=attrs)
+def placeholder_results(plan: SweepPlan, rows: int) -> dict:
+    """Results of `rows` variants of the shapes and types `run_block` gives for `plan`,
+    without running anything (from the loop's initial state): for laying out a store."""
+    sim, settings, decimate, _, sensitivities = plan.options
+    state = eqx.filter_eval_shape(plan.loop.init)
+    out = {key: np.zeros(rows) for key in ("rmse", "energy")}
+    if isinstance(state, ClosedLoopState):
+        if state.learner is not None:
+            learner = state.learner
+            out["final_critic_weights"] = np.zeros((rows, *learner.critic_weights.shape))
+            out["final_actor_weights"] = np.zeros((rows, *learner.actor_weights.shape))
+            if settings.ideal_weights is not None:
+                out["critic_weight_error"] = np.zeros(rows)
+                out["actor_weight_error"] = np.zeros(rows)
+        if state.observer is not None:
+            out["observer_convergence_time"] = np.zeros(rows)
+    out.update(
+        num_steps=np.zeros(rows, np.int64),
+        num_events=np.zeros(rows, np.int64),
+        status=np.zeros(rows, np.int64),
+    )
+    if decimate is not None:
+        times = len(plan.layout.times)
+        out["trajectory"] = jax.tree.map(
+            lambda leaf: np.zeros((rows, times, *leaf.shape), leaf.dtype), state
+        )
+    if sensitivities:
+        count = len(plan.layout.parameters)
+        out["sensitivity"] = {k: np.zeros((rows, count)) for k in _DIFFERENTIABLE if k in out}
+    return out

@@ -1,0 +1,151 @@
+"""The unit of work of a sweep from a spec: one block of one base, run and stored.
+
+A `BlockTask` is plain data (paths, strings, integers), so it can be sent to another process
+or host as it is. `run_task` reads the spec (once per process), runs the block with the
+engine of `sweep`, writes its region of the store and then its marker, and returns a small
+summary. The command line calls it in a loop, or submits the same tasks to Dask.
+"""
+
+import dataclasses
+import functools
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .._axes import variants
+from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
+from ._store import read_attributes, write_block
+from ._summary import STATUS
+from ._sweep import _invalid_reason, block_dataset, plan_sweep, run_block
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockTask:
+    """Block `block` of base `base` (the block's number in that base's grid), to be stored as
+    block `number` of the sweep directory `out`, for the spec at `spec` (an absolute path)
+    with the `--set` `overrides`."""
+
+    spec: str
+    overrides: tuple[str, ...]
+    out: str
+    base: str
+    block: int
+    number: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """A spec read and planned: the spec, its studies, one `SweepPlan` per base, and the
+    fingerprint of the whole."""
+
+    spec: object
+    studies: dict
+    plans: dict
+    digest: str
+
+    @property
+    def labelled(self) -> bool:
+        """Whether the bases are labelled (a `[base]` table): a `base` dimension."""
+        return isinstance(self.spec.base, dict)
+
+
+def _check_variants(spec, studies, tables, axes) -> None:
+    """What `sweep` would refuse in a block, checked for every base before anything is
+    written: `decimate` must divide the output steps, and some variant must pass the checks
+    of the Modules its values set (`_sweep._invalid_reason`; the invalid ones are flagged,
+    not run)."""
+    for label, study in studies.items():
+        sim = study.sim
+        steps = round((sim.t1 - sim.t0) / sim.output_dt)
+        decimate = spec.output.decimate
+        if spec.output.trajectories and steps % decimate:
+            raise SpecError(
+                f"base {label!r}: output.decimate: must divide the {steps} output steps "
+                f"(sim.output_dt = {sim.output_dt:g}), got {decimate}"
+            )
+        _, paths, _ = variants(study.loop, axes)
+        first = ""
+        for row in tables[label]:
+            reason = _invalid_reason(study.loop, paths, row)
+            if not reason:
+                break
+            first = first or reason
+        else:
+            raise SpecError(f"base {label!r}: every variant is invalid, e.g. {first}")
+
+
+def prepare(spec_path, overrides=()) -> Prepared:
+    """Read the spec, check it against every base (axes, `decimate`, some valid variant) and
+    plan each base's sweep (`plan_sweep`); `SpecError` (one line) for anything refused.
+    Float64 must be on."""
+    spec, studies = read_spec(spec_path, list(overrides))
+    tables = expand(spec, studies)
+    axes = spec_axes(spec)
+    _check_variants(spec, studies, tables, axes)
+    plans = {}
+    for label, study in studies.items():
+        try:
+            plans[label] = plan_sweep(
+                study.loop,
+                axes,
+                sim=study.sim,
+                metrics=study.metrics,
+                chunk_size=spec.chunk_size,
+                stepping=spec.stepping,
+                sensitivities=spec.output.sensitivities,
+                trajectories=spec.output.trajectories,
+                decimate=spec.output.decimate,
+            )
+        except ValueError as error:
+            where = f"base {label!r}: " if len(studies) > 1 else ""
+            raise SpecError(f"{where}axis {str(error).splitlines()[0]}") from None
+    return Prepared(spec, studies, plans, fingerprint(spec, studies))
+
+
+@functools.lru_cache(maxsize=4)
+def _prepared(spec_path: str, overrides: tuple[str, ...]) -> Prepared:
+    return prepare(spec_path, overrides)
+
+
+def run_task(task: BlockTask, devices=None) -> dict:
+    """Run `task`'s block on `devices` (default all local ones), write it into the store and
+    its marker; returns `{"number", "base", "block", "variants", "status", "seconds"}`.
+
+    Raises `SpecError` where the spec or a base config no longer gives the sweep the store was
+    laid out for (edited since)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    began = time.perf_counter()
+    prepared = _prepared(task.spec, tuple(task.overrides))
+    out = Path(task.out)
+    if read_attributes(out).get("fingerprint") != prepared.digest:
+        raise SpecError(
+            f"{task.spec}: the spec or a base config changed since {out} was laid out; "
+            "rerun the sweep"
+        )
+    plan = prepared.plans[task.base]
+    try:
+        results, reasons = run_block(plan, task.block, devices)
+    except ValueError as error:
+        raise SpecError(f"base {task.base!r}: {str(error).splitlines()[0]}") from None
+    dataset = block_dataset(plan, task.block, results, reasons).drop_vars(
+        ["ideal_weights"], errors="ignore"
+    )
+    region = plan.grid.region(task.block)
+    if prepared.labelled:
+        index = list(prepared.plans).index(task.base)
+        dataset = dataset.expand_dims("base")
+        region = {"base": slice(index, index + 1), **region}
+    status = dataset["status"].values.astype(str)
+    summary = {
+        "number": task.number,
+        "base": task.base,
+        "block": task.block,
+        "variants": int(status.size),
+        "status": {s: int(np.sum(status == s)) for s in STATUS if np.any(status == s)},
+    }
+    summary["seconds"] = time.perf_counter() - began
+    write_block(out, dataset, region, summary)
+    return summary

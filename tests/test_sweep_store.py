@@ -1,0 +1,261 @@
+"""The zarr store of a sweep from a spec: its layout (one block per chunk), dimensions,
+CF metadata, the spec read back from its attributes, shards sharing one directory, name
+clashes refused, export to netCDF."""
+
+import json
+import textwrap
+import tomllib
+
+import numpy as np
+import pytest
+import xarray as xr
+from click.testing import CliRunner
+
+import robust_adp as radp
+from robust_adp.cli import main
+from robust_adp.config import load_config
+from robust_adp.sweep import SpecError, SweepSpec, _store, export, read_spec, run_sweep
+from robust_adp.sweep._chunks import layout
+from robust_adp.sweep._spec import fingerprint
+from robust_adp.sweep._tasks import prepare
+
+from .conftest import CONFIGS
+
+ARM = CONFIGS / "arm_rise.toml"
+TV = CONFIGS / "arm_tv_rise.toml"
+
+# Two labelled bases, a zip of two axes, Monte Carlo draws of an initial condition and a plant
+# parameter, kept states: every kind of dimension and variable a spec sweep writes.
+EVERYTHING = f"""
+name = "everything"
+description = "labelled bases, a zip, Monte Carlo, kept states"
+set = ["sim.t1=0.05", "sim.output_dt=0.01"]
+chunk_size = 4
+
+[base]
+rise = "{ARM}"
+tv_rise = "{TV}"
+
+[[axis]]
+path = "learner.kc"
+values = [400.0, 800.0]
+zip = "learning"
+
+[[axis]]
+path = "learner.ka2"
+values = [2.0, 3.0]
+zip = "learning"
+
+[monte_carlo]
+samples = 2
+seed = 11
+
+[[monte_carlo.param]]
+path = "initial.q.0"
+uniform = [0.0, 1.0]
+
+[[monte_carlo.param]]
+path = "plant.zeta.1"
+name = "zeta1"
+percent = 10.0
+
+[output]
+trajectories = true
+decimate = 1
+"""
+
+
+def write(directory, text, name="spec.toml"):
+    path = directory / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+@pytest.fixture(scope="module")
+def everything(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("everything")
+    spec = write(directory, EVERYTHING)
+    out = directory / "out"
+    return spec, out, run_sweep(spec, out, echo=lambda m: None)
+
+
+def test_the_dimensions_are_the_bases_the_zip_group_and_the_samples(everything):
+    _, _, data = everything
+    assert data["rmse"].dims == ("base", "learning", "sample")
+    assert list(data["base"].values) == ["rise", "tv_rise"]
+    np.testing.assert_array_equal(data["kc"].values, [400.0, 800.0])
+    assert data["kc"].dims == data["ka2"].dims == ("learning",)
+    # The same seeded draws for both bases (their plants are the same): 1-D on `sample`.
+    rng = np.random.default_rng(11)
+    q0, u = rng.uniform(0.0, 1.0, size=2), rng.uniform(-1, 1, size=2)
+    np.testing.assert_array_equal(data["q_0"].values, q0)
+    np.testing.assert_allclose(data["zeta1"].values, 1.0 * (1 + u * 0.1), rtol=1e-15)
+    assert data["zeta1"].dims == ("sample",)
+    assert data["trajectory.plant.q"].dims[:4] == ("base", "learning", "sample", "time")
+    np.testing.assert_allclose(data["time"].values, np.linspace(0.0, 0.05, 6), atol=1e-15)
+    assert (data["status"].values == "ok").all()
+    point = data.sel(base="tv_rise").isel(learning=1)
+    assert (float(point["kc"]), float(point["ka2"])) == (800.0, 3.0)
+
+
+def test_every_variable_and_coordinate_has_units_and_long_name(everything):
+    _, _, data = everything
+    for name, variable in data.variables.items():
+        assert variable.attrs.get("long_name"), name
+        assert isinstance(variable.attrs.get("units"), str) and variable.attrs["units"], name
+    expected = {
+        "rmse": "rad",  # the tracking error e1 is in rad
+        "energy": "N m",  # a sum of joint torques
+        "q_0": "rad",  # an initial joint angle
+        "time": "s",
+        "trajectory.plant.q": "rad",
+        "trajectory.plant.dq": "rad/s",
+        "zeta1": "1",  # a plant parameter: no units declared
+    }
+    assert {k: data[k].attrs["units"] for k in expected} == expected
+    assert data.attrs["Conventions"] == "CF-1.10"
+    assert data.attrs["monte_carlo_seed"] == 11
+    assert data.attrs["provenance_seed_monte_carlo_seed"] == "11"
+    assert data["ideal_weights"].dims == ("weight",)
+    study = load_config(ARM)
+    np.testing.assert_array_equal(data["ideal_weights"], study.metrics.ideal_weights)
+
+
+def test_the_spec_round_trips_from_the_attributes(everything):
+    """The spec's text in the attributes reads back as the same spec, and with it the same
+    resolved bases (the fingerprint covers both); each base's resolved config is there too."""
+    spec, _, data = everything
+    original, studies = read_spec(spec)
+    again = write(spec.parent, data.attrs["sweep_spec"], "again.toml")
+    assert SweepSpec.model_validate(tomllib.loads(data.attrs["sweep_spec"])) == original
+    assert fingerprint(*read_spec(again)) == data.attrs["fingerprint"]
+    bases = json.loads(data.attrs["base_configs"])
+    assert bases == {label: study.raw for label, study in studies.items()}
+    assert json.loads(data.attrs["sweep_overrides"]) == []
+
+
+def test_each_block_is_one_zarr_chunk_and_the_markers_tile_the_grid(everything):
+    _, out, data = everything
+    markers = _store.done(out)
+    assert len(markers) == data.attrs["num_blocks"] == 2  # a base each (2 x 2 per block)
+    covered = np.zeros(data["status"].shape, int)
+    for record in markers.values():
+        covered[tuple(slice(*record["region"][d]) for d in data["status"].dims)] += 1
+        assert record["variants"] == 4 and record["status"] == {"ok": 4}
+    assert (covered == 1).all()
+    with xr.open_zarr(out / "results.zarr", consolidated=False) as stored:
+        for name, variable in stored.data_vars.items():
+            if "sample" in variable.dims:
+                chunks = dict(zip(variable.dims, variable.encoding["chunks"], strict=True))
+                assert (chunks["base"], chunks["learning"], chunks["sample"]) == (1, 2, 2), name
+    # No pickled objects: every array is numbers or UTF-8 strings.
+    for path in (out / "results.zarr").glob("*/zarr.json"):
+        kind = json.loads(path.read_text())["data_type"]
+        assert kind in ("float64", "int64", "int32", "string"), (path, kind)
+
+
+def test_draws_relative_to_the_base_differ_by_base(tmp_path):
+    """`percent` draws scale each base's own value: two bases with different plants get
+    (base, sample) draws, each its base's value times the same seeded factors."""
+    for label, zeta0 in (("light", 4.0), ("heavy", 6.0)):
+        write(
+            tmp_path,
+            f'extends = "{ARM}"\n[plant]\nzeta = [{zeta0}, 1.0, 1.0, 1.2, 9.81]\n',
+            f"{label}.toml",
+        )
+    spec = write(
+        tmp_path,
+        """
+        name = "two_plants"
+        [base]
+        light = "light.toml"
+        heavy = "heavy.toml"
+        [monte_carlo]
+        samples = 3
+        seed = 4
+        [[monte_carlo.param]]
+        path = "plant.zeta.0"
+        percent = 5.0
+        """,
+    )
+    dataset = layout(prepare(spec), spec.read_text(), [])
+    factor = 1 + np.random.default_rng(4).uniform(-1, 1, size=3) * 0.05
+    assert dataset["zeta_0"].dims == ("base", "sample")
+    np.testing.assert_allclose(dataset["zeta_0"].values, [4.0 * factor, 6.0 * factor], rtol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "axes, words",
+    [
+        (
+            '[[axis]]\npath = "plant.zeta.0"\nvalues = [5.0]\n'
+            '[[axis]]\npath = "model.zeta.0"\nvalues = [5.0]',
+            "axis zeta_0: names two axes (plant.zeta.0 and model.zeta.0); set `name`",
+        ),
+        (
+            '[[axis]]\npath = "controller.beta"\nname = "rmse"\nvalues = [5.0]',
+            "axis rmse: axis controller.beta is named like a variable of the results",
+        ),
+        (
+            '[[axis]]\npath = "controller.beta"\nvalues = [5.0]\nzip = "kc"\n'
+            '[[axis]]\npath = "learner.kc"\nvalues = [5.0]\nzip = "kc"',
+            "axis kc: names two axes",
+        ),
+    ],
+    ids=["same-leaf-name", "named-like-a-variable", "zip-named-like-a-member"],
+)
+def test_names_that_clash_are_refused_before_anything_is_written(tmp_path, axes, words):
+    model = '"model.kind=\'two_link_arm\'", "model.zeta=[5.0, 1.0, 1.0, 1.2, 9.81]"'
+    text = f'name = "clash"\nbase = "{ARM}"\nset = [{model}]\n{axes}\n'
+    spec = write(tmp_path, text)
+    with pytest.raises(SpecError) as info:
+        prepare(spec)
+    assert str(info.value).startswith(words), str(info.value)
+    result = CliRunner().invoke(main, ["sweep", str(spec), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2 and result.output.startswith("error: axis "), result.output
+    assert len(result.output.splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_python_sweep_refuses_a_clash_before_tracing(monkeypatch):
+    import diffrax as dfx
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("traced")
+
+    monkeypatch.setattr(dfx, "diffeqsolve", refuse)
+    study = load_config(ARM)
+    axes = [radp.Grid("controller.beta", [1.0]), radp.Grid("learner.kc", [1.0], name="beta")]
+    with pytest.raises(ValueError, match="beta: names two axes"):
+        radp.sweep(study.loop, axes, sim=study.sim)
+
+
+SHARED = f"""
+name = "shared"
+base = "{ARM}"
+set = ["sim.t1=0.05"]
+chunk_size = 1
+
+[[axis]]
+path = "controller.beta"
+values = [2.0, 3.0, 4.0]
+"""
+
+
+def test_shards_fill_one_shared_directory_and_the_export_equals_the_store(tmp_path):
+    """Two shards write their blocks into the same directory; once the second has finished
+    the results are complete and equal a sweep in one piece; `export` writes them as
+    netCDF, and an unfinished store is refused with one line."""
+    spec = write(tmp_path, SHARED)
+    shared = tmp_path / "shared"
+    assert run_sweep(spec, shared, shard=(1, 2), echo=lambda m: None) is None
+    with pytest.raises(SpecError, match="1 of 3 chunks done"):
+        export(shared, tmp_path / "early.nc")
+    assert not (tmp_path / "early.nc").exists()
+    data = run_sweep(spec, shared, shard=(0, 2), echo=lambda m: None)
+    whole = run_sweep(spec, tmp_path / "whole", echo=lambda m: None)
+    xr.testing.assert_identical(data.drop_attrs(), whole.drop_attrs())
+    result = CliRunner().invoke(main, ["export", str(shared), str(tmp_path / "results.nc")])
+    assert result.exit_code == 0, result.output
+    exported = xr.load_dataset(tmp_path / "results.nc", engine="h5netcdf")
+    xr.testing.assert_identical(exported, _store.open_results(shared))
