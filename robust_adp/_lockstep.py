@@ -88,14 +88,13 @@ class LockstepBatch(AbstractClosedLoop):
 
     `vmap` of a whole adaptive solve gives every variant its own steps; on a CPU the
     solver's per-step work (step-size control, interpolation, loop bookkeeping, and the
-    selects that keep finished variants in place) is then paid per variant and costs about
-    twice the vector field (`benchmarks/step_cost.py`). Here the variants share their steps:
+    selects that keep finished variants in place) is then paid per variant and costs more
+    than the vector field (`benchmarks/step_cost.py`). Here the variants share their steps:
     the vector field is vmapped inside one solve, and the step is accepted only when every
     variant's own error norm is within tolerance (`LockstepController`), so every variant's
     local error is controlled as when alone, and the per-step work is paid once per batch. Its
-    global error is of the same order but not always smaller: the step sequence differs (the
-    arm's thesis variant ends at 5.4e-5 instead of 1.4e-5 in the weights after 35 s;
-    benchmarks/RESULTS.md).
+    global error is of the same order but not always smaller: the step sequence differs
+    (benchmarks/RESULTS.md compares both on the arm's 35 s sweep).
 
     Similar variants need similar steps, so little is lost; a variant that needs many more
     steps than the others (a stiff or diverging one) slows the whole batch. A failing variant

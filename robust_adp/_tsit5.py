@@ -28,15 +28,15 @@ class UnrolledTsit5(dfx.AbstractERK):
 
     `dfx.Tsit5` runs its stages in an inner loop (one stage per iteration, the tableau indexed
     dynamically, every stage buffer multiplied by a full tableau row); under `vmap` on CPU that
-    loop, not the vector field, dominated the cost of a step (measured: docs/performance.md).
+    loop, not the vector field, dominates the cost of a step (docs/performance.md).
     Unrolled, XLA sees one straight block per step. Same steps and results as `dfx.Tsit5` to
     rounding (tested).
 
     The stages run inside a one-iteration checkpointed loop, as diffrax's run theirs, so
     that reverse mode recomputes each step bit for bit (see `step`); written inline, they
-    gave reverse-mode gradients off by up to 5e-4 through the arm loop. Sweeps use it in
-    place of `tsit5` (batched, it is 1.74x faster per step; it compiles in twice the time, so
-    single runs keep `dfx.Tsit5`).
+    gave wrong reverse-mode gradients through the arm loop. Sweeps use it in place of `tsit5`
+    (batched, it is faster per step but slower to compile, so single runs keep `dfx.Tsit5`;
+    benchmarks/RESULTS.md).
     """
 
     # An AbstractERK only so that diffrax's ForwardMode, which switches the stage loop of its
@@ -83,8 +83,8 @@ class UnrolledTsit5(dfx.AbstractERK):
         # RK solvers run theirs: reverse mode (RecursiveCheckpointAdjoint) re-evaluates every
         # step on the backward pass and recomputes accept/reject and the next step size from
         # that re-evaluation. Inlined, the step is re-evaluated as part of the linearised
-        # body, which XLA compiles differently (different rounding, measured: 1518 of 1552
-        # re-evaluated steps not bitwise equal to the forward pass's); at tight tolerances the
+        # body, which XLA compiles differently (different rounding: most re-evaluated steps
+        # are not bitwise equal to the forward pass's); at tight tolerances the
         # error estimate is rounding-dominated, so steps accepted in the forward pass were
         # rejected on the backward pass and the reverse gradient went through the wrong
         # branch. Behind the loop's custom VJP, the primal is the same computation forwards
