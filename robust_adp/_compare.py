@@ -5,6 +5,7 @@ import math
 from pathlib import Path
 
 from ._atomic import atomic_directory, foreign_entry
+from ._provenance import provenance
 from ._run import RUN_FILES, run_config, write_files
 from .config import load_config
 
@@ -22,7 +23,7 @@ QUANTITIES = (
 )
 
 # What a compare directory holds besides one run directory per config.
-COMPARE_FILES = ("table.txt", "table.json")
+COMPARE_FILES = ("table.txt", "table.json", "provenance.json")
 
 
 def labels(configs) -> list[str]:
@@ -106,9 +107,9 @@ def compare(
     quiet: bool = False,
 ) -> list[dict]:
     """Run every config (each with `overrides`), write a run directory per config into
-    `out_dir`, named by `labels` (figures in `figure_format`), with `table.txt` and
-    `table.json`, and echo the table. Returns one row per config: its metrics under the keys
-    of `metrics.json`.
+    `out_dir`, named by `labels` (figures in `figure_format`), with `table.txt`,
+    `table.json` and `provenance.json` (`_provenance.provenance`), and echo the table.
+    Returns one row per config: its metrics under the keys of `metrics.json`.
 
     Every config is loaded before the first run (a bad one is a `ConfigError` before
     anything is simulated), and `out_dir` is written whole or not at all, as
@@ -134,5 +135,7 @@ def compare(
             rows.append(_row(label, config, study.description, run.metrics))
         (tmp / "table.txt").write_text(format_table(rows) + "\n")
         (tmp / "table.json").write_text(json.dumps(rows, indent=2) + "\n")
+        record = provenance(seeds={})  # the runs draw nothing at random
+        (tmp / "provenance.json").write_text(json.dumps(record, indent=2) + "\n")
     echo(format_table(rows))
     return rows

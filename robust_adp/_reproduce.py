@@ -7,6 +7,7 @@ import numpy as np
 
 from . import _thesis, metrics
 from ._atomic import atomic_directory, foreign_entry
+from ._provenance import provenance
 from ._run import RUN_FILES, run_config, write_files
 from .config import load_config
 
@@ -129,8 +130,9 @@ NOTES = """Notes:
   milliseconds (its poles are at -780 and faster), not in the 0.5 s the thesis reports."""
 
 
-# What a reproduce directory holds: a run directory per study, the table and the figure.
-REPRODUCE_FILES = ("table.txt", "table.json", "*.png")
+# What a reproduce directory holds: a run directory per study, the table, its provenance and
+# the figure.
+REPRODUCE_FILES = ("table.txt", "table.json", "provenance.json", "*.png")
 
 
 def replace_problem(out_dir: Path) -> str | None:
@@ -173,6 +175,7 @@ def reproduce(
 
 def _reproduce(configs, files, out_dir, say, progress, export_cache) -> list[dict]:
     rows = []
+    record = provenance(seeds={})  # the studies draw nothing at random
 
     def run_one(label):
         config = configs[label]
@@ -217,7 +220,9 @@ def _reproduce(configs, files, out_dir, say, progress, export_cache) -> list[dic
         curves,
         out_dir / "rmse_vs_length.png",
         marks={"thesis, no NDO (2.38)": 2.38, "thesis, NDO (0.81)": 0.81},
+        provenance=record,
     )
     (out_dir / "table.txt").write_text(format_table(rows) + "\n\n" + NOTES + "\n")
     (out_dir / "table.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (out_dir / "provenance.json").write_text(json.dumps(record, indent=2) + "\n")
     return rows

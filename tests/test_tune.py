@@ -861,3 +861,58 @@ def test_cli_tune_bad_spec_exits_2_and_writes_nothing(tmp_path):
     assert result.exit_code == 2
     assert result.output.strip().startswith("error: iterations")
     assert not out.exists()
+
+
+# The smallest run the command allows: no iteration, no cost measurement, two Monte Carlo
+# scenarios drawn with seed 7.
+SEEDED_SPEC = """
+name = "seeded"
+base = "{base}"
+set = ["sim.t1=0.05", "sim.solver='dopri5'"]
+gradient = "forward"
+iterations = 0
+measure_cost = false
+[objective]
+rmse = 1.0
+[[param]]
+path = "controller.kp.0"
+log = true
+[scenarios.monte_carlo]
+samples = 2
+seed = 7
+[[scenarios.monte_carlo.param]]
+path = "initial.q.0"
+uniform = [0.3, 0.5]
+"""
+
+
+def test_a_tuning_run_records_the_provenance_and_its_seeds_in_every_file(tmp_path):
+    from PIL import Image
+
+    from robust_adp.tune._run import run_tune
+
+    out = tmp_path / "run"
+    run_tune(_spec(tmp_path, SEEDED_SPEC, base="arm_pd.toml"), out, echo=lambda message: None)
+    report = json.loads((out / "result.json").read_text())
+    record = report["provenance"]
+    assert record["seeds"] == {"scenarios.monte_carlo.seed": 7}
+    assert record["versions"]["optax"] == importlib.metadata.version("optax")
+    assert report["scenarios"] == 2
+    for name in ("initial.toml", "best.toml", "tuned.toml"):
+        lines = (out / name).read_text().splitlines()
+        comment = next(line for line in lines if line.startswith("# provenance: "))
+        assert json.loads(comment.removeprefix("# provenance: ")) == record, name
+    for name in ("loss.png", "parameters.png"):
+        with Image.open(out / name) as image:
+            assert json.loads(image.text["provenance"]) == record, name
+    # The tuned config still loads: the provenance is a comment.
+    assert float(load_config(out / "tuned.toml").sim.t1) == 0.05
+
+
+def test_a_spec_states_the_seeds_of_its_draws(tmp_path):
+    text = SEEDED_SPEC.replace("seed = 7\n", "")
+    spec, _ = read_tune_spec(_spec(tmp_path, text, base="arm_pd.toml"))
+    assert spec.seeds() == {"scenarios.monte_carlo.seed": 0}  # the documented default
+    text = SMOOTH_ARM + '[optimizer]\nname = "noisy_sgd"\nkey = 3\n'
+    spec, _ = read_tune_spec(_spec(tmp_path, text))
+    assert spec.seeds() == {"optimizer.key": 3}  # a grid draws nothing

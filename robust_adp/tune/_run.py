@@ -51,8 +51,10 @@ TUNE_FILES = (
 _HISTORY_COLUMNS = ("gradient_norm", "step_scale", "rejected", "seconds")
 
 
-def _toml(raw: dict, header: str) -> str:
-    return header + tomli_w.dumps(raw)
+def _toml(raw: dict, header: str, record: dict) -> str:
+    """The config `raw` as TOML after the comment `header` and the provenance `record` as a
+    comment line `# provenance: {...}` (JSON)."""
+    return header + f"# provenance: {json.dumps(record)}\n" + tomli_w.dumps(raw)
 
 
 def _csv_line(row: list) -> str:
@@ -61,7 +63,7 @@ def _csv_line(row: list) -> str:
     return line.getvalue()
 
 
-def _plot(history: list[Iteration], names: list[str], out: Path, stage) -> None:
+def _plot(history: list[Iteration], names: list[str], out: Path, stage, record: dict) -> None:
     from matplotlib.ticker import MaxNLocator
 
     from .._figures import save, subplots
@@ -73,7 +75,7 @@ def _plot(history: list[Iteration], names: list[str], out: Path, stage) -> None:
     ax.set_ylabel("loss")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
-    save(fig, stage(out / "loss.png"))
+    save(fig, stage(out / "loss.png"), provenance=record)
     fig, axes = subplots(len(names), 1, figsize=(6, 2 + 1.6 * len(names)), squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
         ax.plot(its, [h.values[name] for h in history], "o-", ms=3)
@@ -81,7 +83,7 @@ def _plot(history: list[Iteration], names: list[str], out: Path, stage) -> None:
         ax.set_ylabel(name, fontsize=8)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
-    save(fig, stage(out / "parameters.png"))
+    save(fig, stage(out / "parameters.png"), provenance=record)
 
 
 def _timed(compiled, *args, repeats=3):
@@ -171,6 +173,7 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
 def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
     objective, aggregate = spec.objective.objective(), spec.objective.aggregate
     out = progress.out
+    record = provenance(seeds=spec.seeds())
     names = list(rollout.initial)
     sign_width = None
     if spec.sign_width is not None:
@@ -206,7 +209,10 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
     progress.started = True
     for name in TUNE_FILES:
         (out / name).unlink(missing_ok=True)
-    write_text(out / "initial.toml", _toml(initial_raw, "# the config the tuning started from\n"))
+    write_text(
+        out / "initial.toml",
+        _toml(initial_raw, "# the config the tuning started from\n", record),
+    )
     header = _csv_line(["iteration", "loss", *names, *_HISTORY_COLUMNS])
     history = LineLog(out / "history.csv", header)
 
@@ -231,6 +237,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
                 _toml(
                     _raw_at(study.raw, rollout, it.values),
                     f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
+                    record,
                 ),
             )
             progress.best = it
@@ -268,7 +275,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
 
     report = {
         "name": spec.name,
-        "provenance": provenance(),
+        "provenance": record,
         "status": result.status,
         "iterations": len(result.history) - 1,
         "gradient": spec.gradient,
@@ -300,9 +307,10 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         f"# tuned by robust-adp tune ({spec.name}): loss {result.initial_loss:.6g} -> "
         f"{result.best_loss:.6g} in {report['iterations']} iterations, {result.status}\n"
         + ("" if sign_width is None else f"# with sgn smoothed to width {sign_width:g}\n"),
+        record,
     )
     with atomic_files() as stage:
-        _plot(result.history, names, out, stage)
+        _plot(result.history, names, out, stage, record)
         stage(out / "result.json").write_text(json.dumps(report, indent=2) + "\n")
         stage(out / "tuned.toml").write_text(tuned)
     echo(

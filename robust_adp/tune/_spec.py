@@ -126,6 +126,18 @@ class TuneSpec(StrictTable):
     def parameters(self) -> list[TuneParameter]:
         return [p.parameter() for p in self.param]
 
+    def seeds(self) -> dict[str, int]:
+        """The seed of each random draw of the tuning, by its key in the spec: the Monte Carlo
+        scenarios' `scenarios.monte_carlo.seed` (0 where not given), and an integer
+        `optimizer.key` or `optimizer.seed` passed to the optimiser (`noisy_sgd`'s noise)."""
+        seeds = {}
+        if self.scenarios is not None and self.scenarios.monte_carlo is not None:
+            seeds["scenarios.monte_carlo.seed"] = self.scenarios.monte_carlo.seed
+        for key, value in (self.optimizer.model_extra or {}).items():
+            if key in ("key", "seed") and isinstance(value, int) and not isinstance(value, bool):
+                seeds[f"optimizer.{key}"] = value
+        return seeds
+
     def scenario_axes(self) -> list[_axes.Axis] | None:
         try:
             return None if self.scenarios is None else self.scenarios.axes()
