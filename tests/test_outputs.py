@@ -143,7 +143,7 @@ def no_work(monkeypatch):
 
     monkeypatch.setattr(robust_adp._run, "run_config", work)
     monkeypatch.setattr(robust_adp._reproduce, "run_config", work)
-    monkeypatch.setattr(_chunks, "sweep", work)
+    monkeypatch.setattr(_chunks, "run_task", work)
     monkeypatch.setattr(Rollout, "map", work)
 
 
