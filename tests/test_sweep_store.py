@@ -243,19 +243,21 @@ values = [2.0, 3.0, 4.0]
 
 
 def test_shards_fill_one_shared_directory_and_the_export_equals_the_store(tmp_path):
-    """Two shards write their blocks into the same directory; once the second has finished
-    the results are complete and equal a sweep in one piece; `export` writes them as
-    netCDF, and an unfinished store is refused with one line."""
+    """Two shards write their blocks into the same directory (the second from the command
+    line, `--out` a netCDF file: the directory is `shared.sweep` beside it); once the second
+    has finished the results are complete, equal a sweep in one piece, and the netCDF file
+    holds them. Before that, an export is refused with one line."""
     spec = write(tmp_path, SHARED)
-    shared = tmp_path / "shared"
+    shared = tmp_path / "shared.sweep"
     assert run_sweep(spec, shared, shard=(1, 2), echo=lambda m: None) is None
     with pytest.raises(SpecError, match="1 of 3 chunks done"):
         export(shared, tmp_path / "early.nc")
     assert not (tmp_path / "early.nc").exists()
-    data = run_sweep(spec, shared, shard=(0, 2), echo=lambda m: None)
-    whole = run_sweep(spec, tmp_path / "whole", echo=lambda m: None)
-    xr.testing.assert_identical(data.drop_attrs(), whole.drop_attrs())
-    result = CliRunner().invoke(main, ["export", str(shared), str(tmp_path / "results.nc")])
+    netcdf = tmp_path / "shared.nc"
+    result = CliRunner().invoke(main, ["sweep", str(spec), "--out", str(netcdf), "--shard", "0/2"])
     assert result.exit_code == 0, result.output
-    exported = xr.load_dataset(tmp_path / "results.nc", engine="h5netcdf")
-    xr.testing.assert_identical(exported, _store.open_results(shared))
+    assert "3 variants: ok 3" in result.output
+    whole = run_sweep(spec, tmp_path / "whole", echo=lambda m: None)
+    stored = _store.open_results(shared)
+    xr.testing.assert_identical(stored.drop_attrs(), whole.drop_attrs())
+    xr.testing.assert_identical(xr.load_dataset(netcdf, engine="h5netcdf"), stored)

@@ -185,11 +185,10 @@ def _invalid_reason(loop, paths: list[LeafPath], row) -> str:
         for name in owner:
             module = getattr(module, name)
         arguments = {f.name: getattr(module, f.name) for f in dataclasses.fields(module) if f.init}
+        for name in {paths[j].attributes[-1] for j in columns}:
+            arguments[name] = np.array(arguments[name])  # a copy: the loop's own is unchanged
         for j in columns:
-            name = paths[j].attributes[-1]
-            if not isinstance(arguments[name], np.ndarray):
-                arguments[name] = np.array(arguments[name])
-            arguments[name][paths[j].index] = row[j]
+            arguments[paths[j].attributes[-1]][paths[j].index] = row[j]
         try:
             type(module)(**arguments)
         except ValueError as error:

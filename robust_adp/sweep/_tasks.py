@@ -118,9 +118,14 @@ def run_task(task: BlockTask, devices=None) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     began = time.perf_counter()
-    prepared = _prepared(task.spec, tuple(task.overrides))
     out = Path(task.out)
-    if read_attributes(out).get("fingerprint") != prepared.digest:
+    expected = read_attributes(out).get("fingerprint")
+    prepared = _prepared(task.spec, tuple(task.overrides))
+    if prepared.digest != expected:
+        # This process may have read the spec for an earlier sweep of the same path.
+        _prepared.cache_clear()
+        prepared = _prepared(task.spec, tuple(task.overrides))
+    if prepared.digest != expected:
         raise SpecError(
             f"{task.spec}: the spec or a base config changed since {out} was laid out; "
             "rerun the sweep"
