@@ -82,60 +82,51 @@ def snapshot(root: pathlib.Path) -> dict:
     }
 
 
-def fake_results(variants=(150.0, 210.0)) -> xr.Dataset:
-    n = len(variants)
-    return xr.Dataset(
-        {
-            "rmse": ("variant", np.linspace(1.0, 2.0, n)),
-            "status": ("variant", np.array(["ok"] * n, dtype=object)),
-        },
-        coords={
-            "variant": np.arange(n),
-            "controller.ks": ("variant", np.array(variants)),
-            "base": ("variant", np.array(["base"] * n, dtype=object)),
-        },
-        attrs={"grid_axes": '["controller.ks"]', "random_axes": "[]"},
-    )
+def fake_run_block(plan, block, devices=None):
+    """`run_block` without simulating: the engine's outputs for the variants of block `block`
+    of `plan` (the types and shapes it gives, from `placeholder_results`), every variant ok,
+    `rmse` = 1 + its row of the grid."""
+    from robust_adp.sweep._sweep import placeholder_results
+
+    rows = plan.grid.rows(block)
+    results = placeholder_results(plan, len(rows))
+    results["rmse"] = rows + 1.0
+    return results, np.full(len(rows), "")
 
 
-def fake_sweep_dir(directory: pathlib.Path, manifest: str | None = None) -> pathlib.Path:
-    """A finished one-chunk sweep directory (`manifest`: the text of its sweep.json)."""
-    (directory / "chunks").mkdir(parents=True)
-    summary = {
-        "fingerprint": "f" * 64,
-        "name": "fake",
-        "variants": 2,
-        "grid_axes": ["controller.ks"],
-        "random_axes": [],
-        "bases": ["base"],
-    }
-    (directory / "sweep.json").write_text(manifest or json.dumps(summary))
-    fake_results().to_netcdf(directory / "chunks" / "chunk_00000.nc", engine="h5netcdf")
+def fake_sweep_dir(
+    directory: pathlib.Path, manifest: str | None = None, spec: str = SWEEP
+) -> pathlib.Path:
+    """A finished sweep directory as `robust-adp sweep` leaves it (its store, the markers of
+    its blocks and sweep.json), for the spec `spec` (written beside it, `<name>.toml`) and the
+    values of `fake_run_block`; `manifest`: the text to put in its sweep.json instead."""
+    from robust_adp.sweep import _chunks, _tasks
+
+    path = directory.with_name(directory.name + ".toml")
+    path.write_text(spec)
+    with pytest.MonkeyPatch.context() as patch:  # whatever a test has put in their place
+        patch.setattr(_tasks, "run_block", fake_run_block)
+        patch.setattr(_chunks, "run_task", _tasks.run_task)
+        _chunks.run_sweep(path, directory, echo=lambda message: None)
+    if manifest is not None:
+        (directory / "sweep.json").write_text(manifest)
     return directory
 
 
-def fake_sweep(loop, axes, *, subset, **options):
-    """`sweep`'s result for the rows `subset`, without simulating (`rmse` = 1 + row)."""
-    from robust_adp._axes import variants
+def fake_results(path: pathlib.Path) -> pathlib.Path:
+    """`path`: the netCDF export of a finished `fake_sweep_dir`, made beside it (`<name>.sweep`)."""
+    from robust_adp.sweep import export
 
-    names, _, values = variants(loop, list(axes))
-    rows = np.arange(len(values))[subset]
-    coords = {name: ("variant", values[rows, j]) for j, name in enumerate(names)}
-    return xr.Dataset(
-        {
-            "rmse": ("variant", rows + 1.0),
-            "status": ("variant", np.array(["ok"] * rows.size, dtype=object)),
-        },
-        coords={"variant": rows, **coords},
-    )
+    return export(fake_sweep_dir(path.with_suffix(".sweep")), path)
 
 
 @pytest.fixture
 def no_work(monkeypatch):
-    """Make simulating, sweeping and tracing a tuning rollout fail the test."""
+    """Make simulating, sweeping (a block task, or a block's simulation) and tracing a tuning
+    rollout fail the test."""
     import robust_adp._reproduce
     import robust_adp._run
-    from robust_adp.sweep import _chunks
+    from robust_adp.sweep import _chunks, _tasks
     from robust_adp.tune._tune import Rollout
 
     def work(*args, **kwargs):
@@ -144,18 +135,21 @@ def no_work(monkeypatch):
     monkeypatch.setattr(robust_adp._run, "run_config", work)
     monkeypatch.setattr(robust_adp._reproduce, "run_config", work)
     monkeypatch.setattr(_chunks, "run_task", work)
+    monkeypatch.setattr(_tasks, "run_block", work)
     monkeypatch.setattr(Rollout, "map", work)
 
 
 @pytest.fixture
 def inputs(tmp_path):
     """The arguments of every command that writes an --out, inputs made under `tmp_path`."""
+    from robust_adp.sweep import export
+
     inputs = tmp_path / "inputs"
     inputs.mkdir()
     (inputs / "sweep.toml").write_text(SWEEP)
     (inputs / "tune.toml").write_text(TUNE)
     sweep_dir = fake_sweep_dir(inputs / "swept")
-    fake_results().to_netcdf(inputs / "results.nc", engine="h5netcdf")
+    export(sweep_dir, inputs / "results.nc")
     return {
         "run": ["run", ARM, "--set", "sim.t1=0.2", "--no-figures"],
         "reproduce": ["reproduce", "--configs", CONFIGS, "--quiet"],
@@ -420,7 +414,7 @@ def test_ctrl_c_of_reproduce_keeps_the_earlier_directory(tmp_path, monkeypatch):
 def test_a_sweep_with_an_invalid_set_writes_nothing_and_the_corrected_rerun_runs(
     tmp_path, monkeypatch
 ):
-    from robust_adp.sweep import _chunks
+    from robust_adp.sweep import _store, _tasks
 
     spec = tmp_path / "sweep.toml"
     spec.write_text(SWEEP)
@@ -432,10 +426,15 @@ def test_a_sweep_with_an_invalid_set_writes_nothing_and_the_corrected_rerun_runs
     line = one_line(result, "error: base 'base': ")
     assert "decimate" in line and "5 output steps" in line
     assert snapshot(tmp_path) == before
-    monkeypatch.setattr(_chunks, "sweep", fake_sweep)
+    monkeypatch.setattr(_tasks, "run_block", fake_run_block)
     result = invoke(["sweep", spec, "--set", "sim.output_dt=0.02", "--out", out])
     assert result.exit_code == 0, result.output
-    assert (out / "results.nc").is_file()
+    assert sorted(_store.done(out)) == [0, 1]  # both blocks written and marked done
+    results = _store.open_results(out)
+    np.testing.assert_array_equal(results["rmse"].values, [1.0, 2.0])
+    assert list(results["status"].values) == ["ok", "ok"]
+    # The states kept every 10 steps of 0.02 s: the corrected setting is the one that ran.
+    np.testing.assert_allclose(results["time"].values, [0.0, 0.2], atol=1e-12)
 
 
 def test_a_sweep_whose_every_variant_is_invalid_writes_nothing(tmp_path):
@@ -450,7 +449,7 @@ def test_a_sweep_whose_every_variant_is_invalid_writes_nothing(tmp_path):
 
 
 def test_ctrl_c_of_a_sweep_keeps_its_finished_chunks_and_the_rerun_resumes(tmp_path, monkeypatch):
-    from robust_adp.sweep import _chunks
+    from robust_adp.sweep import _store, _tasks
 
     spec = tmp_path / "sweep.toml"
     spec.write_text(SWEEP)
@@ -461,20 +460,27 @@ def test_ctrl_c_of_a_sweep_keeps_its_finished_chunks_and_the_rerun_resumes(tmp_p
         calls.append(1)
         if len(calls) == 2:
             raise KeyboardInterrupt
-        return fake_sweep(*args, **kwargs)
+        return fake_run_block(*args, **kwargs)
 
-    monkeypatch.setattr(_chunks, "sweep", interrupted_second)
+    monkeypatch.setattr(_tasks, "run_block", interrupted_second)
     result = invoke(["sweep", spec, "--out", out])
     assert result.exit_code == 130, result.output
     assert result.stderr == f"interrupted: 1 of 2 chunks kept in {out}; rerun to resume\n"
-    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk_00000.nc"]
+    # The first block is in the store and marked done; the second is neither.
+    assert sorted(p.name for p in (out / "done").iterdir()) == ["block_000000.json"]
+    with xr.open_zarr(out / "results.zarr", consolidated=False) as stored:
+        assert list(stored["status"].values) == ["ok", ""]
     assert not (tmp_path / ".out.lock").exists()
-    monkeypatch.setattr(_chunks, "sweep", fake_sweep)
+    calls.clear()
+    monkeypatch.setattr(_tasks, "run_block", interrupted_second)
     result = invoke(["sweep", spec, "--out", out])
     assert result.exit_code == 0, result.output
     assert "(1 of this shard's 2 already done)" in result.output
-    merged = xr.load_dataset(out / "results.nc", engine="h5netcdf")
-    np.testing.assert_array_equal(merged["rmse"].values, [1.0, 2.0])
+    assert len(calls) == 1  # only the second block ran again
+    assert sorted(_store.done(out)) == [0, 1]
+    results = _store.open_results(out)
+    np.testing.assert_array_equal(results["rmse"].values, [1.0, 2.0])
+    assert list(results["status"].values) == ["ok", "ok"]
 
 
 DAMAGED_MANIFESTS = ['{"fingerprint": "ab', "{}", "[]", '{"fingerprint": 3}', "\x00\xff"]
@@ -515,15 +521,21 @@ def test_plot_of_a_file_that_is_not_a_sweeps_results_is_one_line(content, tmp_pa
     assert snapshot(tmp_path) == before
 
 
-def test_plot_replaces_its_figures_instead_of_rewriting_them(tmp_path):
-    fake_results().to_netcdf(tmp_path / "results.nc", engine="h5netcdf")
-    figure = tmp_path / "figures" / "curve_rmse_controller.ks.png"
+@pytest.mark.parametrize("source", ["results.nc", "results.sweep"])
+def test_plot_replaces_its_figures_instead_of_rewriting_them(source, tmp_path):
+    fake_results(tmp_path / "results.nc")  # exported from the sweep directory results.sweep
+    # The grid axis controller.ks is the dimension `ks`.
+    figure = tmp_path / "figures" / "curve_rmse_ks.png"
     figure.parent.mkdir()
     figure.write_bytes(b"earlier figure")
     os.link(figure, tmp_path / "earlier.png")  # the earlier file, whatever happens to the name
-    result = invoke(["plot", tmp_path / "results.nc", "--out", tmp_path / "figures"])
+    result = invoke(["plot", tmp_path / source, "--out", tmp_path / "figures"])
     assert result.exit_code == 0, result.output
-    assert sorted(p.name for p in figure.parent.iterdir()) == [figure.name]
+    # One curve per metric of the arm's sweep against its one grid axis, and nothing else.
+    metrics = ("rmse", "energy", "critic_weight_error", "actor_weight_error")
+    assert sorted(p.name for p in figure.parent.iterdir()) == sorted(
+        f"curve_{metric}_ks.png" for metric in metrics
+    )
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "earlier.png").read_bytes() == b"earlier figure"
 
