@@ -265,8 +265,8 @@ def test_figure_format_svg_writes_svg_files(arm_pd_dir, tmp_path):
     assert figures and all(name.endswith(".svg") for name in figures), figures
     assert {"tracking.svg", "errors.svg", "input.svg"} <= set(figures)
     assert b"<svg" in (arm_pd_dir / "tracking.svg").read_bytes()[:2000]
-    fake_results().to_netcdf(tmp_path / "results.nc", engine="h5netcdf")
+    fake_results(tmp_path / "results.nc")  # a sweep over controller.ks: the dimension ks
     result = CliRunner().invoke(main, ["plot", str(tmp_path), "--figure-format", "svg"])
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "curve_rmse_controller.ks.svg").read_bytes()[:5] == b"<?xml"
+    assert (tmp_path / "curve_rmse_ks.svg").read_bytes()[:5] == b"<?xml"
     assert not list(tmp_path.glob("*.png"))
