@@ -98,6 +98,25 @@ def test_the_dimensions_are_the_bases_the_zip_group_and_the_samples(everything):
     assert (float(point["kc"]), float(point["ka2"])) == (800.0, 3.0)
 
 
+def test_kept_states_share_the_dimensions_of_trajectory_nc(everything):
+    """Kept states lie on the dimensions trajectory.nc uses (`joint`, `weight`, ...), so they
+    align by label with each other and with the final weights: the last kept critic weights
+    are the final ones, and joint angles minus joint rates stay (..., time, joint)."""
+    _, _, data = everything
+    assert data["trajectory.plant.q"].dims[-2:] == ("time", "joint")
+    assert data["trajectory.plant.dq"].dims[-1] == "joint"
+    assert data["trajectory.learner.critic_weights"].dims[-1] == "weight"
+    assert data["trajectory.learner.covariance"].dims[-2:] == ("weight", "weight_column")
+    assert list(data["weight"].values) == [f"W{k}" for k in range(1, 9)]
+    assert list(data["joint"].values) == ["q1", "q2"]
+    difference = data["trajectory.plant.q"] - data["trajectory.plant.dq"]
+    assert difference.dims == data["trajectory.plant.q"].dims
+    last = data["trajectory.learner.critic_weights"].isel(time=-1)
+    xr.testing.assert_allclose(
+        last.drop_vars("time"), data["final_critic_weights"], rtol=1e-12, atol=0
+    )
+
+
 def test_every_variable_and_coordinate_has_units_and_long_name(everything):
     _, _, data = everything
     for name, variable in data.variables.items():

@@ -125,9 +125,10 @@ def result_attributes(loop, metrics, dimensions: list[Dimension]) -> dict[str, d
 
 def apply_attributes(dataset, attributes: dict[str, dict[str, str]]):
     """`dataset` with `units` and `long_name` on every variable and coordinate: from
-    `attributes`, else (a signal nobody declared) its name and `"1"`."""
+    `attributes`, else those it has (a channel dimension's), else its name and `"1"`."""
     for name, variable in dataset.variables.items():
         given = attributes.get(name, {})
-        variable.attrs["long_name"] = given.get("long_name", name.replace("_", " "))
-        variable.attrs["units"] = given.get("units", "1")
+        default = variable.attrs.get("long_name", name.replace("_", " "))
+        variable.attrs["long_name"] = given.get("long_name", default)
+        variable.attrs["units"] = given.get("units", variable.attrs.get("units", "1"))
     return dataset

@@ -27,13 +27,35 @@ WEIGHTS = ("final_critic_weights", "final_actor_weights")
 @dataclasses.dataclass(frozen=True)
 class ResultsLayout:
     """What every block of one sweep holds besides its values: the grid, the times of kept
-    states (None: none kept), the names of the swept parameters (for sensitivities) and the
-    attributes of each variable (`_metadata.result_attributes`)."""
+    states (None: none kept), the names of the swept parameters (for sensitivities), the
+    attributes of each variable (`_metadata.result_attributes`), the channel dimensions of
+    each kept state (`channel_layout`) and the label coordinates of those dimensions."""
 
     grid: SweepGrid
     times: np.ndarray | None
     parameters: tuple[str, ...]
     attributes: dict
+    channels: dict = dataclasses.field(default_factory=dict)
+    labels: dict = dataclasses.field(default_factory=dict)
+
+
+def channel_layout(loop) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple]]:
+    """`(channels, labels)`: the channel dimensions of each kept state `trajectory.<leaf>`
+    and the label coordinate of each such dimension, named as in `trajectory.nc` (the
+    dimensions the components declare, `joint`, `axis`, `weight`, ..., shared by the states
+    of one meaning; `<variable>_dimK` for a state whose component declares none)."""
+    import equinox as eqx
+
+    from .._observables import Observables
+    from .._run import _Layout, _named_leaves, observables
+
+    declared = Observables(observables(loop))
+    layout = _Layout()
+    channels = {}
+    for name, leaf in _named_leaves(eqx.filter_eval_shape(loop.init), "state"):
+        variable = "trajectory." + name.removeprefix("state.")
+        channels[variable] = tuple(layout.channel_dims(variable, leaf.shape, declared[name]))
+    return channels, layout.coords
 
 
 def weight_dimensions(results: dict) -> dict[str, str]:
@@ -84,15 +106,28 @@ def results_dataset(layout: ResultsLayout, region: dict[str, slice], results: di
     for key in ("num_steps", "num_events"):
         data[key] = (dims, on_grid(results[key]))
     coords = grid_coordinates(grid, region)
+
+    def label_coordinate(dimension, size):
+        """The dimension's labels where the layout has `size` of them, else `0, 1, ...`."""
+        labelled = layout.labels.get(dimension)
+        if labelled is not None and len(labelled[1]) == size:
+            return (dimension, np.array(labelled[1], dtype=object), labelled[2])
+        return (dimension, np.arange(size))
+
     for key, dimension in weight_dimensions(results).items():
         value = np.where(good[:, None], results[key], np.nan)
         data[key] = ((*dims, dimension), on_grid(value))
-        coords[dimension] = (dimension, np.arange(value.shape[-1]))
+        coords[dimension] = label_coordinate(dimension, value.shape[-1])
     if "trajectory" in results:
         for path, leaf in jax.tree_util.tree_flatten_with_path(results["trajectory"])[0]:
             name = "trajectory." + jax.tree_util.keystr(path, simple=True, separator=".")
-            extra = [f"{name}_dim{k}" for k in range(2, np.ndim(leaf))]
+            extra = layout.channels.get(name)
+            if extra is None or len(extra) != np.ndim(leaf) - 2:
+                extra = tuple(f"{name}_dim{k}" for k in range(1, np.ndim(leaf) - 1))
             data[name] = ((*dims, "time", *extra), on_grid(leaf))
+            for dimension, size in zip(extra, np.shape(leaf)[2:], strict=True):
+                if dimension not in coords:
+                    coords[dimension] = label_coordinate(dimension, size)
         coords["time"] = ("time", layout.times)
     if "sensitivity" in results:
         coords["parameter"] = ("parameter", np.array(layout.parameters, dtype=object))

@@ -31,7 +31,14 @@ from ..config import MetricSettings, SimulationSettings
 from ..metrics import energy, rmse, trajectory_metrics
 from ._grid import SweepGrid
 from ._metadata import result_attributes
-from ._results import SCALAR_METRICS, STATUS, WEIGHTS, ResultsLayout, results_dataset
+from ._results import (
+    SCALAR_METRICS,
+    STATUS,
+    WEIGHTS,
+    ResultsLayout,
+    channel_layout,
+    results_dataset,
+)
 
 # Names the results use for their own variables and dimensions, which an axis may not take.
 RESERVED = (
@@ -245,7 +252,9 @@ def plan_sweep(
     if trajectories:
         times = np.asarray(time_grid(sim.t0, sim.t1, _output_dt(sim, decimate)))
     parameters = tuple(name for d in dims for name in d.coordinates)
-    layout = ResultsLayout(grid, times, parameters, result_attributes(loop, metrics, dims))
+    channels, labels = channel_layout(loop)
+    attributes = result_attributes(loop, metrics, dims)
+    layout = ResultsLayout(grid, times, parameters, attributes, channels, labels)
     options = (sim, metrics, decimate if trajectories else None, stepping, sensitivities)
     ideal = metrics.ideal_weights
     seeds = [a.seed for a in axes if isinstance(a, MonteCarlo)]
