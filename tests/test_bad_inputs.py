@@ -567,12 +567,6 @@ SWEEP = [
 # --- MERGE --------------------------------------------------------------------------------
 
 
-# A damaged chunk file is found only when the store's values are read: the codec's error
-# (RuntimeError) ends the command with a traceback and exit status 1, merge after laying out
-# the store of --out.
-CHUNK_GAP = "a chunk file that does not decode is not refused in one line"
-
-
 def merge(id, sources, names=(), files=None, **kwargs) -> Case:
     args = ["merge", *(f"{{tmp}}/{source}" for source in sources), "--out", "{out}"]
     return case(id, args, names, files, **kwargs)
@@ -600,7 +594,7 @@ MERGE = [
     merge("store-of-another-sweep", ["a"], ["{tmp}/a", "store"],
           {"a": FakeSweep(damage="store-of-another-sweep")}),
     merge("chunk-not-zarr", ["a"], "rmse",
-          {"a": FakeSweep(damage="chunk-not-zarr")}, gap=CHUNK_GAP),
+          {"a": FakeSweep(damage="chunk-not-zarr")}),
     merge("source-a-file", ["a/sweep.json"], "SOURCES", {"a": FakeSweep()}, usage=True),
     case("no-sources", ["merge", "--out", "{out}"], "SOURCES", usage=True),
     case("out-missing", ["merge", "{tmp}/a"], "--out", {"a": FakeSweep()}, usage=True),
@@ -634,8 +628,27 @@ PLOT = [
          {"sweep": FakeSweep(damage="store-metadata-not-json")}),
     plot("store-given-itself-metadata-not-json", "sweep/results.zarr",
          "sweep/results.zarr/zarr.json", {"sweep": FakeSweep(damage="store-metadata-not-json")}),
-    plot("chunk-not-zarr", "sweep", "rmse", {"sweep": FakeSweep(damage="chunk-not-zarr")},
-         gap=CHUNK_GAP),
+    plot("chunk-not-zarr", "sweep", "rmse", {"sweep": FakeSweep(damage="chunk-not-zarr")}),
+]
+# fmt: on
+
+
+# --- EXPORT -------------------------------------------------------------------------------
+
+
+def export(id, source, names=(), files=None, **kwargs) -> Case:
+    return case(id, ["export", f"{{tmp}}/{source}", "{tmp}/export.nc"], names, files, **kwargs)
+
+
+# fmt: off
+EXPORT = [
+    export("directory-without-store", "sweep", ["{tmp}/sweep", "results.zarr"],
+           {"sweep": Directory()}),
+    export("store-unfinished", "sweep", ["{tmp}/sweep", "1 of 2 chunks"],
+           {"sweep": FakeSweep(damage="marker-missing")}),
+    export("store-metadata-not-json", "sweep", "sweep/results.zarr/zarr.json",
+           {"sweep": FakeSweep(damage="store-metadata-not-json")}),
+    export("chunk-not-zarr", "sweep", "rmse", {"sweep": FakeSweep(damage="chunk-not-zarr")}),
 ]
 # fmt: on
 
@@ -1123,6 +1136,12 @@ def test_merge(case, tmp_path):
 @pytest.mark.parametrize("case", params(PLOT))
 def test_plot(case, tmp_path):
     check(case, tmp_path)
+
+
+@pytest.mark.parametrize("case", params(EXPORT))
+def test_export(case, tmp_path):
+    check(case, tmp_path)
+    assert not (tmp_path / "export.nc").exists()
 
 
 @pytest.mark.parametrize("case", params(TUNE))

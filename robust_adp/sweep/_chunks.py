@@ -297,6 +297,8 @@ def merge(sources, out_dir, *, echo=print):
                 f"{out_dir} holds another sweep (its fingerprint differs); "
                 "use another --out or remove it"
             ) from None
+    for source in sources:  # every chunk decodes, before anything is written
+        _store.open_results(source)
     out_dir.mkdir(parents=True, exist_ok=True)
     if not _store.store_path(out_dir).exists():
         with xr.open_zarr(_store.store_path(sources[0]), consolidated=False) as first:

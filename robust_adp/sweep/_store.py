@@ -160,10 +160,19 @@ def done(out_dir: Path) -> dict[int, dict]:
 
 def open_results(out_dir: Path):
     """The store's dataset, loaded, its strings as Python strings (object arrays, as the
-    engine and netCDF give them; zarr reads them as NumPy's variable-width strings)."""
+    engine and netCDF give them; zarr reads them as NumPy's variable-width strings).
+    `SpecError` (one line, naming the variable) where a chunk file does not decode."""
     import xarray as xr
 
-    with xr.open_zarr(store_path(out_dir), consolidated=False, zarr_format=3) as dataset:
+    store = store_path(out_dir)
+    with xr.open_zarr(store, consolidated=False, zarr_format=3) as dataset:
+        for name, variable in dataset.variables.items():
+            try:
+                variable.load()
+            except Exception as error:  # zarr's codecs raise what their libraries raise
+                text = str(error).strip()
+                reason = text.splitlines()[0] if text else type(error).__name__
+                raise SpecError(f"{store / name}: a chunk does not decode ({reason})") from None
         return python_strings(dataset.load())
 
 
