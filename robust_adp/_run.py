@@ -307,16 +307,29 @@ def resolved_config(config: Study) -> dict:
     `--set` applied) with every key a table leaves out filled in with the default its
     constructor took (`sim.max_steps`, `metrics.settle_fraction`, the loop components' gains,
     the absent components' `kind = "none"` tables); None where the default is to leave the
-    choice to the component. Keys as in a config file."""
+    choice to the component. Keys as in a config file. A study built in Python (no tables)
+    gets its objects' values instead."""
     raw = config.raw
-    loop = _resolved_table(ClosedLoop, {k: v for k, v in raw.items() if k not in _STUDY_KEYS})
+    tables = {k: v for k, v in raw.items() if k not in _STUDY_KEYS}
+    if tables:
+        loop = _resolved_table(ClosedLoop, tables)
+    else:
+        loop = _values(config.loop) if isinstance(config.loop, ClosedLoop) else {}
+    sim = _resolved_table(SimulationSettings, raw["sim"]) if "sim" in raw else _values(config.sim)
     return {
         "description": config.description,
         "plugins": list(raw.get("plugins", [])),
         **loop,
-        "sim": _resolved_table(SimulationSettings, raw["sim"]),
-        "metrics": _resolved_table(MetricSettings, raw.get("metrics", {})),
+        "sim": sim,
+        "metrics": _resolved_table(MetricSettings, raw["metrics"])
+        if "metrics" in raw
+        else _values(config.metrics),
     }
+
+
+def _values(module) -> dict:
+    """A built Module's constructor arguments as JSON values (`_plain_default`)."""
+    return {name: _plain_default(getattr(module, name)) for name in _parameters(type(module))}
 
 
 # The `units` of a variable whose component declares none (and of each such channel).

@@ -1,10 +1,13 @@
 """The public API on a user's system whose optimal value function is known in closed form."""
 
+import json
+
 import diffrax as dfx
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import xarray as xr
 
 import robust_adp as radp
 from robust_adp import learning, probing
@@ -90,3 +93,8 @@ def test_a_run_of_a_user_system_writes_a_complete_run_directory(tmp_path):
     names = {p.name for p in out.iterdir()}
     assert {"metrics.json", "trajectory.nc", "errors.png", "input.png"} <= names
     assert {"critic_weights.png", "actor_weights.png"} <= names
+    # A study built in Python records its settings' values as its resolved config.
+    with xr.open_dataset(out / "trajectory.nc", engine="h5netcdf") as dataset:
+        resolved = json.loads(dataset.attrs["resolved_config"])
+    assert resolved["sim"]["t1"] == 0.5 and resolved["sim"]["output_dt"] == 0.05
+    assert resolved["metrics"]["settle_fraction"] == MetricSettings().settle_fraction
