@@ -273,7 +273,13 @@ def test_unrolled_tsit5_takes_the_same_steps_as_diffrax_tsit5():
         assert np.linalg.norm(a - b) <= np.linalg.norm(b - exact) + 1e-13
 
 
-@pytest.mark.parametrize("adjoint", [dfx.RecursiveCheckpointAdjoint(), dfx.ForwardMode()])
+@pytest.mark.parametrize(
+    "adjoint",
+    [
+        dfx.RecursiveCheckpointAdjoint(),
+        pytest.param(dfx.ForwardMode(), marks=[pytest.mark.slow, pytest.mark.ci]),
+    ],
+)
 def test_implicit_solver_solves_the_loop(adjoint):
     """An implicit solver differentiates the vector field forwards (its Newton Jacobian): with
     either adjoint, Kvaerno3 on a user pendulum with an observer ends where tight Tsit5 does."""

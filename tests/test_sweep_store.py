@@ -261,6 +261,8 @@ values = [2.0, 3.0, 4.0]
 """
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_shards_fill_one_shared_directory_and_the_export_equals_the_store(tmp_path):
     """Two shards write their blocks into the same directory (the second from the command
     line, `--out` a netCDF file: the directory is `shared.sweep` beside it); once the second
