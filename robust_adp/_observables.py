@@ -91,6 +91,9 @@ class Observable(NamedTuple):
         )
 
 
+# The metadata conventions of every dataset the package writes.
+CONVENTIONS = "CF-1.10"
+
 # The dimensions of the shipped components' signals.
 WEIGHT = Dimension("weight", "weight of the value-function basis", "W")
 VESSEL_AXIS = Dimension(

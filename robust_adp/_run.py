@@ -20,7 +20,7 @@ from . import metrics
 from ._atomic import atomic_directory, foreign_entry
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
-from ._observables import WEIGHT, Dimension, Observable, Observables, concatenated
+from ._observables import CONVENTIONS, WEIGHT, Dimension, Observable, Observables, concatenated
 from ._provenance import provenance, provenance_attrs
 from ._simulate import Trajectory, simulate
 from .config import MetricSettings, SimulationSettings, Study
@@ -334,7 +334,6 @@ def _values(module) -> dict:
 
 # The `units` of a variable whose component declares none (and of each such channel).
 UNKNOWN_UNITS = "unknown"
-CONVENTIONS = "CF-1.10"
 
 
 def _axis_names(dimension: str, count: int) -> list[str]:

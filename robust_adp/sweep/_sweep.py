@@ -25,6 +25,7 @@ from .._axes import Axis, MonteCarlo, apply, dimensions, stacked, variants
 from .._closed_loop import ClosedLoopState
 from .._leaf_path import LeafPath
 from .._lockstep import simulate_lockstep
+from .._observables import CONVENTIONS
 from .._provenance import provenance_attrs
 from .._simulate import simulate, time_grid
 from ..config import MetricSettings, SimulationSettings
@@ -100,8 +101,8 @@ def _output_dt(sim: SimulationSettings, decimate: int | None) -> float:
 def _independent(loop, paths, values, sim, settings, decimate, sensitivities):
     """Each row on its own steps (vmapped solves); with `sensitivities`, also the Jacobian of
     the differentiable metrics with respect to the row (forward mode, one column per value)."""
-    # Under vmap the unrolled Tsit5 is 1.7x faster per step; under forward-mode sensitivities
-    # it made the longest compile of any sweep, so those keep diffrax's.
+    # Under vmap the unrolled Tsit5 is faster per step; under forward-mode sensitivities it
+    # made the longest compile of any sweep, so those keep diffrax's (benchmarks/RESULTS.md).
     options = (sim if sensitivities else sim.without_reverse_mode()).simulate_options()
     options["output_dt"] = _output_dt(sim, decimate)
     adjoint = dfx.ForwardMode() if sensitivities else dfx.RecursiveCheckpointAdjoint()
@@ -157,11 +158,10 @@ def _run_piece(loop, paths, values, options) -> dict:
 def _run_chunk(loop, paths, values, devices, options) -> dict:
     """Split a chunk's rows over `devices`, one contiguous slice and host thread each.
 
-    Each device then stops at its own slowest variant (measured 2.3x on two CPU devices;
-    XLA's CPU devices otherwise run one after another). A GSPMD-sharded `vmap` synchronised
-    the devices at every solver step and ran twice as slow on two CPU devices as on one;
-    `shard_map` gave 1.8x, and neither it nor `pmap` traces the event root finder of
-    covariance resetting.
+    Each device then stops at its own slowest variant (XLA's CPU devices otherwise run one
+    after another). A GSPMD-sharded `vmap` synchronises the devices at every solver step and
+    was slower on two CPU devices than on one; `shard_map` was slower than the threads, and
+    neither it nor `pmap` traces the event root finder of covariance resetting.
     """
     dynamic, static = eqx.partition(loop, eqx.is_array)
 
@@ -321,7 +321,7 @@ def sweep_attributes(plan: SweepPlan, seed_key: str = "MonteCarlo.seed") -> dict
     grid = [d.name for d in plan.grid.dimensions if d.kind != "sample"]
     random = [n for d in plan.grid.dimensions if d.kind == "sample" for n in d.coordinates]
     attrs = {
-        "Conventions": "CF-1.10",
+        "Conventions": CONVENTIONS,
         "source": "robust-adp sweep",
         "grid_axes": json.dumps(grid),
         "random_axes": json.dumps(random),
