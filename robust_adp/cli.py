@@ -9,17 +9,17 @@ from pathlib import Path
 
 import click
 
+from ._jax_setup import configure_jax, with_cpu_devices
+
 
 def _setup_jax() -> Path | None:
     """float64, and the compilation caches under `ROBUST_ADP_CACHE`; returns the directory
     of the traced solves (`_export_cache`), None if caching is off. Both caches hold code
     that is run as it is read, so the directory must be private: one owned by another user
     or writable by its group or others is refused (exit status 2)."""
-    import jax
-
     from ._export_cache import directory_problem
 
-    jax.config.update("jax_enable_x64", True)
+    configure_jax()
     cache = os.environ.get("ROBUST_ADP_CACHE", str(Path.home() / ".cache" / "robust-adp" / "jax"))
     if not cache:
         return None
@@ -35,18 +35,10 @@ def _setup_jax() -> Path | None:
             f"ROBUST_ADP_CACHE {cache}: {problem}; make it a private directory of your own "
             '(chmod 700) or set ROBUST_ADP_CACHE="" to turn caching off'
         )
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     # Equinox's runtime checks compile to host callbacks by default, and JAX's persistent
     # cache refuses executables with host callbacks; as NaNs instead, a failed check shows
     # up as a non-finite result (reported in `status`) and the executable can be cached.
-    if "EQX_ON_ERROR" not in os.environ:
-        try:
-            import equinox._errors
-
-            equinox._errors.EQX_ON_ERROR = "nan"
-        except (ImportError, AttributeError):
-            pass
+    configure_jax(equinox_errors="nan", cache=cache)
     return Path(cache) / "exported"
 
 
@@ -415,7 +407,7 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
     count = cpu_devices or os.cpu_count() or 1
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+        os.environ["XLA_FLAGS"] = with_cpu_devices(flags, count)
         # -P: the restarted interpreter does not put the working directory first on the
         # import path, so a file there named like a module (xarray.py, robust_adp/) is not
         # imported in place of the installed one.

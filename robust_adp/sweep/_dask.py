@@ -15,13 +15,13 @@ JAX), NaN instead of host callbacks for Equinox's runtime checks, and the compil
 import contextlib
 import dataclasses
 import os
-import re
 
 import numpy as np
 from distributed import WorkerPlugin
 
+from .._jax_setup import configure_jax, with_cpu_devices
+
 RETRIES = 2
-_DEVICE_FLAG = re.compile(r"--xla_force_host_platform_device_count=\d+")
 
 
 def parse_address(text: str) -> tuple[str, object]:
@@ -35,33 +35,6 @@ def parse_address(text: str) -> tuple[str, object]:
     if not text.strip():
         raise ValueError("--dask: give a scheduler address (tcp://host:8786) or local:N")
     return "address", text
-
-
-def with_cpu_devices(flags: str, count: int) -> str:
-    """`flags` (an `XLA_FLAGS` value) splitting the host into `count` CPU devices."""
-    flag = f"--xla_force_host_platform_device_count={count}"
-    return (
-        _DEVICE_FLAG.sub(flag, flags) if _DEVICE_FLAG.search(flags) else f"{flags} {flag}"
-    ).strip()
-
-
-def configure_jax(cpu_devices=None, equinox_errors=None, cache=None) -> None:
-    """Float64 on; with `cpu_devices`, that many host devices (if JAX has not started its CPU
-    backend in this process yet); `equinox_errors` for Equinox's runtime checks (unless the
-    environment sets `EQX_ON_ERROR`); `cache`, a directory for compiled executables."""
-    if cpu_devices is not None:
-        os.environ["XLA_FLAGS"] = with_cpu_devices(os.environ.get("XLA_FLAGS", ""), cpu_devices)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if cache is not None:
-        jax.config.update("jax_compilation_cache_dir", str(cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-    if equinox_errors is not None and "EQX_ON_ERROR" not in os.environ:
-        with contextlib.suppress(ImportError, AttributeError):
-            import equinox._errors
-
-            equinox._errors.EQX_ON_ERROR = equinox_errors
 
 
 class JaxWorkerSetup(WorkerPlugin):
@@ -152,7 +125,6 @@ def _portable(plan):
 def _run_block_here(plan, block):
     from ._sweep import run_block
 
-    configure_jax()
     return block, run_block(plan, block)
 
 
