@@ -1,8 +1,8 @@
 """Single-run latency of every shipped config (compile, run, total) from the API and the CLI,
 and the compile time of each CLI entry point, first call and cached. The CLI keeps two caches
 under `ROBUST_ADP_CACHE` (default ~/.cache/robust-adp/jax): JAX's persistent compilation
-cache (compiled executables) and, for `run` and `reproduce`, the traced solves and metrics
-(`exported/`, robust_adp/_export_cache.py), so a cached run neither traces nor compiles.
+cache (compiled executables) and the traced solves, sweeps, tunings and metrics (`exported/`,
+robust_adp/_export_cache.py), so a cached run neither traces nor compiles.
 
     python benchmarks/latency.py [--quick] [--jsonl results.jsonl]
 
@@ -119,6 +119,54 @@ def cli_entry_case(report, entry, args, cache, tmp):
         report.emit({"case": "cli_entry", "entry": entry, "cache": label, "process_s": wall})
 
 
+# A fresh process, set up as the command line sets itself up (two CPU devices, Equinox's checks
+# as NaN, both caches under argv[1], none if empty), that runs a sweep twice or a tuning once
+# and prints the compile time as JSON.
+ENGINE = """
+import json, sys, time
+from robust_adp._jax_setup import configure_jax
+configure_jax(cpu_devices=2, equinox_errors="nan", cache=sys.argv[1] or None)
+kind, spec, out, *overrides = sys.argv[2:]
+if kind == "sweep":
+    from robust_adp.sweep._chunks import run_sweep
+    def once(k):
+        began = time.perf_counter()
+        run_sweep(spec, f"{out}/{k}", overrides=overrides, echo=lambda *a: None)
+        return time.perf_counter() - began
+    first, again = once(0), once(1)
+    print(json.dumps({"first_call_s": first, "run_s": again, "compile_s": first - again}))
+else:
+    from robust_adp.tune import run_tune
+    report = run_tune(spec, out, overrides=overrides, iterations=2, echo=lambda *a: None)
+    forward, gradient = report["forward_compile_seconds"], report["gradient_compile_seconds"]
+    print(json.dumps({"compile_s": forward + gradient, "forward_compile_s": forward,
+                      "gradient_compile_s": gradient}))
+"""
+
+
+def engine_compile_case(report, entry, kind, spec, overrides, tmp):
+    """The compile time of a sweep (its first call less its second, same process) or of a
+    tuning (its forward pass and gradient), in a fresh cache and then cached (new
+    processes); each sweep and tuning in a cache directory of its own."""
+    cache = tmp / f"cache-{kind}-{Path(spec).stem}"
+    cache.mkdir(mode=0o700)
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    for label in ("first", "cached"):
+        out = tmp / f"{kind}-{Path(spec).stem}-{label}"
+        done = subprocess.run(
+            [sys.executable, "-P", "-c", ENGINE, str(cache), kind, str(spec), str(out), *overrides],
+            env=env,
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+        )
+        if done.returncode != 0:
+            raise RuntimeError(f"{entry} failed: {done.stderr.strip()[-500:]}")
+        measured = json.loads(done.stdout.strip().splitlines()[-1])
+        report.emit({"case": "engine_compile", "entry": entry, "cache": label, **measured})
+
+
 def main():
     args = parser(__doc__.splitlines()[0]).parse_args()
     report = Reporter("latency", args)
@@ -135,6 +183,31 @@ def main():
         import_case(report, f"import ml_dtypes ({ml_dtypes.__version__})", "import ml_dtypes")
         import_case(report, "import jax", "import jax")
         import_case(report, "import robust_adp._run", "import robust_adp, robust_adp._run")
+        engines = [
+            (
+                "sweep arm_tv_rise_gains (t1=1, 256 variants, lockstep)",
+                "sweep",
+                ROOT / "sweeps" / "arm_tv_rise_gains.toml",
+                ["sim.t1=1.0"],
+            ),
+            (
+                "tune arm_rise_gains (t1=1, reverse mode)",
+                "tune",
+                CONFIGS / "tuning" / "arm_rise_gains.toml",
+                ["sim.t1=1.0"],
+            ),
+        ]
+        if not args.quick:
+            engines.append(
+                (
+                    "sweep vessel_ndo_scale (t1=2, 16 variants, events)",
+                    "sweep",
+                    ROOT / "sweeps" / "vessel_ndo_scale.toml",
+                    ["sim.t1=2.0"],
+                )
+            )
+        for entry, kind, spec, overrides in engines:
+            engine_compile_case(report, entry, kind, spec, overrides, tmp)
         if not args.quick:
             cli_entry_case(
                 report,
@@ -166,6 +239,11 @@ def main():
     )
     report.table(["entry", "cache", "process_s"], "CLI entry points", cases={"cli_entry"})
     report.table(["entry", "process_s"], "Imports (fastest of 3 processes)", cases={"import"})
+    report.table(
+        ["entry", "cache", "compile_s", "forward_compile_s", "gradient_compile_s", "run_s"],
+        "Compile time of the sweep and tuning engines (fresh processes)",
+        cases={"engine_compile"},
+    )
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ import os
 import stat
 import sys
 import tempfile
+import threading
 import types
 from collections.abc import Callable
 from pathlib import Path
@@ -356,9 +357,11 @@ class PreparedCall:
     traced), `stored` (traced, exported and written), `uncached: <reason>` (traced as by
     `eqx.filter_jit`) or `off` (no directory given)."""
 
-    def __init__(self, run: Callable, status: str):
+    def __init__(self, run: Callable, status: str, compiled=None):
         self._run = run
         self.status = status
+        # The `jax.stages.Compiled` once compiled (its memory analysis), else None.
+        self.compiled = compiled
 
     def __call__(self, *args):
         return self._run(*args)
@@ -369,9 +372,13 @@ def _filter_jit(function: Callable) -> Callable:
     return eqx.filter_jit(function)
 
 
-def _traced(function: Callable, status: str) -> PreparedCall:
-    # Compiled on the first call and kept in memory, as by `eqx.filter_jit`.
-    return PreparedCall(_filter_jit(function), status)
+def _traced(function: Callable, status: str, args: tuple | None = None) -> PreparedCall:
+    """As by `eqx.filter_jit`: compiled on the first call and kept in memory, or at once
+    for `args` where given."""
+    if args is None:
+        return PreparedCall(_filter_jit(function), status)
+    compiled = _filter_jit(function).lower(*args).compile()
+    return PreparedCall(compiled, status, compiled.compiled)
 
 
 def _compiled_export(exported, out_tree, leaves, status: str) -> PreparedCall:
@@ -381,7 +388,7 @@ def _compiled_export(exported, out_tree, leaves, status: str) -> PreparedCall:
         dynamic = eqx.filter(args, eqx.is_array)
         return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(dynamic)))
 
-    return PreparedCall(run, status)
+    return PreparedCall(run, status, compiled)
 
 
 def _first_line(error: BaseException) -> str:
@@ -393,40 +400,40 @@ def _set_aside(path: Path, reason: str) -> None:
     path.unlink(missing_ok=True)
 
 
-_PREPARED: dict[str, PreparedCall] = {}
+# Per process: the exported function of each key (traced once, whichever thread gets there
+# first), and its executable for each placement of the arguments (one per device).
+_EXPORTED: dict[str, tuple] = {}
+_PREPARED: dict[tuple, PreparedCall] = {}
+_KEY_LOCKS: dict[str, threading.Lock] = {}
+_LOCKS_LOCK = threading.Lock()
 
 
-def prepare(function: Callable, *args, directory: Path | None) -> PreparedCall:
-    """`function` compiled for `args` as by `eqx.filter_jit` (arrays traced, everything
-    else static): loaded from `directory` if it is there, else traced, compiled and stored
-    there. Without a directory, or where the cache cannot be used, `eqx.filter_jit`'s own
-    (in-memory, compiled on first call). Every output leaf must be an array."""
-    if directory is None:
-        return _traced(function, "off")
-    problem = directory_problem(Path(directory))
-    if problem is not None:
-        return _traced(function, f"uncached: {directory}: {problem}")
-    try:
-        key = cache_key(function, args)
-    except _NotDescribable as error:
-        return _traced(function, f"uncached: cannot describe {error}")
-    if key in _PREPARED:
-        return _PREPARED[key]
-    path = Path(directory) / f"{key}.jaxexport"
-    dynamic, static = eqx.partition(args, eqx.is_array)
-    leaves, in_tree = jax.tree.flatten(dynamic)
+def _key_lock(key: str) -> threading.Lock:
+    with _LOCKS_LOCK:
+        return _KEY_LOCKS.setdefault(key, threading.Lock())
+
+
+def _placement(leaves) -> tuple:
+    """The devices the committed array leaves are on (the rest go where JAX puts them)."""
+    devices = set()
+    for leaf in leaves:
+        if isinstance(leaf, jax.Array) and leaf.committed:
+            devices.update(d.id for d in leaf.devices())
+    return tuple(sorted(devices))
+
+
+def _exported(function, key: str, path: Path, leaves, in_tree, static):
+    """`(exported, out_tree, status)` of `key`: read from `path`, else traced, exported and
+    written there; raises `_NotDescribable` or `_Uncached` where it cannot be exported."""
     if path.exists():
         try:
             exported, out_tree = _read_entry(path)
-            prepared = _compiled_export(exported, out_tree, leaves, "hit")
+            return exported, out_tree, "hit"
         # A damaged or foreign entry: traced afresh below, and replaced.
         except _Rejected as error:
             _set_aside(path, str(error))
         except Exception as error:
             _set_aside(path, f"{type(error).__name__}: {_first_line(error)}")
-        else:
-            _PREPARED[key] = prepared
-            return prepared
 
     out_trees = []
 
@@ -443,14 +450,74 @@ def prepare(function: Callable, *args, directory: Path | None) -> PreparedCall:
         exported = jax.export.deserialize(serialized)
         out_tree = out_trees[-1]
         data = _entry(_dump_tree(out_tree), bytes(serialized))
-    except _NotDescribable as error:
-        return _traced(function, f"uncached: cannot describe {error}")
+    except _NotDescribable:
+        raise
     except Exception as error:
-        return _traced(function, f"uncached: {type(error).__name__}: {_first_line(error)}")
-    prepared = _compiled_export(exported, out_tree, leaves, "stored")
+        raise _Uncached(f"{type(error).__name__}: {_first_line(error)}") from None
+    status = "stored"
     try:
         _write_entry(path, data)
     except OSError as error:  # an unwritable cache costs the next process a trace, no more
-        prepared.status = f"uncached: cannot write {directory}: {error.strerror or error}"
-    _PREPARED[key] = prepared
-    return prepared
+        status = f"uncached: cannot write {path.parent}: {error.strerror or error}"
+    return exported, out_tree, status
+
+
+_DIRECTORY: list[Path | None] = [None]
+
+
+def set_directory(directory: Path | None) -> None:
+    """The directory the sweep and tuning engines keep their traced functions in, for this
+    process (None: not kept). `configure_jax(cache=...)` sets it to `cache/exported`."""
+    _DIRECTORY[0] = None if directory is None else Path(directory)
+
+
+def configured_directory() -> Path | None:
+    """The directory `set_directory` gave, None if none."""
+    return _DIRECTORY[0]
+
+
+class _Uncached(Exception):
+    """A function that cannot be exported (host callbacks, ...)."""
+
+
+def prepare(function: Callable, *args, directory: Path | None, eager: bool = False) -> PreparedCall:
+    """`function` compiled for `args` as by `eqx.filter_jit` (arrays traced, everything
+    else static): loaded from `directory` if it is there, else traced, compiled and stored
+    there. Without a directory, or where the cache cannot be used, `eqx.filter_jit`'s own
+    (in-memory, compiled on first call, or here with `eager`). Every output leaf must be an
+    array.
+
+    Thread-safe: threads preparing the same call at once trace it once, then each compiles it
+    for the devices its arguments are on (committed arrays), so one stored entry serves
+    every device."""
+
+    def traced(status: str) -> PreparedCall:
+        return _traced(function, status, args if eager else None)
+
+    if directory is None:
+        return traced("off")
+    problem = directory_problem(Path(directory))
+    if problem is not None:
+        return traced(f"uncached: {directory}: {problem}")
+    try:
+        key = cache_key(function, args)
+    except _NotDescribable as error:
+        return traced(f"uncached: cannot describe {error}")
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, in_tree = jax.tree.flatten(dynamic)
+    placement = (key, _placement(leaves))
+    with _key_lock(key):
+        if placement in _PREPARED:
+            return _PREPARED[placement]
+        if key not in _EXPORTED:
+            path = Path(directory) / f"{key}.jaxexport"
+            try:
+                _EXPORTED[key] = _exported(function, key, path, leaves, in_tree, static)
+            except _NotDescribable as error:
+                return traced(f"uncached: cannot describe {error}")
+            except _Uncached as error:
+                return traced(f"uncached: {error}")
+        exported, out_tree, status = _EXPORTED[key]
+    prepared = _compiled_export(exported, out_tree, leaves, status)
+    with _key_lock(key):
+        return _PREPARED.setdefault(placement, prepared)

@@ -5,6 +5,7 @@ does it for itself, and a Dask worker plugin for every worker."""
 import contextlib
 import os
 import re
+from pathlib import Path
 
 _DEVICE_FLAG = re.compile(r"--xla_force_host_platform_device_count=\d+")
 
@@ -20,15 +21,19 @@ def with_cpu_devices(flags: str, count: int) -> str:
 def configure_jax(cpu_devices=None, equinox_errors=None, cache=None) -> None:
     """Float64 on; with `cpu_devices`, that many host devices (if JAX has not started its CPU
     backend in this process yet); `equinox_errors` for Equinox's runtime checks (unless the
-    environment sets `EQX_ON_ERROR`); `cache`, a directory for compiled executables."""
+    environment sets `EQX_ON_ERROR`); `cache`, a directory for compiled executables, and
+    under it `exported/` for the sweep's and tuning's traced functions (`_export_cache`)."""
     if cpu_devices is not None:
         os.environ["XLA_FLAGS"] = with_cpu_devices(os.environ.get("XLA_FLAGS", ""), cpu_devices)
     import jax
 
     jax.config.update("jax_enable_x64", True)
     if cache is not None:
+        from ._export_cache import set_directory
+
         jax.config.update("jax_compilation_cache_dir", str(cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+        set_directory(Path(cache) / "exported")
     if equinox_errors is not None and "EQX_ON_ERROR" not in os.environ:
         with contextlib.suppress(ImportError, AttributeError):
             import equinox._errors

@@ -18,3 +18,14 @@ CONFIGS = ROOT / "configs"
 @pytest.fixture(scope="session")
 def configs_dir():
     return CONFIGS
+
+
+@pytest.fixture(autouse=True)
+def _engine_cache_directory_restored():
+    """The command line sets the process's directory of traced functions (`configure_jax`);
+    a test that runs it in process does not leave it set for the tests after it."""
+    from robust_adp import _export_cache
+
+    saved = list(_export_cache._DIRECTORY)
+    yield
+    _export_cache._DIRECTORY[:] = saved

@@ -15,9 +15,15 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+import robust_adp as radp
 from robust_adp import _export_cache as export_cache
+from robust_adp._axes import Grid
 from robust_adp._custom_types import Array
 from robust_adp.cli import _setup_jax, main
+from robust_adp.config import load_config
+from robust_adp.tune import MetricObjective, TuneParameter, tune
+
+from .conftest import CONFIGS
 
 
 class Gain(eqx.Module):
@@ -40,12 +46,13 @@ def trusted(monkeypatch):
     monkeypatch.setattr(
         export_cache, "_TRUSTED_MODULES", export_cache._TRUSTED_MODULES + ("tests",)
     )
-    monkeypatch.setattr(export_cache, "_PREPARED", {})
+    fresh_process(monkeypatch)
 
 
 def fresh_process(monkeypatch):
     """Forget what this process prepared, as a new process would."""
     monkeypatch.setattr(export_cache, "_PREPARED", {})
+    monkeypatch.setattr(export_cache, "_EXPORTED", {})
 
 
 def small_arguments():
@@ -104,7 +111,7 @@ def test_key_follows_what_changes_the_trace(trusted, monkeypatch):
 
 
 def test_what_cannot_be_described_is_traced_as_usual(tmp_path, monkeypatch):
-    monkeypatch.setattr(export_cache, "_PREPARED", {})
+    fresh_process(monkeypatch)
     gain, x = small_arguments()
     # A class from outside the versioned packages: its source could change unseen.
     prepared = export_cache.prepare(response, gain, x, 1.0, directory=tmp_path)
@@ -300,3 +307,80 @@ def test_cli_creates_a_missing_cache_directory_private(tmp_path, monkeypatch):
     assert _setup_jax() == cache / "exported"
     assert settings["jax_compilation_cache_dir"] == str(cache)
     assert cache.is_dir() and (cache.stat().st_mode & 0o777) == 0o700
+
+
+# --- The sweep and tuning engines through the cache --------------------------------------------
+
+PD_ARM = CONFIGS / "arm_pd.toml"
+
+
+@pytest.fixture
+def engine_cache(monkeypatch, tmp_path):
+    """A cache directory for the engines, with Equinox's checks as NaNs as the command line
+    sets them (host callbacks cannot be exported)."""
+    import equinox._errors
+
+    monkeypatch.setattr(equinox._errors, "EQX_ON_ERROR", "nan")
+    return tmp_path
+
+
+def _no_tracing(*args, **kwargs):
+    raise AssertionError("traced although its entry was stored")
+
+
+def _same_data(a, b):
+    assert sorted(a.data_vars) == sorted(b.data_vars)
+    for name in a.data_vars:
+        np.testing.assert_array_equal(a[name].values, b[name].values)
+
+
+def test_a_sweep_is_traced_once_for_both_devices_and_loaded_bit_for_bit(monkeypatch, engine_cache):
+    study = load_config(PD_ARM, ["sim.t1=0.2"])
+    axes = [Grid("controller.kd", [50.0, 60.0, 70.0, 80.0])]
+
+    def run():
+        return radp.sweep(study.loop, axes, sim=study.sim, metrics=study.metrics)
+
+    fresh_process(monkeypatch)
+    plain = run()  # no directory: eqx.filter_jit, as before the cache
+    monkeypatch.setattr(export_cache, "_DIRECTORY", [engine_cache])
+    fresh_process(monkeypatch)
+    stored = run()
+    # The lockstep batch of each of the two devices: one entry, traced once.
+    assert len(list(engine_cache.glob("*.jaxexport"))) == 1
+    assert len(export_cache._PREPARED) == len(jax.local_devices()) == 2
+    fresh_process(monkeypatch)
+    monkeypatch.setattr(export_cache.jax.export, "export", _no_tracing)
+    loaded = run()
+    _same_data(stored, plain)
+    _same_data(loaded, plain)
+
+
+def test_a_tuning_is_loaded_bit_for_bit(monkeypatch, engine_cache):
+    study = load_config(PD_ARM, ["sim.t1=0.2"])
+
+    def run():
+        return tune(
+            study.loop,
+            [TuneParameter("controller.kd.0", lower=10.0, upper=500.0, log=True, name="kd1")],
+            MetricObjective({"rmse": 1.0, "energy": 0.1}, normalise=True),
+            sim=study.sim,
+            metrics=study.metrics,
+            gradient="forward",
+            iterations=2,
+        )
+
+    fresh_process(monkeypatch)
+    plain = run()
+    monkeypatch.setattr(export_cache, "_DIRECTORY", [engine_cache])
+    fresh_process(monkeypatch)
+    stored = run()
+    # The forward pass that normalises the objective, and the loss with its gradient.
+    assert len(list(engine_cache.glob("*.jaxexport"))) == 2
+    fresh_process(monkeypatch)
+    monkeypatch.setattr(export_cache.jax.export, "export", _no_tracing)
+    loaded = run()
+    for result in (stored, loaded):
+        assert [h.loss for h in result.history] == [h.loss for h in plain.history]
+        assert [h.gradient for h in result.history] == [h.gradient for h in plain.history]
+        assert result.best == plain.best

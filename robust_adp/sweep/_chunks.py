@@ -21,7 +21,7 @@ from ._results import grid_coordinates
 from ._spec import SpecError
 from ._summary import paired_comparison, summarise
 from ._sweep import block_dataset, placeholder_results, sweep_attributes
-from ._tasks import BlockTask, Prepared, prepare, run_task
+from ._tasks import BlockTask, Prepared, prepare, remember, run_task
 
 __all__ = ["export", "merge", "paired_comparison", "read_manifest", "run_sweep", "summarise"]
 
@@ -190,6 +190,7 @@ def run_sweep(
     must be on.
     """
     prepared = prepare(spec_path, overrides)
+    remember(spec_path, overrides, prepared)
     spec_text = Path(spec_path).read_text()
     out_dir = Path(out_dir)
     _check_holds(out_dir, prepared.digest)

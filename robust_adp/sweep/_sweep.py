@@ -23,6 +23,7 @@ import numpy as np
 from .._abstract_closed_loop import AbstractClosedLoop
 from .._axes import Axis, MonteCarlo, apply, dimensions, stacked, variants
 from .._closed_loop import ClosedLoopState
+from .._export_cache import configured_directory, prepare
 from .._leaf_path import LeafPath
 from .._lockstep import simulate_lockstep
 from .._observables import CONVENTIONS
@@ -97,7 +98,6 @@ def _output_dt(sim: SimulationSettings, decimate: int | None) -> float:
     return sim.t1 - sim.t0 if decimate is None else sim.output_dt * decimate
 
 
-@eqx.filter_jit
 def _independent(loop, paths, values, sim, settings, decimate, sensitivities):
     """Each row on its own steps (vmapped solves); with `sensitivities`, also the Jacobian of
     the differentiable metrics with respect to the row (forward mode, one column per value)."""
@@ -105,10 +105,12 @@ def _independent(loop, paths, values, sim, settings, decimate, sensitivities):
     # made the longest compile of any sweep, so those keep diffrax's (benchmarks/RESULTS.md).
     options = (sim if sensitivities else sim.without_reverse_mode()).simulate_options()
     options["output_dt"] = _output_dt(sim, decimate)
-    adjoint = dfx.ForwardMode() if sensitivities else dfx.RecursiveCheckpointAdjoint()
 
     def run(row):
-        traj = simulate(apply(loop, paths, row), sim.t1, adjoint=adjoint, **options)
+        # Nothing is reverse-differentiated: plain loops, whose tracing is far cheaper than
+        # the checkpointed ones reverse mode needs.
+        loop_row = apply(loop, paths, row)
+        traj = simulate(loop_row, sim.t1, adjoint=dfx.ForwardMode(), **options)
         out = _measure(traj, settings, decimate is not None)
         return {k: out[k] for k in _DIFFERENTIABLE if k in out}, out
 
@@ -119,11 +121,11 @@ def _independent(loop, paths, values, sim, settings, decimate, sensitivities):
     return jax.vmap(with_sensitivities if sensitivities else lambda row: run(row)[1])(values)
 
 
-@eqx.filter_jit
 def _lockstep(loop, paths, values, sim, settings, decimate):
     """The rows integrated as one ODE with common steps (`LockstepBatch`)."""
     options = sim.simulate_options() | {"output_dt": _output_dt(sim, decimate)}
-    trajs = simulate_lockstep(stacked(loop, paths, values), sim.t1, **options)
+    batch = stacked(loop, paths, values)
+    trajs = simulate_lockstep(batch, sim.t1, adjoint=dfx.ForwardMode(), **options)
     return jax.vmap(lambda traj: _measure(traj, settings, decimate is not None))(trajs)
 
 
@@ -142,14 +144,19 @@ def _run_piece(loop, paths, values, options) -> dict:
     device), so after the rerun every row's status and values are its own.
     """
     sim, settings, decimate, stepping, sensitivities = options
+    directory = configured_directory()
+
+    def run(function, *args):
+        # Kept across processes where `configure_jax` set a cache (the command line does).
+        out = prepare(function, loop, paths, values, *args, directory=directory)
+        return jax.tree.map(np.asarray, out(loop, paths, values, *args))
 
     def independent():
-        out = _independent(loop, paths, values, sim, settings, decimate, sensitivities)
-        return jax.tree.map(np.asarray, out)
+        return run(_independent, sim, settings, decimate, sensitivities)
 
     if len(values) == 1 or stepping == "independent" or loop.has_events or sensitivities:
         return independent()
-    out = jax.tree.map(np.asarray, _lockstep(loop, paths, values, sim, settings, decimate))
+    out = run(_lockstep, sim, settings, decimate)
     if np.all(out["status"] == STATUS.index("ok")):
         return out
     return independent()

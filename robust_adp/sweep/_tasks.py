@@ -7,7 +7,6 @@ summary. The command line calls it in a loop, or submits the same tasks to Dask.
 """
 
 import dataclasses
-import functools
 import time
 from pathlib import Path
 
@@ -103,9 +102,23 @@ def prepare(spec_path, overrides=()) -> Prepared:
     return Prepared(spec, studies, plans, fingerprint(spec, studies))
 
 
-@functools.lru_cache(maxsize=4)
-def _prepared(spec_path: str, overrides: tuple[str, ...]) -> Prepared:
-    return prepare(spec_path, overrides)
+# The specs this process has read, by (absolute path, overrides): a task of a sweep this
+# process laid out, or an earlier task's, does not read and build its spec again.
+_READ: dict[tuple[str, tuple[str, ...]], Prepared] = {}
+
+
+def remember(spec_path, overrides, prepared: Prepared) -> None:
+    """Keep `prepared` (just read from `spec_path`) for this process's tasks of that spec."""
+    if len(_READ) >= 4:
+        _READ.pop(next(iter(_READ)))
+    _READ[(str(Path(spec_path).absolute()), tuple(overrides))] = prepared
+
+
+def _prepared(spec_path: str, overrides: tuple[str, ...], fresh: bool = False) -> Prepared:
+    key = (spec_path, overrides)
+    if fresh or key not in _READ:
+        remember(spec_path, overrides, prepare(spec_path, overrides))
+    return _READ[key]
 
 
 def run_task(task: BlockTask, devices=None) -> dict:
@@ -123,8 +136,7 @@ def run_task(task: BlockTask, devices=None) -> dict:
     prepared = _prepared(task.spec, tuple(task.overrides))
     if prepared.digest != expected:
         # This process may have read the spec for an earlier sweep of the same path.
-        _prepared.cache_clear()
-        prepared = _prepared(task.spec, tuple(task.overrides))
+        prepared = _prepared(task.spec, tuple(task.overrides), fresh=True)
     if prepared.digest != expected:
         raise SpecError(
             f"{task.spec}: the spec or a base config changed since {out} was laid out; "

@@ -101,6 +101,11 @@ class MetricObjective:
     normalise: bool = False
     scale: dict[str, float] | None = None
 
+    def __hash__(self):
+        # A static argument of the compiled loss is hashed; the dicts by their items.
+        scale = None if self.scale is None else tuple(sorted(self.scale.items()))
+        return hash((tuple(sorted(self.weights.items())), self.normalise, scale))
+
     def __post_init__(self):
         unknown = sorted(set(self.weights) - set(TERMS))
         if unknown:

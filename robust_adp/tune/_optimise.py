@@ -12,6 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .._export_cache import configured_directory, prepare
+
 
 class TuneError(ValueError):
     """A bad tuning problem; `str(error)` is one line naming what is wrong."""
@@ -136,6 +138,35 @@ def _finite(*values) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(v)))) for v in values)
 
 
+def _values_of(z, bounds, names) -> dict:
+    """The parameter values (by label) at the optimiser's coordinates `z`; `bounds` are the
+    arrays `(logs, lower, upper)`."""
+    logs, lower, upper = bounds
+    # The clip only removes rounding (exp(log(upper)) can exceed `upper` by an ulp). Its
+    # derivative is taken as the identity's: jnp.clip's is halved at a bound and zero past
+    # it, which would halve or cancel the gradient of an iterate sitting on a bound.
+    # exp only of the log coordinates: exp(z) of a plain value above 709 is inf, and
+    # reverse mode pulls the unselected branch's zero cotangent back as 0 * inf = nan.
+    raw = jnp.where(logs, jnp.exp(jnp.where(logs, z, 0.0)), z)
+    theta = raw + jax.lax.stop_gradient(jnp.clip(raw, lower, upper) - raw)
+    return {n: theta[i] for i, n in enumerate(names)}
+
+
+def _value_and_gradient(loss, z, bounds, names, adjoint, gradient):
+    """The loss at the optimiser's coordinates `z` and its gradient in them (reverse or
+    forward mode, as `gradient` says)."""
+
+    def objective(z):
+        value = loss(_values_of(z, bounds, names), adjoint)
+        return value, value
+
+    if gradient == "reverse":
+        (value, _), grad = jax.value_and_grad(objective, has_aux=True)(z)
+        return value, grad
+    grad, value = jax.jacfwd(objective, has_aux=True)(z)
+    return value, grad
+
+
 def minimise(
     loss: Callable[[dict[str, jax.Array], dfx.AbstractAdjoint], jax.Array],
     parameters: list[TuneParameter],
@@ -200,42 +231,22 @@ def minimise(
     initial = np.array([p.initial for p in parameters], dtype=float)
     z = jnp.asarray(np.where(logs, np.log(np.where(logs, initial, 1.0)), initial))
     adjoint = ADJOINTS[gradient](checkpoints)
-    jlogs, jlower, jupper = jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper)
-
-    def values_of(z):
-        # The clip only removes rounding (exp(log(upper)) can exceed `upper` by an ulp). Its
-        # derivative is taken as the identity's: jnp.clip's is halved at a bound and zero past
-        # it, which would halve or cancel the gradient of an iterate sitting on a bound.
-        # exp only of the log coordinates: exp(z) of a plain value above 709 is inf, and
-        # reverse mode pulls the unselected branch's zero cotangent back as 0 * inf = nan.
-        raw = jnp.where(jlogs, jnp.exp(jnp.where(jlogs, z, 0.0)), z)
-        theta = raw + jax.lax.stop_gradient(jnp.clip(raw, jlower, jupper) - raw)
-        return {n: theta[i] for i, n in enumerate(names)}
-
-    def objective(z):
-        value = loss(values_of(z), adjoint)
-        return value, value
-
-    if gradient == "reverse":
-        value_and_gradient = jax.jit(lambda z: jax.value_and_grad(objective, has_aux=True)(z))
-    else:
-        value_and_gradient = jax.jit(lambda z: jax.jacfwd(objective, has_aux=True)(z)[::-1])
-
+    bounds = (jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper))
+    args = (loss, z, bounds, tuple(names), adjoint, gradient)
     began = time.perf_counter()
-    compiled = value_and_gradient.lower(z).compile()
+    # Kept across processes where `configure_jax` set a cache and `loss` can be described
+    # (a `tune` loss can; a closure cannot, and is traced in this process).
+    compiled = prepare(_value_and_gradient, *args, directory=configured_directory(), eager=True)
     compile_seconds = time.perf_counter() - began
-    analysis = compiled.memory_analysis()
+    analysis = compiled.compiled.memory_analysis()
     temp_bytes = None if analysis is None else int(analysis.temp_size_in_bytes)
 
     def evaluate(z):
-        if gradient == "reverse":
-            (value, _), grad = compiled(z)
-        else:
-            value, grad = compiled(z)
+        value, grad = compiled(loss, z, bounds, tuple(names), adjoint, gradient)
         return float(value), np.asarray(grad)
 
     def as_values(z):
-        return {n: float(v) for n, v in values_of(z).items()}
+        return {n: float(v) for n, v in _values_of(z, bounds, names).items()}
 
     def iterate(k, z, value, grad, scale, rejected, began):
         gradient = {n: float(g) for n, g in zip(names, grad, strict=True)}

@@ -7,20 +7,20 @@ import resource
 import time
 from pathlib import Path
 
-import diffrax as dfx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
 from .._atomic import Interrupted, LineLog, atomic_files, remove_temporaries, write_text
+from .._export_cache import configured_directory, prepare
 from .._leaf_path import leaf_path
 from .._provenance import provenance
 from ..config import ConfigError, apply_overrides
 from ._objective import TERMS_DOC
 from ._optimise import Iteration, TuneError, make_optimizer
 from ._spec import read_tune_spec
-from ._tune import Rollout, tune
+from ._tune import Rollout, objective_terms, tune
 
 
 def _raw_at(raw: dict, rollout: Rollout, values: dict) -> dict:
@@ -184,15 +184,20 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         + ("" if sign_width is None else f", sgn smoothed to tanh(x / {sign_width:g})")
     )
 
-    def terms(traj):
-        return {**objective.terms(traj, study.metrics), "num_steps": traj.num_steps}
-
+    # The terms of the unscaled objective: its scale is set from them below.
+    measured = (rollout, objective, study.metrics)
+    start = {n: jnp.asarray(v, dtype=float) for n, v in rollout.initial.items()}
     began = time.perf_counter()
-    forward = jax.jit(lambda v: rollout.map(terms, v, dfx.ForwardMode()))
-    start = {n: jnp.asarray(v) for n, v in rollout.initial.items()}
-    forward = forward.lower(start).compile()
+    forward = prepare(
+        objective_terms, *measured, start, directory=configured_directory(), eager=True
+    )
     forward_compile = time.perf_counter() - began
-    before = {k: np.asarray(v) for k, v in forward(start).items()}
+
+    def terms_at(values) -> dict:
+        values = {n: jnp.asarray(v, dtype=float) for n, v in values.items()}
+        return {k: np.asarray(v) for k, v in forward(*measured, values).items()}
+
+    before = terms_at(start)
     steps = int(np.max(before.pop("num_steps")))
     if not all(np.all(np.isfinite(v)) for v in before.values()):
         raise TuneError("the rollout fails at the initial values; check the base config runs")
@@ -269,8 +274,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         history.close()
     if result.status == "interrupted":  # `minimise` stops its loop on Ctrl-C
         raise KeyboardInterrupt
-    tuned_values = {n: jnp.asarray(v) for n, v in result.best.items()}
-    after = {k: np.asarray(v) for k, v in forward(tuned_values).items()}
+    after = terms_at(result.best)
     after.pop("num_steps")
 
     report = {
@@ -300,7 +304,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         "forward_compile_seconds": forward_compile,
     }
     if spec.measure_cost:
-        report.update(_costs(result, forward, tuned_values))
+        report.update(_costs(result, forward, (*measured, start)))
     report["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     tuned = _toml(
         _raw_at(study.raw, rollout, result.best),
@@ -327,12 +331,12 @@ def _summary(values: np.ndarray) -> dict:
     return {"mean": float(np.mean(values)), "max": float(np.max(values))}
 
 
-def _costs(result, forward, values) -> dict:
+def _costs(result, forward, args) -> dict:
     """One gradient evaluation (the median accepted iteration: one gradient and an optax step)
     against one compiled forward rollout of the same scenarios, and compiled temporary memory."""
-    t_forward = _timed(forward, values)
+    t_forward = _timed(forward, *args)
     t_gradient = float(np.median([h.seconds for h in result.history]))
-    analysis = forward.memory_analysis()
+    analysis = forward.compiled.memory_analysis()
     return {
         "forward_seconds": t_forward,
         "gradient_seconds": t_gradient,

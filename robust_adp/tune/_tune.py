@@ -1,10 +1,10 @@
 """`tune`: gradient descent on numeric leaves of a closed loop, through its rollouts."""
 
 import dataclasses
-import functools
 from collections.abc import Callable
 
 import diffrax as dfx
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +12,7 @@ import optax
 
 from .._abstract_closed_loop import AbstractClosedLoop
 from .._axes import Axis, apply, variants
+from .._export_cache import configured_directory, prepare
 from .._leaf_path import LeafPath, leaf_path
 from .._simulate import Trajectory, simulate
 from ..config import MetricSettings, SimulationSettings
@@ -36,7 +37,7 @@ def _resolve(loop, parameter: TuneParameter) -> tuple[LeafPath, TuneParameter]:
     return path, parameter
 
 
-class Rollout:
+class Rollout(eqx.Module):
     """The rollouts of a tuning problem as a function of the tuned values.
 
     Each parameter's path is resolved on `loop` and its initial value taken from it where not
@@ -50,6 +51,14 @@ class Rollout:
     under vmap; `SimulationSettings.without_reverse_mode`).
     """
 
+    paths: tuple[LeafPath, ...] = eqx.field(static=True)
+    parameters: tuple[TuneParameter, ...] = eqx.field(static=True)
+    loop: AbstractClosedLoop
+    scenario_paths: tuple[LeafPath, ...] = eqx.field(static=True)
+    rows: np.ndarray | None
+    scenarios: int = eqx.field(static=True)
+    sim: SimulationSettings
+
     def __init__(
         self,
         loop: AbstractClosedLoop,
@@ -59,15 +68,16 @@ class Rollout:
         gradient: str = "reverse",
     ):
         resolved = [_resolve(loop, p) for p in params]
-        self.paths = [path for path, _ in resolved]
-        self.parameters = [p for _, p in resolved]
+        self.paths = tuple(path for path, _ in resolved)
+        self.parameters = tuple(p for _, p in resolved)
         self.loop = apply(loop, self.paths, [p.initial for p in self.parameters])
-        self.scenario_paths, self.rows = [], None
+        scenario_paths, self.rows = [], None
         if scenarios:
             try:
-                _, self.scenario_paths, self.rows = variants(self.loop, list(scenarios))
+                _, scenario_paths, self.rows = variants(self.loop, list(scenarios))
             except ValueError as error:
                 raise TuneError(f"scenarios: {error}") from None
+        self.scenario_paths = tuple(scenario_paths)
         for i, a in enumerate(self.paths):
             for b in self.paths[i + 1 :] + self.scenario_paths:
                 if a.overlaps(b):
@@ -97,6 +107,52 @@ class Rollout:
             return jax.tree.map(lambda x: jnp.asarray(x)[None], one(None))
         rows = jnp.asarray(self.rows)
         return jax.lax.map(one, rows) if start.has_events else jax.vmap(one)(rows)
+
+
+def objective_terms(rollout: Rollout, objective: MetricObjective, metrics, values: dict) -> dict:
+    """Every scenario's terms of `objective` and its solver steps (`num_steps`) at `values`
+    (by label, arrays), in forward mode."""
+
+    def terms(traj):
+        return {**objective.terms(traj, metrics), "num_steps": traj.num_steps}
+
+    return rollout.map(terms, values, dfx.ForwardMode())
+
+
+def initial_terms(rollout: Rollout, objective: MetricObjective, metrics, values=None) -> dict:
+    """`objective_terms` at `values` (default the initial ones) as NumPy arrays, compiled
+    as `_export_cache.prepare` does (kept across processes where a cache is configured)."""
+    values = rollout.initial if values is None else values
+    values = {n: jnp.asarray(v, dtype=float) for n, v in values.items()}
+    args = (rollout, objective, metrics, values)
+    forward = prepare(objective_terms, *args, directory=configured_directory())
+    return {k: np.asarray(v) for k, v in forward(*args).items()}
+
+
+class RolloutLoss(eqx.Module):
+    """The loss `tune` minimises: `aggregate` over the scenarios of `objective(trajectory)`
+    (NaN for a failed rollout). A Module rather than a closure, so that the compiled gradient
+    can be kept across processes."""
+
+    rollout: Rollout
+    objective: Callable = eqx.field(static=True)
+    metrics: MetricSettings
+    aggregate: str = eqx.field(static=True)
+
+    def _scalar(self, traj):
+        objective = self.objective
+        if isinstance(objective, MetricObjective):
+            value = objective(traj, settings=self.metrics)
+        else:
+            value = objective(traj)
+        value = jnp.asarray(value)
+        if value.shape != ():
+            raise TuneError(f"objective: must return a scalar, got shape {value.shape}")
+        return masked(traj, value)
+
+    def __call__(self, values: dict, adjoint: dfx.AbstractAdjoint) -> jax.Array:
+        reduce = jnp.max if self.aggregate == "max" else jnp.mean
+        return reduce(self.rollout.map(self._scalar, values, adjoint))
 
 
 def tune(
@@ -150,27 +206,13 @@ def tune(
     if aggregate not in ("mean", "max"):
         raise TuneError(f"aggregate: {aggregate!r} is not one of ['max', 'mean']")
     rollout = Rollout(loop, params, sim, scenarios, gradient)
-    if isinstance(objective, MetricObjective):
-        if objective.normalise and objective.scale is None:
-            forward = jax.jit(
-                lambda v: rollout.map(lambda t: objective.terms(t, metrics), v, dfx.ForwardMode())
-            )
-            terms = jax.tree.map(np.asarray, forward(rollout.initial))
-            objective = objective.with_scale(terms, aggregate)
-        per_trajectory = functools.partial(objective, settings=metrics)
-    else:
-        per_trajectory = objective
-
-    def scalar(traj):
-        value = jnp.asarray(per_trajectory(traj))
-        if value.shape != ():
-            raise TuneError(f"objective: must return a scalar, got shape {value.shape}")
-        return masked(traj, value)
-
-    reduce = jnp.max if aggregate == "max" else jnp.mean
+    if isinstance(objective, MetricObjective) and objective.normalise and objective.scale is None:
+        terms = initial_terms(rollout, objective, metrics)
+        terms.pop("num_steps")
+        objective = objective.with_scale(terms, aggregate)
     result = minimise(
-        lambda values, adjoint: reduce(rollout.map(scalar, values, adjoint)),
-        rollout.parameters,
+        RolloutLoss(rollout, objective, metrics, aggregate),
+        list(rollout.parameters),
         optimizer=optimizer,
         iterations=iterations,
         gradient=gradient,
