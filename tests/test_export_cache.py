@@ -317,11 +317,15 @@ PD_ARM = CONFIGS / "arm_pd.toml"
 @pytest.fixture
 def engine_cache(monkeypatch, tmp_path):
     """A cache directory for the engines, with Equinox's checks as NaNs as the command line
-    sets them (host callbacks cannot be exported)."""
+    sets them before anything is traced (host callbacks cannot be exported). JAX's in-memory
+    traces of earlier tests hold the checks as callbacks, so they are cleared before and
+    after."""
     import equinox._errors
 
+    jax.clear_caches()
     monkeypatch.setattr(equinox._errors, "EQX_ON_ERROR", "nan")
-    return tmp_path
+    yield tmp_path
+    jax.clear_caches()
 
 
 def _no_tracing(*args, **kwargs):
@@ -345,7 +349,16 @@ def test_a_sweep_is_traced_once_for_both_devices_and_loaded_bit_for_bit(monkeypa
     plain = run()  # no directory: eqx.filter_jit, as before the cache
     monkeypatch.setattr(export_cache, "_DIRECTORY", [engine_cache])
     fresh_process(monkeypatch)
+    original = export_cache._traced
+    statuses = []
+
+    def traced(function, status, args=None):
+        statuses.append(status)
+        return original(function, status, args)
+
+    monkeypatch.setattr(export_cache, "_traced", traced)
     stored = run()
+    assert not statuses
     # The lockstep batch of each of the two devices: one entry, traced once.
     assert len(list(engine_cache.glob("*.jaxexport"))) == 1
     assert len(export_cache._PREPARED) == len(jax.local_devices()) == 2
