@@ -19,6 +19,7 @@ from . import (
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip
 from ._closed_loop import ClosedLoop, ClosedLoopState, Signals
+from ._jax_setup import use_cache
 from ._observables import Dimension, Observable
 from ._regulator import regulator
 from ._simulate import Trajectory, simulate
@@ -58,4 +59,5 @@ __all__ = [
     "simulate",
     "sweep",
     "tune",
+    "use_cache",
 ]

@@ -377,7 +377,8 @@ def _traced(function: Callable, status: str, args: tuple | None = None) -> Prepa
     for `args` where given."""
     if args is None:
         return PreparedCall(_filter_jit(function), status)
-    compiled = _filter_jit(function).lower(*args).compile()
+    # A wrapper of its own: the executable lives as long as the returned call, not the process.
+    compiled = eqx.filter_jit(function).lower(*args).compile()
     return PreparedCall(compiled, status, compiled.compiled)
 
 

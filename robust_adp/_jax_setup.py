@@ -39,3 +39,44 @@ def configure_jax(cpu_devices=None, equinox_errors=None, cache=None) -> None:
             import equinox._errors
 
             equinox._errors.EQX_ON_ERROR = equinox_errors
+
+
+def default_cache() -> str:
+    """`ROBUST_ADP_CACHE`, else `~/.cache/robust-adp/jax` (the empty string: no cache)."""
+    return os.environ.get("ROBUST_ADP_CACHE", str(Path.home() / ".cache" / "robust-adp" / "jax"))
+
+
+def cache_problem(cache: Path) -> str | None:
+    """Create `cache` (mode 0700) if missing; what makes it unfit to hold code this process
+    runs (`_export_cache.directory_problem`), None if it is private."""
+    from ._export_cache import directory_problem
+
+    try:
+        cache.mkdir(mode=0o700, parents=True, exist_ok=True)
+        return directory_problem(cache)
+    except FileExistsError:
+        return "not a directory"
+    except OSError as error:
+        return f"cannot create it: {error.strerror or error}"
+
+
+def use_cache(directory: str | Path | None = None) -> Path:
+    """Keep compiled executables and the traced functions of `sweep`, `tune` and the command
+    line's runs in `directory` (default: `ROBUST_ADP_CACHE`, else `~/.cache/robust-adp/jax`),
+    as the command line does, so that a later process neither traces nor compiles what an
+    earlier one ran with the same structure. Returns the directory.
+
+    Also turns on float64 and turns Equinox's runtime checks into NaNs (unless
+    `EQX_ON_ERROR` is set): a failed check then shows up as a non-finite result and its
+    `status`, and the executables hold no host callback, which could not be kept. Call it
+    first, before anything is traced. Both caches hold code that is run as it is read: a
+    directory owned by another user or writable by its group or others is refused
+    (`ValueError`, one line)."""
+    cache = Path(default_cache() if directory is None else directory)
+    if str(cache) in ("", "."):
+        raise ValueError("directory: give a directory (ROBUST_ADP_CACHE is empty)")
+    problem = cache_problem(cache)
+    if problem is not None:
+        raise ValueError(f"cache directory {cache}: {problem}; make it a private directory")
+    configure_jax(equinox_errors="nan", cache=cache)
+    return cache

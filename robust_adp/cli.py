@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from ._jax_setup import configure_jax, with_cpu_devices
+from ._jax_setup import cache_problem, configure_jax, default_cache, with_cpu_devices
 
 
 def _setup_jax() -> Path | None:
@@ -17,19 +17,11 @@ def _setup_jax() -> Path | None:
     of the traced solves (`_export_cache`), None if caching is off. Both caches hold code
     that is run as it is read, so the directory must be private: one owned by another user
     or writable by its group or others is refused (exit status 2)."""
-    from ._export_cache import directory_problem
-
     configure_jax()
-    cache = os.environ.get("ROBUST_ADP_CACHE", str(Path.home() / ".cache" / "robust-adp" / "jax"))
+    cache = default_cache()
     if not cache:
         return None
-    try:
-        Path(cache).mkdir(mode=0o700, parents=True, exist_ok=True)
-        problem = directory_problem(Path(cache))
-    except FileExistsError:
-        problem = "not a directory"
-    except OSError as error:
-        problem = f"cannot create it: {error.strerror or error}"
+    problem = cache_problem(Path(cache))
     if problem is not None:
         _fail(
             f"ROBUST_ADP_CACHE {cache}: {problem}; make it a private directory of your own "

@@ -397,3 +397,25 @@ def test_a_tuning_is_loaded_bit_for_bit(monkeypatch, engine_cache):
         assert [h.loss for h in result.history] == [h.loss for h in plain.history]
         assert [h.gradient for h in result.history] == [h.gradient for h in plain.history]
         assert result.best == plain.best
+
+
+def test_use_cache_sets_up_both_caches_in_a_private_directory(tmp_path, monkeypatch):
+    settings = {}
+    # Record JAX's settings rather than change them for the rest of the tests.
+    monkeypatch.setattr(jax.config, "update", lambda name, value: settings.update({name: value}))
+    monkeypatch.setenv("EQX_ON_ERROR", "raise")
+    cache = tmp_path / "new" / "cache"
+    assert radp.use_cache(cache) == cache
+    assert (cache.stat().st_mode & 0o777) == 0o700
+    assert settings["jax_compilation_cache_dir"] == str(cache)
+    assert settings["jax_enable_x64"] is True
+    assert export_cache.configured_directory() == cache / "exported"
+
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    settings.clear()
+    with pytest.raises(ValueError, match=r"^cache directory .*shared: writable by others"):
+        radp.use_cache(shared)
+    assert settings == {}
+    assert export_cache.configured_directory() == cache / "exported"

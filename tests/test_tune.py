@@ -231,16 +231,22 @@ def test_tv_rise_gradients_through_an_overflowed_rejected_step_agree():
     x0 = jnp.array([900.0, 2.7, 400.0, 2.4])
     value, rejected = loss(x0)
     assert int(rejected) > 0
-    assert result.initial_loss == pytest.approx(float(value), rel=1e-12)
+    # Not bit for bit: the loop's arrays are arguments of tune's compiled loss and constants
+    # of this one, so XLA folds and fuses them differently.
+    assert result.initial_loss == pytest.approx(float(value), rel=1e-10)
     unprotected = _independent_loss(study.loop, study.sim, TV_RISE_OBJECTIVE, dfx.DirectAdjoint())
     assert np.all(np.isnan(jax.jit(jax.grad(lambda x: unprotected(x)[0]))(x0)))
     central = _central(loss, x0, relative=1e-3)
     assert np.all(np.abs(central) > 0), "every gain must matter, or the check is empty"
-    # tsit5 in reverse mode, tsit5_unrolled in forward mode: measured 1e-5 apart at most.
-    np.testing.assert_allclose(gradients["reverse"], gradients["forward"], rtol=3e-5)
+    norm = np.linalg.norm(central)
+    # tsit5 in reverse mode, tsit5_unrolled in forward mode, each differentiating its own
+    # discrete steps through these overflowing trial steps: three components agree to 4e-6 of
+    # themselves; alpha0[1]'s (1e-4 of the norm) by 2e-7 of the norm, 1.2e-3 of itself.
+    np.testing.assert_allclose(
+        gradients["reverse"], gradients["forward"], rtol=3e-5, atol=1e-6 * norm
+    )
     # beta moves the loss by 2e-6 of itself in 10 ms, so its difference quotient carries the
     # solver's noise (about 1e-11 of the loss): measured 7e-3 off, 3e-7 of the gradient's norm.
-    norm = np.linalg.norm(central)
     np.testing.assert_allclose(gradients["forward"], central, rtol=1e-4, atol=1e-6 * norm)
 
 
