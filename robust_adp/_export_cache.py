@@ -377,9 +377,17 @@ def _traced(function: Callable, status: str, args: tuple | None = None) -> Prepa
     for `args` where given."""
     if args is None:
         return PreparedCall(_filter_jit(function), status)
-    # A wrapper of its own: the executable lives as long as the returned call, not the process.
-    compiled = eqx.filter_jit(function).lower(*args).compile()
-    return PreparedCall(compiled, status, compiled.compiled)
+    # A jit of its own, so the executable lives as long as the returned call: equinox's
+    # wrappers share one jit per function name, whose caches keep every executable (each
+    # holds its own mapped code, and a long process of tunings ran out of mappings).
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    compiled = jax.jit(lambda dynamic: function(*eqx.combine(dynamic, static)))
+    compiled = compiled.lower(dynamic).compile()
+
+    def run(*args):
+        return compiled(eqx.filter(args, eqx.is_array))
+
+    return PreparedCall(run, status, compiled)
 
 
 def _compiled_export(exported, out_tree, leaves, status: str) -> PreparedCall:

@@ -125,7 +125,7 @@ def initial_terms(rollout: Rollout, objective: MetricObjective, metrics, values=
     values = rollout.initial if values is None else values
     values = {n: jnp.asarray(v, dtype=float) for n, v in values.items()}
     args = (rollout, objective, metrics, values)
-    forward = prepare(objective_terms, *args, directory=configured_directory())
+    forward = prepare(objective_terms, *args, directory=configured_directory(), eager=True)
     return {k: np.asarray(v) for k, v in forward(*args).items()}
 
 
