@@ -72,9 +72,10 @@ def use_cache(directory: str | Path | None = None) -> Path:
     first, before anything is traced. Both caches hold code that is run as it is read: a
     directory owned by another user or writable by its group or others is refused
     (`ValueError`, one line)."""
-    cache = Path(default_cache() if directory is None else directory)
-    if str(cache) in ("", "."):
+    text = default_cache() if directory is None else str(directory)
+    if not text:
         raise ValueError("directory: give a directory (ROBUST_ADP_CACHE is empty)")
+    cache = Path(text)
     problem = cache_problem(cache)
     if problem is not None:
         raise ValueError(f"cache directory {cache}: {problem}; make it a private directory")

@@ -13,14 +13,13 @@ import numpy as np
 import tomli_w
 
 from .._atomic import Interrupted, LineLog, atomic_files, remove_temporaries, write_text
-from .._export_cache import configured_directory, prepare
 from .._leaf_path import leaf_path
 from .._provenance import provenance
 from ..config import ConfigError, apply_overrides
 from ._objective import TERMS_DOC
 from ._optimise import Iteration, TuneError, make_optimizer
 from ._spec import read_tune_spec
-from ._tune import Rollout, objective_terms, tune
+from ._tune import ForwardTerms, Rollout, tune
 
 
 def _raw_at(raw: dict, rollout: Rollout, values: dict) -> dict:
@@ -185,19 +184,10 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
     )
 
     # The terms of the unscaled objective: its scale is set from them below.
-    measured = (rollout, objective, study.metrics)
-    start = {n: jnp.asarray(v, dtype=float) for n, v in rollout.initial.items()}
     began = time.perf_counter()
-    forward = prepare(
-        objective_terms, *measured, start, directory=configured_directory(), eager=True
-    )
+    terms_at = ForwardTerms(rollout, objective, study.metrics)
     forward_compile = time.perf_counter() - began
-
-    def terms_at(values) -> dict:
-        values = {n: jnp.asarray(v, dtype=float) for n, v in values.items()}
-        return {k: np.asarray(v) for k, v in forward(*measured, values).items()}
-
-    before = terms_at(start)
+    before = terms_at(rollout.initial)
     steps = int(np.max(before.pop("num_steps")))
     if not all(np.all(np.isfinite(v)) for v in before.values()):
         raise TuneError("the rollout fails at the initial values; check the base config runs")
@@ -304,7 +294,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         "forward_compile_seconds": forward_compile,
     }
     if spec.measure_cost:
-        report.update(_costs(result, forward, (*measured, start)))
+        report.update(_costs(result, terms_at.prepared, terms_at.args(rollout.initial)))
     report["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     tuned = _toml(
         _raw_at(study.raw, rollout, result.best),

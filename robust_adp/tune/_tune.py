@@ -119,14 +119,24 @@ def objective_terms(rollout: Rollout, objective: MetricObjective, metrics, value
     return rollout.map(terms, values, dfx.ForwardMode())
 
 
-def initial_terms(rollout: Rollout, objective: MetricObjective, metrics, values=None) -> dict:
-    """`objective_terms` at `values` (default the initial ones) as NumPy arrays, compiled
-    as `_export_cache.prepare` does (kept across processes where a cache is configured)."""
-    values = rollout.initial if values is None else values
-    values = {n: jnp.asarray(v, dtype=float) for n, v in values.items()}
-    args = (rollout, objective, metrics, values)
-    forward = prepare(objective_terms, *args, directory=configured_directory(), eager=True)
-    return {k: np.asarray(v) for k, v in forward(*args).items()}
+class ForwardTerms:
+    """`objective_terms` of one rollout and objective, compiled once as `_export_cache.prepare`
+    does (kept across processes where a cache is configured): call it with values by label
+    for the terms as NumPy arrays. `prepared` is the compiled call, `args(values)` its
+    arguments."""
+
+    def __init__(self, rollout: Rollout, objective: MetricObjective, metrics: MetricSettings):
+        self._fixed = (rollout, objective, metrics)
+        start = self.args(rollout.initial)
+        self.prepared = prepare(
+            objective_terms, *start, directory=configured_directory(), eager=True
+        )
+
+    def args(self, values: dict) -> tuple:
+        return (*self._fixed, {n: jnp.asarray(v, dtype=float) for n, v in values.items()})
+
+    def __call__(self, values: dict) -> dict:
+        return {k: np.asarray(v) for k, v in self.prepared(*self.args(values)).items()}
 
 
 class RolloutLoss(eqx.Module):
@@ -207,7 +217,7 @@ def tune(
         raise TuneError(f"aggregate: {aggregate!r} is not one of ['max', 'mean']")
     rollout = Rollout(loop, params, sim, scenarios, gradient)
     if isinstance(objective, MetricObjective) and objective.normalise and objective.scale is None:
-        terms = initial_terms(rollout, objective, metrics)
+        terms = ForwardTerms(rollout, objective, metrics)(rollout.initial)
         terms.pop("num_steps")
         objective = objective.with_scale(terms, aggregate)
     result = minimise(
