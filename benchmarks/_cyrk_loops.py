@@ -530,7 +530,7 @@ def _outputs(count, nstate):
 
 
 def arm_batch_cyrk(
-    params_list: list[dict], t1: float, rtol: float, atol: float, method: str = "RK45"
+    params_list: list[dict], t1: float, rtol: float, atol: float, method: str
 ) -> dict[str, np.ndarray]:
     """Run `len(params_list)` arm variants in parallel with CyRK's `method` to `t1`.
 
@@ -565,7 +565,7 @@ def vessel_batch_cyrk(
     t1: float,
     rtol: float,
     atol: float,
-    method: str = "RK45",
+    method: str,
     window: float = 1.0,
 ) -> dict[str, np.ndarray]:
     """Run `len(params_list)` vessel variants in parallel with CyRK's `method` to `t1`.
@@ -602,8 +602,8 @@ def vessel_batch_cyrk(
 def warmup() -> float:
     """Compile the callbacks and both kernels and return the seconds."""
     start = time.perf_counter()
-    arm_batch_cyrk([arm_params(), arm_params(controller="tv_rise")], SAMPLE_DT, 1e-6, 1e-6)
-    vessel_batch_cyrk([vessel_params(), vessel_params(ndo=False)], SAMPLE_DT, 1e-6, 1e-6)
+    arm_batch_cyrk([arm_params(), arm_params(controller="tv_rise")], SAMPLE_DT, 1e-6, 1e-6, "Tsit5")
+    vessel_batch_cyrk([vessel_params(), vessel_params(ndo=False)], SAMPLE_DT, 1e-6, 1e-6, "Tsit5")
     return time.perf_counter() - start
 
 

@@ -7,7 +7,8 @@ registered in this process only, never in the package).
     python benchmarks/dot_lowering.py [--quick] [--max-contraction 16] [--jsonl results.jsonl]
 
 Each mode runs in a fresh process (the lowering rule is process-wide), three measurements
-each; the table gives the `dot`s left in the compiled entry computation and the time per lane.
+each; the table gives the instructions of the compiled entry computation by kind (`dot`s,
+gathers, transposes, copies, fusions) and the time per lane.
 """
 
 import argparse
@@ -18,6 +19,16 @@ import sys
 from pathlib import Path
 
 from _common import CONFIGS, Reporter, parser
+
+# The compiled entry computation's instructions counted by opcode: small products, index
+# gathers and layout changes are what would keep XLA from fusing the field's arithmetic.
+ENTRY_OPS = {
+    "dot": "entry_dots",
+    "gather": "entry_gathers",
+    "transpose": "entry_transposes",
+    "copy": "entry_copies",
+    "fusion": "entry_fusions",
+}
 
 
 def measure(max_contraction: int, quick: bool) -> list[dict]:
@@ -86,7 +97,10 @@ def measure(max_contraction: int, quick: bool) -> list[dict]:
                 if max_contraction > 0
                 else "XLA dot",
                 "batch": lanes,
-                "entry_dots": sum(1 for line in entry.splitlines() if " dot(" in line),
+                **{
+                    column: sum(1 for line in entry.splitlines() if f" {op}(" in line)
+                    for op, column in ENTRY_OPS.items()
+                },
                 "us_per_lane": min(times),
                 "us_per_lane_all": times,
             }
@@ -114,7 +128,7 @@ def main():
         for row in json.loads(out.stdout.strip().splitlines()[-1]):
             report.emit(row)
     report.table(
-        ["field", "lowering", "batch", "entry_dots", "us_per_lane"],
+        ["field", "lowering", "batch", *ENTRY_OPS.values(), "us_per_lane"],
         "Batched vector field per lane, by the lowering of dot_general",
     )
 

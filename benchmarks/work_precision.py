@@ -10,6 +10,7 @@ is reported against it too (how far two independent implementations agree). Batc
 per variant in a batch of 64 identical variants over all devices (numba: all cores).
 """
 
+import functools
 import time
 
 import numpy as np
@@ -121,7 +122,8 @@ def adaptive_case(report, study, t1, w_ref, rmse_ref, method, tol, batch=64):
         run = nba.arm_batch_adaptive if study == "arm" else nba.vessel_batch_adaptive
         label = f"numba dopri5 rtol={tol:g}"
     else:
-        run = cy.arm_batch_cyrk if study == "arm" else cy.vessel_batch_cyrk
+        cyrk_batch = cy.arm_batch_cyrk if study == "arm" else cy.vessel_batch_cyrk
+        run = functools.partial(cyrk_batch, method="Tsit5")
         label = f"cyrk {cy.CYRK_VERSION} tsit5 rtol={tol:g}"
     params = nb.arm_params() if study == "arm" else nb.vessel_params(ndo=True)
     sl = ref.ARM_SLICES if study == "arm" else ref.VESSEL_SLICES
