@@ -915,6 +915,23 @@ def test_a_tuning_run_records_the_provenance_and_its_seeds_in_every_file(tmp_pat
     assert float(load_config(out / "tuned.toml").sim.t1) == 0.05
 
 
+def test_a_tuning_run_measures_its_gradient_against_a_forward_rollout(tmp_path):
+    from robust_adp.tune._run import run_tune
+
+    text = SEEDED_SPEC.replace("iterations = 0", "iterations = 2").replace(
+        "measure_cost = false", "measure_cost = true"
+    )
+    out = tmp_path / "run"
+    run_tune(_spec(tmp_path, text, base="arm_pd.toml"), out, echo=lambda message: None)
+    report = json.loads((out / "result.json").read_text())
+    assert report["forward_seconds"] > 0 and report["gradient_seconds"] > 0
+    assert report["gradient_cost_in_forward_rollouts"] == pytest.approx(
+        report["gradient_seconds"] / report["forward_seconds"]
+    )
+    for key in ("forward_temp_bytes", "gradient_temp_bytes"):
+        assert report[key] is None or (isinstance(report[key], int) and report[key] >= 0), key
+
+
 def test_a_spec_states_the_seeds_of_its_draws(tmp_path):
     text = SEEDED_SPEC.replace("seed = 7\n", "")
     spec, _ = read_tune_spec(_spec(tmp_path, text, base="arm_pd.toml"))
