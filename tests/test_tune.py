@@ -930,6 +930,11 @@ def test_a_tuning_run_measures_its_gradient_against_a_forward_rollout(tmp_path):
     )
     for key in ("forward_temp_bytes", "gradient_temp_bytes"):
         assert report[key] is None or (isinstance(report[key], int) and report[key] >= 0), key
+    # The gradient's time is the median iteration of the history written beside it.
+    with (out / "history.csv").open() as f:
+        seconds = [float(row["seconds"]) for row in csv.DictReader(f)]
+    assert len(seconds) == 3
+    assert report["gradient_seconds"] == pytest.approx(np.median(seconds), abs=1e-4)
 
 
 def test_a_spec_states_the_seeds_of_its_draws(tmp_path):
