@@ -7,7 +7,8 @@ the arm (RISE) and on the vessel with the NDO.
 
 The reference is our Dopri8 at rtol = atol = 1e-12; the SciPy implementation at DOP853 1e-12
 is reported against it too (how far two independent implementations agree). Batched times are
-per variant in a batch of 64 identical variants over all devices (numba: all cores).
+per variant in a batch of identical variants over all devices (numba and CyRK: all cores):
+64, except 16 for ours and numba RK4 on the vessel.
 """
 
 import functools
