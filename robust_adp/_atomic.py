@@ -10,6 +10,13 @@ instructions of a rename pair that must not be split.
 `OutputLock` is an advisory lock beside an output (`.NAME.lock`, `fcntl.flock`) that a second
 robust-adp process respects: it refuses with the holder's pid instead of writing into the same
 place. The lock dies with its process, so a killed run leaves no stale lock.
+
+A write the disk refuses (full, over quota, failing: `DISK_ERRORS`), in the writers here or in
+the block of one of their context managers, is raised as `WriteFailed`, one line naming the
+file, after the temporaries are removed. A file that cannot be synced counts as not written.
+netCDF files are serialized in memory and written as bytes (`write_netcdf`): HDF5 then never
+writes to the disk itself, where a failed write left its file open and the interpreter crashed
+as it closed it at exit.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from pathlib import Path
 
 # `.NAME.PID-TOKEN.tmp` (a file may keep its own suffix after it) and `.NAME.PID-TOKEN.old`.
 _TEMPORARY = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)-[0-9a-f]{8}\.(?P<kind>tmp|old)(\.[^.]*)?$")
+_LOCK = re.compile(r"^\..+\.lock$")
 
 
 class OutputLocked(Exception):
@@ -39,6 +47,57 @@ class Interrupted(KeyboardInterrupt):
     """A Ctrl-C that says, in `str(error)`, what the interrupted command kept on disk."""
 
 
+# The errors of a write that the disk refuses: full, over quota, a file beyond what it (or the
+# process's RLIMIT_FSIZE) allows, read-only, failing.
+DISK_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO})
+
+
+class WriteFailed(OSError):
+    """A write that the disk refused (`DISK_ERRORS`): `str(error)` is one line naming the file
+    and why; `kept`, where the writer knows it, says what the command keeps on disk."""
+
+    def __init__(self, number: int, reason: str, path, kept: str | None = None):
+        super().__init__(number, reason, str(path))
+        self.kept = kept
+
+    def __str__(self) -> str:
+        return f"cannot write {self.filename} ({self.strerror})"
+
+    def keeping(self, kept: str) -> WriteFailed:
+        """The same failure, saying that the command keeps `kept`."""
+        return WriteFailed(self.errno, self.strerror, self.filename, kept)
+
+
+def write_failure(
+    error: BaseException, path, renamed: Mapping[str, str] | None = None
+) -> WriteFailed | None:
+    """`error` as a `WriteFailed` if it is a disk's refusal of a write (None otherwise), naming
+    the file it names or else `path`; a name that begins with a key of `renamed` (a temporary)
+    is given with that key replaced by its value (the final name)."""
+    if not isinstance(error, OSError) or error.errno not in DISK_ERRORS:
+        return None
+    name = str(error.filename if isinstance(error.filename, str | os.PathLike) else path)
+    for temporary, final in (renamed or {}).items():
+        if name == temporary or name.startswith(temporary + os.sep):
+            name = final + name[len(temporary) :]
+    if isinstance(error, WriteFailed) and name == error.filename:
+        return error
+    reason = error.strerror or os.strerror(error.errno)
+    return WriteFailed(error.errno, reason, name, getattr(error, "kept", None))
+
+
+@contextlib.contextmanager
+def reporting_write_errors(path, renamed: Mapping[str, str] | None = None) -> Iterator[None]:
+    """Raise a disk's refusal of a write in the block as `WriteFailed` (`write_failure`)."""
+    try:
+        yield
+    except OSError as error:
+        failure = write_failure(error, path, renamed)
+        if failure is None or failure is error:
+            raise
+        raise failure from None
+
+
 def temporary_path(path: Path, kind: str = "tmp") -> Path:
     """A name beside `path`, unique to this process and call, that keeps `path`'s suffix (so
     that writers which infer the format from it, such as matplotlib, still do)."""
@@ -47,23 +106,28 @@ def temporary_path(path: Path, kind: str = "tmp") -> Path:
     return path.with_name(f".{path.name}.{token}{path.suffix if kind == 'tmp' else ''}")
 
 
-def _fsync(path: Path) -> None:
-    # Directories are synced so that the renames in them are durable; some filesystems
-    # refuse to sync a directory, which then only loses durability, not atomicity.
+def fsync(path: Path) -> None:
+    """Sync the file or directory `path` to the disk; raises where the disk refuses
+    (`DISK_ERRORS`: the file is not written).
+
+    Directories are synced so that the renames in them are durable; some filesystems refuse to
+    sync a directory or a file (EINVAL), which then only loses durability, not atomicity."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
-    except OSError:
-        pass
+    except OSError as error:
+        if error.errno in DISK_ERRORS:
+            raise
     finally:
         os.close(fd)
 
 
-def _fsync_tree(root: Path) -> None:
+def fsync_tree(root: Path) -> None:
+    """`fsync` every file and directory under `root`."""
     for directory, _, files in os.walk(root):
         for name in files:
-            _fsync(Path(directory) / name)
-        _fsync(Path(directory))
+            fsync(Path(directory) / name)
+        fsync(Path(directory))
 
 
 @contextlib.contextmanager
@@ -109,23 +173,34 @@ def atomic_files() -> Iterator[Callable[[Path], Path]]:
         staged.append((tmp, Path(path)))
         return tmp
 
+    def renamed() -> dict[str, str]:
+        return {str(tmp): str(path) for tmp, path in staged}
+
+    def where() -> Path | str:
+        return staged[-1][1] if staged else "a staged file"
+
     try:
         yield stage
-        for tmp, _ in staged:
-            _fsync(tmp)
-    except BaseException:
+        with reporting_write_errors(where(), renamed()):
+            for tmp, _ in staged:
+                fsync(tmp)
+    except BaseException as error:
         for tmp, _ in staged:
             tmp.unlink(missing_ok=True)
-        raise
-    with held_interrupt():
+        failure = write_failure(error, where(), renamed())
+        if failure is None or failure is error:
+            raise
+        raise failure from None
+    with held_interrupt(), reporting_write_errors(where(), renamed()):
         try:
             for tmp, path in staged:
                 os.replace(tmp, path)
         finally:
             for tmp, _ in staged:
                 tmp.unlink(missing_ok=True)
-    for directory in dict.fromkeys(path.parent for _, path in staged):
-        _fsync(directory)
+    with reporting_write_errors(where()):
+        for directory in dict.fromkeys(path.parent for _, path in staged):
+            fsync(directory)
 
 
 @contextlib.contextmanager
@@ -139,6 +214,16 @@ def write_text(path: Path, text: str) -> None:
     """Replace `path` by a file holding `text`, atomically."""
     with atomic_file(path) as tmp:
         tmp.write_text(text)
+
+
+def write_netcdf(path: Path, dataset) -> None:
+    """Write the xarray `dataset` as the netCDF file `path` (a fresh file, such as a staged
+    temporary): serialized in memory by h5netcdf, then written as bytes, so that a full or
+    failing disk is an `OSError` of this write. (Written by HDF5 itself, a failed write left
+    the file open in HDF5, which crashed the interpreter as it closed it at exit.)"""
+    data = dataset.to_netcdf(engine="h5netcdf")
+    with reporting_write_errors(path):
+        Path(path).write_bytes(data)
 
 
 def remove_temporaries(directory: Path, name: str | None = None) -> None:
@@ -187,8 +272,9 @@ def publish_directory(tmp: Path, path: Path) -> None:
     a Ctrl-C cannot fall between the two renames, and if the second fails the first is
     undone. Only a kill in that instant leaves `path` missing, its previous contents beside it
     (`remove_temporaries` puts them back)."""
-    _fsync_tree(tmp)
-    with held_interrupt():
+    with reporting_write_errors(path, {str(tmp): str(path)}):
+        fsync_tree(tmp)
+    with held_interrupt(), reporting_write_errors(path):
         if not os.path.lexists(path):
             os.rename(tmp, path)
             old = None
@@ -200,7 +286,8 @@ def publish_directory(tmp: Path, path: Path) -> None:
             except BaseException:
                 os.rename(old, path)
                 raise
-    _fsync(path.parent)
+    with reporting_write_errors(path):
+        fsync(path.parent)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
@@ -209,13 +296,16 @@ def publish_directory(tmp: Path, path: Path) -> None:
 def atomic_directory(path: Path) -> Iterator[Path]:
     """Yield a fresh, empty temporary directory beside `path` to fill; on a normal exit it
     becomes `path` (`publish_directory`), on an exception it is removed and `path` is as it
-    was. A symbolic link at `path` is followed: its target is replaced."""
+    was. A symbolic link at `path` is followed: its target is replaced. A disk's refusal of a
+    write in the block is raised as `WriteFailed`, naming the final path of the file."""
     path = Path(os.path.realpath(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(path)
-    tmp.mkdir()
+    with reporting_write_errors(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
     try:
-        yield tmp
+        with reporting_write_errors(path, {str(tmp): str(path)}):
+            yield tmp
         publish_directory(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -223,18 +313,29 @@ def atomic_directory(path: Path) -> Iterator[Path]:
 
 
 class LineLog:
-    """A text file grown by whole lines: each `append` is one `write` on a file opened for
-    appending, then synced, so that after a kill the file ends with a complete line. It
-    starts as `header`, written atomically over any earlier file."""
+    """A text file grown by whole lines: each `append` writes its line to a file opened for
+    appending, then syncs it, so that after a kill the file ends with a complete line; a line
+    the disk refuses is cut off again (`WriteFailed`). It starts as `header`, written
+    atomically over any earlier file."""
 
     def __init__(self, path: Path, header: str):
         write_text(path, header)
         self.path = Path(path)
-        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        with reporting_write_errors(self.path):
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
 
     def append(self, line: str) -> None:
-        os.write(self._fd, line.encode())
-        os.fsync(self._fd)
+        size = os.fstat(self._fd).st_size
+        try:
+            with reporting_write_errors(self.path):
+                data = memoryview(line.encode())
+                while data:  # a write may take part of the line (a disk almost full)
+                    data = data[os.write(self._fd, data) :]
+                os.fsync(self._fd)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, size)
+            raise
 
     def close(self) -> None:
         if self._fd is not None:
@@ -287,8 +388,15 @@ class OutputLock:
             except FileNotFoundError:
                 pass
             os.close(fd)
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+        try:
+            with reporting_write_errors(self.file):
+                os.ftruncate(fd, 0)
+                os.write(fd, f"{os.getpid()}\n".encode())
+        except BaseException:
+            self.file.unlink(missing_ok=True)
+            os.close(fd)
+            self._remove_created()
+            raise
         self._fd = fd
         remove_temporaries(self.file.parent, self.file.name[1:-5])
         return self
@@ -317,18 +425,24 @@ class OutputLock:
 
 
 def foreign_entry(
-    directory: Path, files: Sequence[str], directories: Mapping[str, Sequence[str]] | None = None
+    directory: Path,
+    files: Sequence[str],
+    directories: Mapping[str, Sequence[str] | None] | None = None,
 ) -> str | None:
     """The first entry of `directory` that replacing it by a new output would delete but that
-    no such output holds: neither a file matching one of `files` (`fnmatch` patterns) nor a
-    directory named in `directories` holding only files matching its patterns. None if there
-    is none, or no directory."""
+    no such output holds: neither a file matching one of `files` (`fnmatch` patterns), nor a
+    directory named in `directories` holding only files matching its patterns (None: any),
+    nor a temporary or a lock of this module's writers. None if there is none, or no
+    directory."""
     directory, directories = Path(directory), directories or {}
     if not directory.is_dir():
         return None
     for entry in sorted(directory.iterdir()):
+        if _TEMPORARY.match(entry.name) or _LOCK.match(entry.name):
+            continue
         if entry.is_dir() and not entry.is_symlink() and entry.name in directories:
-            inner = foreign_entry(entry, directories[entry.name])
+            patterns = directories[entry.name]
+            inner = None if patterns is None else foreign_entry(entry, patterns)
             if inner is not None:
                 return f"{entry.name}/{inner}"
         elif not (entry.is_file() and any(fnmatch(entry.name, p) for p in files)):
@@ -336,12 +450,17 @@ def foreign_entry(
     return None
 
 
-def unwritable(path: Path, *, inside: bool = True) -> str | None:
+def unwritable(path: Path, *, inside: bool = True, file: bool = False) -> str | None:
     """Why `path` cannot be made a directory and written (None if it can), checked without
     writing anything: a part of it is a file, or the directory that would be written in is
     not writable. Beside the directory itself (`inside`), its parent must be writable too,
-    for the lock file and the rename that publishes it."""
+    for the lock file and the rename that publishes it. With `file`, `path` is a file to
+    write (or replace) in its parent directory instead."""
     path = Path(path)
+    if file:
+        if os.path.isdir(path):
+            return f"{path} is a directory"
+        path = path.parent
     existing = path
     while not os.path.exists(existing):
         if existing == existing.parent:
@@ -350,7 +469,7 @@ def unwritable(path: Path, *, inside: bool = True) -> str | None:
     if not os.path.isdir(existing):
         return f"{existing} is not a directory"
     needed = [existing]
-    if existing == path:
+    if existing == path and not file:
         needed = [path.parent, path] if inside else [path.parent]
     for directory in needed:
         if not os.access(directory, os.W_OK | os.X_OK):

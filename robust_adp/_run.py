@@ -17,7 +17,7 @@ import numpy as np
 import tomli_w
 
 from . import metrics
-from ._atomic import atomic_directory, foreign_entry
+from ._atomic import atomic_directory, foreign_entry, write_netcdf
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
 from ._observables import CONVENTIONS, WEIGHT, Dimension, Observable, Observables, concatenated
@@ -526,7 +526,7 @@ def write_files(
     (out_dir / "config.toml").write_text(tomli_w.dumps(run.config.raw))
     (out_dir / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
     dataset = trajectory_dataset(run)
-    dataset.to_netcdf(out_dir / "trajectory.nc", engine="h5netcdf")
+    write_netcdf(out_dir / "trajectory.nc", dataset)
     if figures:
         from ._figures import plot_run
 

@@ -12,7 +12,14 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from .._atomic import Interrupted, LineLog, atomic_files, remove_temporaries, write_text
+from .._atomic import (
+    Interrupted,
+    LineLog,
+    WriteFailed,
+    atomic_files,
+    remove_temporaries,
+    write_text,
+)
 from .._leaf_path import leaf_path
 from .._provenance import provenance
 from ..config import ConfigError, apply_overrides
@@ -166,6 +173,8 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
         result = _run(spec, study, rollout, optimizer, scenarios, progress, echo)
     except KeyboardInterrupt:
         raise Interrupted(progress.kept()) from None
+    except WriteFailed as error:  # the disk refused a write: say what is kept, as on Ctrl-C
+        raise error.keeping(progress.kept()) from None
     return result
 
 
