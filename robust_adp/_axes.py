@@ -7,7 +7,6 @@ expands axes into one table of values (variants x parameters) and the resolved `
 """
 
 import dataclasses
-import itertools
 import math
 from collections.abc import Iterable
 from typing import Literal
@@ -226,14 +225,9 @@ def variants(loop: PyTree, axes: list[Axis]) -> tuple[list[str], list[LeafPath],
     duplicate = sorted({n for n in names if names.count(n) > 1})
     if duplicate:
         raise ValueError(f"{duplicate[0]}: appears twice among the axes")
-    lengths = [
-        len(a.values) if isinstance(a, Grid) else len(a.axes[0].values) if isinstance(a, Zip)
-        else a.samples
-        for a in axes
-    ]  # fmt: skip
-    if math.prod(lengths) > MAX_VARIANTS:
+    if variant_count(axes) > MAX_VARIANTS:
         raise ValueError(
-            f"{names[0]}: the axes make {math.prod(lengths):.3g} variants, more than the "
+            f"{names[0]}: the axes make {variant_count(axes):.3g} variants, more than the "
             f"{MAX_VARIANTS:.0e} one batch can hold; split it into several"
         )
     paths, factors = [], []
@@ -259,11 +253,28 @@ def variants(loop: PyTree, axes: list[Axis]) -> tuple[list[str], list[LeafPath],
                     f"{names[j]}: sets {paths[j].path}, which axis {other} also sets; one of "
                     "them would have no effect"
                 )
-    rows = [
-        np.concatenate([factor[i] for factor, i in zip(factors, combo, strict=True)])
-        for combo in itertools.product(*(range(len(f)) for f in factors))
-    ]
-    return names, paths, np.asarray(rows, dtype=float).reshape(len(rows), len(names))
+    # The rows of the product in the order of `itertools.product` (the last factor fastest),
+    # built a column block per factor (a loop over the rows took minutes for 1e7 samples).
+    sizes = tuple(len(f) for f in factors)
+    rows = np.empty((math.prod(sizes), len(names)))
+    column = 0
+    for k, factor in enumerate(factors):
+        index = np.arange(len(factor)).reshape([-1 if j == k else 1 for j in range(len(sizes))])
+        width = factor.shape[1]
+        rows[:, column : column + width] = np.broadcast_to(factor[index], (*sizes, width)).reshape(
+            -1, width
+        )
+        column += width
+    return names, paths, rows
+
+
+def variant_count(axes: list[Axis]) -> int:
+    """How many variants `variants` makes of `axes`: the product of their lengths."""
+    return math.prod(
+        len(a.values) if isinstance(a, Grid) else len(a.axes[0].values) if isinstance(a, Zip)
+        else a.samples
+        for a in axes
+    )  # fmt: skip
 
 
 def apply(loop: PyTree, paths: list[LeafPath], row: Array) -> PyTree:

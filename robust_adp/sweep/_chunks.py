@@ -8,13 +8,23 @@ The driver reads and checks the spec, lays out `OUT/results.zarr` (`_store`), an
 into their own, which `merge` combines.
 """
 
+import contextlib
 import json
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .._atomic import Interrupted, atomic_file, remove_temporaries, write_text
+from .._atomic import (
+    Interrupted,
+    atomic_file,
+    foreign_entry,
+    remove_temporaries,
+    write_failure,
+    write_netcdf,
+    write_text,
+)
 from . import _store
 from ._metadata import apply_attributes
 from ._results import grid_coordinates
@@ -156,6 +166,50 @@ def _manifest(prepared: Prepared, blocks: int) -> dict:
     }
 
 
+# What a sweep directory holds: its manifest, its store (any files), its markers, the figures
+# `robust-adp plot` writes beside the results, and an export of them; a directory holding
+# anything else (a run's config.toml, say) is another kind of output, not written into.
+SWEEP_FILES = ("sweep.json", "results.nc", "*.png", "*.pdf", "*.svg")
+SWEEP_DIRECTORIES = {_store.STORE: None, _store.MARKERS: ("block_*.json",)}
+
+
+def replace_problem(out_dir: Path) -> str | None:
+    """Why `out_dir` is not a directory to write a sweep into (None if it is: absent, empty,
+    or holding only what a sweep writes)."""
+    entry = foreign_entry(out_dir, SWEEP_FILES, SWEEP_DIRECTORIES)
+    if entry is None:
+        return None
+    return f"holds {entry}, which is not part of a sweep directory; use another --out or remove it"
+
+
+def expected_grid(prepared: Prepared) -> _store.BlockGrid:
+    """The blocks of the store that `layout` lays out for `prepared` (`_store.BlockGrid`)."""
+    grid = next(iter(prepared.plans.values())).grid
+    if not prepared.labelled:
+        return _store.BlockGrid(grid.names, grid.shape, grid.block)
+    bases = len(prepared.plans)
+    return _store.BlockGrid(("base", *grid.names), (bases, *grid.shape), (1, *grid.block))
+
+
+def _check_layout(out_dir: Path, grid: _store.BlockGrid) -> None:
+    """Refuse a store in `out_dir` whose blocks (its attributes and its variables' shapes and
+    chunks, checked) or metadata (every variable's codecs) are not those of `grid`."""
+    found = _store.block_grid(out_dir)
+    if found != grid:
+        raise SpecError(
+            f"{_store.store_path(out_dir)}: laid out as {found.describe()}, not as this "
+            f"sweep's {grid.describe()}; use another --out or remove it"
+        )
+    with _store.open_store(out_dir):
+        pass
+
+
+def _kept(out_dir: Path, grid: _store.BlockGrid) -> str:
+    """What a sweep or merge into `out_dir` that stops now keeps there."""
+    done = len(_store.done(out_dir, grid)) if _store.store_path(out_dir).exists() else 0
+    return f"{done} of {grid.num_blocks} chunks kept in {out_dir}; rerun to resume"
+
+
 def _check_holds(out_dir: Path, digest: str) -> None:
     """Refuse `out_dir` where it holds another sweep (its manifest or store)."""
     different = SpecError(
@@ -189,16 +243,23 @@ def run_sweep(
     killed sweep resumes. `shard = (I, N)` runs the blocks `k` with `k % N == I`. Float64
     must be on.
     """
-    prepared = prepare(spec_path, overrides)
+    out_dir = Path(out_dir)
+    problem = replace_problem(out_dir)
+    if problem is not None:
+        raise SpecError(f"{out_dir}: {problem}")
+    prepared = prepare(spec_path, overrides, echo=echo)
     remember(spec_path, overrides, prepared)
     spec_text = Path(spec_path).read_text()
-    out_dir = Path(out_dir)
     _check_holds(out_dir, prepared.digest)
+    grid = expected_grid(prepared)
     every = tasks(prepared, spec_path, overrides, out_dir)
     index, count = shard
     mine = [t for t in every if t.number % count == index]
     laid_out = _store.store_path(out_dir).exists()
+    if laid_out:
+        _check_layout(out_dir, grid)  # before anything is written
     store_layout = None if laid_out else layout(prepared, spec_text, overrides)
+    created = not out_dir.exists()
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         if count == 1:
@@ -208,9 +269,10 @@ def run_sweep(
         if store_layout is not None:
             _store.create(out_dir, store_layout)
             _check_holds(out_dir, prepared.digest)  # another shard's, if it was first
+            _check_layout(out_dir, grid)
         if not (out_dir / "sweep.json").exists():
             write_text(out_dir / "sweep.json", json.dumps(_manifest(prepared, len(every))) + "\n")
-        finished = _store.done(out_dir)
+        finished = _store.done(out_dir, grid)
         todo = [t for t in mine if t.number not in finished]
         where = f", on {client.dashboard_link}" if client is not None else ""
         variants = sum(len(p.grid.values) for p in prepared.plans.values())
@@ -228,10 +290,16 @@ def run_sweep(
             run_tasks_on(client, todo, progress.done)
         return finish(out_dir, echo)
     except KeyboardInterrupt:
-        kept = len(_store.done(out_dir))
-        raise Interrupted(
-            f"{kept} of {len(every)} chunks kept in {out_dir}; rerun to resume"
-        ) from None
+        raise Interrupted(_kept(out_dir, grid)) from None
+    except OSError as error:
+        failure = write_failure(error, out_dir)
+        if failure is None:
+            raise
+        if created and not _store.store_path(out_dir).exists():
+            with contextlib.suppress(OSError):
+                out_dir.rmdir()  # this sweep made it, and wrote nothing in it
+            raise failure.keeping(f"{out_dir} unchanged") from None
+        raise failure.keeping(_kept(out_dir, grid)) from None
 
 
 def _variants(prepared: Prepared, task: BlockTask) -> int:
@@ -260,8 +328,8 @@ def finish(out_dir: Path, echo=print):
     """The results of `out_dir` once every block is done, with their summary statistics
     added to the store's attributes; None (after one line saying so) while some are not."""
     attrs = _store.read_attributes(out_dir)
-    total = int(attrs["num_blocks"])
-    finished = len(_store.done(out_dir))
+    grid = _store.block_grid(out_dir)
+    total, finished = grid.num_blocks, len(_store.done(out_dir, grid))
     if finished < total:
         echo(f"{finished} of {total} chunks done; the results are complete once every shard has")
         return None
@@ -278,18 +346,35 @@ def merge(sources, out_dir, *, echo=print):
     """Combine the stores of one sweep's shard directories `sources` into `out_dir` (which may
     be one of them): every block done in a source and not in `out_dir` is copied with its
     marker. Returns the results once every block is done, else None. Directories of
-    different sweeps, or whose `sweep.json` or store is missing or damaged, are refused
-    (`SpecError`, one line) before anything is written."""
-    import xarray as xr
-
+    different sweeps, whose `sweep.json` or store is missing or damaged, whose stores are laid
+    out differently, or whose marker files do not all mark blocks of their store's grid, are
+    refused (`SpecError`, one line) before anything is written; so is an `out_dir` that holds
+    another sweep or another kind of output. A block is copied over the region its number
+    gives in the grid, never one its marker names."""
     out_dir = Path(out_dir)
+    problem = replace_problem(out_dir)
+    if problem is not None:
+        raise SpecError(f"{out_dir}: {problem}")
     manifests = [read_manifest(s) for s in sources]
     if len({m["fingerprint"] for m in manifests}) != 1:
         raise SpecError("the directories hold different sweeps (their fingerprints differ)")
     digest = manifests[0]["fingerprint"]
+    grids = []
     for source in sources:
         if _store.read_attributes(source).get("fingerprint") != digest:
             raise SpecError(f"{source}: its store holds another sweep than its sweep.json")
+        grid = _store.block_grid(source)
+        for path, number in _store.marker_files(source).items():
+            try:
+                _store.read_marker(path, number, grid)
+            except ValueError as error:
+                raise SpecError(
+                    f"{path}: not a marker of a block of {_store.store_path(source)} ({error})"
+                ) from None
+        grids.append(grid)
+    if any(grid != grids[0] for grid in grids):
+        raise SpecError("the directories' stores are laid out in different blocks")
+    grid = grids[0]
     if (out_dir / "sweep.json").exists() or _store.store_path(out_dir).exists():
         try:
             _check_holds(out_dir, digest)
@@ -298,28 +383,47 @@ def merge(sources, out_dir, *, echo=print):
                 f"{out_dir} holds another sweep (its fingerprint differs); "
                 "use another --out or remove it"
             ) from None
+    if _store.store_path(out_dir).exists():
+        _check_layout(out_dir, grid)
     for source in sources:  # every chunk decodes, before anything is written
         _store.open_results(source)
+    created = not out_dir.exists()
+    try:
+        return _copy_blocks(sources, out_dir, grid, manifests[0], echo)
+    except OSError as error:
+        failure = write_failure(error, out_dir)
+        if failure is None:
+            raise
+        if created and not _store.store_path(out_dir).exists():
+            with contextlib.suppress(OSError):
+                out_dir.rmdir()
+            raise failure.keeping(f"{out_dir} unchanged") from None
+        kept = _kept(out_dir, grid).replace("rerun to resume", "rerun the merge")
+        raise failure.keeping(kept) from None
+
+
+def _copy_blocks(sources, out_dir: Path, grid: _store.BlockGrid, manifest: dict, echo):
+    """`merge`'s writing, once everything is checked."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if not _store.store_path(out_dir).exists():
-        with xr.open_zarr(_store.store_path(sources[0]), consolidated=False) as first:
+        with _store.open_store(sources[0]) as first:
             _store.create(out_dir, _empty_like(first))
-    have = _store.done(out_dir)
+    have = _store.done(out_dir, grid)
     for source in sources:
         if Path(source).resolve() == out_dir.resolve():
             continue
-        markers = {k: v for k, v in _store.done(source).items() if k not in have}
+        markers = {k: v for k, v in _store.done(source, grid).items() if k not in have}
         if not markers:
             continue
-        with xr.open_zarr(_store.store_path(source), consolidated=False) as stored:
+        with _store.open_store(source) as stored:
             for number, record in markers.items():
-                region = {d: slice(*bounds) for d, bounds in record["region"].items()}
+                region = grid.region(number)
                 block = stored.isel(region)
                 block = block[[n for n in block.data_vars if _within(stored[n].dims, region)]]
                 _store.write_block(out_dir, block.load(), region, record)
                 have[number] = record
     if not (out_dir / "sweep.json").exists():
-        write_text(out_dir / "sweep.json", json.dumps(manifests[0]) + "\n")
+        write_text(out_dir / "sweep.json", json.dumps(manifest) + "\n")
     return finish(out_dir, echo)
 
 
@@ -355,19 +459,47 @@ def _grid_dims(stored) -> list[str]:
     return list(stored["status"].dims)
 
 
+def export_problem(path: Path) -> str | None:
+    """Why `export` would not write `path` (None if it would: absent, or a netCDF export of a
+    sweep, which it replaces)."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return None
+    if path.is_dir():
+        return "is a directory"
+    if not path.is_file():
+        return "is not a regular file"
+    try:
+        import h5netcdf
+
+        with h5netcdf.File(path, "r") as file:
+            ours = {"fingerprint", "sweep_spec", "num_blocks"} <= set(file.attrs)
+    except Exception:  # whatever h5py raises for a file that is not HDF5
+        ours = False
+    if not ours:
+        return "exists and is not a sweep's netCDF export; use another path or remove it"
+    return None
+
+
 def export(source, path) -> Path:
     """Write the finished results of the sweep directory (or store) `source` to the netCDF
-    file `path`, atomically; `SpecError` (one line) where the sweep is not finished."""
-    source = Path(source)
+    file `path`, atomically, replacing an earlier export there (`export_problem`: anything
+    else is refused); `SpecError` (one line) where the sweep is not finished or its store's
+    attributes or markers do not describe a whole grid of blocks."""
+    source, path = Path(source), Path(path)
     if source.name == _store.STORE:
         source = source.parent
-    attrs = _store.read_attributes(source)
-    total, finished = int(attrs.get("num_blocks", -1)), len(_store.done(source))
-    if finished < total:
+    problem = export_problem(path)
+    if problem is not None:
+        raise SpecError(f"{path}: {problem}")
+    grid = _store.block_grid(source)
+    finished = len(_store.done(source, grid))
+    if finished < grid.num_blocks:
         raise SpecError(
-            f"{source}: {finished} of {total} chunks done; export once the sweep has finished"
+            f"{source}: {finished} of {grid.num_blocks} chunks done; "
+            "export once the sweep has finished"
         )
     dataset = _store.open_results(source)
-    with atomic_file(Path(path)) as tmp:
-        dataset.to_netcdf(tmp, engine="h5netcdf")
-    return Path(path)
+    with atomic_file(path) as tmp:
+        write_netcdf(tmp, dataset)
+    return path

@@ -48,8 +48,8 @@ def _read_store(path: Path) -> xr.Dataset:
     from . import _store
 
     directory = path.parent if path.name == _store.STORE else path
-    attrs = _store.read_attributes(directory)
-    total, finished = int(attrs.get("num_blocks", -1)), len(_store.done(directory))
+    grid = _store.block_grid(directory)
+    total, finished = grid.num_blocks, len(_store.done(directory, grid))
     if finished < total:
         raise SpecError(
             f"{path}: {finished} of {total} chunks done; plot once the sweep has finished"

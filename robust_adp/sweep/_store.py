@@ -8,20 +8,38 @@ only its own chunk files, so writers in other processes or on other hosts never 
 same file. A block counts as done once its marker `OUT/done/block_NNNNNN.json` exists: it is
 written atomically after the region write (the chunk files synced first), and holds the
 block's region and a summary. The store holds numbers and UTF-8 strings only (no pickle).
+
+What is read back is data, checked before use: the store's blocks are those its `status`
+variable's shape and chunks make, which its `num_blocks` attribute must equal (`BlockGrid`);
+a marker counts only where its file name, number, region and variant count are those of a
+block of that grid (`done`), so a stray, duplicated, forged or out-of-range marker marks no
+block done and the sweep is finished only once every block 0..N-1 has its marker. A write the
+disk refuses is raised as `_atomic.WriteFailed` (one line).
 """
 
+import dataclasses
 import json
+import math
 import os
+import re
 import shutil
 from pathlib import Path
 
 import numpy as np
 
-from .._atomic import _fsync, temporary_path, write_text
+from .._atomic import fsync, fsync_tree, reporting_write_errors, temporary_path, write_text
+from .._axes import MAX_VARIANTS
+from .._read_file import NotARegularFile, read_regular_file
 from ._spec import SpecError
 
 STORE = "results.zarr"
 MARKERS = "done"
+_MARKER_NAME = re.compile(r"block_(\d{6,})\.json")
+# Beyond any metadata or marker a sweep writes (the attributes hold the spec and its bases).
+_METADATA_BYTES = 256 * 2**20
+_MARKER_BYTES = 2**20
+# Bases of one store: beyond any sweep's, so that a forged shape is refused, not allocated.
+_MAX_BASES = 10**4
 
 
 def store_path(out_dir: Path) -> Path:
@@ -83,27 +101,35 @@ def create(out_dir: Path, layout) -> bool:
         if hasattr(variable.data, "chunksize")
     }
     try:
-        layout.to_zarr(
-            tmp, mode="w", compute=False, consolidated=False, zarr_format=3, encoding=encoding
-        )
-        _fsync_tree(tmp)
-        try:
-            os.rename(tmp, final)
-        except OSError:
-            if final.is_dir():
-                return False
-            raise
+        with reporting_write_errors(final, {str(tmp): str(final)}):
+            layout.to_zarr(
+                tmp, mode="w", compute=False, consolidated=False, zarr_format=3, encoding=encoding
+            )
+            fsync_tree(tmp)
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                if final.is_dir():
+                    return False
+                raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    _fsync(final.parent)
+    with reporting_write_errors(final):
+        fsync(final.parent)
     return True
 
 
-def _fsync_tree(root: Path) -> None:
-    for directory, _, files in os.walk(root):
-        for name in files:
-            _fsync(Path(directory) / name)
-        _fsync(Path(directory))
+def _read_json(path: Path, limit: int):
+    """The JSON value in the regular file `path` (at most `limit` bytes); `ValueError` (one
+    line) where there is none."""
+    try:
+        return json.loads(read_regular_file(path, limit).decode())
+    except (NotARegularFile, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(str(error).splitlines()[0]) from None
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
+    except OSError as error:
+        raise ValueError(error.strerror or str(error)) from None
 
 
 def read_attributes(out_dir: Path) -> dict:
@@ -113,65 +139,203 @@ def read_attributes(out_dir: Path) -> dict:
     if not path.exists():
         raise SpecError(f"{out_dir}: no {STORE} (not the directory of a sweep's store)")
     try:
-        metadata = json.loads(path.read_text())
+        metadata = _read_json(path, _METADATA_BYTES)
         attributes = metadata["attributes"]
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as error:
+    except (ValueError, KeyError, TypeError) as error:
         raise SpecError(f"{path}: not a sweep's store ({error})") from None
     if not isinstance(attributes, dict):
         raise SpecError(f"{path}: not a sweep's store (no attributes)")
     return attributes
 
 
+def _positive_integers(value, count: int | None = None) -> bool:
+    return (
+        isinstance(value, list)
+        and (count is None or len(value) == count)
+        and all(type(n) is int and n > 0 for n in value)
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockGrid:
+    """The blocks of a store: its variables' dimensions `dims` (`base` first for labelled
+    bases), their sizes `shape`, and `block`, the shape of one block (one zarr chunk), the
+    blocks numbered in C order (base after base)."""
+
+    dims: tuple[str, ...]
+    shape: tuple[int, ...]
+    block: tuple[int, ...]
+
+    @property
+    def blocks_per_dimension(self) -> tuple[int, ...]:
+        return tuple(-(-n // b) for n, b in zip(self.shape, self.block, strict=True))
+
+    @property
+    def num_blocks(self) -> int:
+        return math.prod(self.blocks_per_dimension)
+
+    def region(self, number: int) -> dict[str, slice]:
+        """The slice of each dimension that block `number` covers."""
+        index = np.unravel_index(number, self.blocks_per_dimension)
+        return {
+            name: slice(int(i) * b, min((int(i) + 1) * b, n))
+            for name, i, b, n in zip(self.dims, index, self.block, self.shape, strict=True)
+        }
+
+    def variants(self, number: int) -> int:
+        return math.prod(s.stop - s.start for s in self.region(number).values())
+
+    def describe(self) -> str:
+        sizes = ", ".join(f"{d} {n}" for d, n in zip(self.dims, self.shape, strict=True))
+        return f"{sizes} in blocks of {'x'.join(map(str, self.block))}"
+
+
+def block_grid(out_dir: Path) -> BlockGrid:
+    """The blocks of `OUT/results.zarr` (`BlockGrid`), from the shape, chunk shape and
+    dimension names of its `status` variable, checked (as many positive integers as names,
+    at most `MAX_VARIANTS` variants per base), and its attribute `num_blocks`, which must be
+    the number of blocks they make. `SpecError` (one line) otherwise."""
+    attributes = read_attributes(out_dir)
+    store = store_path(out_dir)
+    path = store / "status" / "zarr.json"
+    try:
+        metadata = _read_json(path, _METADATA_BYTES)
+        names = metadata["dimension_names"]
+        shape = metadata["shape"]
+        block = metadata["chunk_grid"]["configuration"]["chunk_shape"]
+    except FileNotFoundError:
+        raise SpecError(f"{store}: not a sweep's store (no status)") from None
+    except (ValueError, KeyError, TypeError) as error:
+        raise SpecError(f"{path}: not a sweep's store ({error})") from None
+    valid = (
+        isinstance(names, list)
+        and len(names) > 0
+        and all(isinstance(n, str) for n in names)
+        and _positive_integers(shape, len(names))
+        and _positive_integers(block, len(names))
+    )
+    if not valid:
+        raise SpecError(f"{path}: not a sweep's store (its shape, chunks or dimension names)")
+    bases = shape[0] if names[0] == "base" else 1
+    per_base = math.prod(shape) // bases
+    if bases > _MAX_BASES or per_base > MAX_VARIANTS:
+        raise SpecError(f"{path}: not a sweep's store (a shape of {math.prod(shape):.3g} variants)")
+    grid = BlockGrid(tuple(names), tuple(shape), tuple(block))
+    count = attributes.get("num_blocks")
+    if type(count) is not int or count != grid.num_blocks:
+        raise SpecError(
+            f"{store}: num_blocks must be the {grid.num_blocks} blocks of its grid, got {count!r}"
+        )
+    return grid
+
+
+def read_marker(path: Path, number: int, grid: BlockGrid) -> dict:
+    """The record of the marker file `path`, named for block `number` of `grid`; `ValueError`
+    (saying why) where it does not mark that block done: the block is not one of the grid's,
+    or the file is not a JSON object whose `number`, `region` and `variants` are the block's."""
+    if not 0 <= number < grid.num_blocks:
+        raise ValueError(f"block {number} is not among the {grid.num_blocks} blocks of the grid")
+    try:
+        record = _read_json(path, _MARKER_BYTES)
+    except ValueError as error:
+        raise ValueError(f"unreadable ({error})") from None
+    if not isinstance(record, dict):
+        raise ValueError("not a JSON object")
+    if type(record.get("number")) is not int or record["number"] != number:
+        raise ValueError(f"its number is {record.get('number')!r}, not {number}")
+    region = {d: [s.start, s.stop] for d, s in grid.region(number).items()}
+    if record.get("region") != region:
+        raise ValueError(f"its region is {record.get('region')!r}, not {region}")
+    variants = grid.variants(number)
+    if type(record.get("variants")) is not int or record["variants"] != variants:
+        raise ValueError(f"its variant count is {record.get('variants')!r}, not {variants}")
+    return record
+
+
+def marker_files(out_dir: Path) -> dict[Path, int]:
+    """The marker files in `OUT/done` (named `block_NNNNNN.json`), with the number each name
+    gives."""
+    try:
+        entries = sorted(os.listdir(Path(out_dir) / MARKERS))
+    except (FileNotFoundError, NotADirectoryError):
+        return {}
+    markers = {}
+    for name in entries:
+        match = _MARKER_NAME.fullmatch(name)
+        if match is not None:
+            markers[Path(out_dir) / MARKERS / name] = int(match[1])
+    return markers
+
+
 def write_block(out_dir: Path, dataset, region: dict[str, slice], marker: dict) -> None:
     """Write `dataset` (a block's variables, over `region` of the store's dimensions) into
     its region of the store, sync its chunk files, then write its marker (`marker` as JSON,
     with the region)."""
-    import xarray as xr
-
     store = store_path(out_dir)
-    stored = xr.open_zarr(store, consolidated=False, zarr_format=3)
-    dataset = dataset.drop_vars(list(dataset.coords)).drop_attrs()
-    dataset = dataset.astype({name: stored[name].dtype for name in dataset.data_vars})
-    dataset.to_zarr(store, region=region, consolidated=False, zarr_format=3)
-    for name in dataset.data_vars:
-        chunk = [region[d].start // stored[name].encoding["chunks"][k] if d in region else 0
-                 for k, d in enumerate(stored[name].dims)]  # fmt: skip
-        path = store / name / "c" / "/".join(map(str, chunk))
-        if path.exists():
-            _fsync(path)
+    with open_store(out_dir) as stored:
+        dtypes = {name: stored[name].dtype for name in dataset.data_vars}
+        chunks = {name: stored[name].encoding["chunks"] for name in dataset.data_vars}
+        dims = {name: stored[name].dims for name in dataset.data_vars}
+    dataset = dataset.drop_vars(list(dataset.coords)).drop_attrs().astype(dtypes)
+    with reporting_write_errors(store):
+        dataset.to_zarr(store, region=region, consolidated=False, zarr_format=3)
+        for name in dataset.data_vars:
+            chunk = [region[d].start // chunks[name][k] if d in region else 0
+                     for k, d in enumerate(dims[name])]  # fmt: skip
+            path = store / name / "c" / "/".join(map(str, chunk))
+            if path.exists():
+                fsync(path)
     record = marker | {"region": {d: [s.start, s.stop] for d, s in region.items()}}
     path = marker_path(out_dir, marker["number"])
-    path.parent.mkdir(exist_ok=True)
+    with reporting_write_errors(path):
+        path.parent.mkdir(exist_ok=True)
     write_text(path, json.dumps(record) + "\n")
 
 
-def done(out_dir: Path) -> dict[int, dict]:
-    """The markers of the finished blocks, by block number (an unreadable marker is not
-    done: its block is rerun)."""
+def done(out_dir: Path, grid: BlockGrid | None = None) -> dict[int, dict]:
+    """The markers of the finished blocks of `grid` (default: the store's, `block_grid`), by
+    block number: those `read_marker` accepts. Any other marker file marks nothing (its block
+    is rerun)."""
+    grid = block_grid(out_dir) if grid is None else grid
     out = {}
-    for path in sorted((Path(out_dir) / MARKERS).glob("block_*.json")):
-        try:
-            record = json.loads(path.read_text())
-            out[int(record["number"])] = record
-        except (OSError, ValueError, KeyError, TypeError):
-            continue
+    for path, number in marker_files(out_dir).items():
+        if number < grid.num_blocks:
+            try:
+                out[number] = read_marker(path, number, grid)
+            except ValueError:
+                continue
     return out
+
+
+def open_store(out_dir: Path):
+    """The store `OUT/results.zarr` opened lazily (`xarray.open_zarr`, a context manager);
+    `SpecError` (one line) where its metadata does not open (an unknown codec, say)."""
+    import xarray as xr
+
+    store = store_path(out_dir)
+    try:
+        return xr.open_zarr(store, consolidated=False, zarr_format=3)
+    except Exception as error:  # zarr raises what its metadata parsers and registries raise
+        raise SpecError(f"{store}: not a readable zarr store ({_first_line(error)})") from None
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
 
 
 def open_results(out_dir: Path):
     """The store's dataset, loaded, its strings as Python strings (object arrays, as the
     engine and netCDF give them; zarr reads them as NumPy's variable-width strings).
-    `SpecError` (one line, naming the variable) where a chunk file does not decode."""
-    import xarray as xr
-
+    `SpecError` (one line, naming the variable) where its metadata does not open or a chunk
+    file does not decode."""
     store = store_path(out_dir)
-    with xr.open_zarr(store, consolidated=False, zarr_format=3) as dataset:
+    with open_store(out_dir) as dataset:
         for name, variable in dataset.variables.items():
             try:
                 variable.load()
             except Exception as error:  # zarr's codecs raise what their libraries raise
-                text = str(error).strip()
-                reason = text.splitlines()[0] if text else type(error).__name__
+                reason = _first_line(error)
                 raise SpecError(f"{store / name}: a chunk does not decode ({reason})") from None
         return python_strings(dataset.load())
 
@@ -188,5 +352,7 @@ def update_attributes(out_dir: Path, attrs: dict) -> None:
     """Add `attrs` to the store's global attributes (its `zarr.json` is replaced whole)."""
     import zarr
 
-    group = zarr.open_group(store_path(out_dir), mode="r+", zarr_format=3)
-    group.attrs.update(attrs)
+    store = store_path(out_dir)
+    with reporting_write_errors(store / "zarr.json"):
+        group = zarr.open_group(store, mode="r+", zarr_format=3)
+        group.attrs.update(attrs)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._axes import variants
+from .._axes import MAX_VARIANTS, variant_count, variants
 from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
 from ._store import read_attributes, write_block
 from ._summary import STATUS
@@ -74,11 +74,19 @@ def _check_variants(spec, studies, tables, axes) -> None:
             raise SpecError(f"base {label!r}: every variant is invalid, e.g. {first}")
 
 
-def prepare(spec_path, overrides=()) -> Prepared:
+# Variants per base beyond which `prepare` says that it is drawing them (seconds or more).
+ANNOUNCED_VARIANTS = 10**6
+
+
+def prepare(spec_path, overrides=(), echo=None) -> Prepared:
     """Read the spec, check it against every base (axes, `decimate`, some valid variant) and
     plan each base's sweep (`plan_sweep`); `SpecError` (one line) for anything refused.
-    Float64 must be on."""
+    Float64 must be on. `echo`: where to say, for more than `ANNOUNCED_VARIANTS` variants,
+    that they are being drawn and checked."""
     spec, studies = read_spec(spec_path, list(overrides))
+    count = variant_count(spec_axes(spec))
+    if echo is not None and ANNOUNCED_VARIANTS < count <= MAX_VARIANTS:
+        echo(f"sweep {spec.name}: drawing and checking {count:.3g} variants per base ...")
     tables = expand(spec, studies)
     axes = spec_axes(spec)
     _check_variants(spec, studies, tables, axes)
