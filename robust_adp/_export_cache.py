@@ -57,6 +57,8 @@ import jax
 import jax.tree_util as jtu
 import numpy as np
 
+from ._read_file import NotARegularFile, read_regular_file
+
 _FORMAT = "robust-adp-export-2"
 # Packages whose code may run while tracing: a change in any of them changes the key.
 _VERSIONED = (
@@ -320,8 +322,16 @@ class _Rejected(Exception):
     """A stored entry that is not used."""
 
 
+# Far beyond any traced solve's entry (a few MB): a larger file is not read.
+_MAX_ENTRY_BYTES = 2**30
+
+
 def _read_entry(path: Path):
-    header, _, body = path.read_bytes().partition(b"\n")
+    try:  # a regular file only: a FIFO planted as an entry would block the read forever
+        data = read_regular_file(path, _MAX_ENTRY_BYTES)
+    except NotARegularFile as error:
+        raise _Rejected(str(error)) from None
+    header, _, body = data.partition(b"\n")
     prefix = f"{_FORMAT} sha256=".encode()
     if not header.startswith(prefix):
         raise _Rejected(f"not a {_FORMAT} entry")
