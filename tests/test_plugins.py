@@ -10,6 +10,7 @@ from click.testing import CliRunner
 from robust_adp import disturbances
 from robust_adp.cli import main
 from robust_adp.config import ConfigError, load_config
+from robust_adp.config._plugins import PLUGIN_PREFIX
 
 PLUGIN = textwrap.dedent(
     """
@@ -45,7 +46,7 @@ def plugin_dir(tmp_path, configs_dir):
     yield tmp_path
     disturbances.DISTURBANCES.clear()
     disturbances.DISTURBANCES.update(before)
-    sys.modules.pop("my_disturbances", None)
+    sys.modules.pop(PLUGIN_PREFIX + "my_disturbances", None)
 
 
 def _config(directory, configs_dir, body: str):
