@@ -2,6 +2,7 @@
 
 import contextlib
 import os
+import re
 import signal
 import sys
 import threading
@@ -50,42 +51,66 @@ _progress_option = click.option(
 )
 
 
-def _echo(message: str) -> None:
-    click.echo(message)
-    sys.stdout.flush()
+# C0 and C1 control characters but tab and newline, and DEL: printed as they are, a config's
+# description or a path could move the cursor or retitle the terminal (an OSC sequence).
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+
+
+def _printable(text: str) -> str:
+    """`text` with its control characters (`_CONTROL`) written as escapes (`\\x1b`)."""
+    return _CONTROL.sub(lambda match: f"\\x{ord(match[0]):02x}", str(text))
+
+
+def _echo(message: str, err: bool = False) -> None:
+    click.echo(_printable(message), err=err)
+    (sys.stderr if err else sys.stdout).flush()
 
 
 def _fail(message: str) -> None:
-    click.echo(f"error: {message}", err=True)
+    _echo(f"error: {message}", err=True)
     sys.exit(2)
 
 
-def _check_out(out: Path, *, inside: bool = True) -> None:
+def _where(out: Path, option: str | None) -> str:
+    return f"{option} {out}" if option else f"{out}"
+
+
+def _check_out(
+    out: Path, *, inside: bool = True, file: bool = False, option: str | None = "--out"
+) -> None:
     """Exit 2 with one line unless `out` can be created and written (`_atomic.unwritable`):
-    checked before any work, so that a run does not fail at its end."""
+    checked before any work, so that a run does not fail at its end. `option`: the argument
+    `out` was given as, for the message (None: a positional argument)."""
     from ._atomic import unwritable
 
-    reason = unwritable(out, inside=inside)
+    reason = unwritable(out, inside=inside, file=file)
     if reason is not None:
-        _fail(f"--out {out}: {reason}")
+        _fail(f"{_where(out, option)}: {reason}")
 
 
 @contextlib.contextmanager
-def _writing(out: Path, kept: str, *, inside: bool = True):
+def _writing(
+    out: Path, kept: str, *, inside: bool = True, file: bool = False, option: str | None = "--out"
+):
     """Check `out`, hold its `OutputLock` for the block, and turn Ctrl-C into exit status 130
     after one line saying what is kept: `kept`, or what the interrupted step says
-    (`_atomic.Interrupted`). `inside`: the command writes into `out` (not only beside it)."""
-    from ._atomic import Interrupted, OutputLock, OutputLocked
+    (`_atomic.Interrupted`); a write the disk refuses (`_atomic.WriteFailed`, or an
+    `OSError` of `_atomic.DISK_ERRORS`) into exit status 2 after one line saying which and
+    what is kept. `inside`: the command writes into `out` (not only beside it); `file`: `out`
+    is a file; `option`: as for `_check_out`."""
+    from ._atomic import Interrupted, OutputLock, OutputLocked, write_failure
 
+    where = _where(out, option)
     lock = OutputLock(out)
     try:
-        _check_out(out, inside=inside)
+        _check_out(out, inside=inside, file=file, option=option)
         try:
             lock.acquire()
         except OutputLocked as error:
-            _fail(f"--out {out}: {error}")
+            _fail(f"{where}: {error}")
         except OSError as error:
-            _fail(f"--out {out}: {error.strerror or error}")
+            failure = write_failure(error, lock.file)
+            _fail(f"{where}: {failure or error.strerror or error}")
         yield
     except KeyboardInterrupt as error:
         if _Commands.exiting_at_once:
@@ -93,15 +118,21 @@ def _writing(out: Path, kept: str, *, inside: bool = True):
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         lock.release()
         said = str(error) if isinstance(error, Interrupted) else ""
-        click.echo(f"interrupted: {said or kept}", err=True)
+        _echo(f"interrupted: {said or kept}", err=True)
         sys.exit(130)
+    except OSError as error:
+        failure = write_failure(error, out)
+        if failure is None:
+            raise
+        lock.release()
+        _fail(f"{where}: {failure}; {failure.kept or kept}")
     finally:
         lock.release()
 
 
-def _refuse_replacing(out: Path, problem: str | None) -> None:
+def _refuse_replacing(out: Path, problem: str | None, option: str | None = "--out") -> None:
     if problem is not None:
-        _fail(f"--out {out}: {problem}")
+        _fail(f"{_where(out, option)}: {problem}")
 
 
 def _default_configs() -> Path:
@@ -189,7 +220,7 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
     except ConfigError as error:
         _fail(str(error))
     if not quiet:
-        click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
+        _echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
     result = run_config(study, progress=progress, export_cache=export_cache)
     write_run(result, out, figures=not no_figures, figure_format=figure_format)
     m = result.metrics
@@ -198,8 +229,8 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
         line += (
             f"  CE critic {m['critic_weight_error']:.4g}  CE actor {m['actor_weight_error']:.4g}"
         )
-    click.echo(line)
-    click.echo(f"wrote {out} ({m['wall_time_s']:.1f} s)")
+    _echo(line)
+    _echo(f"wrote {out} ({m['wall_time_s']:.1f} s)")
     if m["status"] != "ok":
         sys.exit(1)
 
@@ -217,12 +248,12 @@ def kinds(table):
     for name, entries in tables.items():
         if table is not None and name != table:
             continue
-        click.echo(f"[{name}]")
+        _echo(f"[{name}]")
         for kind, keys in entries.items():
             if kind:
-                click.echo(f"  kind = {kind!r}")
+                _echo(f"  kind = {kind!r}")
             for key, text in keys.items():
-                click.echo(f"{'    ' if kind else '  '}{key}: {text}")
+                _echo(f"{'    ' if kind else '  '}{key}: {text}")
 
 
 @main.command()
@@ -258,12 +289,12 @@ def reproduce(config_dir, out_dir, quiet, progress):
                 Path(out_dir),
                 progress=progress,
                 export_cache=export_cache,
-                echo=click.echo,
+                echo=_echo,
                 quiet=quiet,
             )
         except ConfigError as error:
             _fail(str(error))
-    click.echo(f"wrote {out_dir}/table.txt")
+    _echo(f"wrote {out_dir}/table.txt")
 
 
 @main.command()
@@ -307,12 +338,12 @@ def compare(configs, overrides, out_dir, no_figures, figure_format, quiet, progr
                 figure_format=figure_format,
                 progress=progress,
                 export_cache=export_cache,
-                echo=click.echo,
+                echo=_echo,
                 quiet=quiet,
             )
         except ConfigError as error:
             _fail(str(error))
-    click.echo(f"wrote {out}/table.txt")
+    _echo(f"wrote {out}/table.txt")
     if any(row["status"] != "ok" for row in rows):
         sys.exit(1)
 
@@ -375,9 +406,14 @@ class _SweepOut(click.Path):
     default=None,
     metavar="ADDRESS",
     help="Run the chunks as tasks of a Dask cluster: a scheduler address (tcp://host:8786), "
-    "or local:N for N local worker processes.",
+    "or local:N for N local worker processes (at most one per core).",
 )
-def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
+@click.option(
+    "--force-workers",
+    is_flag=True,
+    help="With --dask local:N, start N workers even where N exceeds the cores.",
+)
+def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_workers):
     """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices,
     written into one zarr store (OUT/results.zarr)."""
     shard_ = _parse_shard(shard)
@@ -385,7 +421,7 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
         from .sweep._dask import parse_address
 
         try:
-            parse_address(dask_address)
+            parse_address(dask_address, force=force_workers)
         except ValueError as error:
             _fail(str(error))
     out = Path(out_dir) if out_dir else Path("runs") / "sweeps" / Path(spec).stem
@@ -412,13 +448,17 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
         # float64 before the base configs are built (their arrays are made as they load).
         cache = _setup_jax()
         from .sweep import SpecError, export, run_sweep
+        from .sweep._chunks import export_problem, replace_problem
 
+        _refuse_replacing(out, replace_problem(out))
+        if netcdf is not None:
+            _refuse_replacing(netcdf, export_problem(netcdf))
         try:
             if dask_address is None:
                 result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
             else:
                 result = _sweep_on_dask(
-                    spec, out, overrides, shard_, dask_address, cpu_devices, cache
+                    spec, out, overrides, shard_, dask_address, cpu_devices, cache, force_workers
                 )
             if result is not None and netcdf is not None:
                 export(out, netcdf)
@@ -428,10 +468,10 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
     if result is not None:
         status = result["status"].values.astype(str).ravel()
         counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
-        click.echo(f"{status.size} variants: {counts}")
+        _echo(f"{status.size} variants: {counts}")
 
 
-def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
+def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache, force_workers):
     """`run_sweep` with its chunks as tasks of the Dask cluster at `address`, once the spec
     has been checked (before any cluster is started or reached)."""
     from .sweep._dask import WorkerFailed, dask_client
@@ -443,7 +483,11 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
     cache = None if cache is None else cache.parent
     try:
         with dask_client(
-            address, cpu_devices=cpu_devices, equinox_errors="nan", cache=cache
+            address,
+            cpu_devices=cpu_devices,
+            equinox_errors="nan",
+            cache=cache,
+            force_workers=force_workers,
         ) as client:
             return run_sweep(spec, out, overrides=overrides, shard=shard, echo=_echo, client=client)
     except WorkerFailed as error:
@@ -492,7 +536,7 @@ def merge(sources, out_dir):
         from .sweep import merge as merge_sweep
 
         try:
-            if merge_sweep([Path(s) for s in sources], Path(out_dir), echo=click.echo) is None:
+            if merge_sweep([Path(s) for s in sources], Path(out_dir), echo=_echo) is None:
                 sys.exit(1)
         except (SpecError, FileNotFoundError) as error:
             _fail(str(error))
@@ -505,7 +549,7 @@ def export(source, netcdf):
     """Write the results of the finished sweep SOURCE (its directory or results.zarr) to the
     netCDF file NETCDF (whole, or not at all)."""
     path = Path(netcdf)
-    with _writing(path, f"{path} unchanged", inside=False):
+    with _writing(path, f"{path} unchanged", file=True, option=None):
         from .sweep import SpecError
         from .sweep import export as export_results
 
@@ -513,7 +557,7 @@ def export(source, netcdf):
             export_results(Path(source), path)
         except SpecError as error:
             _fail(str(error))
-    click.echo(f"wrote {path}")
+    _echo(f"wrote {path}")
 
 
 @main.command()
@@ -545,7 +589,7 @@ def plot(result, out_dir, figure_format):
         except SpecError as error:
             _fail(str(error))
     for figure in written:
-        click.echo(f"wrote {figure}")
+        _echo(f"wrote {figure}")
 
 
 if __name__ == "__main__":
