@@ -5,6 +5,9 @@ Components live in the namespaces `plants`, `references`, `disturbances`, `error
 integrates the result, or any other `AbstractClosedLoop`, with diffrax.
 """
 
+# First: under `python -m robust_adp` this takes the working directory off the import path
+# before any dependency is imported (`_safe_path`).
+from . import _safe_path  # noqa: F401, I001
 from . import (
     controllers,
     disturbances,

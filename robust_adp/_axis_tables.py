@@ -95,7 +95,7 @@ class RandomParamTable(StrictTable):
 
 class MonteCarloTable(StrictTable):
     samples: Count
-    seed: Integer = 0
+    seed: Annotated[int, pydantic.Strict(), Field(ge=0)] = 0  # NumPy's seeds are non-negative
     param: list[RandomParamTable] = Field(min_length=1)
 
 

@@ -24,13 +24,20 @@ from .._jax_setup import configure_jax, with_cpu_devices
 RETRIES = 2
 
 
-def parse_address(text: str) -> tuple[str, object]:
+def parse_address(text: str, *, force: bool = False) -> tuple[str, object]:
     """`("local", N)` for `local:N`, else `("address", text)`; `ValueError` (one line, naming
-    `--dask`) for an empty address or a bad worker count."""
+    `--dask`) for an empty address or a bad worker count: one of more workers than this
+    machine has cores too, unless `force`."""
     if text.startswith("local:"):
         count = text.removeprefix("local:")
         if not count.isdigit() or int(count) < 1:
             raise ValueError(f"--dask {text!r}: local:N needs a positive number of workers N")
+        cores = os.cpu_count() or 1
+        if int(count) > cores and not force:
+            raise ValueError(
+                f"--dask {text!r}: more workers than the {cores} cores of this machine; "
+                f"use at most local:{cores}, or add --force-workers"
+            )
         return "local", int(count)
     if not text.strip():
         raise ValueError("--dask: give a scheduler address (tcp://host:8786) or local:N")
@@ -50,14 +57,17 @@ class JaxWorkerSetup(WorkerPlugin):
 
 
 @contextlib.contextmanager
-def dask_client(address: str, *, cpu_devices=None, equinox_errors=None, cache=None):
+def dask_client(
+    address: str, *, cpu_devices=None, equinox_errors=None, cache=None, force_workers=False
+):
     """A `distributed.Client` for `address` (`local:N`: a new `LocalCluster` of N worker
     processes with one thread each, each splitting its share of the cores into CPU devices
-    unless `cpu_devices` says how many), its workers prepared by `configure_jax`; closed
-    (with the local cluster) at the end of the block. `OSError` where no scheduler answers."""
+    unless `cpu_devices` says how many; at most one per core unless `force_workers`), its
+    workers prepared by `configure_jax`; closed (with the local cluster) at the end of the
+    block. `OSError` where no scheduler answers."""
     from distributed import Client, LocalCluster
 
-    kind, value = parse_address(address)
+    kind, value = parse_address(address, force=force_workers)
     cluster = None
     if kind == "local":
         per_worker = cpu_devices or max(1, (os.cpu_count() or 1) // value)

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, Strict, ValidationError, model_validator
 
 from .._axes import Axis, Zip, variants
 from .._axis_tables import AxesTables, StrictTable, one_line
@@ -26,7 +26,7 @@ class OutputSpec(StrictTable):
     (set `controller.sign_width > 0`: the exact sgn has zero derivative)."""
 
     trajectories: bool = False
-    decimate: Annotated[int, Field(gt=0)] = 10
+    decimate: Annotated[int, Strict(), Field(gt=0)] = 10
     sensitivities: bool = False
 
 
@@ -35,7 +35,7 @@ class SweepSpec(AxesTables):
     description: str = ""
     base: str | dict[str, str]
     set: list[str] = []
-    chunk_size: Annotated[int, Field(gt=0)] = 256
+    chunk_size: Annotated[int, Strict(), Field(gt=0)] = 256
     stepping: Literal["lockstep", "independent"] = "lockstep"
     output: OutputSpec = OutputSpec()
 
