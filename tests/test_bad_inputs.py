@@ -53,6 +53,7 @@ ROBUST = CONFIGS / "tuning" / "arm_tv_rise_robust.toml"
 # A case marked fast (a grid too large to hold, a tuning start outside its box) returns within
 # this many seconds: its refusal comes before any allocation or compilation.
 FAST_S = 5.0
+CORES = os.cpu_count() or 1
 
 
 # --- what a case is -----------------------------------------------------------------------
@@ -74,6 +75,31 @@ class Symlink:
 @dataclasses.dataclass(frozen=True)
 class Directory:
     """An empty directory."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Fifo:
+    """A named pipe that nothing writes to: reading it waits forever."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Sparse:
+    """A regular file of `size` bytes (zeros, a sparse file: nothing on the disk)."""
+
+    size: int
+
+
+@dataclasses.dataclass(frozen=True)
+class ExtendsChain:
+    """A directory of `length` configs, `0.toml` extending `1.toml` and so on, the last
+    extending the shipped arm_rise.toml."""
+
+    length: int
+
+
+@dataclasses.dataclass(frozen=True)
+class RunDirectory:
+    """A finished run directory, as `robust-adp run` leaves it (its files' contents stand-ins)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -261,6 +287,15 @@ RUN_SETS = [
     ("set-empty-key", "arm_rise.toml", ["=1"], "--set"),
     ("set-empty-segment", "arm_rise.toml", ["sim..t1=1"], "--set"),
     ("set-replaces-a-table", "arm_rise.toml", ["sim=3"], "sim"),
+    # one key=value per --set: another key or a table header after a line break was dropped
+    ("set-holds-a-second-key", "arm_rise.toml", ["sim.t1=0.5\nsim.max_steps=1"],
+     ["--set", "sim.t1"]),
+    ("set-holds-a-table-header", "arm_rise.toml", ["sim.t1=0.5\n[plant]\nkind='x'"],
+     ["--set", "sim.t1"]),
+    # nesting beyond Python's recursion limit
+    ("set-nested-5000-deep", "arm_rise.toml", ["sim.t1=" + "[" * 5000 + "]" * 5000],
+     ["--set", "sim.t1", "nested deeper"]),
+    ("set-key-of-5000-parts", "arm_rise.toml", ["a." * 5000 + "b=1"], ["--set", "parts"]),
 ]
 
 # (id, overrides, names): grids and step budgets that cannot be held, refused at once.
@@ -298,6 +333,32 @@ RUN_FILES = [
     ("file-extends-symlink-loop", {"child.toml": 'extends = "loop.toml"\n', **LOOP}, "loop.toml"),
     ("file-extends-empty-string", {"child.toml": 'extends = ""\n'}, [("child.toml", "extends")]),
     ("file-extends-a-list", {"child.toml": 'extends = ["{arm}"]\n'}, "child.toml"),
+    # files that are not regular files, or larger than any config: refused before reading
+    ("file-extends-dev-zero", {"child.toml": 'extends = "/dev/zero"\n'},
+     ["/dev/zero", "character device"]),
+    ("file-extends-a-fifo", {"child.toml": 'extends = "pipe.toml"\n', "pipe.toml": Fifo()},
+     ["pipe.toml", "FIFO"]),
+    ("file-a-fifo", {"pipe.toml": Fifo()}, ["pipe.toml", "FIFO"]),
+    ("file-larger-than-the-limit", {"big.toml": Sparse(64 * 2**20 + 1)}, ["big.toml", "larger"]),
+    ("file-nested-5000-deep",
+     {"deep.toml": 'extends = "{arm}"\n[sim]\nt1 = ' + "[" * 5000 + "]" * 5000 + "\n"},
+     ["deep.toml", "nested deeper"]),
+    ("file-nested-100-deep",
+     {"deep.toml": 'extends = "{arm}"\n[sim]\nt1 = ' + "[" * 100 + "]" * 100 + "\n"},
+     ["deep.toml", "nested deeper"]),
+    # plugins that end the process or take a library's name
+    ("plugin-calls-sys-exit",
+     {"child.toml": 'extends = "{arm}"\nplugins = ["quits.py"]\n',
+      "quits.py": "import sys\nsys.exit(0)\n"},
+     ["plugins.0", "quits.py", "SystemExit"]),
+    ("plugin-raises-system-exit-3",
+     {"child.toml": 'extends = "{arm}"\nplugins = ["quits.py"]\n',
+      "quits.py": "raise SystemExit(3)\n"},
+     ["plugins.0", "SystemExit"]),
+    ("plugin-named-like-a-library",
+     {"child.toml": 'extends = "{arm}"\nplugins = ["tabnanny.py"]\n',
+      "tabnanny.py": "# a plugin whose name is the standard library's tabnanny\n"},
+     ["plugins.0", "tabnanny"]),
 ]
 # fmt: on
 
@@ -315,6 +376,12 @@ RUN = [
         for id, files, names in RUN_FILES
     ],
     # malformed command lines: click's block
+    case(
+        "file-extends-chain-of-1500",
+        ["run", "{tmp}/chain/0.toml", "--out", "{out}"],
+        ["extends", "64"],
+        {"chain": ExtendsChain(1500)},
+    ),
     case("config-is-a-directory", ["run", CONFIGS, "--out", "{out}"], "CONFIG", usage=True),
     case("config-missing-argument", ["run", "--out", "{out}"], "CONFIG", usage=True),
     case("option-typo", ["run", ARM, "--sett", "sim.t1=1", "--out", "{out}"], "--sett", usage=True),
@@ -479,6 +546,11 @@ SWEEP_SPECS = [
     ("spec-set-bad-value", GAINS, [("sim.max_steps=200000", "sim.max_steps=0")], "sim.max_steps"),
     ("spec-set-unknown-key", GAINS, [("sim.max_steps=200000", "sim.max_step=200000")],
      "sim.max_step"),
+    # booleans and negative seeds where counts and seeds belong
+    ("chunk-size-true", GAINS, [(CHUNK, "chunk_size = true")], "chunk_size"),
+    ("decimate-true", GAINS, [(CHUNK, CHUNK + "\noutput = {decimate = true}")],
+     "output.decimate"),
+    ("monte-carlo-seed-negative", MONTE_CARLO, [(SEED, "seed = -1")], "monte_carlo.seed"),
 ]
 
 # (id, shipped spec, edits, names, arguments): variants or grids that cannot be held, refused
@@ -561,6 +633,26 @@ SWEEP = [
     # command-line arguments
     *[sweep(f"shard-{id}", NDO_SCALE, [], "--shard", ["--shard", value]) for id, value in SHARDS],
     sweep("cpu-devices-zero", NDO_SCALE, [], "--cpu-devices", ["--cpu-devices", "0"], usage=True),
+    sweep(
+        "dask-local-more-workers-than-cores",
+        NDO_SCALE,
+        [],
+        ["--dask", f"local:{CORES + 1}", "--force-workers"],
+        ["--dask", f"local:{CORES + 1}"],
+    ),
+    # an --out that holds another kind of output
+    case(
+        "out-a-finished-run-directory",
+        ["sweep", NDO_SCALE, "--out", "{out}"],
+        ["--out", "config.toml"],
+        {"out": RunDirectory()},
+    ),
+    case(
+        "out-nc-a-file-not-an-export",
+        ["sweep", NDO_SCALE, "--out", "{tmp}/notes.nc"],
+        ["--out", "notes.nc", "not a sweep's netCDF export"],
+        {"notes.nc": "my notes\n"},
+    ),
 ]
 
 
@@ -819,6 +911,16 @@ PROCESS = [
     sweep("sweep-shard-letters", NDO_SCALE, [], "--shard", ["--shard", "a/b"]),
     merge("merge-sweep-json-truncated", ["a"], "a/sweep.json", {"a": FakeSweep(manifest='{"fi')}),
     plot("plot-plain-text", "results.nc", "results.nc", {"results.nc": "not a dataset\n"}),
+    # a plugin named like a library that this process has not imported yet
+    case(
+        "plugin-named-like-zarr",
+        ["run", "{tmp}/child.toml", "--set", "sim.t1=0.05", "--no-figures", "--out", "{out}"],
+        ["plugins.0", "zarr"],
+        {
+            "child.toml": 'extends = "{arm}"\nplugins = ["zarr.py"]\n',
+            "zarr.py": "# a plugin whose name is zarr's\n",
+        },
+    ),
 ]
 
 
@@ -945,6 +1047,21 @@ def _write(path: Path, content, values: dict) -> None:
         path.symlink_to(content.target)
     elif isinstance(content, Directory):
         path.mkdir()
+    elif isinstance(content, Fifo):
+        os.mkfifo(path)
+    elif isinstance(content, Sparse):
+        with open(path, "wb") as file:
+            file.truncate(content.size)
+    elif isinstance(content, ExtendsChain):
+        path.mkdir()
+        for k in range(content.length):
+            parent = f"{k + 1}.toml" if k + 1 < content.length else values["arm"]
+            (path / f"{k}.toml").write_text(f"extends = {json.dumps(parent)}\n")
+    elif isinstance(content, RunDirectory):
+        path.mkdir()
+        (path / "config.toml").write_text('extends = "arm_rise.toml"\n')
+        (path / "metrics.json").write_text('{"status": "ok"}\n')
+        (path / "trajectory.nc").write_bytes(b"a trajectory")
     elif isinstance(content, Derived):
         path.write_text(_derived(content, values))
     elif isinstance(content, FakeSweep):

@@ -540,6 +540,43 @@ def test_plot_replaces_its_figures_instead_of_rewriting_them(source, tmp_path):
     assert (tmp_path / "earlier.png").read_bytes() == b"earlier figure"
 
 
+def test_export_replaces_its_own_earlier_export_whole(tmp_path):
+    swept = fake_sweep_dir(tmp_path / "swept")
+    path = tmp_path / "results.nc"
+    assert invoke(["export", swept, path]).exit_code == 0
+    os.link(path, tmp_path / "earlier.nc")  # the earlier file, whatever happens to the name
+    earlier = path.read_bytes()
+    result = invoke(["export", swept, path])
+    assert result.exit_code == 0, result.output
+    assert result.output == f"wrote {path}\n"
+    assert (tmp_path / "earlier.nc").read_bytes() == earlier  # renamed over, not rewritten
+    with xr.open_dataset(path, engine="h5netcdf") as dataset:
+        np.testing.assert_array_equal(dataset["rmse"].values, [1.0, 2.0])
+
+
+@pytest.mark.parametrize(
+    "content", ["notes", "netcdf", "directory"], ids=["text", "other-netcdf", "directory"]
+)
+def test_export_refuses_to_overwrite_what_is_not_an_export(content, tmp_path):
+    swept = fake_sweep_dir(tmp_path / "swept")
+    path = tmp_path / "results.nc"
+    if content == "notes":
+        path.write_text("my notes\n")
+    elif content == "netcdf":  # a run's trajectory, say
+        xr.Dataset({"x": ("time", np.zeros(3))}).to_netcdf(path, engine="h5netcdf")
+    else:
+        path.mkdir()
+    before = snapshot(tmp_path)
+    result = invoke(["export", swept, path])
+    assert result.exit_code == 2, result.output
+    if content == "directory":  # click's own check of NETCDF
+        assert "is a directory" in result.output and "--out" not in result.output
+    else:
+        line = one_line(result, f"error: {path}: ")
+        assert line.endswith("is not a sweep's netCDF export; use another path or remove it")
+    assert snapshot(tmp_path) == before
+
+
 # --- Tuning: every spec error first, best.toml replaced whole, Ctrl-C exits 130 --------------
 
 
