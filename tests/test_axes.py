@@ -57,3 +57,30 @@ def test_a_batch_beyond_the_variant_limit_is_refused_before_drawing():
 def test_grid_values_must_be_finite():
     with pytest.raises(ValueError, match="k: values must be finite, got inf"):
         Grid("k", [1.0, float("inf")])
+
+
+def test_the_variants_are_the_product_of_the_axes_the_last_fastest():
+    """Against `itertools.product` of each axis's own rows (a grid's values, a zip's tuples,
+    the Monte Carlo draws, which `variants` makes alone for that axis with the same seed)."""
+    import itertools
+
+    import numpy as np
+
+    grid = Grid("k.0", [1.0, 2.0, 3.0])
+    pair = Zip((Grid("k.1", [4.0, 5.0]), Grid("m.0.0", [6.0, 7.0])))
+    draws = MonteCarlo(4, (Uniform("m.1.1", 0.0, 1.0), Uniform("m.1.2", -1.0, 0.0)), seed=3)
+    rows = {
+        "grid": [[v] for v in grid.values],
+        "zip": [[4.0, 6.0], [5.0, 7.0]],
+        "draws": variants(_gains(), [draws])[2].tolist(),
+    }
+    names, _, values = variants(_gains(), [grid, pair, draws])
+    assert names == ["k.0", "k.1", "m.0.0", "m.1.1", "m.1.2"]
+    expected = [
+        a + b + c for a, b, c in itertools.product(rows["grid"], rows["zip"], rows["draws"])
+    ]
+    np.testing.assert_array_equal(values, expected)
+    # Another order of the factors: the product follows it.
+    _, _, values = variants(_gains(), [draws, grid])
+    expected = [c + a for c, a in itertools.product(rows["draws"], rows["grid"])]
+    np.testing.assert_array_equal(values, expected)

@@ -88,6 +88,12 @@ def _damage(out: Path, kind: str) -> None:
         _set_attribute(out, "num_blocks", value[kind.removeprefix("num-blocks-")])
     elif kind == "unknown-codec":
         _unknown_codec(out)
+    elif kind == "blocks-and-num-blocks-forged":  # one block of both variants, consistently
+        path = out / "results.zarr" / "status" / "zarr.json"
+        metadata = json.loads(path.read_text())
+        metadata["chunk_grid"]["configuration"]["chunk_shape"] = [2]
+        path.write_text(json.dumps(metadata))
+        _set_attribute(out, "num_blocks", 1)
     else:
         raise KeyError(kind)
 
@@ -107,6 +113,7 @@ STORE_DAMAGES = [
     "num-blocks-non-numeric",
     "num-blocks-one",
     "unknown-codec",
+    "blocks-and-num-blocks-forged",
 ]
 
 
@@ -230,3 +237,21 @@ def test_an_unknown_codec_in_a_finished_store_is_one_line(command, tmp_path):
     line = _one_line(result)
     assert str(swept / "results.zarr") in line and "no_such_codec" in line, line
     assert snapshot(tmp_path) == before
+
+
+def test_a_forged_shape_is_refused_before_anything_is_loaded(partial, tmp_path):
+    """A status of 10^9 variants in blocks of one, and num_blocks to match: refused from the
+    metadata, before any array of that size is allocated."""
+    from robust_adp.sweep import SpecError, _store
+
+    out = tmp_path / "swept"
+    shutil.copytree(partial / "swept", out)
+    path = out / "results.zarr" / "status" / "zarr.json"
+    metadata = json.loads(path.read_text())
+    metadata["shape"] = [10**9]
+    path.write_text(json.dumps(metadata))
+    _set_attribute(out, "num_blocks", 10**9)
+    with pytest.raises(SpecError, match="not a sweep's store \\(a shape of 1e\\+09 variants\\)"):
+        _store.block_grid(out)
+    result = invoke(["merge", out, "--out", tmp_path / "merged"])
+    assert result.exit_code == 2 and "a shape of 1e+09 variants" in _one_line(result)

@@ -223,6 +223,19 @@ def test_a_fifo_planted_as_a_cache_entry_is_set_aside_not_read(tmp_path, capfd):
     assert "FIFO, not a regular file" in capfd.readouterr().err
 
 
+# --- local Dask workers ---------------------------------------------------------------------
+
+
+def test_local_dask_workers_beyond_the_cores_need_forcing():
+    from robust_adp.sweep._dask import parse_address
+
+    cores = os.cpu_count() or 1
+    assert parse_address(f"local:{cores}") == ("local", cores)
+    with pytest.raises(ValueError, match=f"more workers than the {cores} cores"):
+        parse_address(f"local:{cores + 1}")
+    assert parse_address("local:100000", force=True) == ("local", 100000)
+
+
 # --- a long Monte Carlo draw ----------------------------------------------------------------
 
 

@@ -299,11 +299,10 @@ def done(out_dir: Path, grid: BlockGrid | None = None) -> dict[int, dict]:
     grid = block_grid(out_dir) if grid is None else grid
     out = {}
     for path, number in marker_files(out_dir).items():
-        if number < grid.num_blocks:
-            try:
-                out[number] = read_marker(path, number, grid)
-            except ValueError:
-                continue
+        try:
+            out[number] = read_marker(path, number, grid)
+        except ValueError:
+            continue
     return out
 
 
