@@ -67,6 +67,9 @@ class WriteFailed(OSError):
         """The same failure, saying that the command keeps `kept`."""
         return WriteFailed(self.errno, self.strerror, self.filename, kept)
 
+    def __reduce__(self):  # as a Dask worker's error, sent to the client
+        return WriteFailed, (self.errno, self.strerror, self.filename, self.kept)
+
 
 def write_failure(
     error: BaseException, path, renamed: Mapping[str, str] | None = None
@@ -367,7 +370,11 @@ class OutputLock:
 
     def acquire(self) -> OutputLock:
         self._created = [p for p in reversed(self.file.parents) if not p.exists()]
-        self.file.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.file.parent.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            self._remove_created()
+            raise
         while True:
             fd = os.open(self.file, os.O_RDWR | os.O_CREAT, 0o644)
             try:

@@ -460,3 +460,13 @@ def test_a_lock_the_disk_cannot_take_is_not_left_behind(tmp_path, monkeypatch):
     with pytest.raises(_atomic.WriteFailed):
         _atomic.OutputLock(tmp_path / "runs" / "out").acquire()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_write_failure_survives_pickling_as_a_dask_workers_error():
+    import pickle
+
+    from robust_adp import _atomic
+
+    failure = _atomic.WriteFailed(errno.ENOSPC, FULL, "/x/results.zarr").keeping("1 of 2 kept")
+    again = pickle.loads(pickle.dumps(failure))
+    assert (type(again), str(again), again.kept) == (type(failure), str(failure), "1 of 2 kept")

@@ -46,7 +46,8 @@ def plugin_dir(tmp_path, configs_dir):
     yield tmp_path
     disturbances.DISTURBANCES.clear()
     disturbances.DISTURBANCES.update(before)
-    sys.modules.pop(PLUGIN_PREFIX + "my_disturbances", None)
+    sys.modules.pop(PLUGIN_PREFIX + "my_disturbances", None)  # the plugin file's module
+    sys.modules.pop("my_disturbances", None)  # the same file imported by its import path
 
 
 def _config(directory, configs_dir, body: str):

@@ -167,9 +167,9 @@ def _manifest(prepared: Prepared, blocks: int) -> dict:
 
 
 # What a sweep directory holds: its manifest, its store (any files), its markers, the figures
-# `robust-adp plot` writes beside the results, and an export of them; a directory holding
+# `robust-adp plot` writes beside the results, and exports of them; a directory holding
 # anything else (a run's config.toml, say) is another kind of output, not written into.
-SWEEP_FILES = ("sweep.json", "results.nc", "*.png", "*.pdf", "*.svg")
+SWEEP_FILES = ("sweep.json", "*.nc", "*.png", "*.pdf", "*.svg")
 SWEEP_DIRECTORIES = {_store.STORE: None, _store.MARKERS: ("block_*.json",)}
 
 

@@ -99,9 +99,10 @@ def _gathered(futures, on_done):
         try:
             result = future.result()
         except Exception as error:
+            from .._atomic import WriteFailed
             from ._spec import SpecError
 
-            if isinstance(error, SpecError):
+            if isinstance(error, SpecError | WriteFailed):  # one line each, said as they are
                 raise
             first = str(error).strip().splitlines()[0] if str(error).strip() else ""
             raise WorkerFailed(
