@@ -77,6 +77,8 @@ def _damage(out: Path, kind: str) -> None:
         _write_marker(out, 1, first)
     elif kind == "forged-marker":  # block 1's number, block 0's region and count
         _write_marker(out, 1, first | {"number": 1})
+    elif kind == "marker-of-another-number":  # block 1's region and count, block 0's number
+        _write_marker(out, 1, first | {"region": {"ks": [1, 2]}})
     elif kind == "region-outside-the-grid":
         _write_marker(out, 1, first | {"number": 1, "region": {"ks": [5, 6]}})
     elif kind == "wrong-variant-count":
@@ -102,6 +104,7 @@ MARKER_DAMAGES = [
     "stray-markers",
     "duplicated-marker",
     "forged-marker",
+    "marker-of-another-number",
     "region-outside-the-grid",
     "wrong-variant-count",
     "marker-not-an-object",
@@ -255,3 +258,40 @@ def test_a_forged_shape_is_refused_before_anything_is_loaded(partial, tmp_path):
         _store.block_grid(out)
     result = invoke(["merge", out, "--out", tmp_path / "merged"])
     assert result.exit_code == 2 and "a shape of 1e+09 variants" in _one_line(result)
+
+
+@pytest.mark.parametrize(
+    "damaged, why",
+    [
+        ("stray-markers", "block 5 is not among the 2 blocks of the grid"),
+        ("forged-marker", "its region is {'ks': [0, 1]}, not {'ks': [1, 2]}"),
+        ("marker-of-another-number", "its number is 0, not 1"),
+        ("wrong-variant-count", "its variant count is 3, not 1"),
+        ("marker-not-an-object", "not a JSON object"),
+    ],
+    indirect=["damaged"],
+)
+def test_merge_says_which_marker_is_not_one_of_its_stores_blocks_and_why(damaged, why, tmp_path):
+    result = invoke(["merge", damaged, "--out", tmp_path / "merged"])
+    assert result.exit_code == 2, result.output
+    line = _one_line(result)
+    assert line.startswith(f"error: {damaged / 'done'}/block_00000") and why in line, line
+
+
+@pytest.mark.parametrize("command", ["export", "plot", "merge"])
+def test_a_finished_store_whose_num_blocks_is_not_its_grids_is_refused(command, tmp_path):
+    """Every block is there, but the attribute that counts them says 3: the store's
+    attributes are not its own, and are not used."""
+    from .test_outputs import fake_sweep_dir
+
+    swept = fake_sweep_dir(tmp_path / "swept")
+    _set_attribute(swept, "num_blocks", 3)
+    args = {
+        "export": ["export", swept, tmp_path / "export.nc"],
+        "plot": ["plot", swept, "--out", tmp_path / "figures"],
+        "merge": ["merge", swept, "--out", tmp_path / "merged"],
+    }[command]
+    result = invoke(args)
+    assert result.exit_code == 2, result.output
+    line = _one_line(result)
+    assert "num_blocks must be the 2 blocks of its grid, got 3" in line, line
