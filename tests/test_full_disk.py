@@ -367,6 +367,27 @@ def test_export_on_a_full_disk_is_one_line_and_keeps_the_earlier_file(earlier, d
         np.testing.assert_array_equal(dataset["rmse"].values, [1.0, 2.0])
 
 
+def test_plot_on_a_full_tmpfs_is_one_line_and_keeps_the_earlier_figures(tmp_path):
+    """Only on the tmpfs: matplotlib writes its files itself, past the injected write calls."""
+    from .test_outputs import fake_results
+
+    results = fake_results(tmp_path / "results.nc")
+    disk = Tmpfs(tmp_path / "disk")
+    try:
+        figures = disk.path / "figures"
+        assert invoke(["plot", results, "--out", figures]).exit_code == 0
+        before = {p.name: p.read_bytes() for p in figures.iterdir()}
+        disk.fill(leave=disk.LOCK)
+        result = invoke(["plot", results, "--out", figures, "--figure-format", "svg"])
+        assert result.exit_code == 2, result.output
+        line = one_line(result, f"error: --out {figures}: cannot write {figures}/")
+        assert line.endswith(f"({FULL}); {figures} unchanged"), line
+        assert {p.name: p.read_bytes() for p in figures.iterdir()} == before
+        assert left_on(disk) == ["figures", *sorted(f"figures/{name}" for name in before)]
+    finally:
+        disk.close()
+
+
 # --- tune -----------------------------------------------------------------------------------
 
 
