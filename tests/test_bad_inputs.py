@@ -721,6 +721,8 @@ PLOT = [
     plot("store-given-itself-metadata-not-json", "sweep/results.zarr",
          "sweep/results.zarr/zarr.json", {"sweep": FakeSweep(damage="store-metadata-not-json")}),
     plot("chunk-not-zarr", "sweep", "rmse", {"sweep": FakeSweep(damage="chunk-not-zarr")}),
+    plot("results-a-fifo", "results.nc", ["results.nc", "not a regular file"],
+         {"results.nc": Fifo()}),
 ]
 # fmt: on
 

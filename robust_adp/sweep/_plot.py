@@ -22,6 +22,8 @@ def read_results(results: Path) -> xr.Dataset:
     results = Path(results)
     if results.is_dir():
         dataset = _read_store(results)
+    elif not results.is_file():  # a FIFO would be waited on forever, a device read forever
+        raise SpecError(f"{results}: not a regular file, nor a sweep directory or store")
     else:
         try:
             dataset = xr.load_dataset(results, engine="h5netcdf")
