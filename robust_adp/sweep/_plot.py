@@ -22,6 +22,8 @@ def read_results(results: Path) -> xr.Dataset:
     results = Path(results)
     if results.is_dir():
         dataset = _read_store(results)
+    elif not results.is_file():  # a FIFO would be waited on forever, a device read forever
+        raise SpecError(f"{results}: not a regular file, nor a sweep directory or store")
     else:
         try:
             dataset = xr.load_dataset(results, engine="h5netcdf")
@@ -48,8 +50,8 @@ def _read_store(path: Path) -> xr.Dataset:
     from . import _store
 
     directory = path.parent if path.name == _store.STORE else path
-    attrs = _store.read_attributes(directory)
-    total, finished = int(attrs.get("num_blocks", -1)), len(_store.done(directory))
+    grid = _store.block_grid(directory)
+    total, finished = grid.num_blocks, len(_store.done(directory, grid))
     if finished < total:
         raise SpecError(
             f"{path}: {finished} of {total} chunks done; plot once the sweep has finished"
