@@ -270,3 +270,148 @@ def test_figure_format_svg_writes_svg_files(arm_pd_dir, tmp_path):
     assert result.exit_code == 0, result.output
     assert (tmp_path / "curve_rmse_ks.svg").read_bytes()[:5] == b"<?xml"
     assert not list(tmp_path.glob("*.png"))
+
+
+# --- Sweep figures --------------------------------------------------------------------------
+
+# A sweep of the arm over a log-spaced gain and an initial angle (in rad), with four Monte
+# Carlo draws of the critic gain at every grid point; its values are `fake_run_block`'s:
+# the RMSE of variant `row` (C order over ks, q_0, sample) is `1 + row`.
+FIGURE_SWEEP = f"""
+name = "figures"
+base = "{(CONFIGS / "arm_rise.toml").as_posix()}"
+set = ["sim.t1=0.2"]
+chunk_size = 8
+[[axis]]
+path = "controller.ks"
+logspace = [2.0, 3.0, 3]
+[[axis]]
+path = "initial.q.0"
+values = [0.1, 0.5]
+[monte_carlo]
+samples = 4
+[[monte_carlo.param]]
+path = "learner.kc"
+uniform = [700.0, 900.0]
+"""
+KS, Q0, SAMPLES = np.logspace(2.0, 3.0, 3), [0.1, 0.5], 4
+
+
+@pytest.fixture(scope="module")
+def sweep_results(tmp_path_factory):
+    from robust_adp.sweep._plot import read_results, sweep_figures
+
+    from .test_outputs import fake_sweep_dir
+
+    directory = fake_sweep_dir(tmp_path_factory.mktemp("sweep") / "swept", spec=FIGURE_SWEEP)
+    dataset = read_results(directory)
+    return dataset, sweep_figures(dataset)
+
+
+def _texts(figure) -> list[str]:
+    """Every text of a figure: titles, axis labels, legend entries and titles."""
+    out = [t.get_text() for t in figure.texts]
+    for ax in figure.axes:
+        out += [ax.get_title(), ax.get_xlabel(), ax.get_ylabel()]
+        legend = ax.get_legend()
+        if legend is not None:
+            out += [t.get_text() for t in legend.get_texts()] + [legend.get_title().get_text()]
+    return [t for t in out if t]
+
+
+def test_sweep_figures_label_their_axes_with_the_datasets_long_names_and_units(sweep_results):
+    dataset, figures = sweep_results
+    metrics = ("rmse", "energy", "critic_weight_error", "actor_weight_error")
+    assert set(figures) == {
+        *(f"curve_{key}_{axis}" for key in metrics for axis in ("ks", "q_0")),
+        *(f"{kind}_{key}" for key in metrics for kind in ("heatmap", "histogram")),
+    }
+    rmse = dataset["rmse"].attrs["long_name"]
+    # The arm's tracking error is in rad, its input in N m; the gain ks is a plain number.
+    (ax,) = _axes(figures["curve_rmse_q_0"])
+    assert ax.get_ylabel().replace("\n", " ") == f"{rmse} [rad]"
+    assert ax.get_xlabel() == "swept value of initial.q.0 [rad]"
+    (ax,) = _axes(figures["curve_energy_ks"])
+    assert ax.get_ylabel().replace("\n", " ").endswith("[N m]")
+    assert ax.get_xlabel() == "swept value of controller.ks [-]"
+    heatmap, colorbar = _axes(figures["heatmap_rmse"])
+    assert heatmap.get_xlabel() == "swept value of controller.ks [-]"
+    assert heatmap.get_ylabel() == "swept value of initial.q.0 [rad]"
+    assert colorbar.get_ylabel().replace("\n", " ") == f"median of 4 samples: {rmse} [rad]"
+    for ax in _axes(figures["histogram_energy"]):
+        assert ax.get_xlabel().replace("\n", " ").endswith("[N m]")
+
+
+def test_a_logspace_axis_is_drawn_on_a_log_scale(sweep_results):
+    from robust_adp.sweep._plot import log_spaced
+
+    _, figures = sweep_results
+    assert _axes(figures["curve_rmse_ks"])[0].get_xscale() == "log"
+    assert _axes(figures["curve_rmse_q_0"])[0].get_xscale() == "linear"
+    heatmap = _axes(figures["heatmap_rmse"])[0]
+    assert (heatmap.get_xscale(), heatmap.get_yscale()) == ("log", "linear")
+    assert log_spaced(np.logspace(-3, 2, 6)) and log_spaced(np.geomspace(2, 50, 4)[::-1])
+    assert not log_spaced(np.linspace(1, 100, 5))
+    assert not log_spaced([1.0, 10.0])  # two values are evenly spaced either way
+    assert not log_spaced([1.0, 10.0, 200.0]) and not log_spaced(-np.logspace(0, 2, 3))
+
+
+def test_a_single_bases_figures_have_no_internal_labels(sweep_results):
+    _, figures = sweep_results
+    for name, figure in figures.items():
+        for text in _texts(figure):
+            assert "base" not in text and "median)" not in text, (name, text)
+
+
+def test_monte_carlo_samples_are_a_distribution_per_grid_point(sweep_results):
+    """The curve's median at each grid point is that of its own four samples, and the
+    histograms have one panel per grid point holding exactly its samples (no pooling)."""
+    dataset, figures = sweep_results
+    (ax,) = _axes(figures["curve_rmse_ks"])
+    lines = [line for line in ax.get_lines() if len(line.get_xdata()) == len(KS)]
+    assert len(lines) == len(Q0)  # one line per initial angle: the grid points are kept apart
+    for j, line in enumerate(lines):
+        np.testing.assert_allclose(line.get_xdata(), KS, rtol=1e-12)
+        rows = [(i * len(Q0) + j) * SAMPLES + np.arange(SAMPLES) for i in range(len(KS))]
+        np.testing.assert_allclose(line.get_ydata(), [np.median(1.0 + r) for r in rows])
+    panels = _axes(figures["histogram_rmse"])
+    assert len(panels) == len(KS) * len(Q0)
+    for k, panel in enumerate(panels):
+        heights = [patch.get_height() for patch in panel.patches]
+        assert sum(heights) == SAMPLES
+        edges = [patch.get_x() for patch in panel.patches if patch.get_height()]
+        first = 1.0 + k * SAMPLES  # the panel's samples are rows k * 4 ... k * 4 + 3
+        assert min(edges) <= first and max(edges) <= first + SAMPLES - 1
+        assert min(edges) > first - 1.0
+
+
+def test_labelled_bases_name_their_lines_and_nothing_else(tmp_path):
+    from robust_adp.sweep._plot import read_results, sweep_figures
+
+    from .test_outputs import fake_sweep_dir
+
+    arm, tv = ((CONFIGS / f"arm_{name}.toml").as_posix() for name in ("rise", "tv_rise"))
+    spec = f"""
+name = "bases"
+base = {{ rise = "{arm}", tv = "{tv}" }}
+set = ["sim.t1=0.2"]
+[[axis]]
+path = "controller.beta"
+values = [2.0, 5.0]
+[monte_carlo]
+samples = 4
+[[monte_carlo.param]]
+path = "learner.kc"
+uniform = [700.0, 900.0]
+"""
+    figures = sweep_figures(read_results(fake_sweep_dir(tmp_path / "swept", spec=spec)))
+    (ax,) = _axes(figures["curve_rmse_beta"])
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["rise", "tv"]
+    title = "median and 10-90 % of 4 Monte Carlo samples per point"
+    assert ax.get_legend().get_title().get_text() == title
+    # A panel per value of beta, a histogram per base in each, labelled with its base.
+    panels = _axes(figures["histogram_rmse"])
+    assert [ax.get_title() for ax in panels] == ["beta = 2", "beta = 5"]
+    for ax in panels:
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert labels == ["rise (n = 4)", "tv (n = 4)"]

@@ -201,7 +201,7 @@ def test_plot_writes_curves_and_heatmaps_of_a_grid(grid_sweep, tmp_path):
     assert result.exit_code == 0, result.output
     names = {p.name for p in tmp_path.iterdir()}
     assert {"curve_rmse_ks.png", "curve_rmse_beta.png"} <= names, names
-    assert any(name.startswith("heatmap_rmse_") for name in names), names
+    assert "heatmap_rmse.png" in names, names  # one base: no label in the name
     for name in names:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 
