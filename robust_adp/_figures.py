@@ -368,3 +368,69 @@ def plot_run(dataset, metrics: dict, out_dir: Path, figure_format: str = "png") 
         save(fig, out_dir / f"{name}.{figure_format}")
         for name, fig in run_figures(dataset, metrics).items()
     ]
+
+
+# The figures of `compare`: the compared runs' signal of each, overlaid.
+OVERLAYS = {
+    "tracking_error": "signals.tracking_error",
+    "input": "signals.plant_input",
+    "critic_weights": "state.learner.critic_weights",
+    "actor_weights": "state.learner.actor_weights",
+}
+
+
+def _overlay(datasets: dict, name: str) -> Figure | None:
+    """Variable `name` of every run that has it with the channels (labels and units) of the
+    first that has it: one panel per channel, one line per run, a zoom panel after the
+    transient where any run needs one; the ideal weights dashed where a run has them."""
+    having = {label: d for label, d in datasets.items() if name in d and d[name].ndim == 2}
+    if not having:
+        return None
+    channels = _channels(next(iter(having.values())), name)
+    runs = {label: d for label, d in having.items() if _channels(d, name) == channels}
+    left_out = [label for label in having if label not in runs]
+    labels, units = channels
+    cuts = []
+    for dataset in runs.values():
+        values = dataset[name].values
+        cut = _transient_end(dataset["time"].values, [values[:, [k]] for k in range(len(labels))])
+        cuts.append(cut)
+    zoom = any(cut is not None for cut in cuts)
+    cut = max((c for c in cuts if c is not None), default=None)
+    fig, panels = _panels(len(labels), zoom)
+    styles = line_styles(len(runs))
+    ideal = next((d["ideal_weights"].values for d in runs.values() if "ideal_weights" in d), None)
+    weights = name.startswith("state.learner.") and name.endswith("_weights")
+    for k, axes in enumerate(panels):
+        for i, ax in enumerate(axes):
+            for (label, dataset), (colour, style) in zip(runs.items(), styles, strict=True):
+                t = dataset["time"].values
+                keep = t >= cut if i else slice(None)
+                ax.plot(t[keep], dataset[name].values[keep, k], color=colour, ls=style, lw=1,
+                        label=label)  # fmt: skip
+            if weights and ideal is not None and ideal.shape == (len(labels),):
+                ax.axhline(ideal[k], color="k", ls="--", lw=0.9, label="ideal")
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel(axis_label(labels[k], units[k]))
+            ax.grid(alpha=0.3)
+            if i:
+                ax.set_title(f"after t = {cut:g} s", fontsize=8, loc="left")
+    panels[0][0].legend(fontsize=8, loc="best")
+    title = _long_name(next(iter(runs.values())), name)
+    title = title[:1].upper() + title[1:] + " of the compared runs"
+    if left_out:
+        title += f" ({', '.join(left_out)}: other channels, not drawn)"
+    fig.suptitle(title)
+    return fig
+
+
+def overlay_figures(datasets: dict) -> dict[str, Figure]:
+    """The figures of `compare` by name (`OVERLAYS`): the tracking error, the plant input and,
+    where runs have them, the critic and actor weights of every run (`datasets`: each run's
+    `trajectory_dataset` by its label) overlaid, one panel per channel."""
+    figures = {}
+    for figure, name in OVERLAYS.items():
+        drawn = _overlay(datasets, name)
+        if drawn is not None:
+            figures[figure] = drawn
+    return figures

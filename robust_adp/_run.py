@@ -20,6 +20,8 @@ from . import metrics
 from ._atomic import atomic_directory, foreign_entry
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
+from ._lqr_record import lqr_record
+from ._metric_units import metric_units
 from ._observables import CONVENTIONS, WEIGHT, Dimension, Observable, Observables, concatenated
 from ._provenance import provenance, provenance_attrs
 from ._simulate import Trajectory, simulate
@@ -116,7 +118,9 @@ def _metric_args(config: Study):
 
 def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> dict:
     """The metrics of `metrics.json` (plain Python values), from the trajectory and its
-    `metrics.trajectory_metrics` and final-state finiteness."""
+    `metrics.trajectory_metrics` and final-state finiteness: with the `units` of each scalar
+    metric (`_metric_units.metric_units`) and, for an LQR baseline, its gain, closed-loop
+    eigenvalues and linearisation under `lqr` (`_lqr_record.lqr_record`)."""
     scalars = jax.tree.map(np.asarray, scalars)
     ideal = config.metrics.ideal_weights
     components = config.metrics.error_components
@@ -145,6 +149,10 @@ def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> d
         out["observer_settle_fraction"] = config.metrics.settle_fraction
     events = np.asarray(trajectory.event_times)
     out["event_times"] = events[np.isfinite(events)].tolist()
+    out["units"] = metric_units(config.loop, config.metrics, trajectory, list(out))
+    lqr = lqr_record(config.loop)
+    if lqr is not None:
+        out["lqr"] = lqr
     return out
 
 
@@ -519,9 +527,10 @@ def replace_problem(out_dir: Path) -> str | None:
 
 def write_files(
     run: RunResult, out_dir: Path, *, figures: bool = True, figure_format: str = "png"
-) -> None:
+) -> xr.Dataset:
     """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures (as
-    `figure_format`: png, pdf or svg) into the existing directory `out_dir`."""
+    `figure_format`: png, pdf or svg) into the existing directory `out_dir`; returns the
+    dataset of `trajectory.nc`."""
     out_dir = Path(out_dir)
     (out_dir / "config.toml").write_text(tomli_w.dumps(run.config.raw))
     (out_dir / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
@@ -531,6 +540,7 @@ def write_files(
         from ._figures import plot_run
 
         plot_run(dataset, run.metrics, out_dir, figure_format)
+    return dataset
 
 
 def write_run(

@@ -34,6 +34,10 @@ def _setup_jax() -> Path | None:
     return Path(cache) / "exported"
 
 
+# An --out path: what it must be (a directory, or one that can be made) is checked by
+# `_check_out`, which says it in one line, rather than by click (a usage message).
+_OUT = click.Path()
+
 _figure_format_option = click.option(
     "--figure-format",
     type=click.Choice(["png", "pdf", "svg"]),
@@ -71,10 +75,11 @@ def _check_out(out: Path, *, inside: bool = True) -> None:
 
 
 @contextlib.contextmanager
-def _writing(out: Path, kept: str, *, inside: bool = True):
+def _writing(out: Path, kept, *, inside: bool = True):
     """Check `out`, hold its `OutputLock` for the block, and turn Ctrl-C into exit status 130
-    after one line saying what is kept: `kept`, or what the interrupted step says
-    (`_atomic.Interrupted`). `inside`: the command writes into `out` (not only beside it)."""
+    after one line saying what is kept: what the interrupted step says
+    (`_atomic.Interrupted`), else `kept` (a string, or a function giving it at that moment).
+    `inside`: the command writes into `out` (not only beside it)."""
     from ._atomic import Interrupted, OutputLock, OutputLocked
 
     lock = OutputLock(out)
@@ -93,7 +98,7 @@ def _writing(out: Path, kept: str, *, inside: bool = True):
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         lock.release()
         said = str(error) if isinstance(error, Interrupted) else ""
-        click.echo(f"interrupted: {said or kept}", err=True)
+        click.echo(f"interrupted: {said or (kept() if callable(kept) else kept)}", err=True)
         sys.exit(130)
     finally:
         lock.release()
@@ -102,6 +107,30 @@ def _writing(out: Path, kept: str, *, inside: bool = True):
 def _refuse_replacing(out: Path, problem: str | None) -> None:
     if problem is not None:
         _fail(f"--out {out}: {problem}")
+
+
+# The tables that only a sweep spec or a tuning spec has at its top level (both have `base`).
+_SPEC_TABLES = {"sweep": ("axis", "monte_carlo"), "tune": ("param", "objective")}
+
+
+def _not_a_config(path) -> str | None:
+    """The one line for a sweep or tuning spec given where a config is expected (its
+    top-level `base` and its axes or parameters say which); None for any other file."""
+    import tomllib
+
+    try:
+        table = tomllib.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    if "base" not in table:
+        return None
+    for command, keys in _SPEC_TABLES.items():
+        if any(key in table for key in keys):
+            kind = "sweep" if command == "sweep" else "tuning"
+            return (
+                f"{path}: is a {kind} spec, not a config; run it with robust-adp {command} {path}"
+            )
+    return None
 
 
 def _default_configs() -> Path:
@@ -142,6 +171,10 @@ class _Commands(click.Group):
                 sys.stdout.flush()
                 sys.stderr.flush()
                 os._exit(130)
+            if args is None:
+                # The command has said all it has to say: a Ctrl-C during the interpreter's
+                # teardown would only replace its exit status with 130, without a word.
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
             raise
 
 
@@ -163,7 +196,7 @@ def main() -> None:
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default=None,
     help="Run directory (default runs/<config name>).",
 )
@@ -187,18 +220,20 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
     try:
         study = load_config(config, overrides)
     except ConfigError as error:
-        _fail(str(error))
+        _fail(_not_a_config(config) or str(error))
     if not quiet:
         click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
     result = run_config(study, progress=progress, export_cache=export_cache)
     write_run(result, out, figures=not no_figures, figure_format=figure_format)
+    from ._run_summary import lqr_lines, notes, result_line
+
     m = result.metrics
-    line = f"status {m['status']}  RMSE {m['rmse']:.5g}  E_T {m['energy']:.5g}"
-    if "critic_weight_error" in m:
-        line += (
-            f"  CE critic {m['critic_weight_error']:.4g}  CE actor {m['actor_weight_error']:.4g}"
-        )
-    click.echo(line)
+    click.echo(result_line(m))
+    if not quiet:
+        for line in lqr_lines(m["lqr"]) if "lqr" in m else []:
+            click.echo(line)
+        for note in notes(m, result.loop):
+            click.echo(f"note: {note}")
     click.echo(f"wrote {out} ({m['wall_time_s']:.1f} s)")
     if m["status"] != "ok":
         sys.exit(1)
@@ -208,12 +243,17 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
 @click.argument("table", required=False)
 def kinds(table):
     """List the kinds a config can name in each TABLE (e.g. controller, learner.basis), with
-    their keys, read from the components' constructors."""
+    their keys, read from the components' constructors, and what each key means (and its
+    unit), read from their docstrings."""
+    import textwrap
+
+    from .config import key_meanings
     from .config import kinds as all_kinds
 
     tables = all_kinds()
     if table is not None and table not in tables:
         _fail(f"table: unknown {table!r} (one of {', '.join(tables)})")
+    meanings = key_meanings()
     for name, entries in tables.items():
         if table is not None and name != table:
             continue
@@ -221,8 +261,13 @@ def kinds(table):
         for kind, keys in entries.items():
             if kind:
                 click.echo(f"  kind = {kind!r}")
+            indent = "    " if kind else "  "
             for key, text in keys.items():
-                click.echo(f"{'    ' if kind else '  '}{key}: {text}")
+                click.echo(f"{indent}{key}: {text}")
+                meaning = meanings[name][kind].get(key)
+                if meaning:
+                    click.echo(textwrap.fill(meaning, 100, initial_indent=indent + "    ",
+                                             subsequent_indent=indent + "    "))  # fmt: skip
 
 
 @main.command()
@@ -236,7 +281,7 @@ def kinds(table):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default="runs/reproduce",
     help="Output directory.",
 )
@@ -278,7 +323,7 @@ def reproduce(config_dir, out_dir, quiet, progress):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default="runs/compare",
     help="Output directory: a run directory per config and the table.",
 )
@@ -298,6 +343,9 @@ def compare(configs, overrides, out_dir, no_figures, figure_format, quiet, progr
         from ._compare import labels, replace_problem
 
         _refuse_replacing(out, replace_problem(out, labels(configs)))
+        specs = [_not_a_config(config) for config in configs]
+        if any(specs):
+            _fail(next(spec for spec in specs if spec))
         try:
             rows = run_all(
                 configs,
@@ -327,24 +375,12 @@ def _parse_shard(text: str) -> tuple[int, int]:
     return index, count
 
 
-class _SweepOut(click.Path):
-    """A sweep directory, or a netCDF file to write at the end (a path ending in .nc)."""
-
-    def convert(self, value, param, ctx):
-        kind = (
-            click.Path(dir_okay=False)
-            if str(value).endswith(".nc")
-            else click.Path(file_okay=False)
-        )
-        return kind.convert(value, param, ctx)
-
-
 @main.command()
 @click.argument("spec", type=click.Path(dir_okay=False))
 @click.option(
     "--out",
     "out_dir",
-    type=_SweepOut(),
+    type=_OUT,
     default=None,
     help="Sweep directory (default runs/sweeps/<spec name>); rerun to resume. A path ending "
     "in .nc writes that netCDF file at the end, the sweep directory beside it as <name>.sweep.",
@@ -392,6 +428,8 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
     netcdf = None
     if out.suffix == ".nc":
         netcdf, out = out, out.with_suffix(".sweep")
+        if netcdf.is_dir():
+            _fail(f"--out {netcdf}: is a directory (a path ending in .nc names a netCDF file)")
     _check_out(out)  # before the restart below
     # XLA runs a CPU computation on one core unless the batch is split over host devices
     # (README, Performance). The flag is read when JAX is imported, which has
@@ -408,7 +446,9 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
     index, shards = shard_
     # Shards of one sweep may write into one directory: each holds a lock of its own.
     lock = out if shards == 1 else out / f"shard-{index}-of-{shards}"
-    with _writing(lock, f"{out} unchanged"):
+    # What a Ctrl-C keeps, once the sweep itself has reported none (after it has finished).
+    kept = [f"{out} unchanged"]
+    with _writing(lock, lambda: kept[-1]):
         # float64 before the base configs are built (their arrays are made as they load).
         cache = _setup_jax()
         from .sweep import SpecError, export, run_sweep
@@ -420,15 +460,18 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
                 result = _sweep_on_dask(
                     spec, out, overrides, shard_, dask_address, cpu_devices, cache
                 )
-            if result is not None and netcdf is not None:
-                export(out, netcdf)
-                _echo(f"wrote {netcdf}")
+            if result is not None:
+                finished = f"the sweep had finished: {out / 'results.zarr'} holds every variant"
+                if netcdf is not None:
+                    kept.append(f"{finished}; {netcdf} not written (robust-adp export writes it)")
+                    export(out, netcdf)
+                    _echo(f"wrote {netcdf}")
+                kept.append(finished + (f", as does {netcdf}" if netcdf else ""))
+                status = result["status"].values.astype(str).ravel()
+                counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
+                click.echo(f"{status.size} variants: {counts}")
         except SpecError as error:
             _fail(str(error))
-    if result is not None:
-        status = result["status"].values.astype(str).ravel()
-        counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
-        click.echo(f"{status.size} variants: {counts}")
 
 
 def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
@@ -457,7 +500,7 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default=None,
     help="Run directory (default runs/tune/<spec name>).",
 )
@@ -481,7 +524,7 @@ def tune(spec, out_dir, overrides, iterations):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     required=True,
     help="The sweep directory to merge into (may be one of SOURCES).",
 )
@@ -500,11 +543,13 @@ def merge(sources, out_dir):
 
 @main.command()
 @click.argument("source", type=click.Path(exists=True))
-@click.argument("netcdf", type=click.Path(dir_okay=False))
+@click.argument("netcdf", type=click.Path())
 def export(source, netcdf):
     """Write the results of the finished sweep SOURCE (its directory or results.zarr) to the
     netCDF file NETCDF (whole, or not at all)."""
     path = Path(netcdf)
+    if path.is_dir():
+        _fail(f"NETCDF {path}: is a directory, not a netCDF file")
     with _writing(path, f"{path} unchanged", inside=False):
         from .sweep import SpecError
         from .sweep import export as export_results
@@ -521,7 +566,7 @@ def export(source, netcdf):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default=None,
     help="Where to write the figures (default: next to the results).",
 )

@@ -14,6 +14,7 @@ import textwrap
 
 import numpy as np
 import pytest
+import xarray as xr
 from click.testing import CliRunner
 
 from robust_adp.cli import main
@@ -373,3 +374,152 @@ def test_run_records_the_software_that_produced_it(arm_run):
     for package in ("robust-adp", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy"):
         assert record["versions"][package] == importlib.metadata.version(package), package
     assert record["device"]["kind"] == jax.devices()[0].device_kind
+
+
+# --- One-line messages: a file as --out, a spec as a config, Ctrl-C after a finished sweep ---
+
+
+def _one_line(result, start: str) -> str:
+    from .test_outputs import one_line
+
+    return one_line(result, start)
+
+
+@pytest.mark.parametrize(
+    "command", ["run", "reproduce", "compare", "sweep", "tune", "merge", "plot"]
+)
+def test_an_out_that_is_a_file_is_one_line(command, tmp_path, monkeypatch):
+    import robust_adp._run
+
+    from .test_outputs import SWEEP, TUNE, fake_sweep_dir
+
+    monkeypatch.setattr(robust_adp._run, "run_config", lambda *a, **k: pytest.fail("ran"))
+    arm = str(pathlib.Path(__file__).parent.parent / "configs" / "arm_rise.toml")
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    (tmp_path / "tune.toml").write_text(TUNE)
+    arguments = {
+        "run": ["run", arm],
+        "reproduce": ["reproduce"],
+        "compare": ["compare", arm],
+        "sweep": ["sweep", str(tmp_path / "sweep.toml")],
+        "tune": ["tune", str(tmp_path / "tune.toml")],
+        "merge": ["merge", str(fake_sweep_dir(tmp_path / "swept"))],
+        "plot": ["plot", str(tmp_path / "swept")],
+    }[command]
+    out = tmp_path / "a-file"
+    out.write_text("mine")
+    result = invoke([*arguments, "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert _one_line(result, "error: ") == f"error: --out {out}: {out} is not a directory"
+    assert out.read_text() == "mine"
+
+
+def test_a_directory_named_as_a_netcdf_file_is_one_line(tmp_path):
+    from .test_outputs import SWEEP, fake_sweep_dir
+
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    (tmp_path / "results.nc").mkdir()
+    result = invoke(["sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "results.nc")])
+    assert result.exit_code == 2, result.output
+    assert _one_line(result, "error: --out ").endswith(
+        "results.nc: is a directory (a path ending in .nc names a netCDF file)"
+    )
+    result = invoke(
+        ["export", str(fake_sweep_dir(tmp_path / "swept")), str(tmp_path / "results.nc")]
+    )
+    assert result.exit_code == 2, result.output
+    assert _one_line(result, "error: NETCDF ").endswith(
+        "results.nc: is a directory, not a netCDF file"
+    )
+
+
+@pytest.mark.parametrize("command", ["run", "compare"])
+@pytest.mark.parametrize("kind", ["sweep", "tuning"])
+def test_a_spec_given_as_a_config_names_the_command_that_runs_it(command, kind, tmp_path):
+    from .test_outputs import SWEEP, TUNE
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SWEEP if kind == "sweep" else TUNE)
+    result = invoke([command, str(spec), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2, result.output
+    runner = "sweep" if kind == "sweep" else "tune"
+    assert _one_line(result, "error: ") == (
+        f"error: {spec}: is a {kind} spec, not a config; run it with robust-adp {runner} {spec}"
+    )
+    assert not (tmp_path / "out").exists()
+
+
+class _CtrlCOnReading(dict):
+    """A sweep's results whose first read is interrupted by Ctrl-C."""
+
+    def __getitem__(self, key):
+        raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("netcdf", [False, True])
+def test_ctrl_c_after_a_sweep_has_finished_says_its_results_are_complete(
+    netcdf, tmp_path, monkeypatch
+):
+    """The Ctrl-C lands after the store is complete (while the status counts are printed, or
+    while the netCDF file is written): exit status 130 and one line that says so."""
+    import importlib
+
+    from robust_adp.sweep import _chunks, _tasks
+
+    from .test_outputs import SWEEP, fake_run_block
+
+    sweeps = importlib.import_module("robust_adp.sweep")  # `robust_adp.sweep` is the function
+
+    monkeypatch.setattr(_tasks, "run_block", fake_run_block)
+    monkeypatch.setattr(_chunks, "run_task", _tasks.run_task)
+    real = sweeps.run_sweep
+
+    def finished(*args, **kwargs):
+        assert real(*args, **kwargs) is not None  # every chunk done, the store complete
+        return _CtrlCOnReading()
+
+    monkeypatch.setattr(sweeps, "run_sweep", finished)
+
+    def interrupted_export(source, path):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweeps, "export", interrupted_export)
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    out = tmp_path / ("results.nc" if netcdf else "out")
+    result = invoke(["sweep", str(tmp_path / "sweep.toml"), "--out", str(out)])
+    assert result.exit_code == 130, result.output
+    (line,) = result.stderr.splitlines()
+    store = (out.with_suffix(".sweep") if netcdf else out) / "results.zarr"
+    expected = f"interrupted: the sweep had finished: {store} holds every variant"
+    if netcdf:
+        expected += f"; {out} not written (robust-adp export writes it)"
+    assert line == expected
+    assert xr.open_zarr(store)["status"].values.tolist() == ["ok", "ok"]
+
+
+def test_a_ctrl_c_in_the_teardown_after_a_command_keeps_its_exit_status():
+    """Once a command has finished, a Ctrl-C during the interpreter's teardown is ignored:
+    the exit status stays the command's (0), not 130 without a word."""
+    script = textwrap.dedent(
+        """
+        import os, signal, sys, time
+        from robust_adp.cli import main
+        sys.argv = ["robust-adp", "kinds", "sim"]
+        try:
+            main()
+        finally:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.2)
+            print("still running")
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "ROBUST_ADP_CACHE": ""},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.rstrip().endswith("still running")
+    assert proc.stderr == ""

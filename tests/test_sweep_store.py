@@ -282,3 +282,19 @@ def test_shards_fill_one_shared_directory_and_the_export_equals_the_store(tmp_pa
     stored = _store.open_results(shared)
     xr.testing.assert_identical(stored.drop_attrs(), whole.drop_attrs())
     xr.testing.assert_identical(xr.load_dataset(netcdf, engine="h5netcdf"), stored)
+
+
+def test_a_finished_stores_metadata_is_consolidated(tmp_path):
+    """`xr.open_zarr(OUT/results.zarr)`, as the docs write it, opens the finished store from
+    its consolidated metadata: no warning about unconsolidated metadata."""
+    import warnings
+
+    from .test_outputs import fake_sweep_dir
+
+    store = fake_sweep_dir(tmp_path / "swept") / "results.zarr"
+    assert "consolidated_metadata" in json.loads((store / "zarr.json").read_text())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with xr.open_zarr(store) as opened:
+            assert opened["status"].values.tolist() == ["ok", "ok"]
+            assert opened["rmse"].attrs["units"] == "rad"

@@ -1,6 +1,7 @@
 """Configs: TOML tables built into Modules through the component registries."""
 
 from ._build import REGISTRIES, Study, build_component, build_module, build_study, kinds
+from ._docstrings import key_meanings
 from ._load import ConfigError, apply_overrides, load_config, read_raw
 from ._settings import MetricSettings, SimulationSettings
 
@@ -14,6 +15,7 @@ __all__ = [
     "build_component",
     "build_module",
     "build_study",
+    "key_meanings",
     "kinds",
     "load_config",
     "read_raw",

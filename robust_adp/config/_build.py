@@ -262,16 +262,16 @@ def _keys(cls: type) -> dict[str, str]:
     return keys
 
 
-def kinds() -> dict[str, dict[str, dict[str, str]]]:
-    """The kinds a config can name at each table, with their keys, read from the constructors:
-    table path (`controller`, `learner.basis`, ...) -> kind -> key -> what it takes; the
-    settings tables `sim` and `metrics` have one entry, under the kind `""`."""
-    out: dict[str, dict[str, dict[str, str]]] = {}
+def kind_classes() -> dict[str, dict[str, type]]:
+    """The classes a config can name at each table: table path (`controller`,
+    `learner.basis`, ...) -> kind -> class; the settings tables `sim` and `metrics` have one
+    entry, under the kind `""`."""
+    out: dict[str, dict[str, type]] = {}
 
     def visit(path: str, registry: dict[str, type]) -> None:
         if path in out:
             return
-        out[path] = {kind: _keys(cls) for kind, cls in registry.items()}
+        out[path] = dict(registry)
         for cls in registry.values():
             for name, parameter in _parameters(cls).items():
                 inner = _registry(parameter.annotation)
@@ -283,9 +283,19 @@ def kinds() -> dict[str, dict[str, dict[str, str]]]:
         if registry is not None:
             visit(name, registry)
     # The settings tables have no kind: their keys under the empty kind.
-    out["sim"] = {"": _keys(SimulationSettings)}
-    out["metrics"] = {"": _keys(MetricSettings)}
+    out["sim"] = {"": SimulationSettings}
+    out["metrics"] = {"": MetricSettings}
     return out
+
+
+def kinds() -> dict[str, dict[str, dict[str, str]]]:
+    """The kinds a config can name at each table, with their keys, read from the constructors:
+    table path (`controller`, `learner.basis`, ...) -> kind -> key -> what it takes; the
+    settings tables `sim` and `metrics` have one entry, under the kind `""`."""
+    return {
+        table: {kind: _keys(cls) for kind, cls in entries.items()}
+        for table, entries in kind_classes().items()
+    }
 
 
 def build_component(registry: dict[str, type], value, path: str):

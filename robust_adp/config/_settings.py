@@ -20,15 +20,16 @@ class SimulationSettings(eqx.Module):
 
     **Arguments:**
 
-    - `t1`: the end time; `t0`: the start (0).
+    - `t1`: the end time, in s; `t0`: the start (0 s).
     - `solver`: a key of `SOLVERS` (`tsit5` default; `tsit5_unrolled` the same method, faster
       under vmap, slower to compile; `kvaerno5` for stiff loops).
     - `adaptive`: PID step-size control with `rtol`/`atol` (default), or fixed steps of `dt`.
-    - `dt`: the fixed step, or the first step of an adaptive solve (None: diffrax's guess).
+    - `dt`: the fixed step, or the first step of an adaptive solve, in s (None: diffrax's
+      guess).
     - `max_steps`: step limit of one solve (a solve that hits it is reported, not raised);
       `max_events`: the most discrete events (covariance resets) one run may apply.
-    - `sample_dt`: the metric sampling step (RMSE (3.44), energy (3.45)); `output_dt`: the
-      stored trajectory's step. Both must divide `t1 - t0`.
+    - `sample_dt`: the metric sampling step, in s (RMSE (3.44), energy (3.45)); `output_dt`:
+      the stored trajectory's step, in s. Both must divide `t1 - t0`.
     """
 
     t1: float = eqx.field(static=True)

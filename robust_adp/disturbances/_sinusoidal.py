@@ -11,6 +11,12 @@ class SinusoidalDisturbance(AbstractDisturbance):
 
     The arm's `d = [50 sin t, 50 cos t]` is amplitude 50, frequency 1, phase `[0, pi/2]`.
 
+    **Arguments:**
+
+    - `amplitude`: per channel, in the units of the plant input (N m on the arm's joints).
+    - `frequency`: per channel, in rad/s.
+    - `phase`: per channel, in rad.
+
     Thesis: Section 3.3.1 (the disturbance of the arm study).
     """
 
@@ -31,7 +37,12 @@ class SinusoidalDisturbance(AbstractDisturbance):
 
 
 class ZeroDisturbance(AbstractDisturbance):
-    """No disturbance: zeros of length `dim`, or a scalar zero that broadcasts (`dim = None`)."""
+    """No disturbance: zeros of length `dim`, or a scalar zero that broadcasts (`dim = None`).
+
+    **Arguments:**
+
+    - `dim`: the number of input channels (None: a scalar zero).
+    """
 
     dim: int | None = eqx.field(static=True, default=None)
 

@@ -14,6 +14,13 @@ class VesselDisturbance(AbstractDisturbance):
     thesis's (4.27) is amplitude `30 [4, 0.7, 0.25]`, frequency 1, phase `[1.2, 0.5, pi/2]`
     (the cosine), velocity gain `30 * 0.5 = 15`.
 
+    **Arguments:**
+
+    - `amplitude`: per axis (x, y, psi), in N, N and N m.
+    - `frequency`: per axis, in rad/s.
+    - `phase`: per axis, in rad.
+    - `velocity_gain`: the gain on the earth-frame velocity `R(psi) nu` (N s/m on x, y).
+
     Thesis: eq. (4.27).
     """
 

@@ -100,7 +100,12 @@ class ThesisVesselBasis(AbstractBasis):
 
 class QuadraticBasis(AbstractBasis):
     """All monomials `x_i x_j`, `i <= j`, of the first `dim` state components, row by row:
-    `[x_1^2, x_1 x_2, ..., x_1 x_dim, x_2^2, x_2 x_3, ..., x_dim^2]` (the weights' order)."""
+    `[x_1^2, x_1 x_2, ..., x_1 x_dim, x_2^2, x_2 x_3, ..., x_dim^2]` (the weights' order).
+
+    **Arguments:**
+
+    - `dim`: how many leading components of the state `X` the monomials are of.
+    """
 
     dim: int = eqx.field(static=True)
 

@@ -27,6 +27,12 @@ class LinearObserverGain(AbstractObserverGain):
 
     The thesis's (4.31) is `scale = 390`, `L = [[100, 0, 0], [0, 57, 2.16], [0, 1.44, 5.4]]` on
     `e_nu = X[0:3]`; `L = diag(5, 3, 2) M`, so `H = dP/dX G_d = 390 diag(5, 3, 2)`.
+
+    **Arguments:**
+
+    - `scale`: the positive factor in front of `L` (390 in the thesis).
+    - `matrix`: `L`, `(l, k)`: one row per disturbance channel, one column per state entry.
+    - `start`: the first entry of `X` that `L` multiplies (0: `e_nu` of the vessel).
     """
 
     scale: Float[Array, ""] = eqx.field(converter=jnp.asarray)

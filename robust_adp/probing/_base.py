@@ -19,7 +19,12 @@ class AbstractProbingSignal(eqx.Module):
 
 
 class NoProbing(AbstractProbingSignal):
-    """No probing signal: zeros of length `dim`, or a scalar zero that broadcasts (`dim = None`)."""
+    """No probing signal: zeros of length `dim`, or a scalar zero that broadcasts (`dim = None`).
+
+    **Arguments:**
+
+    - `dim`: the number of input channels (None: a scalar zero).
+    """
 
     dim: int | None = eqx.field(static=True, default=None)
 

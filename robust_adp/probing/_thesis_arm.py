@@ -13,6 +13,11 @@ class ThesisArmProbing(AbstractProbingSignal):
     `n2 = A (sin(29t)^2 cos(27t) + sin(23t)^2 cos(19t) + sin(16t) cos(15t))`, `A = 75`,
     applied for `t < t_off` (25 s: "the first 25 seconds" of the 35 s run).
 
+    **Arguments:**
+
+    - `amplitude`: `A`, in the units of the plant input (N m).
+    - `t_off`: the switch-off time, in s.
+
     Thesis: eq. (3.43).
     """
 

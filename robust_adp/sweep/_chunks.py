@@ -258,7 +258,8 @@ class Progress:
 
 def finish(out_dir: Path, echo=print):
     """The results of `out_dir` once every block is done, with their summary statistics
-    added to the store's attributes; None (after one line saying so) while some are not."""
+    added to the store's attributes and its metadata consolidated (`_store.consolidate`);
+    None (after one line saying so) while some are not."""
     attrs = _store.read_attributes(out_dir)
     total = int(attrs["num_blocks"])
     finished = len(_store.done(out_dir))
@@ -270,6 +271,7 @@ def finish(out_dir: Path, echo=print):
         summary = json.dumps(summarise(dataset))
         _store.update_attributes(out_dir, {"summary": summary})
         dataset.attrs["summary"] = summary
+    _store.consolidate(out_dir)
     echo(f"wrote {_store.store_path(out_dir)}")
     return dataset
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._atomic import _fsync, temporary_path, write_text
+from .._atomic import _fsync, held_interrupt, temporary_path, write_text
 from ._spec import SpecError
 
 STORE = "results.zarr"
@@ -182,6 +182,25 @@ def python_strings(dataset):
         if variable.dtype.kind == "T":
             dataset[name] = variable.astype(object)
     return dataset
+
+
+def consolidate(out_dir: Path) -> None:
+    """Gather the metadata of every variable into the store's root `zarr.json` (zarr's
+    consolidated metadata), so that `xr.open_zarr` reads it from one file and without its
+    warning about unconsolidated metadata. Done once every block is written and the
+    attributes are final: the store's metadata does not change after that. zarr replaces
+    `zarr.json` whole (written beside it and renamed), with Ctrl-C held so that no
+    temporary is left beside it; the file is then synced."""
+    import warnings
+
+    import zarr
+
+    with held_interrupt(), warnings.catch_warnings():
+        # Consolidated metadata is zarr-python's extension of format 3, which xarray reads.
+        warnings.filterwarnings("ignore", "Consolidated metadata", UserWarning)
+        zarr.consolidate_metadata(str(store_path(out_dir)), zarr_format=3)
+    _fsync(store_path(out_dir) / "zarr.json")
+    _fsync(store_path(out_dir))
 
 
 def update_attributes(out_dir: Path, attrs: dict) -> None:
