@@ -71,9 +71,9 @@ def rejected_note(metrics: dict, loop) -> str | None:
         cause = "a discontinuity in the loop"
         fix = ""
     return (
-        f"{rejected / steps:.0%} of the solver's {steps} steps were rejected: the step size "
-        f"chatters on {cause}; {fix}take fixed steps (sim.adaptive = false with a small "
-        "sim.dt)"
+        f"{round(100 * rejected / steps)} % of the solver's {steps} steps were rejected: the "
+        f"step size chatters on {cause}; {fix}take fixed steps (sim.adaptive = false with a "
+        "small sim.dt)"
     )
 
 

@@ -171,11 +171,17 @@ class _Commands(click.Group):
                 sys.stdout.flush()
                 sys.stderr.flush()
                 os._exit(130)
-            if args is None:
-                # The command has said all it has to say: a Ctrl-C during the interpreter's
-                # teardown would only replace its exit status with 130, without a word.
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
             raise
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        finally:
+            if type(self).exiting_at_once:
+                # The command has said all it has to say: a Ctrl-C from here on (click's exit,
+                # the interpreter's teardown) would only replace its exit status, without a
+                # word (130) or with click's "Aborted!" (1).
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 @click.group(cls=_Commands)
@@ -446,9 +452,28 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
     index, shards = shard_
     # Shards of one sweep may write into one directory: each holds a lock of its own.
     lock = out if shards == 1 else out / f"shard-{index}-of-{shards}"
-    # What a Ctrl-C keeps, once the sweep itself has reported none (after it has finished).
-    kept = [f"{out} unchanged"]
-    with _writing(lock, lambda: kept[-1]):
+    # What a Ctrl-C keeps where the sweep's own steps do not say (before it starts, after it
+    # has finished): read from the store, since it may land between any two statements.
+    netcdf_written = []
+
+    def kept() -> str:
+        from .sweep import _store
+
+        try:
+            attrs = _store.read_attributes(out)
+            finished = len(_store.done(out)) >= int(attrs["num_blocks"]) and "summary" in attrs
+        except (ValueError, KeyError, TypeError, OSError):
+            finished = False
+        if not finished:
+            return f"{out} unchanged"
+        said = f"the sweep had finished: {out / 'results.zarr'} holds every variant"
+        if netcdf is None:
+            return said
+        if netcdf_written:
+            return f"{said}, as does {netcdf}"
+        return f"{said}; {netcdf} not written (robust-adp export writes it)"
+
+    with _writing(lock, kept):
         # float64 before the base configs are built (their arrays are made as they load).
         cache = _setup_jax()
         from .sweep import SpecError, export, run_sweep
@@ -461,12 +486,10 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
                     spec, out, overrides, shard_, dask_address, cpu_devices, cache
                 )
             if result is not None:
-                finished = f"the sweep had finished: {out / 'results.zarr'} holds every variant"
                 if netcdf is not None:
-                    kept.append(f"{finished}; {netcdf} not written (robust-adp export writes it)")
                     export(out, netcdf)
+                    netcdf_written.append(netcdf)
                     _echo(f"wrote {netcdf}")
-                kept.append(finished + (f", as does {netcdf}" if netcdf else ""))
                 status = result["status"].values.astype(str).ravel()
                 counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
                 click.echo(f"{status.size} variants: {counts}")

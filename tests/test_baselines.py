@@ -13,6 +13,7 @@ from click.testing import CliRunner
 
 import robust_adp as radp
 from robust_adp import controllers, plants
+from robust_adp._lqr_record import lqr_record
 from robust_adp.cli import main
 from robust_adp.config import load_config
 
@@ -376,6 +377,17 @@ def test_lqr_stabilises_the_arm_at_rest_at_a_pose():
     jacobian = closed_loop_jacobian(loop, [*ARM_Q_EQ, 0.0, 0.0])
     np.testing.assert_allclose(jacobian, a - b @ gain, rtol=1e-9, atol=1e-9)
     assert np.linalg.eigvals(jacobian).real.max() < -1.0
+    # What a run records of it (metrics.json, `lqr`): the same A, B, K and eigenvalues.
+    record = lqr_record(loop)
+    np.testing.assert_allclose(record["A"], a, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(record["B"], b, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(record["K"], gain, rtol=1e-10)
+    recorded = np.asarray(record["closed_loop_eigenvalues"]["real"]) + 1j * np.asarray(
+        record["closed_loop_eigenvalues"]["imag"]
+    )
+    expected = np.linalg.eigvals(a - b @ gain)
+    np.testing.assert_allclose(np.sort_complex(recorded), np.sort_complex(expected), rtol=1e-8)
+    assert np.all(np.diff(recorded.real) >= 0) and recorded.real.max() < -1.0
     traj = _arm.simulate(loop, 4.0, **TIGHT)
     assert bool(traj.ok)
     np.testing.assert_allclose(traj.final_state.plant.q, ARM_Q_EQ, atol=1e-5)

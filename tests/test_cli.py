@@ -92,6 +92,25 @@ def test_run_metrics(arm_run):
     assert metrics["num_samples"] == round(T1 / metrics["sample_dt"]) + 1
 
 
+def test_the_result_line_gives_every_scalar_with_its_unit(arm_run):
+    """The arm's joints are revolute: its tracking error is in rad, its input in N m, and
+    the weights (of a value function in the cost's units) are dimensionless."""
+    result, out = arm_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["units"] == {
+        "rmse": "rad",
+        "energy": "N m",
+        "critic_weight_error": "1",
+        "actor_weight_error": "1",
+    }
+    (line,) = [line for line in result.stdout.splitlines() if line.startswith("status")]
+    assert line == (
+        f"status ok  RMSE {metrics['rmse']:.5g} [rad]  E_T {metrics['energy']:.5g} [N m]  "
+        f"CE critic {metrics['critic_weight_error']:.4g} [-]  "
+        f"CE actor {metrics['actor_weight_error']:.4g} [-]"
+    )
+
+
 NETCDF_CHECK = textwrap.dedent(
     """
     import json, sys
@@ -263,6 +282,11 @@ def test_kinds_lists_a_table_and_refuses_an_unknown_one():
     assert result.exit_code == 0, result.output
     assert "[controller]" in result.output and "kind = 'tv_rise'" in result.output
     assert "    ks0: a number or an array" in result.output
+    # Under each key, what it means, as the Module's docstring says it.
+    lines = result.output.splitlines()
+    assert lines[lines.index("    kp: a number or an array") + 1] == (
+        "        proportional gain (N m / rad)."
+    )
     bad = invoke(["kinds", "controler"])
     assert bad.exit_code == 2
     assert bad.stderr.startswith("error: table: unknown 'controler'")
@@ -523,3 +547,49 @@ def test_a_ctrl_c_in_the_teardown_after_a_command_keeps_its_exit_status():
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.rstrip().endswith("still running")
     assert proc.stderr == ""
+
+
+# The arm of arm_rise.toml held at rest under RISE alone, its exact sgn (sign_width = 0)
+# chattering once s is near zero.
+AT_REST = [
+    'learner="none"',
+    'probing="none"',
+    'disturbance="zero"',
+    "reference.generator=[[0.0, 0.0], [0.0, 0.0]]",
+    "reference.initial=[0.3, 0.2]",
+    "initial.q=[0.3, 0.2]",
+    "initial.dq=[0.0, 0.0]",
+]
+
+
+def test_a_run_that_rejects_most_of_its_steps_gets_a_hint(configs_dir, tmp_path):
+    out = tmp_path / "run"
+    sets = [item for value in [*AT_REST, "sim.t1=0.3"] for item in ("--set", value)]
+    result = invoke(
+        ["run", str(configs_dir / "arm_rise.toml"), *sets, "--no-figures", "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    steps, rejected = metrics["num_steps"], metrics["num_rejected_steps"]
+    assert rejected > 0.5 * steps  # measured: 73 % over 0.5 s
+    notes = [line for line in result.stdout.splitlines() if line.startswith("note: ")]
+    assert notes == [
+        f"note: {round(100 * rejected / steps)} % of the solver's {steps} steps were rejected: "
+        "the step size chatters on the exact sgn of the controller (sign_width = 0); set "
+        "controller.sign_width > 0 (a smoothed sgn, tanh(s / width)), or take fixed steps "
+        "(sim.adaptive = false with a small sim.dt)"
+    ]
+
+
+def test_the_rejected_steps_hint_names_sign_width_only_where_it_is_zero(configs_dir):
+    from robust_adp._run_summary import rejected_note
+
+    rise = load_config(configs_dir / "arm_rise.toml").loop
+    smooth = load_config(configs_dir / "arm_rise.toml", ["controller.sign_width=0.05"]).loop
+    pd = load_config(configs_dir / "arm_pd.toml").loop
+    assert rejected_note({"num_steps": 100, "num_rejected_steps": 50}, rise) is None
+    assert "sign_width = 0" in rejected_note({"num_steps": 100, "num_rejected_steps": 51}, rise)
+    for loop in (smooth, pd):
+        note = rejected_note({"num_steps": 100, "num_rejected_steps": 70}, loop)
+        assert note.startswith("70 % of the solver's 100 steps were rejected")
+        assert "a discontinuity in the loop" in note and "sign_width" not in note

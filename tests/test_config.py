@@ -679,3 +679,49 @@ def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
 
     assert set(tables["sim"][""]) == {f.name for f in dataclasses.fields(SimulationSettings)}
     assert set(tables["metrics"][""]) == {f.name for f in dataclasses.fields(MetricSettings)}
+
+
+def test_every_key_of_every_kind_says_what_it_means():
+    """`robust-adp kinds` reads each key's meaning from its Module's docstring: every key
+    of every shipped kind has one, so none is left as a bare type."""
+    from robust_adp.config import key_meanings, kinds
+
+    meanings = key_meanings()
+    missing = [
+        f"{table}/{kind or '-'}/{key}"
+        for table, entries in kinds().items()
+        for kind, keys in entries.items()
+        for key in keys
+        if not meanings[table][kind].get(key)
+    ]
+    assert not missing, missing
+    assert meanings["controller"]["pd"]["kp"] == "proportional gain (N m / rad)."
+    assert meanings["sim"][""]["t0"] == "the start (0 s)."
+
+
+def test_argument_texts_read_every_form_of_bullet():
+    from robust_adp.config._docstrings import argument_texts
+
+    class Documented:
+        """Summary.
+
+        **Arguments:**
+
+        - `gain`: a gain, in N/m,
+          over two lines.
+        - `kc`, `ka1`: learning gains.
+        - `t1`: the end time, in s; `t0`: the start.
+        - `adaptive`: step control with `rtol`.
+
+        Thesis: eq. (1.1); `after` is not an argument.
+        """
+
+    assert argument_texts(Documented) == {
+        "gain": "a gain, in N/m, over two lines.",
+        "kc": "kc, ka1: learning gains.",
+        "ka1": "kc, ka1: learning gains.",
+        "t1": "the end time, in s",
+        "t0": "the start.",
+        "adaptive": "step control with rtol.",
+        "rtol": "adaptive: step control with rtol.",
+    }

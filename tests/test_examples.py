@@ -128,7 +128,7 @@ def compared(tmp_path_factory):
     """The README's command, 10 s of each (exploration on throughout)."""
     out = tmp_path_factory.mktemp("compare") / "regulator"
     configs = [EXAMPLES / "regulator.toml", EXAMPLES / "regulator_lqr.toml"]
-    args = ["compare", *configs, "--set", "sim.t1=10.0", "--out", out, "--no-figures"]
+    args = ["compare", *configs, "--set", "sim.t1=10.0", "--out", out]
     return invoke(args), out
 
 
@@ -142,11 +142,88 @@ def test_compare_prints_both_side_by_side(compared):
     cells = [re.split(r"\s{2,}", line.strip()) for line in lines[2:] if ":" not in line]
     rows = {name: values for name, *values in cells if name}
     assert rows["status"] == ["ok", "ok"]
-    assert rows["CE critic (3.46)"][-1] == "-"  # no learner, no weight error
+    # The example's plant declares no units; the weights are dimensionless.
+    rmse = json.loads((out / "table.json").read_text())[0]["rmse"]
+    assert rows["RMSE (3.44) [units not declared]"][0] == f"{rmse:.5g}"
+    assert rows["CE critic (3.46) [-]"][-1] == "-"  # no learner, no weight error
     assert rows["t1 [s]"] == ["10", "10"]
     for label in ("regulator", "regulator_lqr"):
         assert (out / label / "metrics.json").is_file()
         assert (out / label / "trajectory.nc").is_file()
+
+
+def test_compare_draws_the_runs_overlaid(compared):
+    """Beside table.json: the tracking error, the input and the weights of the runs that have
+    them, one panel per channel, each run's line its own signal."""
+    import xarray as xr
+
+    from robust_adp._figures import overlay_figures
+
+    _, out = compared
+    names = ("tracking_error", "input", "critic_weights", "actor_weights")
+    for name in names:
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    runs = ("regulator", "regulator_lqr")
+    datasets = {
+        run: xr.load_dataset(out / run / "trajectory.nc", engine="h5netcdf") for run in runs
+    }
+    figures = overlay_figures(datasets)
+    assert sorted(figures) == sorted(names)
+    for name, variable in (
+        ("tracking_error", "signals.tracking_error"),
+        ("input", "signals.plant_input"),
+    ):
+        panels = [ax for ax in figures[name].axes if ax.get_visible() and ax.get_lines()]
+        for k, ax in enumerate(panels[: datasets[runs[0]][variable].shape[1]]):
+            lines = {line.get_label(): line for line in ax.get_lines()}
+            assert set(lines) == set(runs), name
+            for run in runs:
+                np.testing.assert_array_equal(
+                    lines[run].get_ydata(), datasets[run][variable].values[:, k]
+                )
+    # Only the learning loop has weights; the ideal W* = [2, 2, 1] dashed in each panel.
+    panels = [ax for ax in figures["critic_weights"].axes if ax.get_visible()][:3]
+    for ax, ideal in zip(panels, IDEAL, strict=True):
+        labels = [line.get_label() for line in ax.get_lines()]
+        assert labels == ["regulator", "ideal"]
+        assert ax.get_lines()[1].get_ydata()[0] == ideal
+
+
+def test_the_lqr_run_records_its_gain_eigenvalues_and_linearisation(compared):
+    """metrics.json of the LQR run: (A, B) equal to central differences of the example's own
+    functions at the origin, K to SciPy's CARE solution of them, the closed-loop eigenvalues
+    to those of A - B K (all in the left half-plane)."""
+    import scipy.linalg
+
+    result, out = compared
+    record = json.loads((out / "regulator_lqr" / "metrics.json").read_text())["lqr"]
+    regulator = sys.modules[
+        load_config(EXAMPLES / "regulator_lqr.toml").loop.plant.drift.__module__
+    ]
+    h, columns = 1e-6, []
+    for k in range(2):
+        step = np.eye(2)[k] * h
+        rate = lambda x: np.asarray(regulator.drift(jnp.asarray(x)))  # noqa: E731
+        columns.append((rate(step) - rate(-step)) / (2 * h))
+    a = np.stack(columns, axis=1)
+    b = np.asarray(regulator.input_matrix(jnp.zeros(2)))
+    np.testing.assert_allclose(record["A"], a, atol=1e-8)
+    np.testing.assert_allclose(record["B"], b, atol=1e-12)
+    q, r = np.eye(2), np.eye(1)
+    p = scipy.linalg.solve_continuous_are(a, b, q, r)
+    gain = np.linalg.solve(r, b.T @ p)
+    np.testing.assert_allclose(record["K"], gain, rtol=1e-7)
+    eigenvalues = np.asarray(record["closed_loop_eigenvalues"]["real"]) + 1j * np.asarray(
+        record["closed_loop_eigenvalues"]["imag"]
+    )
+    # A - B K = [[0, 1], [-1, -2]] is a Jordan block (-1 twice), whose eigenvalues move as
+    # the square root of a perturbation: compare their sum and product (trace, determinant).
+    closed = a - b @ gain
+    assert eigenvalues.sum() == pytest.approx(np.trace(closed), abs=1e-7)
+    assert eigenvalues.prod() == pytest.approx(np.linalg.det(closed), abs=1e-7)
+    assert eigenvalues.real.max() < 0
+    # ... and the compare run printed nothing of it (only `run` prints the summary).
+    assert "LQR of the model" not in result.stdout
 
 
 def test_the_learned_critic_converges_to_v_star(compared):

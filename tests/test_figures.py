@@ -415,3 +415,53 @@ uniform = [700.0, 900.0]
     for ax in panels:
         labels = [t.get_text() for t in ax.get_legend().get_texts()]
         assert labels == ["rise (n = 4)", "tv (n = 4)"]
+
+
+# --- Units of the printed scalars -----------------------------------------------------------
+
+
+def test_a_sum_over_channels_of_different_units_is_printed_as_mixed(user, arm):
+    """The user's arm has a revolute and a prismatic joint: its RMSE sums rad and m, its
+    energy N m and N. The result line says so, a note names the components of one unit, and
+    the compare table, with the thesis's arm beside it, gives each cell its own unit."""
+    from robust_adp._compare import _row, format_table
+    from robust_adp._run_summary import notes, result_line
+
+    _, metrics, _ = user
+    assert metrics["units"]["rmse"] == "rad, m"
+    assert metrics["units"]["energy"] == "N m, N"
+    line = result_line(metrics)
+    assert f"RMSE {metrics['rmse']:.5g} [mixed: rad, m]" in line
+    assert f"E_T {metrics['energy']:.5g} [mixed: N m, N]" in line
+    first, second = notes(metrics, None)[:2]
+    assert first == (
+        "the RMSE sums errors in rad and m; to take it over one unit, set "
+        "metrics.error_components = [0] (rad) or [1] (m)"
+    )
+    assert second.startswith("E_T sums inputs in N m and N;")
+    rows = [_row("user", "user.toml", "", metrics), _row("arm", "arm.toml", "", arm[1])]
+    table = format_table(rows).splitlines()
+    (rmse,) = [row for row in table if row.startswith("RMSE")]
+    assert rmse.split()[:2] == ["RMSE", "(3.44)"]  # no unit in the label: the runs differ
+    assert f"{metrics['rmse']:.5g} [mixed: rad, m]" in rmse
+    assert f"{arm[1]['rmse']:.5g} [rad]" in rmse
+    assert any(row.startswith("CE critic (3.46) [-]") for row in table)
+    assert "note: user: the RMSE sums errors in rad and m;" in "\n".join(table)
+
+
+def test_the_rmse_has_the_units_of_the_error_components_it_sums(tmp_path):
+    from types import SimpleNamespace
+
+    from robust_adp._metric_units import metric_units
+    from robust_adp.config import MetricSettings
+
+    path = tmp_path / "user_arm.toml"
+    path.write_text(USER_CONFIG)
+    loop = load_config(path).loop
+    samples = SimpleNamespace(tracking_error=np.zeros((3, 2)), plant_input=np.zeros((3, 2)))
+    for components, units in (((1,), "m"), ((0,), "rad"), (None, "rad, m"), ((1, 0), "m, rad")):
+        settings = MetricSettings(error_components=components)
+        assert metric_units(loop, settings, samples, ["rmse", "energy"]) == {
+            "rmse": units,
+            "energy": "N m, N",
+        }

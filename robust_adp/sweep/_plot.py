@@ -108,16 +108,15 @@ _BAND = (0.1, 0.9)
 
 
 def log_spaced(values) -> bool:
-    """Whether grid values are evenly spaced in their logarithm and not evenly spaced (as
-    `logspace = [start, stop, num]` or `np.geomspace` gives them): at least three distinct
-    positive values whose successive ratios agree while their differences do not."""
+    """Whether grid values are evenly spaced in their logarithm (as `logspace = [start, stop,
+    num]` or `np.geomspace` gives them): at least three distinct positive values whose
+    successive ratios agree (three distinct values cannot also be evenly spaced; two are
+    both, and stay on a linear axis)."""
     values = np.unique(np.asarray(values, dtype=float))
     if values.size < 3 or not np.all(np.isfinite(values)) or values[0] <= 0:
         return False
-    ratios, steps = values[1:] / values[:-1], np.diff(values)
-    geometric = np.allclose(ratios, ratios[0], rtol=1e-6, atol=0)
-    even = np.allclose(steps, steps[0], rtol=1e-6, atol=0)
-    return bool(geometric and not even)
+    ratios = values[1:] / values[:-1]
+    return bool(np.allclose(ratios, ratios[0], rtol=1e-6, atol=0))
 
 
 def _wrapped(text: str) -> str:
