@@ -798,7 +798,7 @@ VALID = {
 OUT_PLACES = [
     ("under-a-plain-file", "{file}/out", [("--out", "{file}")], False),
     ("in-a-read-only-directory", "{ro}/out", [("--out", "{ro}")], False),
-    ("a-plain-file", "{file}", "--out", True),
+    ("a-plain-file", "{file}", [("--out", "{file}")], False),
 ]
 
 OUT = [

@@ -409,30 +409,16 @@ def _one_line(result, start: str) -> str:
     return one_line(result, start)
 
 
-@pytest.mark.parametrize(
-    "command", ["run", "reproduce", "compare", "sweep", "tune", "merge", "plot"]
-)
-def test_an_out_that_is_a_file_is_one_line(command, tmp_path, monkeypatch):
+def test_an_out_that_is_a_file_is_one_line(tmp_path, monkeypatch):
+    """`compare --out FILE`: one `error:` line, not click's usage block (the other commands
+    are in the bad-input corpus, `tests/test_bad_inputs.py`, OUT)."""
     import robust_adp._run
-
-    from .test_outputs import SWEEP, TUNE, fake_sweep_dir
 
     monkeypatch.setattr(robust_adp._run, "run_config", lambda *a, **k: pytest.fail("ran"))
     arm = str(pathlib.Path(__file__).parent.parent / "configs" / "arm_rise.toml")
-    (tmp_path / "sweep.toml").write_text(SWEEP)
-    (tmp_path / "tune.toml").write_text(TUNE)
-    arguments = {
-        "run": ["run", arm],
-        "reproduce": ["reproduce"],
-        "compare": ["compare", arm],
-        "sweep": ["sweep", str(tmp_path / "sweep.toml")],
-        "tune": ["tune", str(tmp_path / "tune.toml")],
-        "merge": ["merge", str(fake_sweep_dir(tmp_path / "swept"))],
-        "plot": ["plot", str(tmp_path / "swept")],
-    }[command]
     out = tmp_path / "a-file"
     out.write_text("mine")
-    result = invoke([*arguments, "--out", str(out)])
+    result = invoke(["compare", arm, "--out", str(out)])
     assert result.exit_code == 2, result.output
     assert _one_line(result, "error: ") == f"error: --out {out}: {out} is not a directory"
     assert out.read_text() == "mine"

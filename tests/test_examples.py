@@ -299,6 +299,7 @@ def test_the_arm_tracks(arm_run):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "ok"
     assert metrics["rmse"] < 0.45
+    assert metrics["units"] == {"rmse": "rad", "energy": "N m"}  # revolute joints, as declared
     # A plugin config is traced in the run: nested traces inside the solve's count once.
     assert 0 < metrics["compile_time_s"] <= metrics["wall_time_s"]
     assert metrics["simulate_time_s"] >= 0
