@@ -167,7 +167,7 @@ def compare(
                 f"[compare] {label}: done in {run.metrics['wall_time_s']:.1f} s, "
                 f"status {run.metrics['status']}"
             )
-            rejected = rejected_note(run.metrics, run.loop)
+            rejected = rejected_note(run.metrics, run.config.loop)
             if rejected:
                 say(f"[compare] {label}: note: {rejected}")
             rows.append(_row(label, config, study.description, run.metrics))

@@ -238,7 +238,7 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
     if not quiet:
         for line in lqr_lines(m["lqr"]) if "lqr" in m else []:
             click.echo(line)
-        for note in notes(m, result.loop):
+        for note in notes(m, result.config.loop):
             click.echo(f"note: {note}")
     click.echo(f"wrote {out} ({m['wall_time_s']:.1f} s)")
     if m["status"] != "ok":
