@@ -514,6 +514,8 @@ def test_a_ctrl_c_in_the_teardown_after_a_command_keeps_its_exit_status():
         """
         import os, signal, sys, time
         from robust_adp.cli import main
+        # Python's own Ctrl-C, whatever the parent process left (an ignored SIGINT is inherited).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         sys.argv = ["robust-adp", "kinds", "sim"]
         try:
             main()
