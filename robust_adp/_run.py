@@ -118,9 +118,8 @@ def _metric_args(config: Study):
 
 def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> dict:
     """The metrics of `metrics.json` (plain Python values), from the trajectory and its
-    `metrics.trajectory_metrics` and final-state finiteness: with the `units` of each scalar
-    metric (`_metric_units.metric_units`) and, for an LQR baseline, its gain, closed-loop
-    eigenvalues and linearisation under `lqr` (`_lqr_record.lqr_record`)."""
+    `metrics.trajectory_metrics` and final-state finiteness, with the `units` of each scalar
+    metric (`_metric_units.metric_units`)."""
     scalars = jax.tree.map(np.asarray, scalars)
     ideal = config.metrics.ideal_weights
     components = config.metrics.error_components
@@ -150,9 +149,6 @@ def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> d
     events = np.asarray(trajectory.event_times)
     out["event_times"] = events[np.isfinite(events)].tolist()
     out["units"] = metric_units(config.loop, config.metrics, trajectory, list(out))
-    lqr = lqr_record(config.loop)
-    if lqr is not None:
-        out["lqr"] = lqr
     return out
 
 
@@ -178,6 +174,9 @@ def run_config(
     evaluate = prepare(_signals_and_metrics, *metric_args, directory=export_cache)
     signals, scalars, finite = evaluate(*metric_args)
     result = compute_metrics(config, trajectory, scalars, finite)
+    lqr = lqr_record(loop, directory=export_cache)  # an LQR baseline's K, eigenvalues, (A, B)
+    if lqr is not None:
+        result["lqr"] = lqr
     result["wall_time_s"] = wall
     # Loading or tracing, lowering and compiling happen before the solve starts: in
     # `prepare` for a cached solve, else in the first call (JAX reports their durations).
