@@ -406,8 +406,8 @@ def _overlay(datasets: dict, name: str) -> Figure | None:
             for (label, dataset), (colour, style) in zip(runs.items(), styles, strict=True):
                 t = dataset["time"].values
                 keep = t >= cut if i else slice(None)
-                ax.plot(t[keep], dataset[name].values[keep, k], color=colour, ls=style, lw=1,
-                        label=label)  # fmt: skip
+                values = dataset[name].values[keep, k]
+                ax.plot(t[keep], values, color=colour, ls=style, lw=1, label=label)
             if weights and ideal is not None and ideal.shape == (len(labels),):
                 ax.axhline(ideal[k], color="k", ls="--", lw=0.9, label="ideal")
             ax.set_xlabel("t [s]")

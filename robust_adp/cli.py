@@ -272,8 +272,10 @@ def kinds(table):
                 click.echo(f"{indent}{key}: {text}")
                 meaning = meanings[name][kind].get(key)
                 if meaning:
-                    click.echo(textwrap.fill(meaning, 100, initial_indent=indent + "    ",
-                                             subsequent_indent=indent + "    "))  # fmt: skip
+                    pad = indent + "    "
+                    click.echo(
+                        textwrap.fill(meaning, 100, initial_indent=pad, subsequent_indent=pad)
+                    )
 
 
 @main.command()
