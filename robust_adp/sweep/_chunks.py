@@ -326,7 +326,8 @@ class Progress:
 
 def finish(out_dir: Path, echo=print):
     """The results of `out_dir` once every block is done, with their summary statistics
-    added to the store's attributes; None (after one line saying so) while some are not."""
+    added to the store's attributes and its metadata consolidated (`_store.consolidate`);
+    None (after one line saying so) while some are not."""
     attrs = _store.read_attributes(out_dir)
     grid = _store.block_grid(out_dir)
     total, finished = grid.num_blocks, len(_store.done(out_dir, grid))
@@ -338,6 +339,7 @@ def finish(out_dir: Path, echo=print):
         summary = json.dumps(summarise(dataset))
         _store.update_attributes(out_dir, {"summary": summary})
         dataset.attrs["summary"] = summary
+    _store.consolidate(out_dir)
     echo(f"wrote {_store.store_path(out_dir)}")
     return dataset
 
