@@ -151,11 +151,11 @@ _SPEC_TABLES = {"sweep": ("axis", "monte_carlo"), "tune": ("param", "objective")
 def _not_a_config(path) -> str | None:
     """The one line for a sweep or tuning spec given where a config is expected (its
     top-level `base` and its axes or parameters say which); None for any other file."""
-    import tomllib
+    from .config._load import load_toml
 
     try:
-        table = tomllib.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        table = load_toml(Path(path), ValueError, "config")
+    except ValueError:
         return None
     if "base" not in table:
         return None
