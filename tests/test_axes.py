@@ -1,9 +1,12 @@
 """Sweep axes: two axes may not set the same element of a leaf."""
 
 import jax.numpy as jnp
+import numpy as np
 import pytest
+import scipy.stats
 
-from robust_adp._axes import Grid, MonteCarlo, Uniform, Zip, variants
+from robust_adp._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip, variants
+from robust_adp._axis_tables import AxesTables
 
 from .test_leaf_path import Gains
 
@@ -57,3 +60,81 @@ def test_a_batch_beyond_the_variant_limit_is_refused_before_drawing():
 def test_grid_values_must_be_finite():
     with pytest.raises(ValueError, match="k: values must be finite, got inf"):
         Grid("k", [1.0, float("inf")])
+
+
+# --- Every distribution away from its special case (std = 1, a unit interval) ----------------
+
+DRAWS = 20_000
+
+
+def _draws(params, seed=4, samples=DRAWS):
+    _, _, values = variants(_gains(), [MonteCarlo(samples, tuple(params), seed)])
+    return values
+
+
+@pytest.mark.parametrize(
+    "param, distribution",
+    [
+        (Normal("k.0", mean=2.0, std=3.0), scipy.stats.norm(loc=2.0, scale=3.0)),
+        (Normal("k.0", mean=-1.0, std=0.25), scipy.stats.norm(loc=-1.0, scale=0.25)),
+        (Uniform("k.0", low=-3.0, high=5.0), scipy.stats.uniform(loc=-3.0, scale=8.0)),
+        # k.1 is 2.0 in `_gains`: within +/- 30 %.
+        (Percent("k.1", percent=30.0), scipy.stats.uniform(loc=1.4, scale=1.2)),
+    ],
+    ids=["normal-std-3", "normal-std-quarter", "uniform", "percent"],
+)
+def test_monte_carlo_draws_follow_their_distribution(param, distribution):
+    """Kolmogorov-Smirnov against SciPy's distribution with the stated parameters (a normal
+    axis drawn with `std**2` or `sqrt(std)` as its scale, a uniform one on the wrong interval,
+    a percent one about another base, are each rejected at p < 1e-10)."""
+    values = _draws([param])[:, 0]
+    assert values.shape == (DRAWS,)
+    assert scipy.stats.kstest(values, distribution.cdf).pvalue > 1e-3
+    low, high = distribution.support()
+    assert np.all((values >= low) & (values <= high))
+
+
+def test_the_draws_of_one_monte_carlo_axis_are_independent_and_seeded():
+    params = [Normal("k.0", 0.0, 2.0), Uniform("k.1", 0.0, 1.0), Percent("k.2", 10.0)]
+    values = _draws(params)
+    correlation = np.corrcoef(values.T)
+    np.testing.assert_allclose(correlation, np.eye(3), atol=0.03)
+    np.testing.assert_array_equal(_draws(params), values)
+    assert not np.any(_draws(params, seed=5) == values)
+    # k.2 is 3.0: the percent draw is about it.
+    assert np.all(np.abs(values[:, 2] - 3.0) <= 0.3) and np.ptp(values[:, 2]) > 0.59
+
+
+def test_a_spec_table_reads_normal_as_mean_and_std():
+    """`normal = [mean, std]`, `uniform = [low, high]`, `percent = p` in a spec's
+    `[monte_carlo]` table are the axes with those parameters."""
+    tables = AxesTables.model_validate(
+        {
+            "monte_carlo": {
+                "samples": 7,
+                "seed": 12,
+                "param": [
+                    {"path": "k.0", "normal": [2.0, 3.0]},
+                    {"path": "k.1", "uniform": [-1.0, 4.0], "name": "u"},
+                    {"path": "k.2", "percent": 15.0},
+                ],
+            }
+        }
+    )
+    (axis,) = tables.axes()
+    assert axis == MonteCarlo(
+        7,
+        (Normal("k.0", 2.0, 3.0), Uniform("k.1", -1.0, 4.0, "u"), Percent("k.2", 15.0)),
+        12,
+    )
+
+
+def test_grid_and_monte_carlo_factors_form_a_product_with_the_samples_fastest():
+    names, _, values = variants(
+        _gains(),
+        [Grid("k.0", [10.0, 20.0]), MonteCarlo(3, (Uniform("k.1", 0.0, 1.0),), seed=1)],
+    )
+    assert names == ["k.0", "k.1"]
+    np.testing.assert_array_equal(values[:, 0], [10.0, 10.0, 10.0, 20.0, 20.0, 20.0])
+    np.testing.assert_array_equal(values[:3, 1], values[3:, 1])
+    assert len(set(values[:3, 1])) == 3

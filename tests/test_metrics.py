@@ -106,3 +106,35 @@ def test_trajectory_metrics_select_the_error_components(components):
     # |e(t)| = |e(0)| exp(-10 t) falls to 5 % at t = ln(20) / 10, on the 1 ms grid.
     expected = np.ceil(np.log(20) / 10 / 1e-3) * 1e-3
     assert float(out["observer_convergence_time"]) == pytest.approx(expected, abs=1e-12)
+
+
+# --- At the boundaries: an error exactly at its threshold, other fractions -------------------
+
+
+def test_an_error_exactly_at_the_threshold_has_settled():
+    """`|error| <= fraction |error(0)|` counts as settled. The norms are exact (components
+    `3n, 4n` of norm `5n`, binary fractions), so some land on the threshold exactly."""
+    ts = np.array([0.0, 0.5, 1.0, 1.5, 2.0, 2.5])
+    norm = np.array([8.0, 4.0, 2.0, 1.0, 2.0, 0.5])
+    error = np.stack([3 * norm, 4 * norm], axis=1)
+    assert float(metrics.settling_time(ts, error, 0.25)) == 1.0  # at 25 % from 1.0 s on
+    assert float(metrics.settling_time(ts, error, 0.125)) == 2.5  # above 12.5 % at 2.0 s
+    assert float(metrics.settling_time(ts, error, 0.0625)) == 2.5  # at 6.25 % at 2.5 s
+    assert float(metrics.settling_time(ts, error, 0.03125)) == np.inf
+
+
+def test_the_observer_convergence_time_uses_the_fraction_it_is_given():
+    ts = np.linspace(1.0, 2.0, 1001)  # from t0 = 1
+    estimation = np.exp(-8 * (ts - 1.0))[:, None] * np.array([1.5, -0.5])
+    samples = _Samples(
+        tracking_error=jnp.zeros((1001, 3)),
+        plant_input=jnp.zeros((1001, 2)),
+        sample_ts=jnp.asarray(ts),
+        estimation_error=jnp.asarray(estimation),
+        final_state=_Final(learner=None, observer=NDOState(y=jnp.zeros(2))),
+    )
+    for fraction in (0.3, 0.025):
+        out = metrics.trajectory_metrics(samples, settle_fraction=fraction)
+        expected = 1.0 + np.ceil(np.log(1 / fraction) / 8 / 1e-3) * 1e-3
+        assert float(out["observer_convergence_time"]) == pytest.approx(expected, abs=1e-12)
+    assert "critic_weight_error" not in metrics.trajectory_metrics(samples)

@@ -8,6 +8,8 @@ import numpy as np
 from robust_adp import observers
 from robust_adp.error_systems import ErrorSignals
 
+from . import _nondegenerate
+
 RNG = np.random.default_rng(8)
 G_U = np.vstack([np.linalg.inv(np.array([[2.0, 0.3], [0.3, 1.5]])), np.zeros((2, 2))])
 
@@ -79,3 +81,58 @@ def test_linear_gain_reads_its_block_of_the_state():
     expected = np.zeros((2, 5))
     expected[:, 2:4] = 2.0 * matrix
     np.testing.assert_allclose(gain.jacobian(x), expected, rtol=1e-14)
+
+
+# --- G_d unlike G_u (the shipped error systems all have G_d = G_u) ----------------------------
+
+
+def test_the_internal_rate_uses_g_u_for_the_control_and_g_d_for_the_estimate():
+    """`y' = -dP/dX (F + G_u u + G_d (y + P))` (2.35) with `G_d` (5 x 3) unlike `G_u` (5 x 2)
+    and `P = scale L X[1:4]`, `L` neither symmetric nor diagonal."""
+    signals = _nondegenerate.observer_signals(seed=1)
+    observer = _nondegenerate.OBSERVER
+    control = np.array([0.8, -1.9])
+    state = observers.NDOState(y=jnp.array([1.5, -0.4, 2.2]))
+    x = np.asarray(signals.state)
+    p = _nondegenerate.GAIN_SCALE * _nondegenerate.GAIN_MATRIX @ x[1:4]
+    rate = (
+        np.asarray(signals.drift)
+        + _nondegenerate.G_U @ control
+        + _nondegenerate.G_D @ (np.asarray(state.y) + p)
+    )
+    expected = -_nondegenerate.gain_jacobian() @ rate
+    ours = observer.vector_field(signals, jnp.asarray(control), state).y
+    np.testing.assert_allclose(ours, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_the_gain_matrix_is_dp_dx_times_g_d():
+    """`H = dP/dX G_d` (Theorem 2.2): 3 x 3 here, where `dP/dX G_u` would be 3 x 2."""
+    signals = _nondegenerate.observer_signals(seed=2)
+    expected = _nondegenerate.gain_jacobian() @ _nondegenerate.G_D
+    np.testing.assert_allclose(
+        _nondegenerate.OBSERVER.gain_matrix(signals), expected, rtol=1e-13, atol=1e-13
+    )
+
+
+def test_the_compensation_is_minus_the_pseudo_inverse_of_g_u_times_g_d():
+    """`d = -G_u^+ G_d` (Theorem 4.1) with `G_d` outside the range of `G_u`: the least-squares
+    cancellation, `G_u' (G_u u + G_d Delta_hat) = 0`."""
+    signals = _nondegenerate.observer_signals(seed=3)
+    estimate = np.array([0.9, -2.1, 0.35])
+    compensation = np.asarray(_nondegenerate.OBSERVER.compensation(signals, jnp.asarray(estimate)))
+    expected = -np.linalg.pinv(_nondegenerate.G_U) @ _nondegenerate.G_D @ estimate
+    np.testing.assert_allclose(compensation, expected, rtol=1e-12, atol=1e-12)
+    residual = _nondegenerate.G_U @ compensation + _nondegenerate.G_D @ estimate
+    np.testing.assert_allclose(_nondegenerate.G_U.T @ residual, 0.0, atol=1e-12)
+
+
+def test_the_initial_estimate_is_read_at_the_initial_state():
+    """`y(0) = Delta_hat(0) - P(X(0))` with `P` on `X[1:4]`."""
+    signals = _nondegenerate.observer_signals(seed=4)
+    state = _nondegenerate.OBSERVER.init(signals)
+    x = np.asarray(signals.state)
+    p = _nondegenerate.GAIN_SCALE * _nondegenerate.GAIN_MATRIX @ x[1:4]
+    np.testing.assert_allclose(state.y, np.array([0.3, -0.7, 1.1]) - p, rtol=1e-13)
+    np.testing.assert_allclose(
+        _nondegenerate.OBSERVER.estimate(signals, state), [0.3, -0.7, 1.1], atol=1e-13
+    )

@@ -6,6 +6,7 @@ import pytest
 
 from robust_adp import plants
 
+from . import _nondegenerate
 from . import scipy_reference as ref
 
 ZETA = (5.0, 1.0, 1.0, 1.2, 9.81)
@@ -80,3 +81,39 @@ def test_viscous_friction_opposes_the_motion(random_states):
             - d,
         )
         np.testing.assert_allclose(out.dq, expected, rtol=1e-12, atol=1e-12)
+
+
+# --- A control-affine plant with its own g(x) and a disturbance ------------------------------
+
+
+def test_a_control_affine_disturbance_enters_through_the_input_matrix():
+    """`x' = f(x) + g(x) (u + d)` with a 3 x 2 `g` that depends on `x` and a non-zero `d`."""
+    plant = _nondegenerate.AFFINE
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        x, u, d = rng.normal(size=3), rng.normal(size=2), rng.normal(size=2)
+        ours = plant.vector_field(jnp.asarray(x), jnp.asarray(u), jnp.asarray(d))
+        np.testing.assert_allclose(ours, _nondegenerate.affine_numpy(x, u, d), rtol=1e-13)
+    np.testing.assert_allclose(plant.input_matrix(jnp.asarray(x)).shape, (3, 2))
+
+
+def test_a_control_affine_plant_checks_its_state_dimension():
+    _nondegenerate.AFFINE.check_state(jnp.zeros(3))
+    with pytest.raises(ValueError, match=r"initial: must have shape \(3,\), got \(2,\)"):
+        _nondegenerate.AFFINE.check_state(jnp.zeros(2))
+
+
+def test_the_arm_vector_field_at_a_non_diagonal_friction_and_disturbance():
+    """The shipped arm with its friction and a disturbance, at `q != q'` (the Euler-Lagrange
+    plant's vector field, (3.1), in NumPy)."""
+    arm = plants.TwoLinkArm(zeta=_nondegenerate.PLANT_ZETA, viscous_friction=[0.3, 1.1])
+    state, tau, d = _nondegenerate.STATE, np.array([4.0, -1.5]), np.array([0.8, -2.4])
+    q, dq = np.asarray(state.q), np.asarray(state.dq)
+    zeta = _nondegenerate.PLANT_ZETA
+    expected = np.linalg.solve(
+        ref.arm_M(q, zeta),
+        tau - ref.arm_C(q, dq, zeta) @ dq - ref.arm_G(q, zeta) - np.array([0.3, 1.1]) * dq - d,
+    )
+    out = arm.vector_field(state, jnp.asarray(tau), jnp.asarray(d))
+    np.testing.assert_allclose(out.dq, expected, rtol=1e-12)
+    np.testing.assert_array_equal(out.q, dq)

@@ -12,7 +12,7 @@ import robust_adp as radp
 from robust_adp import learning, references
 from robust_adp.config import ConfigError
 
-from . import _arm, _user_plants
+from . import _arm, _nondegenerate, _user_plants
 
 
 def test_function_reference_derivatives_are_the_closed_forms():
@@ -145,3 +145,48 @@ def test_an_integer_switch_off_time_is_a_floating_jump_time():
         probing.ThesisArmProbing(t_off=4),
     ):
         assert jnp.issubdtype(signal.jump_times().dtype, jnp.floating), type(signal).__name__
+
+
+# --- Away from the special cases: a start time other than zero, the size boundary -------------
+
+
+def test_a_function_reference_starts_its_clock_at_its_t0():
+    """`z(0) = [t0]`, and the signals at the clock `z` are those of `r` at `t = z`: with
+    `t0 = 1.25` the first reference is `r(1.25)`, not `r(0)`."""
+    t0 = _nondegenerate.T0
+    ref = references.FunctionReference(_user_plants.chirp_reference, {"a": 2.0, "w": 3.0}, t0=t0)
+    np.testing.assert_array_equal(ref.init(), [t0])
+    signals = ref.signals(ref.init())
+    np.testing.assert_allclose(signals.position, [2 * np.sin(3 * t0), np.cos(t0**2)], atol=1e-15)
+    np.testing.assert_allclose(
+        signals.velocity, [6 * np.cos(3 * t0), -2 * t0 * np.sin(t0**2)], atol=1e-14
+    )
+
+
+@pytest.mark.parametrize(
+    "basis, size",
+    [
+        (learning.PolynomialBasis(variables=(0, 3), degree=2), 4),
+        (learning.PolynomialBasis(variables=(2, 1), degree=3, min_degree=1), 3),
+        (learning.QuadraticBasis(dim=3), 3),
+        (learning.ThesisArmBasis(), 6),
+        (learning.ThesisVesselBasis(), 9),
+    ],
+    ids=["polynomial-0-3", "polynomial-2-1", "quadratic", "thesis-arm", "thesis-vessel"],
+)
+def test_a_basis_refuses_a_state_one_entry_too_short(basis, size):
+    """JAX clamps an out-of-range index, so a basis checks the size of `X` itself: the size
+    it needs is accepted, one entry fewer is refused."""
+    assert basis(jnp.arange(1.0, size + 1.0)).shape == (basis.size,)
+    with pytest.raises(ValueError, match=f"needs X of size (at least )?{size}, got {size - 1}"):
+        basis(jnp.arange(1.0, size))
+
+
+def test_polynomial_basis_gathers_its_variables_in_the_order_given():
+    """`variables = (2, 0)`: the monomials of `(x2, x0)` in that order,
+    `[x2^2, x2 x0, x0^2]`, at a state whose entries all differ."""
+    basis = learning.PolynomialBasis(variables=(2, 0), degree=2)
+    x = jnp.array([3.0, 100.0, 5.0])
+    np.testing.assert_array_equal(basis(x), [25.0, 15.0, 9.0])
+    jac = np.asarray(basis.jacobian(x))
+    np.testing.assert_array_equal(jac, [[0.0, 0.0, 10.0], [5.0, 0.0, 3.0], [6.0, 0.0, 0.0]])

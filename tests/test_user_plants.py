@@ -11,7 +11,8 @@ from robust_adp import plants
 from robust_adp._leaf_path import leaf_path
 from robust_adp.config import ConfigError
 
-from . import _arm, _user_plants
+from . import _arm, _nondegenerate, _user_plants
+from . import scipy_reference as ref
 
 ZETA = jnp.array([5.0, 1.0, 1.0, 1.2, 9.81])
 RNG = np.random.default_rng(3)
@@ -128,3 +129,65 @@ def test_a_config_names_the_functions_by_import_path(configs_dir):
             configs_dir / "arm_rise.toml",
             [plant.replace("'tests._user_plants:arm_mass_matrix'", "3")],
         )
+
+
+# --- A user plant with its own C, G and F, at q != q' -----------------------------------------
+
+
+def test_a_users_own_c_g_and_f_are_called_with_the_right_arguments():
+    """`C(q, q')`, `G(q)` and `F(q')` of the user's functions at `q != q'`: each equals the
+    independent arm matrices there (a `C(q', q)` or `F(q)` would not)."""
+    user = _nondegenerate.user_arm()
+    q, dq = np.asarray(_nondegenerate.STATE.q), np.asarray(_nondegenerate.STATE.dq)
+    zeta = _nondegenerate.ZETA
+    np.testing.assert_allclose(user.mass_matrix(q), ref.arm_M(q, zeta), rtol=1e-14)
+    np.testing.assert_allclose(user.coriolis_matrix(q, dq), ref.arm_C(q, dq, zeta), rtol=1e-14)
+    np.testing.assert_allclose(user.gravity(q), ref.arm_G(q, zeta), rtol=1e-14)
+    friction = np.asarray(_nondegenerate.FRICTION["b"]) * dq + _nondegenerate.FRICTION["c"]
+    np.testing.assert_allclose(user.friction(dq), friction, rtol=1e-14)
+
+
+def test_a_users_own_c_drives_the_vector_field():
+    """`q'' = M^-1 (tau - C(q, q') q' - G(q) - F(q') - d)` (3.1) with the user's `C`, a
+    friction offset and a disturbance, against NumPy."""
+    user = _nondegenerate.user_arm(zeta=_nondegenerate.PLANT_ZETA)
+    state = _nondegenerate.STATE
+    tau, d = np.array([3.5, -2.0]), np.array([0.6, 1.7])
+    out = user.vector_field(state, jnp.asarray(tau), jnp.asarray(d))
+    expected = _nondegenerate.user_arm_acceleration(
+        state.q, state.dq, tau, d, zeta=_nondegenerate.PLANT_ZETA
+    )
+    np.testing.assert_allclose(out.dq, expected, rtol=1e-12)
+    np.testing.assert_array_equal(out.q, state.dq)
+
+
+def test_a_users_own_c_replaces_the_christoffel_one():
+    """Given, `C` is the user's: a `C` that differs from the Christoffel one by a skew term
+    (still physical) is what the plant returns."""
+
+    def coriolis_plus_skew(q, dq, p):
+        return _nondegenerate.arm_coriolis(q, dq, p) + jnp.array([[0.0, dq[0]], [-dq[0], 0.0]])
+
+    user = _nondegenerate.user_arm(C=coriolis_plus_skew)
+    q, dq = np.asarray(_nondegenerate.STATE.q), np.asarray(_nondegenerate.STATE.dq)
+    expected = ref.arm_C(q, dq, _nondegenerate.ZETA) + np.array([[0.0, dq[0]], [-dq[0], 0.0]])
+    np.testing.assert_allclose(user.coriolis_matrix(q, dq), expected, rtol=1e-14)
+    derived = _nondegenerate.user_arm(C=None)
+    np.testing.assert_allclose(
+        derived.coriolis_matrix(q, dq), ref.arm_C(q, dq, _nondegenerate.ZETA), rtol=1e-13
+    )
+
+
+def test_labels_and_units_name_the_coordinates_and_their_forces():
+    user = plants.EulerLagrangeSystem(
+        dimension=2,
+        M=_nondegenerate.arm_mass_matrix,
+        parameters={"zeta": _nondegenerate.ZETA},
+        labels=["shoulder", "slider"],
+        units=["rad", "m"],
+    )
+    observables = user.observables()
+    assert observables["state.q"].channel_labels(2) == ("shoulder", "slider")
+    assert observables["state.q"].channel_units(2) == ("rad", "m")
+    assert observables["input"].channel_units(2) == ("N m", "N")
+    assert observables["state.dq"].channel_units(2) == ("rad/s", "m/s")
