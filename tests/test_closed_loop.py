@@ -14,9 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import robust_adp as radp
 from robust_adp import controllers, plants
 
-from . import _arm
+from . import _arm, _nondegenerate
 from . import scipy_reference as ref
 from .test_vessel import loop as vessel_loop
 
@@ -206,3 +207,162 @@ def test_arm_lumped_uncertainty_closes_the_sliding_dynamics(overrides):
             + np.asarray(signals.plant_input[i])
         )
         np.testing.assert_allclose(signals.lumped_uncertainty[i], expected, rtol=1e-9, atol=1e-9)
+
+
+# --- A model that is not the plant; an observer whose G_d is not G_u ---------------------------
+
+MODEL_ZETA = ref.ARM_DEFAULTS["zeta"]
+PLANT_ZETA = _nondegenerate.PLANT_ZETA
+
+
+def _mismatched(name: str, *overrides: str) -> radp.ClosedLoop:
+    """The config's loop with its true plant replaced (`PLANT_ZETA`), its model kept."""
+    loop = _arm.loop(name, *overrides)
+    assert tuple(np.asarray(loop.model.zeta)) == tuple(MODEL_ZETA)
+    return eqx.tree_at(lambda l: l.plant, loop, plants.TwoLinkArm(zeta=PLANT_ZETA))
+
+
+def test_the_learner_and_error_system_see_the_model_and_the_plant_moves_as_itself():
+    """With `model != plant`, `A(X)`, `B(X)` (3.12)-(3.13), hence the actor, critic and
+    covariance rates, are the reference's at the model's `zeta`; the plant's acceleration is
+    `M^-1 (tau - C q' - G - d)` at the plant's; the lumped uncertainty `f + d` closes the
+    sliding dynamics of the true plant (3.5)-(3.6)."""
+    loop = _mismatched("arm_rise")
+    y, s0 = _arm_states(seed=41)
+    states = _our_arm_states(loop, y, s0)
+    ours = vector_fields(loop, TIMES, states)
+    theirs = np.stack(
+        [
+            ref.arm_vector_field(t, yi, si, controller="rise", zeta=MODEL_ZETA)
+            for t, yi, si in zip(TIMES, y, s0, strict=True)
+        ]
+    )
+    pairs = {
+        "q": ours.plant.q,
+        "q_ref": ours.reference,
+        "rho": ours.controller.rho,
+        "Wc": ours.learner.critic_weights,
+        "Wa": ours.learner.actor_weights,
+        "lam": ours.learner.covariance.reshape(COUNT, 64),
+    }
+    _assert_matches(pairs, theirs, ref.ARM_SLICES)
+    signals = jax.vmap(loop.signals)(jnp.asarray(TIMES), states)
+    a1 = np.asarray(loop.error_system.a1)
+    p = ref._arm_parameters({"controller": "rise", "zeta": MODEL_ZETA})
+    for i, (t, yi, si) in enumerate(zip(TIMES, y, s0, strict=True)):
+        tau = ref._arm_signals(t, yi, si, ref._arm_a1(p), p)["tau"]
+        np.testing.assert_allclose(signals.plant_input[i], tau, rtol=1e-10, atol=1e-9)
+        q, dq, q_ref = (
+            yi[ref.ARM_SLICES["q"]],
+            yi[ref.ARM_SLICES["dq"]],
+            yi[ref.ARM_SLICES["q_ref"]],
+        )
+        d = 50.0 * np.array([np.sin(t), np.cos(t)])
+        ddq = np.linalg.solve(
+            ref.arm_M(q, PLANT_ZETA),
+            tau - ref.arm_C(q, dq, PLANT_ZETA) @ dq - ref.arm_G(q, PLANT_ZETA) - d,
+        )
+        np.testing.assert_allclose(ours.plant.dq[i], ddq, rtol=1e-9, atol=1e-9)
+        dq_ref, ddq_ref = ref.S_REF @ q_ref, ref.S_REF @ ref.S_REF @ q_ref
+        s = dq_ref - dq + a1 @ (q_ref - q)
+        ds = ddq_ref - ddq + a1 @ (dq_ref - dq)
+        lumped = ref.arm_M(q, PLANT_ZETA) @ ds + ref.arm_C(q, dq, PLANT_ZETA) @ s + tau
+        np.testing.assert_allclose(signals.lumped_uncertainty[i], lumped, rtol=1e-9, atol=1e-8)
+
+
+def test_a_model_based_controller_is_handed_the_model():
+    """Computed torque in a loop whose model is not its plant: its term is
+    `M(q) (q_ref'' + kd e' + kp e) + C(q, q') q' + G(q)` with the model's matrices."""
+    loop = _mismatched("arm_computed_torque", "controller.kp=[900.0, 400.0]")
+    rng = np.random.default_rng(43)
+    template = loop.init()
+    q, dq = rng.uniform(-np.pi, np.pi, (COUNT, 2)), rng.normal(scale=2.0, size=(COUNT, 2))
+    q_ref = rng.uniform(-3.0, 3.0, (COUNT, 2))
+    states = type(template)(
+        plant=plants.MechanicalState(q=q, dq=dq),
+        reference=q_ref,
+        controller=None,
+        learner=None,
+        observer=None,
+    )
+    terms = jax.vmap(loop.signals)(jnp.asarray(TIMES), states).robust_term
+    kp, kd = np.array([900.0, 400.0]), np.array([60.0, 60.0])
+    for i in range(COUNT):
+        dq_ref, ddq_ref = ref.S_REF @ q_ref[i], ref.S_REF @ ref.S_REF @ q_ref[i]
+        acceleration = ddq_ref + kd * (dq_ref - dq[i]) + kp * (q_ref[i] - q[i])
+        expected = (
+            ref.arm_M(q[i], MODEL_ZETA) @ acceleration
+            + ref.arm_C(q[i], dq[i], MODEL_ZETA) @ dq[i]
+            + ref.arm_G(q[i], MODEL_ZETA)
+        )
+        np.testing.assert_allclose(terms[i], expected, rtol=1e-11, atol=1e-9)
+
+
+def _disturbance_input_loop() -> radp.ClosedLoop:
+    """`x' = A x + B u + E d` (E unlike B), regulated with `G_d = E`, a nonlinear
+    disturbance observer `P = scale L x` with `L` 2 x 3 and dense, a two-channel sinusoidal
+    disturbance, probing on both input channels and an actor-critic."""
+    nd = _nondegenerate
+    plant = nd.DisturbanceInputPlant(nd.PLANT_A, nd.PLANT_B, nd.PLANT_E)
+    gain = radp.observers.LinearObserverGain(scale=4.0, matrix=nd.asymmetric(2, 3, seed=31))
+    learner = radp.learning.ActorCritic(
+        basis=radp.learning.QuadraticBasis(3),
+        Q=jnp.eye(3),
+        R=jnp.eye(2),
+        kc=1.0,
+        normaliser=1.0,
+        ka1=0.5,
+        ka2=0.1,
+        actor_factor=1.0,
+        cost_weight=0.5,
+        critic_weights0=jnp.linspace(0.2, 1.0, 6),
+        actor_weights0=jnp.linspace(-0.5, 0.7, 6),
+        covariance0=jnp.eye(6),
+    )
+    return radp.ClosedLoop(
+        plant=plant,
+        reference=radp.references.LinearExosystem(jnp.zeros((0, 0)), jnp.zeros(0), jnp.zeros(0)),
+        error_system=nd.DisturbanceInputRegulation(),
+        initial=jnp.array([0.4, -1.2, 0.9]),
+        disturbance=radp.disturbances.SinusoidalDisturbance(
+            amplitude=[1.5, -0.8], frequency=[2.0, 0.7], phase=[0.3, 1.1]
+        ),
+        learner=learner,
+        observer=radp.observers.NonlinearDisturbanceObserver(gain, initial_estimate=[0.2, -0.1]),
+        probing=radp.probing.SumOfSinusoidsProbing(
+            amplitude=[[0.7], [0.4]], frequency=[[3.0], [5.0]], t_off=30.0
+        ),
+    )
+
+
+def test_an_observer_with_g_d_unlike_g_u_estimates_the_disturbance_at_its_gain_rate():
+    """At random states of the loop: the uncertainty the observer's model leaves unexplained
+    is the disturbance `d` itself (its own channel `E`), the metric samples' estimation error
+    is `d - Delta_hat`, and the estimate moves as `Delta_hat' = H (d - Delta_hat)` with
+    `H = dP/dX E` (Theorem 2.2), which holds only if the observer is told every input the
+    plant receives and uses `G_d` where it should."""
+    loop = _disturbance_input_loop()
+    rng = np.random.default_rng(47)
+    template = loop.init()
+    gain = np.asarray(loop.observer.gain.jacobian(template.plant)) @ _nondegenerate.PLANT_E
+    ts = TIMES[:6]
+    states = eqx.tree_at(
+        lambda s: (s.plant, s.observer.y, s.learner.critic_weights),
+        jax.tree.map(lambda x: jnp.stack([x] * len(ts)), template),
+        tuple(jnp.asarray(rng.normal(size=(len(ts), k))) for k in (3, 2, 6)),
+    )
+
+    def estimate_of(s):
+        errors = loop.error_system(loop.model, s.plant, loop.reference, s.reference)
+        return loop.observer.estimate(errors, s.observer)
+
+    def at(t, state):
+        rate = jax.jvp(estimate_of, (state,), (loop.vector_field(t, state),))[1]
+        error = loop.samples(t, state).estimation_error
+        return loop.observed_uncertainty(t, state), estimate_of(state), error, rate
+
+    observed, estimate, error, rate = eqx.filter_jit(jax.vmap(at))(jnp.asarray(ts), states)
+    d = np.stack([1.5 * np.sin(2.0 * ts + 0.3), -0.8 * np.sin(0.7 * ts + 1.1)], axis=1)
+    np.testing.assert_allclose(observed, d, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(error, d - estimate, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rate, (d - estimate) @ gain.T, rtol=1e-11, atol=1e-11)

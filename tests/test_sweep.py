@@ -36,7 +36,7 @@ from robust_adp.sweep import (
 )
 from robust_adp.sweep._sweep import _status_code
 
-from . import _arm
+from . import _arm, _nondegenerate
 from .conftest import CONFIGS, ROOT
 
 ARM = CONFIGS / "arm_rise.toml"
@@ -654,3 +654,61 @@ def test_sweep_results_record_the_software_that_produced_them(grid_sweep):
     assert data.attrs["provenance_diffrax_version"] == importlib.metadata.version("diffrax")
     assert data.attrs["provenance_device_platform"] == jax.devices()[0].platform
     assert data.attrs["Conventions"] == "CF-1.10"
+
+
+# --- A non-default settle fraction, a failing variant in a lockstep batch, t0 != 0 ------------
+
+OBSERVED_SIM = SimulationSettings(
+    t0=0.5, t1=1.5, rtol=1e-9, atol=1e-9, sample_dt=0.01, output_dt=0.5, max_steps=4096
+)
+SETTLE = radp.config.MetricSettings(settle_fraction=0.2)
+HEALTHY = (0.1, 0.4)  # x0 below 1: x decays (f = x^2 - x)
+ESCAPING = 3.0  # escapes to infinity at t0 + ln(1.5) (sooner with the disturbance)
+
+
+@pytest.fixture(scope="module")
+def observed_sweeps():
+    """Sweeps of `initial` over `_nondegenerate.observed_regulator`, all on one device (one
+    batch): in lockstep with an escaping variant, independent with the same variants, and in
+    lockstep with healthy ones only. The three share two compiled engines."""
+    loop = _nondegenerate.observed_regulator()
+    one = jax.local_devices()[:1]
+
+    def run(values, stepping):
+        axes = [radp.Grid("initial", values, name="x0")]
+        return radp.sweep(loop, axes, sim=OBSERVED_SIM, metrics=SETTLE, stepping=stepping,
+                          devices=one)  # fmt: skip
+
+    return SimpleNamespace(
+        failing=run((*HEALTHY, ESCAPING), "lockstep"),
+        independent=run((*HEALTHY, ESCAPING), "independent"),
+        healthy=run((*HEALTHY, 0.25), "lockstep"),
+    )
+
+
+def test_the_observer_convergence_time_of_a_sweep_uses_its_settle_fraction(observed_sweeps):
+    """The estimation error is `d exp(-H (t - t0))` whatever `x` does (`H = 6`): it is at
+    most 20 % of its initial value from the first sample at or after `t0 + ln(5) / 6`, in
+    every healthy variant of every sweep, as a single run's metrics say."""
+    expected = _nondegenerate.first_sample_at_or_below(
+        SETTLE.settle_fraction, _nondegenerate.regulator_rate(), OBSERVED_SIM.t0, 0.01
+    )
+    for data in (observed_sweeps.failing, observed_sweeps.independent, observed_sweeps.healthy):
+        times = data["observer_convergence_time"].sel(x0=list(HEALTHY)).values
+        np.testing.assert_allclose(times, expected, atol=1e-12)
+
+
+def test_a_lockstep_batch_with_a_failing_variant_is_rerun_on_independent_steps(observed_sweeps):
+    """A batch in which any variant is not ok is kept only from the per-variant solves: the
+    lockstep sweep with the escaping variant equals the independent sweep bit for bit, its
+    status included. Lockstep steps alone would not give that: the steps and values of the
+    healthy variants in a healthy lockstep batch differ from their own."""
+    failing, independent = observed_sweeps.failing, observed_sweeps.independent
+    assert list(failing["status"].values[:2]) == ["ok", "ok"]
+    assert failing["status"].values[2] != "ok"
+    for name in ("status", "num_steps", "rmse", "energy", "observer_convergence_time"):
+        np.testing.assert_array_equal(failing[name].values, independent[name].values, name)
+    healthy = observed_sweeps.healthy.sel(x0=list(HEALTHY))
+    own = independent.sel(x0=list(HEALTHY))
+    assert not np.array_equal(healthy["num_steps"].values, own["num_steps"].values)
+    assert not np.array_equal(healthy["energy"].values, own["energy"].values)

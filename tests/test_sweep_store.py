@@ -3,8 +3,10 @@ CF metadata, the spec read back from its attributes, shards sharing one director
 clashes refused, export to netCDF."""
 
 import json
+import os
 import textwrap
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -282,3 +284,155 @@ def test_shards_fill_one_shared_directory_and_the_export_equals_the_store(tmp_pa
     stored = _store.open_results(shared)
     xr.testing.assert_identical(stored.drop_attrs(), whole.drop_attrs())
     xr.testing.assert_identical(xr.load_dataset(netcdf, engine="h5netcdf"), stored)
+
+
+# --- A partially written store read directly; a changed spec; data synced before its marker ---
+#
+# These assume only what the store promises: a block is done once its marker
+# `OUT/done/block_NNNNNN.json` exists, the marker is put in place by a rename (or link) of a
+# synced temporary file, and every file the block's data went to is synced (`os.fsync`)
+# before that. They do not name the functions that write the store.
+
+
+def _grid_spec(directory):
+    # test_sweep's spec: a process that ran it has the engine compiled for it already.
+    from .test_sweep import GRID
+
+    return write(directory, GRID)
+
+
+def _contents(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def half_done(tmp_path_factory):
+    """The 3 x 2 grid of `test_sweep.GRID` (two blocks of 4 and 2 variants) after the first of
+    two shards: block 0 written and marked, block 1 laid out only."""
+    directory = tmp_path_factory.mktemp("half")
+    spec = _grid_spec(directory)
+    assert run_sweep(spec, directory / "out", shard=(0, 2), echo=lambda m: None) is None
+    assert sorted(_store.done(directory / "out")) == [0]
+    return spec, directory / "out"
+
+
+def _copy(half_done, tmp_path):
+    import shutil
+
+    spec, out = half_done
+    shutil.copytree(out, tmp_path / "out")
+    return spec, tmp_path / "out"
+
+
+def test_a_partially_written_store_reads_nan_empty_and_zero_where_unwritten(half_done):
+    """Opened directly with xarray (as docs/sweeps.md shows), the variants of the block not yet
+    run read as the documented fill values: NaN for every float, "" for the strings, 0 for
+    the counts; the written block holds its values."""
+    _, out = half_done
+    with xr.open_zarr(out / "results.zarr", consolidated=False) as stored:
+        data = stored.load()
+    written, unwritten = data.sel(ks=[150.0, 210.0]), data.sel(ks=[260.0])
+    floats = [n for n, v in data.data_vars.items() if v.dtype.kind == "f" and "ks" in v.dims]
+    assert {"rmse", "energy", "final_critic_weights"} <= set(floats)
+    for name in floats:
+        assert np.all(np.isnan(unwritten[name].values)), name
+        if name != "ideal_weights":
+            assert np.all(np.isfinite(written[name].values)), name
+    assert list(unwritten["status"].values.ravel()) == ["", ""]
+    assert list(written["status"].values.ravel()) == ["ok"] * 4
+    assert list(unwritten["invalid_reason"].values.ravel()) == ["", ""]
+    np.testing.assert_array_equal(unwritten["num_steps"].values, 0)
+    assert np.all(written["num_steps"].values > 0)
+
+
+def test_a_block_task_refuses_a_spec_changed_since_the_layout(half_done, tmp_path):
+    """A task of a store laid out from one spec, handed a spec that differs (as a Dask worker
+    that reads the spec after it was edited): refused with one line, the store untouched."""
+    from robust_adp.sweep._tasks import BlockTask, run_task
+
+    spec, out = _copy(half_done, tmp_path)
+    edited = tmp_path / "edited.toml"  # a path this process has not read a spec from
+    edited.write_text(spec.read_text().replace('"sim.t1=0.3"', '"sim.t1=0.2"'))
+    assert edited.read_text() != spec.read_text()
+    before = _contents(out)
+    task = BlockTask(str(edited), (), str(out), "base", 1, 1)
+    with pytest.raises(SpecError, match="the spec or a base config changed since"):
+        run_task(task)
+    assert _contents(out) == before
+
+
+class _Recorder:
+    """Records `os.fsync` (by the path of the descriptor) and the renames and links that put
+    a file in place, and when each new block marker first exists, with the store's files
+    then; `crash_at_marker` raises where a marker would be synced or put in place."""
+
+    class Crash(BaseException):
+        """A crash between a block's data and its marker (not an `Exception`: nothing
+        catches it on the way out)."""
+
+    def __init__(self, monkeypatch, out, crash_at_marker=False):
+        self.out, self.crash = out, crash_at_marker
+        self.events, self.markers = [], {}
+        self.existing = {p.name for p in (out / "done").glob("block_*.json")}
+        for name in ("fsync", "replace", "rename", "link"):
+            original = getattr(os, name)
+            monkeypatch.setattr(os, name, self._wrap(name, original))
+
+    def _in_markers(self, path) -> bool:
+        return Path(path).resolve().parent == (self.out / "done").resolve()
+
+    def _wrap(self, name, original):
+        def call(*args, **kwargs):
+            paths = [os.readlink(f"/proc/self/fd/{args[0]}")] if name == "fsync" else list(args[:2])
+            if self.crash and any(self._in_markers(p) for p in paths):
+                raise self.Crash(f"crash at {name} {paths}")
+            result = original(*args, **kwargs)
+            self.events.append((name, [str(Path(p).resolve()) for p in paths]))
+            for path in sorted((self.out / "done").glob("block_*.json")):
+                if path.name not in self.markers and path.name not in self.existing:
+                    self.markers[path.name] = (len(self.events), _contents(self.out / STORE))
+            return result
+
+        return call
+
+
+STORE = "results.zarr"
+
+
+def test_a_blocks_data_files_are_synced_before_its_marker_exists(half_done, tmp_path, monkeypatch):
+    spec, out = _copy(half_done, tmp_path)
+    before = _contents(out / STORE)
+    recorder = _Recorder(monkeypatch, out)
+    run_sweep(spec, out, echo=lambda m: None)
+    assert sorted(recorder.markers) == ["block_000001.json"]
+    index, at_marker = recorder.markers["block_000001.json"]
+    written = sorted(p for p in at_marker if at_marker[p] != before.get(p))
+    assert len(written) >= 5, written  # every variable of the block went to its own chunk
+    synced = {path for name, paths in recorder.events[:index] if name == "fsync" for path in paths}
+    unsynced = [p for p in written if str((out / STORE / p).resolve()) not in synced]
+    assert not unsynced, f"written but not synced before the marker: {unsynced}"
+
+
+def test_a_crash_before_the_marker_leaves_a_block_that_the_resume_rewrites(
+    half_done, tmp_path, monkeypatch
+):
+    """Killed once the block's data is written but before its marker: no marker, and the
+    resumed sweep runs the block again, so data torn by the crash does not survive."""
+    spec, out = _copy(half_done, tmp_path / "crash")
+    _, whole = _copy(half_done, tmp_path / "whole")
+    expected = run_sweep(spec, whole, echo=lambda m: None)
+    before = _contents(out / STORE)
+    with monkeypatch.context() as patch:
+        recorder = _Recorder(patch, out, crash_at_marker=True)
+        with pytest.raises(_Recorder.Crash):
+            run_sweep(spec, out, echo=lambda m: None)
+    assert sorted(_store.done(out)) == [0] and not recorder.markers
+    written = [p for p, data in _contents(out / STORE).items() if before.get(p) != data]
+    assert written, "the crash came before the block's data"
+    for path in written:  # torn: a crash of the machine loses what was not synced
+        (out / STORE / path).write_bytes(b"")
+    lines = []
+    resumed = run_sweep(spec, out, echo=lines.append)
+    assert "(1 of this shard's 2 already done)" in lines[0]
+    xr.testing.assert_identical(resumed.drop_attrs(), expected.drop_attrs())
+    assert not [p for p in (out / "done").iterdir() if p.name.startswith(".")]

@@ -17,7 +17,7 @@ from click.testing import CliRunner
 
 import robust_adp as radp
 from robust_adp import learning
-from robust_adp._axes import Grid
+from robust_adp._axes import Grid, MonteCarlo, Normal
 from robust_adp._leaf_path import leaf_path
 from robust_adp.cli import main
 from robust_adp.config import MetricSettings, SimulationSettings, load_config
@@ -34,6 +34,7 @@ from robust_adp.tune import (
 )
 from robust_adp.tune._tune import Rollout
 
+from . import _nondegenerate
 from .conftest import CONFIGS
 
 FORWARD = dfx.ForwardMode()
@@ -944,3 +945,76 @@ def test_a_spec_states_the_seeds_of_its_draws(tmp_path):
     text = SMOOTH_ARM + '[optimizer]\nname = "noisy_sgd"\nkey = 3\n'
     spec, _ = read_tune_spec(_spec(tmp_path, text))
     assert spec.seeds() == {"optimizer.key": 3}  # a grid draws nothing
+
+
+# --- Every aggregate, a normalised objective, Monte Carlo scenarios, a run from t0 != 0 -------
+
+
+@pytest.mark.parametrize(("aggregate", "reduce"), [("mean", np.mean), ("max", np.max)])
+def test_a_normalised_objective_is_scaled_by_the_aggregate_of_the_scenarios(aggregate, reduce):
+    """Each term divided by its value at the start, aggregated over the scenarios as the loss
+    is (the worst case for `max`), so the initial loss is the sum of the weights."""
+    terms = {"rmse": np.array([1.0, 4.0, 2.5]), "energy": np.array([30.0, 10.0, 20.0])}
+    objective = MetricObjective({"rmse": 2.0, "energy": 0.5}, normalise=True)
+    scaled = objective.with_scale(terms, aggregate)
+    assert scaled.scale == {"rmse": float(reduce(terms["rmse"])), "energy": reduce(terms["energy"])}
+    assert scaled.weights == objective.weights and scaled.normalise
+    with pytest.raises(TuneError, match="objective.normalise: energy is 0 at the initial"):
+        objective.with_scale({"rmse": terms["rmse"], "energy": np.zeros(3)}, aggregate)
+
+
+OBSERVED_SIM = SimulationSettings(
+    t0=0.5, t1=1.5, rtol=1e-10, atol=1e-10, sample_dt=0.05, output_dt=1.0
+)
+SCENARIO_DRAWS = MonteCarlo(3, (Normal("disturbance.amplitude", 1.0, 0.5),), seed=2)
+
+
+def _observer_rms(scale):
+    """`RMS_k exp(-H (t_k - t0))`, `H = scale L g`: the observer's estimation error of
+    `_nondegenerate.observed_regulator` over the samples of `OBSERVED_SIM`, per unit `d`."""
+    tau = np.arange(21) * 0.05
+    return np.sqrt(np.mean(np.exp(-2 * _nondegenerate.regulator_rate(scale) * tau)))
+
+
+@pytest.fixture(scope="module")
+def worst_case_observer_tuning():
+    loop = _nondegenerate.observed_regulator(drift=lambda x: -x)
+    result = tune(
+        loop,
+        [TuneParameter("observer.gain.scale", name="scale")],
+        MetricObjective({"observer_error": 1.0}, normalise=True),
+        optax.adam(0.5),
+        sim=OBSERVED_SIM,
+        scenarios=[SCENARIO_DRAWS],
+        aggregate="max",
+        gradient="forward",
+        iterations=1,
+    )
+    return loop, result
+
+
+def test_a_worst_case_normalised_tuning_starts_at_one_and_follows_the_closed_form(
+    worst_case_observer_tuning,
+):
+    """The observer's estimation error is `d_i exp(-H (t - t0))` (Theorem 2.2) in each
+    Monte Carlo scenario `d_i`, sampled from `t0 = 0.5`: normalised by its worst case at the
+    start and aggregated by the worst case, the loss is `r(scale) / r(3)` with `r` the RMS
+    of the exponential, whatever the draws; its gradient is `r'(3) / r(3)`."""
+    _, result = worst_case_observer_tuning
+    assert result.initial_loss == pytest.approx(1.0, rel=1e-12)
+    best = result.best["scale"]
+    assert best > _nondegenerate.REGULATOR_SCALE
+    expected = _observer_rms(best) / _observer_rms(_nondegenerate.REGULATOR_SCALE)
+    assert result.best_loss == pytest.approx(expected, rel=1e-7)
+    step = 1e-5
+    slope = (_observer_rms(3.0 + step) - _observer_rms(3.0 - step)) / (2 * step)
+    gradient = result.history[0].gradient["scale"]
+    assert gradient == pytest.approx(slope / _observer_rms(3.0), rel=1e-6)
+
+
+def test_the_tuned_loop_holds_the_best_values(worst_case_observer_tuning):
+    loop, result = worst_case_observer_tuning
+    assert result.best["scale"] != _nondegenerate.REGULATOR_SCALE
+    assert float(result.loop.observer.gain.scale) == result.best["scale"]
+    assert float(loop.observer.gain.scale) == _nondegenerate.REGULATOR_SCALE
+    np.testing.assert_array_equal(result.loop.disturbance.amplitude, loop.disturbance.amplitude)
