@@ -16,7 +16,7 @@ from robust_adp import controllers, plants
 from robust_adp.cli import main
 from robust_adp.config import load_config
 
-from . import _arm
+from . import _arm, _nondegenerate
 from .conftest import CONFIGS
 
 # The arm of arm_rise.toml with the learner and the probing taken out.
@@ -490,3 +490,60 @@ def test_pd_gains_sweep_with_forward_sensitivities():
     derivative = float(data["d_rmse"].values[2, 0])
     assert derivative < 0
     assert derivative == pytest.approx((rmse[3] - rmse[1]) / 10.0, rel=1e-2)
+
+
+# --- LQR with dense weights, about a non-zero equilibrium input, on its own g(x) --------------
+
+
+def test_lqr_with_dense_weights_is_scipys_gain_about_its_equilibrium():
+    """The LQR of `tests._nondegenerate.AFFINE` (3 states, 2 inputs, `g` depending on `x`)
+    about a point with a non-zero input, with `Q` and `R` neither diagonal nor scaled
+    identities: `(A, B)` equal central differences of the NumPy dynamics, `K` equals SciPy's
+    CARE gain, and the law is `u_eq - K (x - x_eq)` at other states."""
+    nd = _nondegenerate
+    x_eq, u_eq = np.array([0.3, -0.2, 0.5]), np.array([0.7, -1.1])
+    q = np.array([[4.0, 1.0, -0.5], [1.0, 3.0, 0.8], [-0.5, 0.8, 2.0]])
+    r = np.array([[2.0, 0.6], [0.6, 0.9]])
+    lqr = controllers.LQR(Q=q, R=r, x_eq=x_eq, u_eq=u_eq)
+    loop = radp.ClosedLoop(
+        plant=nd.AFFINE,
+        reference=radp.references.LinearExosystem(jnp.zeros((0, 0)), jnp.zeros(0), jnp.zeros(0)),
+        error_system=radp.error_systems.RegulationErrorSystem(),
+        initial=jnp.asarray(x_eq),
+        disturbance=radp.disturbances.ZeroDisturbance(2),
+        controller=lqr,
+        probing=radp.probing.NoProbing(2),
+    )
+    x = np.array([0.9, 0.1, -0.4])
+
+    @eqx.filter_jit
+    def evaluate(loop, x):
+        state = eqx.tree_at(lambda s: s.plant, loop.init(), x)
+        a, b = loop.controller.linearisation(loop.model, loop.initial)
+        gain = loop.controller.gain(loop.model, loop.initial)
+        return a, b, gain, loop.signals(0.0, state).plant_input
+
+    a, b, ours, plant_input = evaluate(loop, jnp.asarray(x))
+    h = 1e-6
+    a_fd = np.stack(
+        [
+            (nd.affine_numpy(x_eq + h * e, u_eq, 0.0) - nd.affine_numpy(x_eq - h * e, u_eq, 0.0))
+            / (2 * h)
+            for e in np.eye(3)
+        ],
+        axis=1,
+    )
+    b_fd = np.stack(
+        [
+            (nd.affine_numpy(x_eq, u_eq + h * e, 0.0) - nd.affine_numpy(x_eq, u_eq - h * e, 0.0))
+            / (2 * h)
+            for e in np.eye(2)
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(a, a_fd, rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(b, b_fd, rtol=1e-7, atol=1e-8)
+    p = scipy.linalg.solve_continuous_are(np.asarray(a), np.asarray(b), q, r)
+    gain = np.linalg.solve(r, np.asarray(b).T @ p)
+    np.testing.assert_allclose(ours, gain, rtol=1e-9)
+    np.testing.assert_allclose(plant_input, u_eq - gain @ (x - x_eq), rtol=1e-9, atol=1e-12)

@@ -8,7 +8,7 @@ import pytest
 import robust_adp as radp
 from robust_adp import learning, metrics
 
-from . import _arm
+from . import _arm, _nondegenerate
 from . import scipy_reference as ref
 
 
@@ -176,3 +176,85 @@ def test_quadratic_basis_lists_the_monomials_row_by_row():
         jacobian[row, i] += x[j]
         jacobian[row, j] += x[i]
     np.testing.assert_array_equal(basis.jacobian(x), jacobian)
+
+
+# --- The laws away from the shipped values (v = 1, c = 1/2, k = 1, Q_on = all or e1 and s) -----
+
+
+def _quadratic_jacobian(x):
+    rows, cols = np.triu_indices(len(x))
+    jacobian = np.zeros((len(rows), len(x)))
+    for k, (i, j) in enumerate(zip(rows, cols, strict=True)):
+        jacobian[k, i] += x[j]
+        jacobian[k, j] += x[i]
+    return jacobian
+
+
+def test_the_actor_critic_laws_at_every_gain_away_from_its_special_value():
+    """(3.21)-(3.26) in NumPy with `v = 2.5`, `c = 0.8`, `k = 0.7`, `kc = 3`, `ka1 = 0.7`,
+    `ka2 = 0.3`, dense `Q` and `R`, `Q` on a later block of `X` only, `Wc != Wa` and a full
+    covariance: each gain enters where it should (at `v = 1` or `c = 1/2` a misplaced one
+    would not show)."""
+    rng = np.random.default_rng(17)
+    q = _nondegenerate.asymmetric(3, seed=51)
+    q = q @ q.T + np.eye(3)
+    r = np.array([[1.5, 0.4], [0.4, 0.8]])
+    gains = dict(kc=3.0, normaliser=2.5, ka1=0.7, ka2=0.3, actor_factor=0.7, cost_weight=0.8)
+    learner = learning.ActorCritic(
+        basis=learning.QuadraticBasis(5),
+        Q=q,
+        R=r,
+        critic_weights0=jnp.zeros(15),
+        actor_weights0=jnp.zeros(15),
+        covariance0=jnp.ones(15),
+        Q_on=["b"],
+        **gains,
+    )
+    x, a, b = rng.normal(size=5), rng.normal(size=5), rng.normal(size=(5, 2))
+    signals = radp.error_systems.ErrorSignals(
+        state=jnp.asarray(x),
+        drift=jnp.asarray(a),
+        input_matrix=jnp.asarray(b),
+        disturbance_matrix=jnp.asarray(b),
+        tracking_error=jnp.zeros(2),
+        feedback=jnp.zeros(2),
+        feedforward=jnp.zeros(2),
+        input_map=jnp.eye(2),
+        state_blocks=(("a", 0, 2), ("b", 2, 5)),
+    )
+    wc, wa = rng.normal(size=15), rng.normal(size=15)
+    lam = np.asarray(_full_covariances(1, 15, seed=19)[0])
+    state = learning.ActorCriticState(jnp.asarray(wc), jnp.asarray(wa), jnp.asarray(lam))
+    out = eqx.filter_jit(learner)(signals, state)
+    dpsi = _quadratic_jacobian(x)
+    u = -0.7 * np.linalg.solve(r, b.T @ dpsi.T @ wa)
+    sigma = dpsi @ (a + b @ u)
+    delta = wc @ sigma + 0.8 * (x[2:] @ q @ x[2:] + u @ r @ u)
+    gain = 3.0 / (1 + 2.5 * sigma @ lam @ sigma)
+    metric = dpsi @ b @ np.linalg.solve(r, b.T @ dpsi.T)
+    d_actor = -0.7 / np.sqrt(1 + sigma @ sigma) * metric @ (wa - wc) * delta - 0.3 * (wa - wc)
+    np.testing.assert_allclose(out.control, u, rtol=1e-12)
+    np.testing.assert_allclose(out.bellman_error, delta, rtol=1e-12)
+    derivative = out.state_derivative
+    np.testing.assert_allclose(derivative.critic_weights, -gain * lam @ sigma * delta, rtol=1e-11)
+    np.testing.assert_allclose(
+        derivative.covariance, -gain * np.outer(lam @ sigma, lam @ sigma), rtol=1e-11, atol=1e-14
+    )
+    np.testing.assert_allclose(derivative.actor_weights, d_actor, rtol=1e-11, atol=1e-14)
+
+
+def test_the_initial_state_is_the_initial_weights_and_covariance():
+    options = dict(basis=learning.QuadraticBasis(2), Q=jnp.eye(2), R=jnp.eye(1), kc=1.0,
+                   normaliser=1.0, ka1=0.1, ka2=0.1, actor_factor=1.0, cost_weight=0.5)  # fmt: skip
+    full = np.array([[3.0, 0.5, -0.2], [0.5, 2.0, 0.1], [-0.2, 0.1, 1.0]])
+    for covariance0, expected in (([4.0, 5.0, 6.0], np.diag([4.0, 5.0, 6.0])), (full, full)):
+        learner = learning.ActorCritic(
+            **options,
+            critic_weights0=jnp.array([0.1, -0.2, 0.3]),
+            actor_weights0=jnp.array([0.7, 0.8, -0.9]),
+            covariance0=covariance0,
+        )
+        state = learner.init()
+        np.testing.assert_array_equal(state.critic_weights, [0.1, -0.2, 0.3])
+        np.testing.assert_array_equal(state.actor_weights, [0.7, 0.8, -0.9])
+        np.testing.assert_array_equal(state.covariance, expected)

@@ -145,3 +145,11 @@ def test_sinusoids_reject_bad_fields(keys, message):
     table = {"amplitude": [[1.0]], "frequency": [[[1.0]]], "t_off": 1.0} | keys
     with pytest.raises(ValueError, match=message):
         probing.SumOfSinusoidsProbing(**table)
+
+
+@pytest.mark.parametrize("dim, shape", [(None, ()), (2, (2,))])
+def test_no_probing_is_zero_of_its_dimension_and_has_no_jumps(dim, shape):
+    signal = probing.NoProbing(dim)
+    assert signal(0.3).shape == shape
+    np.testing.assert_array_equal(signal(0.3), 0.0)
+    assert signal.jump_times().shape == (0,)

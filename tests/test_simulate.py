@@ -9,7 +9,7 @@ import robust_adp as radp
 from robust_adp import learning, metrics
 from robust_adp._simulate import SOLVERS
 
-from . import _arm
+from . import _arm, _nondegenerate
 from . import scipy_reference as ref
 
 TIGHT = _arm.solver(solver="tsit5", rtol=1e-10, atol=1e-10)
@@ -294,3 +294,33 @@ def test_implicit_solver_solves_the_loop(adjoint):
         jax.tree.leaves(implicit.final_state), jax.tree.leaves(exact.final_state), strict=True
     ):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+
+
+# --- A fixed-step run from t0 != 0 whose every sample is a closed form ------------------------
+
+
+def test_a_fixed_step_euler_run_from_t0_is_the_euler_recursion():
+    """The observer's estimation error of `_nondegenerate.observed_regulator` obeys
+    `e' = -H e` (linear in the loop's state), so forward Euler with steps of `dt` from `t0`
+    gives `e_k = d (1 - H dt)^k` exactly at `t0 + k dt`: `solver`, the fixed steps, `dt0`,
+    `t0`, `t1`, `sample_dt`, `output_dt` and `max_steps` (exactly the steps needed) each
+    show in the samples (a Runge-Kutta method, another step or another start would not give
+    these numbers)."""
+    loop = _nondegenerate.observed_regulator(drift=lambda x: -x)
+    traj = eqx.filter_jit(radp.simulate)(
+        loop,
+        1.5,
+        t0=0.5,
+        solver=dfx.Euler(),
+        stepsize_controller=dfx.ConstantStepSize(),
+        dt0=0.05,
+        max_steps=20,
+        sample_dt=0.05,
+        output_dt=0.25,
+    )
+    assert bool(traj.ok) and int(traj.num_steps) == 20
+    np.testing.assert_allclose(traj.sample_ts, 0.5 + 0.05 * np.arange(21), atol=1e-14)
+    np.testing.assert_allclose(traj.ts, 0.5 + 0.25 * np.arange(5), atol=1e-14)
+    rate = _nondegenerate.regulator_rate()
+    expected = _nondegenerate.REGULATOR_D * (1 - rate * 0.05) ** np.arange(21)
+    np.testing.assert_allclose(traj.estimation_error[:, 0], expected, rtol=1e-12, atol=1e-15)

@@ -933,8 +933,12 @@ def test_a_tuning_run_measures_its_gradient_against_a_forward_rollout(tmp_path):
         assert report[key] is None or (isinstance(report[key], int) and report[key] >= 0), key
     # The gradient's time is the median iteration of the history written beside it.
     with (out / "history.csv").open() as f:
-        seconds = [float(row["seconds"]) for row in csv.DictReader(f)]
+        rows = list(csv.DictReader(f))
+    seconds = [float(row["seconds"]) for row in rows]
     assert len(seconds) == 3
+    # Normalised by its mean over the two scenarios and averaged over them (the default
+    # aggregate), the rmse term starts at its weight.
+    assert float(rows[0]["loss"]) == pytest.approx(1.0, rel=1e-9)
     assert report["gradient_seconds"] == pytest.approx(np.median(seconds), abs=1e-4)
 
 
@@ -1002,8 +1006,10 @@ def test_a_worst_case_normalised_tuning_starts_at_one_and_follows_the_closed_for
     of the exponential, whatever the draws; its gradient is `r'(3) / r(3)`."""
     _, result = worst_case_observer_tuning
     assert result.initial_loss == pytest.approx(1.0, rel=1e-12)
+    assert len(result.history) == 2
+    # Adam's first step is the learning rate against the gradient's sign.
     best = result.best["scale"]
-    assert best > _nondegenerate.REGULATOR_SCALE
+    assert best == pytest.approx(_nondegenerate.REGULATOR_SCALE + 0.5, abs=1e-6)
     expected = _observer_rms(best) / _observer_rms(_nondegenerate.REGULATOR_SCALE)
     assert result.best_loss == pytest.approx(expected, rel=1e-7)
     step = 1e-5
@@ -1018,3 +1024,46 @@ def test_the_tuned_loop_holds_the_best_values(worst_case_observer_tuning):
     assert float(result.loop.observer.gain.scale) == result.best["scale"]
     assert float(loop.observer.gain.scale) == _nondegenerate.REGULATOR_SCALE
     np.testing.assert_array_equal(result.loop.disturbance.amplitude, loop.disturbance.amplitude)
+
+
+def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
+    """What `tune` does not use itself reaches `minimise` as given (the optimiser loop is
+    tested there); `aggregate` and `metrics` reach the loss; `gradient = "forward"` makes the
+    rollouts forward-mode ones."""
+    from robust_adp.tune import _tune
+
+    calls = []
+
+    def recorded(loss, parameters, **settings):
+        calls.append((loss, parameters, settings))
+        return radp.TuneResult({"scale": 4.0}, 0.5, [], "iterations", 0, 0.0, "forward")
+
+    monkeypatch.setattr(_tune, "minimise", recorded)
+    loop = _nondegenerate.observed_regulator(drift=lambda x: -x)
+    optimizer, metrics, callback = optax.sgd(0.1), MetricSettings(settle_fraction=0.3), print
+    result = tune(
+        loop,
+        [TuneParameter("observer.gain.scale", name="scale", lower=1.0)],
+        MetricObjective({"observer_error": 1.0}),
+        optimizer,
+        sim=OBSERVED_SIM,
+        metrics=metrics,
+        scenarios=[Grid("disturbance.amplitude", (0.5, 2.0))],
+        aggregate="max",
+        gradient="forward",
+        iterations=7,
+        checkpoints=11,
+        rtol=1e-3,
+        gtol=1e-4,
+        patience=5,
+        max_halvings=2,
+        callback=callback,
+    )
+    ((loss, parameters, settings),) = calls
+    assert settings == dict(optimizer=optimizer, iterations=7, gradient="forward",
+                            checkpoints=11, rtol=1e-3, gtol=1e-4, patience=5, max_halvings=2,
+                            callback=callback)  # fmt: skip
+    assert loss.aggregate == "max" and loss.metrics is metrics
+    assert loss.rollout.scenarios == 2 and loss.rollout.sim.solver == "tsit5_unrolled"
+    assert [(p.label, p.initial, p.lower) for p in parameters] == [("scale", 3.0, 1.0)]
+    assert float(result.loop.observer.gain.scale) == 4.0
