@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from robust_adp._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip, variants
+from robust_adp._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip, dimensions, variants
 from robust_adp._axis_tables import AxesTables
 
 from .test_leaf_path import Gains
@@ -138,3 +138,23 @@ def test_grid_and_monte_carlo_factors_form_a_product_with_the_samples_fastest():
     np.testing.assert_array_equal(values[:, 0], [10.0, 10.0, 10.0, 20.0, 20.0, 20.0])
     np.testing.assert_array_equal(values[:3, 1], values[3:, 1])
     assert len(set(values[:3, 1])) == 3
+
+
+def test_the_names_of_axes_and_draws_name_the_dimensions_and_coordinates():
+    axes = [
+        Grid("k.0", [1.0, 2.0], name="first"),
+        Zip((Grid("m.0.0", [1.0, 2.0, 3.0]), Grid("m.1.1", [4.0, 5.0, 6.0], name="d")), "pair"),
+        MonteCarlo(
+            4,
+            (Uniform("k.1", 0.0, 1.0, "u"), Normal("k.2", 0.0, 1.0, "n"), Percent("m.0.1", 5.0)),
+        ),
+    ]
+    names, _, values = variants(_gains(), axes)
+    assert names == ["first", "m.0.0", "d", "u", "n", "m.0.1"]
+    assert values.shape == (2 * 3 * 4, 6)
+    found = [(d.name, d.size, d.coordinates, d.kind) for d in dimensions(axes)]
+    assert found == [
+        ("first", 2, ("first",), "grid"),
+        ("pair", 3, ("m_0_0", "d"), "zip"),
+        ("sample", 4, ("u", "n", "m_0_1"), "sample"),
+    ]

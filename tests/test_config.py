@@ -679,3 +679,27 @@ def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
 
     assert set(tables["sim"][""]) == {f.name for f in dataclasses.fields(SimulationSettings)}
     assert set(tables["metrics"][""]) == {f.name for f in dataclasses.fields(MetricSettings)}
+
+
+def test_simulation_settings_become_simulates_options():
+    """Each `[sim]` key reaches `simulate` as the object or value it names (none at its
+    default here, so a key read in place of another shows)."""
+    import diffrax as dfx
+
+    from robust_adp.config import SimulationSettings
+
+    sim = SimulationSettings(t1=2.5, t0=0.5, solver="heun", rtol=3e-6, atol=4e-8, dt=1e-3,
+                             max_steps=777, max_events=5, sample_dt=0.01,
+                             output_dt=0.1)  # fmt: skip
+    options = sim.simulate_options()
+    assert isinstance(options.pop("solver"), dfx.Heun)
+    controller = options.pop("stepsize_controller")
+    assert isinstance(controller, dfx.PIDController)
+    assert (controller.rtol, controller.atol) == (3e-6, 4e-8)
+    assert options == dict(t0=0.5, dt0=1e-3, max_steps=777, max_events=5, sample_dt=0.01,
+                           output_dt=0.1)  # fmt: skip
+    fixed = SimulationSettings(t1=2.5, t0=0.5, adaptive=False, dt=0.25).simulate_options()
+    assert isinstance(fixed["stepsize_controller"], dfx.ConstantStepSize) and fixed["dt0"] == 0.25
+    assert sim.without_reverse_mode() == sim
+    unrolled = SimulationSettings(t1=1.0).without_reverse_mode()
+    assert unrolled.solver == "tsit5_unrolled" and unrolled.t1 == 1.0

@@ -132,3 +132,28 @@ def test_time_varying_rise_estimate_away_from_the_initial_error(alpha_argument, 
         np.testing.assert_allclose(estimate, eps, rtol=1e-13, atol=1e-12)
         np.testing.assert_allclose(derivative.rho, drho, rtol=1e-13, atol=1e-12)
         np.testing.assert_array_equal(derivative.feedback_integral, s)
+
+
+@pytest.mark.parametrize("controller", ["rise", "tv_rise"])
+def test_a_smooth_sign_of_the_given_width_replaces_sgn_in_the_rho_rate(controller):
+    """`rho' = ... + beta tanh(s / sign_width)` with `sign_width = 0.3` (the shipped configs
+    use 0, the exact sgn)."""
+    width, beta = 0.3, np.array([5.0, 2.5])
+    if controller == "rise":
+        smooth = controllers.RISE(ks=[210.0, 240.0], alpha=[9.3, 149.0], beta=beta,
+                                  sign_width=width)  # fmt: skip
+        options = dict(ref.ARM_DEFAULTS, controller="rise", ks=(210.0, 240.0), beta=beta)
+    else:
+        smooth = controllers.TimeVaryingRISE(**{**TV.__dict__, "beta": beta, "sign_width": width})
+        options = dict(ref.ARM_DEFAULTS, controller="tv_rise", beta=beta)
+    for s, s0, rho, integral in zip(S, S0, RHO, INTEGRAL, strict=True):
+        if controller == "rise":
+            state = controllers.RISEState(rho=rho, feedback0=s0)
+        else:
+            state = controllers.TimeVaryingRISEState(
+                rho=rho, feedback_integral=integral, feedback0=s0
+            )
+        _, derivative = smooth(0.0, s, state)
+        _, exact = ref._arm_rise(s, s0, rho, integral, options)
+        expected = exact + beta * (np.tanh(s / width) - np.sign(s))
+        np.testing.assert_allclose(derivative.rho, expected, rtol=1e-12, atol=1e-11)

@@ -302,7 +302,8 @@ def test_implicit_solver_solves_the_loop(adjoint):
 def test_a_fixed_step_euler_run_from_t0_is_the_euler_recursion():
     """The observer's estimation error of `_nondegenerate.observed_regulator` obeys
     `e' = -H e` (linear in the loop's state), so forward Euler with steps of `dt` from `t0`
-    gives `e_k = d (1 - H dt)^k` exactly at `t0 + k dt`: `solver`, the fixed steps, `dt0`,
+    gives `e_k = d (1 - H dt)^k` exactly at `t0 + k dt`, and `x` its own Euler recursion
+    from `x0`: `solver`, the fixed steps, `dt0`,
     `t0`, `t1`, `sample_dt`, `output_dt` and `max_steps` (exactly the steps needed) each
     show in the samples (a Runge-Kutta method, another step or another start would not give
     these numbers)."""
@@ -324,3 +325,8 @@ def test_a_fixed_step_euler_run_from_t0_is_the_euler_recursion():
     rate = _nondegenerate.regulator_rate()
     expected = _nondegenerate.REGULATOR_D * (1 - rate * 0.05) ** np.arange(21)
     np.testing.assert_allclose(traj.estimation_error[:, 0], expected, rtol=1e-12, atol=1e-15)
+    # x' = f(x) + g (u + d) = -x + g e (the compensation u = -Delta_hat), from x0 = 0.5.
+    x = [0.5]
+    for e in expected[:-1]:
+        x.append(x[-1] + 0.05 * (-x[-1] + _nondegenerate.REGULATOR_G * e))
+    np.testing.assert_allclose(traj.states.plant[:, 0], x[::5], rtol=1e-12)
