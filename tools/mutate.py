@@ -14,6 +14,10 @@ cheapest pytest selection that should fail because of it. For every mutation thi
    pytest plugin records which `robust_adp` was imported and the run is refused if it is not
    the copy's), `ROBUST_ADP_CACHE=""` and a timeout.
 
+A mutation may leave out its selection: it then runs the fast-suite test files of its module,
+from the list's own `[selections]` table or else from `tools/selections.toml` (module path or
+glob pattern -> pytest arguments), as a list written blind does (CONTRIBUTING.md).
+
 Outcomes: `killed` (pytest exit 1: a test failed or errored), `survived` (exit 0), `timeout`
 (counted as killed), `error` (collection or import error, usage error, the wrong package
 imported), `no_tests` (none of the selection's test files exists yet, or the selection
@@ -29,6 +33,7 @@ Usage (from the repository root, in its virtual environment):
     python tools/mutate.py                        # every mutation, one at a time
     python tools/mutate.py --only ID [ID ...] --json report.json
     python tools/mutate.py --file robust_adp/metrics.py -j 2
+    python tools/mutate.py --mutations blind.toml --json runs/blind.json
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ import argparse
 import concurrent.futures
 import dataclasses
 import datetime
+import fnmatch
+import hashlib
 import json
 import os
 import re
@@ -53,6 +60,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_LIST = ROOT / "tools" / "mutations.toml"
+DEFAULT_SELECTIONS = ROOT / "tools" / "selections.toml"
 PYTEST_ARGS = ["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider"]
 GUARD_MODULE = "_mutation_import_guard"
 GUARD_ENV = "MUTATION_IMPORT_RECORD"
@@ -108,20 +116,24 @@ class Mutation:
     note: str = ""
 
     @classmethod
-    def from_table(cls, table: dict, index: int) -> Mutation:
+    def from_table(cls, table: dict, index: int, selections: dict | None = None) -> Mutation:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(table) - known
         if unknown:
             raise ValueError(f"mutation {index + 1}: unknown keys {sorted(unknown)}")
-        missing = {"id", "file", "original", "replacement", "description", "selection"} - set(table)
+        missing = {"id", "file", "original", "replacement", "description"} - set(table)
         if missing:
             raise ValueError(f"mutation {index + 1}: missing keys {sorted(missing)}")
-        selection = table["selection"]
-        if isinstance(selection, str):
-            selection = shlex.split(selection)
-        if not selection or not all(isinstance(s, str) for s in selection):
-            raise ValueError(f"mutation {table['id']}: selection must be a non-empty list")
-        return cls(**{**table, "selection": list(selection)})
+        selection = table.get("selection")
+        if selection is None:
+            selection = selections_of(table["file"], selections or {})
+            if selection is None:
+                raise ValueError(
+                    f"mutation {table['id']}: no selection, and no [selections] key matches "
+                    f"{table['file']}"
+                )
+        selection = as_arguments(selection, f"mutation {table['id']}: selection")
+        return cls(**{**table, "selection": selection})
 
 
 @dataclasses.dataclass
@@ -140,11 +152,46 @@ class Outcome:
     description: str = ""
 
 
+def as_arguments(value, what: str) -> list[str]:
+    """Pytest arguments from a TOML list of strings or one shell-quoted string."""
+    if isinstance(value, str):
+        value = shlex.split(value)
+    if not value or not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ValueError(f"{what} must be a non-empty list of strings")
+    return list(value)
+
+
+def selections_of(file: str, selections: dict) -> list[str] | None:
+    """The selection `selections` gives a module: its exact path's, else the first glob
+    pattern's that matches it (in the table's order); None if none does."""
+    if file in selections:
+        return selections[file]
+    for pattern, selection in selections.items():
+        if fnmatch.fnmatchcase(file, pattern):
+            return selection
+    return None
+
+
+def load_selections(data: dict, path: Path) -> dict[str, list[str]]:
+    """The list's own `[selections]` table, else that of `tools/selections.toml`."""
+    table = data.get("selections")
+    if table is None and DEFAULT_SELECTIONS.is_file():
+        with DEFAULT_SELECTIONS.open("rb") as handle:
+            table, path = tomllib.load(handle).get("selections", {}), DEFAULT_SELECTIONS
+    if not isinstance(table or {}, dict):
+        raise ValueError(f"{path}: [selections] must be a table")
+    return {k: as_arguments(v, f"{path}: selections.{k}") for k, v in (table or {}).items()}
+
+
 def load_mutations(path: Path) -> list[Mutation]:
     with path.open("rb") as handle:
         data = tomllib.load(handle)
+    unknown = set(data) - {"mutation", "selections"}
+    if unknown:
+        raise ValueError(f"{path}: unknown tables {sorted(unknown)}")
     tables = data.get("mutation", [])
-    mutations = [Mutation.from_table(t, i) for i, t in enumerate(tables)]
+    selections = load_selections(data, path)
+    mutations = [Mutation.from_table(t, i, selections) for i, t in enumerate(tables)]
     ids = [m.id for m in mutations]
     duplicates = sorted({i for i in ids if ids.count(i) > 1})
     if duplicates:
@@ -504,9 +551,25 @@ def list_mutations(mutations: list[Mutation], tree: Path) -> None:
             print(f"    note: {m.note}")
 
 
-def check_mutations(mutations: list[Mutation], tree: Path) -> int:
-    """Validate the list (text found, file compiles, selection files exist); 1 if a problem."""
+def unmapped_modules(tree: Path, selections: dict) -> list[str]:
+    """The package's modules that no key of `selections` matches."""
+    modules = sorted(p.relative_to(tree).as_posix() for p in (tree / "robust_adp").rglob("*.py"))
+    return [m for m in modules if selections_of(m, selections) is None]
+
+
+def check_mutations(mutations: list[Mutation], tree: Path, selections: dict | None = None) -> int:
+    """Validate the list (text found, file compiles, selection files exist) and the
+    `[selections]` table it uses (every module matched, its test files there); 1 if a
+    problem."""
     problems = 0
+    for module in unmapped_modules(tree, selections or {}):
+        print(f"{module}: no [selections] key matches it")
+        problems += 1
+    for key, selection in (selections or {}).items():
+        _, dropped = present_selection(tree, selection)
+        if dropped:
+            print(f"selections.{key}: not in the tree: {' '.join(dropped)}")
+            problems += 1
     for m in mutations:
         source, reason = mutated_source(tree, m)
         if source is None:
@@ -641,14 +704,37 @@ def select(mutations: list[Mutation], args) -> list[Mutation]:
     return chosen
 
 
+def list_provenance(path: Path) -> dict:
+    """Which list was run: its path, the sha256 of its text and the last commit that changed
+    it (None where it is not tracked here or has changes not committed)."""
+    path = Path(path).resolve()
+    record = {"path": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+    try:
+        relative = path.relative_to(ROOT)
+        commit = subprocess.run(
+            ["git", "log", "-1", "--format=%H", "--", str(relative)],
+            cwd=ROOT, check=True, capture_output=True, text=True,
+        ).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", str(relative)],
+            cwd=ROOT, check=True, capture_output=True, text=True,
+        ).stdout.strip()  # fmt: skip
+    except (ValueError, OSError, subprocess.CalledProcessError):
+        commit, dirty = "", ""
+    record["commit"] = commit if commit and not dirty else None
+    return record
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    with args.mutations.open("rb") as handle:
+        selections = load_selections(tomllib.load(handle), args.mutations)
     mutations = select(load_mutations(args.mutations), args)
     if args.list:
         list_mutations(mutations, ROOT)
         return 0
     if args.check:
-        return check_mutations(mutations, ROOT)
+        return check_mutations(mutations, ROOT, selections)
     began = time.perf_counter()
     started = datetime.datetime.now().isoformat(timespec="seconds")
     with tempfile.TemporaryDirectory(prefix="robust-adp-mutation-") as scratch:
@@ -693,6 +779,7 @@ def main(argv=None) -> int:
             "started": started,
             "commit": commit,
             "uncommitted": changed,
+            "mutations": list_provenance(args.mutations),
             "python": sys.version.split()[0],
             "cpus": os.cpu_count(),
             "jobs": args.jobs,
