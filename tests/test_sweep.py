@@ -715,25 +715,27 @@ def test_a_lockstep_batch_with_a_failing_variant_is_rerun_on_independent_steps(o
 
 
 def test_one_block_of_a_chunked_sweep_keeps_its_variants_states():
-    """`chunk_size = 2`, `block = 1` of four healthy variants: the block holds the last two,
-    each as its own solve gives it, with its states kept every `decimate` output steps from
-    `t0`; there the observer's estimate is `d (1 - exp(-H (t - t0)))`, so
-    `y = Delta_hat - scale L x` is that minus `3 x`."""
+    """`chunk_size = 2`, `block = 1` of four healthy variants, on forward Euler's fixed steps
+    (the cheapest compile): the block holds the last two, with their states kept every
+    `decimate` output steps from `t0`; there the observer's estimate is `d (1 - (1 - H
+    dt)^k)` (the Euler recursion of `e' = -H e`), so `y = Delta_hat - scale L x` is that
+    minus `3 x`, and the estimation error first falls to 20 % at step 5 (0.7^5 = 0.168)."""
     loop = _nondegenerate.observed_regulator()
     values = (*HEALTHY, 0.25, 0.3)
-    data = radp.sweep(loop, [radp.Grid("initial", values, name="x0")], sim=OBSERVED_SIM,
+    euler = SimulationSettings(t0=0.5, t1=1.5, solver="euler", adaptive=False, dt=0.05,
+                               sample_dt=0.05, output_dt=0.5)  # fmt: skip
+    data = radp.sweep(loop, [radp.Grid("initial", values, name="x0")], sim=euler,
                       metrics=SETTLE, stepping="independent", chunk_size=2, block=1,
                       trajectories=True, decimate=1, devices=jax.local_devices()[:1])  # fmt: skip
     np.testing.assert_array_equal(data["x0"].values, [0.25, 0.3])
     np.testing.assert_allclose(data["time"].values, [0.5, 1.0, 1.5], atol=1e-14)
-    tau = data["time"].values - OBSERVED_SIM.t0
-    estimate = _nondegenerate.REGULATOR_D * (1 - np.exp(-_nondegenerate.regulator_rate() * tau))
+    steps = np.round((data["time"].values - euler.t0) / euler.dt)
+    estimate = _nondegenerate.REGULATOR_D * (
+        1 - (1 - _nondegenerate.regulator_rate() * 0.05) ** steps
+    )
     x = data["trajectory.plant"].values[..., 0]
     y = data["trajectory.observer.y"].values[..., 0]
-    np.testing.assert_allclose(y + _nondegenerate.REGULATOR_SCALE * x, [estimate] * 2, atol=1e-7)
+    np.testing.assert_allclose(y + _nondegenerate.REGULATOR_SCALE * x, [estimate] * 2, atol=1e-14)
     np.testing.assert_allclose(x[:, 0], [0.25, 0.3], atol=1e-15)
-    expected = _nondegenerate.first_sample_at_or_below(
-        SETTLE.settle_fraction, _nondegenerate.regulator_rate(), OBSERVED_SIM.t0, 0.01
-    )
-    np.testing.assert_allclose(data["observer_convergence_time"].values, expected, atol=1e-12)
+    np.testing.assert_allclose(data["observer_convergence_time"].values, 0.5 + 5 * 0.05, atol=1e-12)
     assert list(data["status"].values) == ["ok", "ok"]

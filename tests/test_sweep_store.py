@@ -301,6 +301,10 @@ def _grid_spec(directory):
     return write(directory, GRID)
 
 
+def _markers(out):
+    return sorted(p.name for p in (out / "done").glob("block_*.json"))
+
+
 def _contents(root):
     return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
@@ -312,7 +316,7 @@ def half_done(tmp_path_factory):
     directory = tmp_path_factory.mktemp("half")
     spec = _grid_spec(directory)
     assert run_sweep(spec, directory / "out", shard=(0, 2), echo=lambda m: None) is None
-    assert sorted(_store.done(directory / "out")) == [0]
+    assert _markers(directory / "out") == ["block_000000.json"]
     return spec, directory / "out"
 
 
@@ -426,7 +430,7 @@ def test_a_crash_before_the_marker_leaves_a_block_that_the_resume_rewrites(
         recorder = _Recorder(patch, out, crash_at_marker=True)
         with pytest.raises(_Recorder.Crash):
             run_sweep(spec, out, echo=lambda m: None)
-    assert sorted(_store.done(out)) == [0] and not recorder.markers
+    assert _markers(out) == ["block_000000.json"] and not recorder.markers
     written = [p for p, data in _contents(out / STORE).items() if before.get(p) != data]
     assert written, "the crash came before the block's data"
     for path in written:  # torn: a crash of the machine loses what was not synced

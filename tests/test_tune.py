@@ -967,17 +967,19 @@ def test_a_normalised_objective_is_scaled_by_the_aggregate_of_the_scenarios(aggr
         objective.with_scale({"rmse": terms["rmse"], "energy": np.zeros(3)}, aggregate)
 
 
+# Forward Euler on fixed steps (the cheapest compile): the estimation error is then the Euler
+# recursion e_k = d (1 - H dt)^k exactly (tests/test_simulate.py).
 OBSERVED_SIM = SimulationSettings(
-    t0=0.5, t1=1.5, rtol=1e-10, atol=1e-10, sample_dt=0.05, output_dt=1.0
+    t0=0.5, t1=1.5, solver="euler", adaptive=False, dt=0.05, sample_dt=0.05, output_dt=1.0
 )
 SCENARIO_DRAWS = MonteCarlo(3, (Normal("disturbance.amplitude", 1.0, 0.5),), seed=2)
 
 
 def _observer_rms(scale):
-    """`RMS_k exp(-H (t_k - t0))`, `H = scale L g`: the observer's estimation error of
+    """`RMS_k (1 - H dt)^k`, `H = scale L g`: the observer's estimation error of
     `_nondegenerate.observed_regulator` over the samples of `OBSERVED_SIM`, per unit `d`."""
-    tau = np.arange(21) * 0.05
-    return np.sqrt(np.mean(np.exp(-2 * _nondegenerate.regulator_rate(scale) * tau)))
+    factor = 1 - _nondegenerate.regulator_rate(scale) * 0.05
+    return np.sqrt(np.mean(factor ** (2 * np.arange(21))))
 
 
 @pytest.fixture(scope="module")
@@ -1000,10 +1002,11 @@ def worst_case_observer_tuning():
 def test_a_worst_case_normalised_tuning_starts_at_one_and_follows_the_closed_form(
     worst_case_observer_tuning,
 ):
-    """The observer's estimation error is `d_i exp(-H (t - t0))` (Theorem 2.2) in each
-    Monte Carlo scenario `d_i`, sampled from `t0 = 0.5`: normalised by its worst case at the
-    start and aggregated by the worst case, the loss is `r(scale) / r(3)` with `r` the RMS
-    of the exponential, whatever the draws; its gradient is `r'(3) / r(3)`."""
+    """The observer's estimation error is `d_i (1 - H dt)^k` (Theorem 2.2, integrated by
+    forward Euler) in each Monte Carlo scenario `d_i`, sampled from `t0 = 0.5`: normalised by
+    its worst case at the start and aggregated by the worst case, the loss is
+    `r(scale) / r(3)` with `r` the RMS of the powers, whatever the draws; its gradient is
+    `r'(3) / r(3)`."""
     _, result = worst_case_observer_tuning
     assert result.initial_loss == pytest.approx(1.0, rel=1e-12)
     assert len(result.history) == 2
@@ -1011,11 +1014,11 @@ def test_a_worst_case_normalised_tuning_starts_at_one_and_follows_the_closed_for
     best = result.best["scale"]
     assert best == pytest.approx(_nondegenerate.REGULATOR_SCALE + 0.5, abs=1e-6)
     expected = _observer_rms(best) / _observer_rms(_nondegenerate.REGULATOR_SCALE)
-    assert result.best_loss == pytest.approx(expected, rel=1e-7)
+    assert result.best_loss == pytest.approx(expected, rel=1e-12)
     step = 1e-5
     slope = (_observer_rms(3.0 + step) - _observer_rms(3.0 - step)) / (2 * step)
     gradient = result.history[0].gradient["scale"]
-    assert gradient == pytest.approx(slope / _observer_rms(3.0), rel=1e-6)
+    assert gradient == pytest.approx(slope / _observer_rms(3.0), rel=1e-8)
 
 
 def test_the_tuned_loop_holds_the_best_values(worst_case_observer_tuning):
@@ -1028,8 +1031,8 @@ def test_the_tuned_loop_holds_the_best_values(worst_case_observer_tuning):
 
 def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
     """What `tune` does not use itself reaches `minimise` as given (the optimiser loop is
-    tested there); `aggregate` and `metrics` reach the loss; `gradient = "forward"` makes the
-    rollouts forward-mode ones."""
+    tested there); `aggregate`, `metrics` and the scenarios reach the loss; with
+    `gradient = "forward"` the rollouts integrate Tsit5 as its forward-mode form."""
     from robust_adp.tune import _tune
 
     calls = []
@@ -1046,7 +1049,7 @@ def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
         [TuneParameter("observer.gain.scale", name="scale", lower=1.0)],
         MetricObjective({"observer_error": 1.0}),
         optimizer,
-        sim=OBSERVED_SIM,
+        sim=SimulationSettings(t0=0.5, t1=1.5, sample_dt=0.05, output_dt=1.0),
         metrics=metrics,
         scenarios=[Grid("disturbance.amplitude", (0.5, 2.0))],
         aggregate="max",
