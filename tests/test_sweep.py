@@ -663,13 +663,16 @@ OBSERVED_SIM = SimulationSettings(
 )
 SETTLE = radp.config.MetricSettings(settle_fraction=0.2)
 HEALTHY = (0.1, 0.4)  # x0 below 1: x decays (f = x^2 - x)
-ESCAPING = 3.0  # escapes to infinity at t0 + ln(1.5) (sooner with the disturbance)
+# x^2 overflows at the first trial step: the lockstep batch drops the variant as non-finite
+# and finishes the others ok. (A variant that escapes to infinity gradually, as from x0 = 3,
+# takes the common step to the step limit first, failing the whole batch.)
+OVERFLOWING = 1e200
 
 
 @pytest.fixture(scope="module")
 def observed_sweeps():
     """Sweeps of `initial` over `_nondegenerate.observed_regulator`, all on one device (one
-    batch): in lockstep with an escaping variant, independent with the same variants, and in
+    batch): in lockstep with an overflowing variant, independent with the same variants, and in
     lockstep with healthy ones only. The three share two compiled engines."""
     loop = _nondegenerate.observed_regulator()
     one = jax.local_devices()[:1]
@@ -680,8 +683,8 @@ def observed_sweeps():
                           devices=one)  # fmt: skip
 
     return SimpleNamespace(
-        failing=run((*HEALTHY, ESCAPING), "lockstep"),
-        independent=run((*HEALTHY, ESCAPING), "independent"),
+        failing=run((*HEALTHY, OVERFLOWING), "lockstep"),
+        independent=run((*HEALTHY, OVERFLOWING), "independent"),
         healthy=run((*HEALTHY, 0.25), "lockstep"),
     )
 
@@ -700,7 +703,7 @@ def test_the_observer_convergence_time_of_a_sweep_uses_its_settle_fraction(obser
 
 def test_a_lockstep_batch_with_a_failing_variant_is_rerun_on_independent_steps(observed_sweeps):
     """A batch in which any variant is not ok is kept only from the per-variant solves: the
-    lockstep sweep with the escaping variant equals the independent sweep bit for bit, its
+    lockstep sweep with the overflowing variant equals the independent sweep bit for bit, its
     status included. Lockstep steps alone would not give that: the steps and values of the
     healthy variants in a healthy lockstep batch differ from their own."""
     failing, independent = observed_sweeps.failing, observed_sweeps.independent
