@@ -77,8 +77,10 @@ def create(out_dir: Path, layout) -> bool:
     if final.exists():
         return False
     tmp = temporary_path(final)
+    # The layout's lazy arrays are never computed: an unwritten entry reads as the zarr array's
+    # fill value, set here.
     encoding = {
-        name: {"chunks": variable.data.chunksize}
+        name: {"chunks": variable.data.chunksize, "fill_value": fill_value(variable.dtype)}
         for name, variable in layout.data_vars.items()
         if hasattr(variable.data, "chunksize")
     }
