@@ -4,6 +4,9 @@ clashes refused, export to netCDF."""
 
 import json
 import os
+import re
+import subprocess
+import sys
 import textwrap
 import tomllib
 from pathlib import Path
@@ -375,7 +378,7 @@ class _Recorder:
         catches it on the way out)."""
 
     def __init__(self, monkeypatch, out, crash_at_marker=False):
-        self.out, self.crash = out, crash_at_marker
+        self.out, self.crash, self.crashed_at = out, crash_at_marker, None
         self.events, self.markers = [], {}
         self.existing = {p.name for p in (out / "done").glob("block_*.json")}
         for name in ("fsync", "replace", "rename", "link"):
@@ -389,6 +392,7 @@ class _Recorder:
         def call(*args, **kwargs):
             paths = [os.readlink(f"/proc/self/fd/{args[0]}")] if name == "fsync" else list(args[:2])
             if self.crash and any(self._in_markers(p) for p in paths):
+                self.crashed_at = [p for p in paths if self._in_markers(p)][0]
                 raise self.Crash(f"crash at {name} {paths}")
             result = original(*args, **kwargs)
             self.events.append((name, [str(Path(p).resolve()) for p in paths]))
@@ -421,7 +425,9 @@ def test_a_crash_before_the_marker_leaves_a_block_that_the_resume_rewrites(
     half_done, tmp_path, monkeypatch
 ):
     """Killed once the block's data is written but before its marker: no marker, and the
-    resumed sweep runs the block again, so data torn by the crash does not survive."""
+    resumed sweep runs the block again, so data torn by the crash does not survive, and
+    removes the torn temporary marker the killed process left (`.NAME.PID-TOKEN.tmp`, with
+    the pid of a process that is gone)."""
     spec, out = _copy(half_done, tmp_path / "crash")
     _, whole = _copy(half_done, tmp_path / "whole")
     expected = run_sweep(spec, whole, echo=lambda m: None)
@@ -435,6 +441,12 @@ def test_a_crash_before_the_marker_leaves_a_block_that_the_resume_rewrites(
     assert written, "the crash came before the block's data"
     for path in written:  # torn: a crash of the machine loses what was not synced
         (out / STORE / path).write_bytes(b"")
+    # This process's own exit path removed its temporary; a killed one leaves it behind.
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
+    torn = re.sub(r"\.\d+-", f".{gone}-", Path(recorder.crashed_at).name, count=1)
+    assert torn.startswith(".block_000001.json.") and gone in torn
+    (out / "done" / torn).write_text('{"number": 1, "reg')
     lines = []
     resumed = run_sweep(spec, out, echo=lines.append)
     assert "(1 of this shard's 2 already done)" in lines[0]
