@@ -293,8 +293,9 @@ def test_shards_fill_one_shared_directory_and_the_export_equals_the_store(tmp_pa
 #
 # These assume only what the store promises: a block is done once its marker
 # `OUT/done/block_NNNNNN.json` exists, the marker is put in place by a rename (or link) of a
-# synced temporary file, and every file the block's data went to is synced (`os.fsync`)
-# before that. They do not name the functions that write the store.
+# synced temporary file (named `.NAME.PID-TOKEN.tmp` as every atomic file), and every file
+# the block's data went to is synced (`os.fsync` or `os.fdatasync`) before that. They do not
+# name the functions that write the store; the fingerprint test runs the block task itself.
 
 
 def _grid_spec(directory):
@@ -369,9 +370,10 @@ def test_a_block_task_refuses_a_spec_changed_since_the_layout(half_done, tmp_pat
 
 
 class _Recorder:
-    """Records `os.fsync` (by the path of the descriptor) and the renames and links that put
-    a file in place, and when each new block marker first exists, with the store's files
-    then; `crash_at_marker` raises where a marker would be synced or put in place."""
+    """Records `os.fsync` and `os.fdatasync` (by the path of the descriptor) and the renames
+    and links that put a file in place, and when each new block marker first exists, with
+    the store's files then; `crash_at_marker` raises where a marker would be synced or put
+    in place."""
 
     class Crash(BaseException):
         """A crash between a block's data and its marker (not an `Exception`: nothing
@@ -381,7 +383,7 @@ class _Recorder:
         self.out, self.crash, self.crashed_at = out, crash_at_marker, None
         self.events, self.markers = [], {}
         self.existing = {p.name for p in (out / "done").glob("block_*.json")}
-        for name in ("fsync", "replace", "rename", "link"):
+        for name in ("fsync", "fdatasync", "replace", "rename", "link"):
             original = getattr(os, name)
             monkeypatch.setattr(os, name, self._wrap(name, original))
 
@@ -390,7 +392,8 @@ class _Recorder:
 
     def _wrap(self, name, original):
         def call(*args, **kwargs):
-            paths = [os.readlink(f"/proc/self/fd/{args[0]}")] if name == "fsync" else list(args[:2])
+            synced = name in ("fsync", "fdatasync")
+            paths = [os.readlink(f"/proc/self/fd/{args[0]}")] if synced else list(args[:2])
             if self.crash and any(self._in_markers(p) for p in paths):
                 self.crashed_at = [p for p in paths if self._in_markers(p)][0]
                 raise self.Crash(f"crash at {name} {paths}")
@@ -416,7 +419,7 @@ def test_a_blocks_data_files_are_synced_before_its_marker_exists(half_done, tmp_
     index, at_marker = recorder.markers["block_000001.json"]
     written = sorted(p for p in at_marker if at_marker[p] != before.get(p))
     assert len(written) >= 5, written  # every variable of the block went to its own chunk
-    synced = {path for name, paths in recorder.events[:index] if name == "fsync" for path in paths}
+    synced = {p for name, paths in recorder.events[:index] if "sync" in name for p in paths}
     unsynced = [p for p in written if str((out / STORE / p).resolve()) not in synced]
     assert not unsynced, f"written but not synced before the marker: {unsynced}"
 
