@@ -692,7 +692,7 @@ def observed_sweeps():
 def test_the_observer_convergence_time_of_a_sweep_uses_its_settle_fraction(observed_sweeps):
     """The estimation error is `d exp(-H (t - t0))` whatever `x` does (`H = 6`): it is at
     most 20 % of its initial value from the first sample at or after `t0 + ln(5) / 6`, in
-    every healthy variant of every sweep, as a single run's metrics say."""
+    every healthy variant of every sweep (at the default fraction, 1 %, it would be later)."""
     expected = _nondegenerate.first_sample_at_or_below(
         SETTLE.settle_fraction, _nondegenerate.regulator_rate(), OBSERVED_SIM.t0, 0.01
     )
