@@ -22,14 +22,14 @@ def concrete(value) -> np.ndarray | None:
     return array
 
 
-def _show(array: np.ndarray) -> str:
+def show(array: np.ndarray) -> str:
     return np.array2string(array, separator=", ", threshold=12)
 
 
 def finite(name: str, value) -> None:
     array = concrete(value)
     if array is not None and not np.all(np.isfinite(array)):
-        raise ValueError(f"{name}: must be finite, got {_show(array)}")
+        raise ValueError(f"{name}: must be finite, got {show(array)}")
 
 
 def positive(name: str, value) -> None:
@@ -37,14 +37,14 @@ def positive(name: str, value) -> None:
     finite(name, value)
     array = concrete(value)
     if array is not None and not np.all(array > 0):
-        raise ValueError(f"{name}: must be positive, got {_show(array)}")
+        raise ValueError(f"{name}: must be positive, got {show(array)}")
 
 
 def non_negative(name: str, value) -> None:
     finite(name, value)
     array = concrete(value)
     if array is not None and not np.all(array >= 0):
-        raise ValueError(f"{name}: must be non-negative, got {_show(array)}")
+        raise ValueError(f"{name}: must be non-negative, got {show(array)}")
 
 
 def shape(name: str, value, expected: tuple, what: str = "") -> None:

@@ -51,6 +51,36 @@ def _check_gain_lengths(loop, feedback) -> None:
             )
 
 
+def _check_state(name: str, plant, state) -> None:
+    """`plant.check_state(state)`, its message naming the plant: `name` (`plant`, `model`)
+    and its type, except where the plant's message names the initial state's key."""
+    try:
+        plant.check_state(state)
+    except ValueError as error:
+        lines = str(error).strip().splitlines()
+        message = lines[0] if lines else type(error).__name__
+        if name == "plant" and message.startswith("initial"):
+            raise ValueError(message) from None
+        raise ValueError(f"{name} ({_name(plant)}): {message}") from None
+
+
+def check_initial_state(initial, plant, model=None) -> None:
+    """Raise `ValueError` where `plant`, or `model` (None: not checked), refuses the initial
+    state `initial` (`AbstractPlant.check_state`: its structure and shapes, and what the plant
+    checks of itself there, such as an inertia matrix `M(q0)` that is not positive definite),
+    or where the model's state is not the plant's."""
+    if plant is not None:
+        _check_state("plant", plant, initial)
+    if model is None:
+        return
+    if plant is not None and type(model).state_type is not type(plant).state_type:
+        raise ValueError(
+            f"model: a {_name(model)} cannot be the nominal model of a {_name(plant)} "
+            "(their states differ)"
+        )
+    _check_state("model", model, initial)
+
+
 def check_components(loop) -> None:
     """Raise `ValueError` naming the components of `loop` that do not fit together."""
     plant, model, error_system, reference = (
@@ -59,12 +89,7 @@ def check_components(loop) -> None:
         loop.error_system,
         loop.reference,
     )
-    plant.check_state(loop.initial)
-    if type(model).state_type is not type(plant).state_type:
-        raise ValueError(
-            f"model: a {_name(model)} cannot be the nominal model of a {_name(plant)} "
-            "(their states differ)"
-        )
+    check_initial_state(loop.initial, plant, None if model is plant else model)
     reference_state = _abstract("reference", reference, "", reference.init)
     signals = _abstract(
         "error_system",

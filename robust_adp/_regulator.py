@@ -1,5 +1,6 @@
 from collections.abc import Callable
 
+import jax
 import jax.numpy as jnp
 
 from ._closed_loop import ClosedLoop
@@ -43,9 +44,10 @@ def regulator(
     Thesis: Section 2.1.3, eq. (2.18)-(2.20).
     """
     x0 = jnp.asarray(x0, dtype=float)
-    m = jnp.shape(input_matrix(x0))[1]
+    system = ControlAffineSystem(drift, input_matrix, x0.shape[0])
+    m = jax.eval_shape(input_matrix, x0).shape[1]
     return ClosedLoop(
-        plant=(system := ControlAffineSystem(drift, input_matrix, x0.shape[0])),
+        plant=system,
         model=system,
         reference=LinearExosystem(jnp.zeros((0, 0)), jnp.zeros(0), jnp.zeros(0)),
         disturbance=ZeroDisturbance(m),

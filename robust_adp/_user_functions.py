@@ -27,6 +27,31 @@ def output_shape(name: str, function: Callable, argument, what: str) -> tuple[in
         ) from None
 
 
+# The keys of the abstract checks that passed (`checked_once`).
+_PASSED: set = set()
+
+
+def checked_once(check: Callable[[], None], *key) -> None:
+    """Run `check()` (abstract evaluations of a component's functions) unless it passed
+    before for an equal `key`: the functions and the shapes and dtypes of the parameters
+    (`parameter_shapes`), which are all such a check depends on. A sweep builds the
+    component again for every variant (`_variant_checks`) with other values of the same
+    shapes; tracing the functions each time took tens of milliseconds per variant."""
+    try:
+        known = key in _PASSED
+    except TypeError:  # an unhashable callable: checked every time
+        check()
+        return
+    if not known:
+        check()
+        _PASSED.add(key)
+
+
+def parameter_shapes(parameters: dict[str, Array]) -> tuple:
+    """`(name, shape, dtype)` of each parameter, for `checked_once`'s key."""
+    return tuple((name, jnp.shape(v), jnp.result_type(v).name) for name, v in parameters.items())
+
+
 class ReadParameters(Mapping):
     """A component's parameters, recording which of them its functions read: passed in place
     of `parameters` to the abstract evaluations that check the functions."""

@@ -4,6 +4,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax.numpy as jnp
 
+from .. import _checks
 from .._custom_types import Array, PyTree
 from .._linalg import solve_small
 from .._observables import Observable, joint, per_second
@@ -25,7 +26,10 @@ class AbstractPlant(eqx.Module):
 
     @abc.abstractmethod
     def check_state(self, state: PyTree) -> None:
-        """Raise `ValueError` (before tracing) if `state` has the wrong structure or shape."""
+        """Raise `ValueError` (before tracing) if `state` has the wrong structure or shape,
+        or if the plant cannot start from it (what it can check of itself there, such as an
+        Euler-Lagrange plant's inertia `M(q0)`). The loop calls it with its initial state
+        when it is built, and a sweep with each variant's."""
 
     def observables(self) -> dict[str, Observable]:
         """What the plant's signals are: `"state"` (a plain array state) or `"state.<field>"`
@@ -123,9 +127,26 @@ class AbstractEulerLagrangePlant(AbstractPlant):
         return MechanicalState(q=dq, dq=solve_small(self.mass_matrix(q), forces))
 
     def check_state(self, state: PyTree) -> None:
+        """The state's type and shapes, and `M(q0)` symmetric positive definite (3.2) at its
+        coordinates `q0` (where they and the plant's parameters are concrete)."""
         if not isinstance(state, MechanicalState):
             raise ValueError(f"{type(self).__name__} needs a MechanicalState, got {type(state)}")
         for name in ("q", "dq"):
             shape = jnp.shape(getattr(state, name))
             if shape != (self.dof,):
                 raise ValueError(f"initial.{name}: must have shape ({self.dof},), got {shape}")
+        q0 = _checks.concrete(state.q)
+        if q0 is None:
+            return
+        mass = _checks.concrete(_mass_matrix_at(self, q0))
+        if mass is None:
+            return
+        try:
+            _checks.symmetric_positive_definite("M(q0)", mass)
+        except ValueError as error:
+            raise ValueError(f"{error} at q0 = {_checks.show(q0)}") from None
+
+
+# Compiled once per plant structure: a sweep checks every variant's M(q0) (op by op, an
+# autodiff M took milliseconds per variant).
+_mass_matrix_at = eqx.filter_jit(lambda plant, q: plant.mass_matrix(q))

@@ -6,7 +6,13 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
-from .._user_functions import ReadParameters, as_arrays, output_shape
+from .._user_functions import (
+    ReadParameters,
+    as_arrays,
+    checked_once,
+    output_shape,
+    parameter_shapes,
+)
 from ._base import AbstractEulerLagrangePlant, mechanical_observables
 
 
@@ -60,6 +66,23 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
             if not (fn is None and name != "M") and not callable(fn):
                 raise ValueError(f"{name}: must be a function, got {fn!r}")
         n = self.dimension
+        functions = (self.M, self.C, self.G, self.F)
+        shapes = parameter_shapes(self.parameters)
+        checked_once(self._check_functions, type(self), n, *functions, shapes)
+        for name, names in (("labels", self.labels), ("units", self.units)):
+            if names is None or isinstance(names, str):
+                continue
+            if not all(isinstance(x, str) for x in names):
+                raise ValueError(f"{name}: must be a list of strings, got {names!r}")
+            if len(names) != n:
+                raise ValueError(
+                    f"{name}: must have {n} entries (one per coordinate), got {len(names)}"
+                )
+
+    def _check_functions(self) -> None:
+        """Each function's output shape on a `q` of the plant's dimension (abstractly), and
+        every parameter read by one of them."""
+        n = self.dimension
         q = jax.ShapeDtypeStruct((n,), jnp.float64)
         read = ReadParameters(self.parameters)
         expected = {
@@ -75,15 +98,6 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
             if got != shape:
                 raise ValueError(f"{name}: must return shape {shape}, got {got}")
         read.refuse_unread(", ".join(name for name in expected if getattr(self, name)))
-        for name, names in (("labels", self.labels), ("units", self.units)):
-            if names is None or isinstance(names, str):
-                continue
-            if not all(isinstance(x, str) for x in names):
-                raise ValueError(f"{name}: must be a list of strings, got {names!r}")
-            if len(names) != n:
-                raise ValueError(
-                    f"{name}: must have {n} entries (one per coordinate), got {len(names)}"
-                )
 
     def observables(self):
         labels = "q" if self.labels is None else self.labels

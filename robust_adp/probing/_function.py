@@ -5,7 +5,14 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._user_functions import SCALAR_TIME, ReadParameters, as_arrays, output_shape
+from .._user_functions import (
+    SCALAR_TIME,
+    ReadParameters,
+    as_arrays,
+    checked_once,
+    output_shape,
+    parameter_shapes,
+)
 from ._base import AbstractProbingSignal
 
 
@@ -33,6 +40,12 @@ class FunctionProbing(AbstractProbingSignal):
             raise ValueError(f"function: must be a function, got {self.function!r}")
         _checks.shape("t_off", self.t_off, ())
         _checks.non_negative("t_off", self.t_off)
+        shapes = parameter_shapes(self.parameters)
+        checked_once(self._check_function, type(self), self.function, shapes)
+
+    def _check_function(self) -> None:
+        """The function's output shape on a scalar `t` (abstractly), and every parameter read
+        by it."""
         read = ReadParameters(self.parameters)
         shape = output_shape(
             "function", lambda t: self.function(t, read), SCALAR_TIME, "a scalar t"

@@ -6,7 +6,14 @@ import jax.numpy as jnp
 
 from .._custom_types import Array
 from .._observables import Observable
-from .._user_functions import SCALAR_TIME, ReadParameters, as_arrays, output_shape
+from .._user_functions import (
+    SCALAR_TIME,
+    ReadParameters,
+    as_arrays,
+    checked_once,
+    output_shape,
+    parameter_shapes,
+)
 from ._base import AbstractReference, ReferenceSignals, reference_position
 
 
@@ -34,6 +41,12 @@ class FunctionReference(AbstractReference):
     def __check_init__(self):
         if not callable(self.function):
             raise ValueError(f"function: must be a function, got {self.function!r}")
+        shapes = parameter_shapes(self.parameters)
+        checked_once(self._check_function, type(self), self.function, shapes)
+
+    def _check_function(self) -> None:
+        """The function's output shape on a scalar `t` (abstractly), and every parameter read
+        by it."""
         read = ReadParameters(self.parameters)
         shape = output_shape(
             "function", lambda t: self.function(t, read), SCALAR_TIME, "a scalar t"

@@ -29,6 +29,7 @@ from .._lockstep import simulate_lockstep
 from .._observables import CONVENTIONS
 from .._provenance import provenance_attrs
 from .._simulate import simulate, time_grid
+from .._variant_checks import invalid_reason
 from ..config import MetricSettings, SimulationSettings
 from ..metrics import energy, rmse, trajectory_metrics
 from ._grid import SweepGrid
@@ -183,33 +184,6 @@ def _run_chunk(loop, paths, values, devices, options) -> dict:
     return jax.tree.map(lambda *xs: np.concatenate(xs), *pieces)
 
 
-def _invalid_reason(loop, paths: list[LeafPath], row) -> str:
-    """Why the variant `row` is refused by the Modules that hold its leaves ("" if not).
-
-    `set` bypasses the constructors, so each Module holding a swept leaf is built again with
-    the variant's values (in NumPy: this runs for every variant), which runs its checks. The
-    loop's own check (that its components fit) concerns shapes, which `set` keeps.
-    """
-    owners: dict[tuple[str, ...], list[int]] = {}
-    for j, path in enumerate(paths):
-        if len(path.attributes) > 1:
-            owners.setdefault(path.attributes[:-1], []).append(j)
-    for owner, columns in owners.items():
-        module = loop
-        for name in owner:
-            module = getattr(module, name)
-        arguments = {f.name: getattr(module, f.name) for f in dataclasses.fields(module) if f.init}
-        for name in {paths[j].attributes[-1] for j in columns}:
-            arguments[name] = np.array(arguments[name])  # a copy: the loop's own is unchanged
-        for j in columns:
-            arguments[paths[j].attributes[-1]][paths[j].index] = row[j]
-        try:
-            type(module)(**arguments)
-        except ValueError as error:
-            return ".".join(owner) + "." + str(error).strip().splitlines()[0]
-    return ""
-
-
 @dataclasses.dataclass(frozen=True)
 class SweepPlan:
     """Everything a block of a sweep needs, resolved and checked before anything is traced:
@@ -284,12 +258,12 @@ def run_block(plan: SweepPlan, block: int, devices=None) -> tuple[dict, np.ndarr
     they cannot slow or fail their batch; `ValueError` if no variant of the sweep is valid."""
     loop, paths, values = plan.loop, list(plan.paths), plan.grid.values
     rows = plan.grid.rows(block)
-    reasons = np.array([_invalid_reason(loop, paths, values[i]) for i in rows])
+    reasons = np.array([invalid_reason(loop, paths, values[i]) for i in rows])
     run_values = values[rows].copy()
     if np.any(reasons != ""):
         others = np.setdiff1d(np.arange(len(values)), rows)
         candidates = (i for i in [*rows[reasons == ""], *others])
-        fill = next((i for i in candidates if not _invalid_reason(loop, paths, values[i])), None)
+        fill = next((i for i in candidates if not invalid_reason(loop, paths, values[i])), None)
         if fill is None:
             raise ValueError(f"every variant is invalid, e.g. {reasons[0]}")
         run_values[reasons != ""] = values[fill]

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from .._axes import variants
+from .._variant_checks import invalid_reason
 from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
 from ._store import read_attributes, write_block
 from ._summary import STATUS
-from ._sweep import _invalid_reason, block_dataset, plan_sweep, run_block
+from ._sweep import block_dataset, plan_sweep, run_block
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +53,7 @@ class Prepared:
 def _check_variants(spec, studies, tables, axes) -> None:
     """What `sweep` would refuse in a block, checked for every base before anything is
     written: `decimate` must divide the output steps, and some variant must pass the checks
-    of the Modules its values set (`_sweep._invalid_reason`; the invalid ones are flagged,
+    of the Modules its values set (`_variant_checks.invalid_reason`; the invalid ones are flagged,
     not run)."""
     for label, study in studies.items():
         sim = study.sim
@@ -66,7 +67,7 @@ def _check_variants(spec, studies, tables, axes) -> None:
         _, paths, _ = variants(study.loop, axes)
         first = ""
         for row in tables[label]:
-            reason = _invalid_reason(study.loop, paths, row)
+            reason = invalid_reason(study.loop, paths, row)
             if not reason:
                 break
             first = first or reason

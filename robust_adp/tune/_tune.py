@@ -15,6 +15,7 @@ from .._axes import Axis, apply, variants
 from .._export_cache import configured_directory, prepare
 from .._leaf_path import LeafPath, leaf_path
 from .._simulate import Trajectory, simulate
+from .._variant_checks import invalid_reason
 from ..config import MetricSettings, SimulationSettings
 from ._objective import MetricObjective, masked
 from ._optimise import Iteration, TuneError, TuneParameter, TuneResult, minimise
@@ -70,13 +71,23 @@ class Rollout(eqx.Module):
         resolved = [_resolve(loop, p) for p in params]
         self.paths = tuple(path for path, _ in resolved)
         self.parameters = tuple(p for _, p in resolved)
-        self.loop = apply(loop, self.paths, [p.initial for p in self.parameters])
+        for parameter in self.parameters:
+            parameter.check()  # its bounds first: a value out of them is not tried at all
+        start = [p.initial for p in self.parameters]
+        reason = invalid_reason(loop, list(self.paths), start)
+        if reason:
+            raise TuneError(f"param: the initial values are refused: {reason}")
+        self.loop = apply(loop, self.paths, start)
         scenario_paths, self.rows = [], None
         if scenarios:
             try:
                 _, scenario_paths, self.rows = variants(self.loop, list(scenarios))
             except ValueError as error:
                 raise TuneError(f"scenarios: {error}") from None
+            for row in self.rows:
+                reason = invalid_reason(self.loop, scenario_paths, row)
+                if reason:
+                    raise TuneError(f"scenarios: a scenario is refused: {reason}")
         self.scenario_paths = tuple(scenario_paths)
         for i, a in enumerate(self.paths):
             for b in self.paths[i + 1 :] + self.scenario_paths:
