@@ -114,6 +114,16 @@ def _metric_args(config: Study):
     )
 
 
+def weight_labels(loop, size: int) -> list[str]:
+    """The label of each of the learner's `size` weights, as its dimension in
+    `trajectory.nc` holds them: the basis term each multiplies (`term_labels`), else
+    `W1, ..., WN`."""
+    observable = observables(loop).get("state.learner.critic_weights")
+    if observable is None or observable.dimension is None:
+        return list(WEIGHT.coordinate_labels(size))
+    return list(observable.dimension.coordinate_labels(size))
+
+
 def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> dict:
     """The metrics of `metrics.json` (plain Python values), from the trajectory and its
     `metrics.trajectory_metrics` and final-state finiteness."""
@@ -134,6 +144,7 @@ def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> d
         "num_samples": int(trajectory.sample_ts.shape[0]),
     }
     if "final_critic_weights" in scalars:
+        out["weight_labels"] = weight_labels(config.loop, len(scalars["final_critic_weights"]))
         out["final_critic_weights"] = scalars["final_critic_weights"].tolist()
         out["final_actor_weights"] = scalars["final_actor_weights"].tolist()
         if ideal is not None:
@@ -215,12 +226,24 @@ def observables(loop) -> dict[str, Observable]:
         loop.reference.observables(None if tracks is None else plant[f"state.{tracks}"])
     )
     errors = Observables(loop.error_system.observables(plant, reference))
+    signals = eqx.filter_eval_shape(
+        lambda: loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
+    )
+    blocks = [(errors[f"state.{name}"], stop - start) for name, start, stop in signals.state_blocks]
+    if blocks:
+        state = concatenated("learner state X", blocks)
+        dimension = Dimension("learner_state", "component of the learner state X", state.labels)
+        state = state._replace(dimension=dimension)
+    else:
+        state = errors["state"]
     declared = {
         "plant": plant,
         "reference": reference,
         "error_system": errors,
         "controller": Observables(loop.controller.observables(plant, errors)),
-        "learner": Observables(loop.learner.observables()),
+        "learner": Observables(
+            loop.learner.observables(state.channel_labels(signals.state.shape[0]))
+        ),
         "observer": Observables(loop.observer.observables(plant)),
     }
     out = {}
@@ -233,16 +256,7 @@ def observables(loop) -> dict[str, Observable]:
     out["signals.control"] = Observable(
         "learner's control u", inputs.units, "u", dimension=inputs.dimension
     )
-    signals = eqx.filter_eval_shape(
-        lambda: loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
-    )
-    blocks = [(errors[f"state.{name}"], stop - start) for name, start, stop in signals.state_blocks]
-    if blocks:
-        state = concatenated("learner state X", blocks)
-        dimension = Dimension("learner_state", "component of the learner state X", state.labels)
-        out["signals.state"] = state._replace(dimension=dimension)
-    else:
-        out["signals.state"] = errors["state"]
+    out["signals.state"] = state
     if tracks is not None:
         out["signals.reference_position"] = reference["position"]
     out["sample.tracking_error"] = out["signals.tracking_error"]

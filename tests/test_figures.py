@@ -125,8 +125,11 @@ def test_a_user_plant_that_declares_nothing_gets_generic_labels():
     q = declared["state.plant.q"]
     assert (q.channel_labels(2), q.channel_units(2)) == (("q1", "q2"), (None, None))
     assert declared["signals.plant_input"].channel_labels(2) == ("tau1", "tau2")
-    # The rest of the loop still declares its own.
-    assert declared["state.learner.critic_weights"].channel_labels(3) == ("W1", "W2", "W3")
+    # The rest of the loop still declares its own: the thesis basis (3.38) names its terms
+    # from the labels of X, here the generic coordinates'.
+    assert declared["state.learner.critic_weights"].channel_labels(8)[:5] == (
+        "e_q1^2", "e_q1 e_q2", "e_q2^2", "s_q1^2", "s_q1^2 cos q2"
+    )  # fmt: skip
 
 
 def test_user_labels_of_the_wrong_length_are_refused():

@@ -1,6 +1,6 @@
 import abc
 import itertools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -21,10 +21,23 @@ def _needs(basis, state, size: int, exact: bool = True) -> None:
         )
 
 
+def monomial(names: Sequence[str], factors: Sequence[int]) -> str:
+    """The label of the product of `X[i]` over `factors` (equal indices adjacent, as
+    `itertools.combinations_with_replacement` gives them): each name once, with its power
+    where above one, `names[i]` naming `X[i]` (`(0, 0, 2)`: `e_q1^2 s_q1`)."""
+    parts = []
+    for index, group in itertools.groupby(factors):
+        power = len(list(group))
+        parts.append(names[index] + (f"^{power}" if power > 1 else ""))
+    return " ".join(parts)
+
+
 class AbstractBasis(eqx.Module):
     """Basis `psi(X)` of a linearly parametrised value function `V = W' psi(X)`.
 
     The Jacobian `dpsi/dX` comes from forward-mode autodiff, so a basis is one function.
+    `term_labels` names the terms, so that each weight can be labelled by the term it
+    multiplies.
 
     Thesis: eq. (2.11), (3.18), (3.20).
     """
@@ -42,6 +55,11 @@ class AbstractBasis(eqx.Module):
         """`dpsi/dX`, shape `(N, n)`."""
         return jax.jacfwd(self.__call__)(state)
 
+    def term_labels(self, state_labels: Sequence[str]) -> tuple[str, ...] | None:
+        """The `N` terms of `psi` by name, given one label per component of `X`
+        (`e_q1, e_q2, s_q1, ...`); None where the basis does not name them."""
+        return None
+
 
 class ThesisArmBasis(AbstractBasis):
     """The arm study's eight terms in `x = [e1, s]` and `cos q2`, `q2 = q_ref2 - e1_2`.
@@ -56,6 +74,20 @@ class ThesisArmBasis(AbstractBasis):
     @property
     def size(self) -> int:
         return 8
+
+    def term_labels(self, state_labels):
+        # cos q2 is the arm's own joint angle, cos(q_ref2 - e1_2), whatever X's labels.
+        x1, x2, x3, x4 = state_labels[:4]
+        return (
+            f"{x1}^2",
+            f"{x1} {x2}",
+            f"{x2}^2",
+            f"{x3}^2",
+            f"{x3}^2 cos q2",
+            f"{x3} {x4}",
+            f"{x3} {x4} cos q2",
+            f"{x4}^2",
+        )
 
     def __call__(self, state):
         _needs(self, state, 6)
@@ -76,6 +108,12 @@ class ThesisVesselBasis(AbstractBasis):
     @property
     def size(self) -> int:
         return 12
+
+    def term_labels(self, state_labels):
+        pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+        pairs += [(0, 0, 6, 6), (1, 1, 7, 7), (2, 2, 8, 8), (0, 0, 3, 3), (1, 1, 4, 4)]
+        pairs += [(2, 2, 5, 5)]
+        return tuple(monomial(state_labels, factors) for factors in pairs)
 
     def __call__(self, state):
         _needs(self, state, 9)
@@ -108,6 +146,10 @@ class QuadraticBasis(AbstractBasis):
     def size(self) -> int:
         return self.dim * (self.dim + 1) // 2
 
+    def term_labels(self, state_labels):
+        pairs = itertools.combinations_with_replacement(range(self.dim), 2)
+        return tuple(monomial(state_labels, factors) for factors in pairs)
+
     def __call__(self, state):
         _needs(self, state, self.dim, exact=False)
         x = state[: self.dim]
@@ -122,10 +164,15 @@ class FunctionBasis(AbstractBasis):
 
     - `function`: `psi(X) -> (N,)` (a config names it as `"module:function"`).
     - `num_terms`: `N`.
+    - `names`: the `N` terms by name, for the weights' labels (None: the weights are
+      numbered `W1, ..., WN`).
     """
 
     function: Callable[[Array], Array] = eqx.field(static=True)
     num_terms: int = eqx.field(static=True)
+    names: tuple[str, ...] | None = eqx.field(
+        static=True, default=None, converter=lambda names: None if names is None else tuple(names)
+    )
 
     def __check_init__(self):
         if not callable(self.function):
@@ -134,10 +181,22 @@ class FunctionBasis(AbstractBasis):
             isinstance(self.num_terms, int) and self.num_terms > 0
         ):
             raise ValueError(f"num_terms: must be a positive integer, got {self.num_terms!r}")
+        if self.names is not None:
+            if not all(isinstance(name, str) and name for name in self.names):
+                raise ValueError(f"names: must be a list of non-empty strings, got {self.names!r}")
+            if len(self.names) != self.num_terms:
+                raise ValueError(
+                    f"names: must have num_terms = {self.num_terms} entries, got {len(self.names)}"
+                )
+            if len(set(self.names)) != len(self.names):
+                raise ValueError(f"names: names a term twice, got {list(self.names)}")
 
     @property
     def size(self) -> int:
         return self.num_terms
+
+    def term_labels(self, state_labels):
+        return self.names
 
     def __call__(self, state):
         psi = self.function(state)
@@ -152,6 +211,8 @@ class PolynomialBasis(AbstractBasis):
     """All monomials of total degree `min_degree..degree` in the chosen components of `X`,
     by degree, then in the order of `itertools.combinations_with_replacement`: for
     `variables = (0, 1)`, degrees 2..3, `[x0^2, x0 x1, x1^2, x0^3, x0^2 x1, x0 x1^2, x1^3]`.
+    Each term is labelled the same way from the labels of `X`'s components (`e_q1^2`,
+    `e_q1 s_q2`, ...: `term_labels`).
 
     A value function `V = W' psi` that is a polynomial in those components is represented
     exactly (degree 2 over `e` is the quadratic form of a linear-quadratic problem).
@@ -185,6 +246,13 @@ class PolynomialBasis(AbstractBasis):
             raise ValueError(
                 f"min_degree: must be at most degree = {self.degree}, got {self.min_degree}"
             )
+
+    def term_labels(self, state_labels):
+        return tuple(
+            monomial(state_labels, factors)
+            for d in range(self.min_degree, self.degree + 1)
+            for factors in itertools.combinations_with_replacement(self.variables, d)
+        )
 
     def _monomials(self) -> list[np.ndarray]:
         return [

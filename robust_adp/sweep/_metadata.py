@@ -27,7 +27,7 @@ _LONG_NAMES = {
     "ideal_weights": "ideal weights W the weight errors are measured against",
     "sample": "Monte Carlo sample",
     "base": "label of the base config",
-    "weight": "weight index",
+    "weight": "weight of the value-function basis, labelled by the term it multiplies",
     "critic_weight": "critic weight index",
     "actor_weight": "actor weight index",
     "parameter": "swept parameter",
