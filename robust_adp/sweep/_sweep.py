@@ -338,7 +338,9 @@ def sweep(
     with `stepping = "lockstep"` the variants on a device share their steps (each variant's
     error still controlled), with "independent" each takes its own. A variant that fails
     (step limit, non-finite state) is flagged in `status`; one whose values fail the checks
-    of the Module they set (a negative gain) is `invalid` and not run.
+    of the Module they set (a negative gain), or the plant's check at the variant's initial
+    state (an inertia `M(q0)` that is not positive definite), is `invalid` and not run
+    (`_variant_checks.invalid_reason`).
 
     A lockstep batch (a device's share of a block) in which any variant is not ok is rerun
     with every variant on its own steps. So a variant's status is the one it gets on its own
