@@ -95,3 +95,17 @@ def sine_reference(t, p):
 def squared_sine_probing(t, p):
     """`n(t) = a [sin^2(t) cos(t), sin(3 t)]`."""
     return p["a"] * jnp.array([jnp.sin(t) ** 2 * jnp.cos(t), jnp.sin(3 * t)])
+
+
+def cart_pendulum_mass_matrix(q, p):
+    """A cart of mass `mc` on a rail (`q[0]`, m) carrying a pendulum, a point mass `mp` on a
+    massless rod of length `l` (`q[1]`, rad from hanging): `M = [[mc + mp, mp l cos q1],
+    [mp l cos q1, mp l^2]]`, positive definite iff `mp > 0` and `mc + mp sin^2 q1 > 0`."""
+    mc, mp, length = p["mc"], p["mp"], p["l"]
+    coupling = mp * length * jnp.cos(q[1])
+    return jnp.array([[mc + mp, coupling], [coupling, mp * length**2]])
+
+
+def cart_pendulum_gravity(q, p):
+    """`G = [0, mp g l sin q1]`, `g = 9.81`."""
+    return jnp.array([0.0 * q[0], p["mp"] * 9.81 * p["l"] * jnp.sin(q[1])])

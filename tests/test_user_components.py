@@ -145,3 +145,89 @@ def test_an_integer_switch_off_time_is_a_floating_jump_time():
         probing.ThesisArmProbing(t_off=4),
     ):
         assert jnp.issubdtype(signal.jump_times().dtype, jnp.floating), type(signal).__name__
+
+
+def _term_value(label: str, values: dict) -> float:
+    """The product a term's label names: factors `name` or `name^power` separated by spaces
+    (the thesis arm's `cos q2` is one factor)."""
+    product = 1.0
+    for factor in label.replace("cos q2", "cos(q2)").split(" "):
+        name, _, power = factor.partition("^")
+        product *= values[name] ** int(power or "1")
+    return product
+
+
+def test_polynomial_basis_labels_are_its_monomials_in_combinations_order():
+    """Variables out of order and degrees 1..3: the labels are the monomials over the named
+    components in `itertools.combinations_with_replacement` order (by degree), and each
+    label evaluates to its term."""
+    names = ("a", "b", "c", "d")
+    basis = learning.PolynomialBasis(variables=(3, 0, 2), degree=3, min_degree=1)
+    expected = []
+    for degree in (1, 2, 3):
+        for combo in itertools.combinations_with_replacement([names[i] for i in (3, 0, 2)], degree):
+            powers = {name: combo.count(name) for name in dict.fromkeys(combo)}
+            expected.append(" ".join(n if k == 1 else f"{n}^{k}" for n, k in powers.items()))
+    labels = basis.term_labels(names)
+    assert list(labels) == expected and len(labels) == basis.size
+    assert labels[3:6] == ("d^2", "d a", "d c") and labels[-1] == "c^3"
+    x = np.array([1.3, -0.7, 2.1, 0.4])
+    values = dict(zip(names, x, strict=True))
+    np.testing.assert_allclose(basis(jnp.asarray(x)), [_term_value(t, values) for t in labels])
+
+
+@pytest.mark.parametrize(
+    "basis, size",
+    [
+        (learning.ThesisArmBasis(), 6),
+        (learning.ThesisVesselBasis(), 9),
+        (learning.QuadraticBasis(dim=3), 4),
+        (learning.PolynomialBasis(variables=(1, 2), degree=4), 3),
+    ],
+    ids=["thesis-arm-3.38", "thesis-vessel-4.30", "quadratic", "polynomial"],
+)
+def test_every_shipped_basis_labels_its_terms(basis, size):
+    """Each label of a shipped basis, read as a product of the named components of `X`
+    (with the arm's `cos q2 = cos(X6 - X2)`), is that term of `psi` at a random `X`."""
+    names = tuple(f"x{k}" for k in range(size))
+    x = np.random.default_rng(5).normal(size=size)
+    values = dict(zip(names, x, strict=True)) | {"cos(q2)": np.cos(x[-1] - x[1])}
+    labels = basis.term_labels(names)
+    assert len(labels) == basis.size == len(set(labels))
+    np.testing.assert_allclose(
+        basis(jnp.asarray(x)), [_term_value(t, values) for t in labels], rtol=1e-14
+    )
+
+
+def test_a_function_basis_takes_names_for_its_terms(configs_dir):
+    from robust_adp.config import load_config
+
+    names = ("x1^2", "x1 x2^2", "x2^3")
+    basis = learning.FunctionBasis(_user_plants.cubic_terms, 3, names=list(names))
+    assert basis.term_labels(("e", "s")) == names
+    assert learning.FunctionBasis(_user_plants.cubic_terms, 3).term_labels(("e", "s")) is None
+    for bad, message in [
+        (names[:2], "names: must have num_terms = 3 entries, got 2"),
+        (("a", "a", "b"), "names: names a term twice"),
+        (("a", "", "b"), "names: must be a list of non-empty strings"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            learning.FunctionBasis(_user_plants.cubic_terms, 3, names=bad)
+    basis = (
+        "learner.basis={kind='function', function='tests._user_plants:cubic_terms', "
+        "num_terms=3, names=['x1^2', 'x1 x2^2', 'x2^3']}"
+    )
+    sizes = [
+        "learner.critic_weights0=[0.0, 0.0, 0.0]",
+        "learner.actor_weights0=[0.0, 0.0, 0.0]",
+        "learner.covariance0=[1.0, 1.0, 1.0]",
+        "metrics.ideal_weights=[0.0, 0.0, 0.0]",
+    ]
+    learner = load_config(configs_dir / "arm_rise.toml", [basis, *sizes]).loop.learner
+    declared = learner.observables(("e_q1", "e_q2", "s_q1", "s_q2", "q1_ref", "q2_ref"))
+    assert declared["state.critic_weights"].dimension.labels == names
+    unnamed = eqx.tree_at(
+        lambda l: l.basis, learner, learning.FunctionBasis(_user_plants.cubic_terms, 3)
+    )
+    weights = unnamed.observables(("e",))["state.actor_weights"]
+    assert weights.dimension.coordinate_labels(3) == ("W1", "W2", "W3")
