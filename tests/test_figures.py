@@ -153,8 +153,11 @@ def test_the_ideal_weights_are_dashed_in_their_weights_colour_and_labelled(arm):
     _, metrics, figures = arm
     ideal = metrics["ideal_weights"]
     lines = {line.get_label(): line for line in _axes(figures["critic_weights"])[0].get_lines()}
-    for k, value in enumerate(ideal):
-        curve, target = lines[f"W{k + 1}"], lines[f"W{k + 1} ideal"]
+    # Each weight's line is labelled by the term of the thesis basis (3.38) it multiplies.
+    labels = metrics["weight_labels"]
+    assert labels[3:5] == ["s_q1^2", "s_q1^2 cos q2"]
+    for label, value in zip(labels, ideal, strict=True):
+        curve, target = lines[label], lines[f"{label} ideal"]
         assert target.get_linestyle() == "--" and curve.get_linestyle() != "--"
         assert to_hex(target.get_color()) == to_hex(curve.get_color())
         np.testing.assert_allclose(target.get_ydata(), value)
