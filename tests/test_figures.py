@@ -125,8 +125,11 @@ def test_a_user_plant_that_declares_nothing_gets_generic_labels():
     q = declared["state.plant.q"]
     assert (q.channel_labels(2), q.channel_units(2)) == (("q1", "q2"), (None, None))
     assert declared["signals.plant_input"].channel_labels(2) == ("tau1", "tau2")
-    # The rest of the loop still declares its own.
-    assert declared["state.learner.critic_weights"].channel_labels(3) == ("W1", "W2", "W3")
+    # The rest of the loop still declares its own: the thesis basis (3.38) names its terms
+    # from the labels of X, here the generic coordinates'.
+    assert declared["state.learner.critic_weights"].channel_labels(8)[:5] == (
+        "e_q1^2", "e_q1 e_q2", "e_q2^2", "s_q1^2", "s_q1^2 cos q2"
+    )  # fmt: skip
 
 
 def test_user_labels_of_the_wrong_length_are_refused():
@@ -150,8 +153,11 @@ def test_the_ideal_weights_are_dashed_in_their_weights_colour_and_labelled(arm):
     _, metrics, figures = arm
     ideal = metrics["ideal_weights"]
     lines = {line.get_label(): line for line in _axes(figures["critic_weights"])[0].get_lines()}
-    for k, value in enumerate(ideal):
-        curve, target = lines[f"W{k + 1}"], lines[f"W{k + 1} ideal"]
+    # Each weight's line is labelled by the term of the thesis basis (3.38) it multiplies.
+    labels = metrics["weight_labels"]
+    assert labels[3:5] == ["s_q1^2", "s_q1^2 cos q2"]
+    for label, value in zip(labels, ideal, strict=True):
+        curve, target = lines[label], lines[f"{label} ideal"]
         assert target.get_linestyle() == "--" and curve.get_linestyle() != "--"
         assert to_hex(target.get_color()) == to_hex(curve.get_color())
         np.testing.assert_allclose(target.get_ydata(), value)
