@@ -662,11 +662,13 @@ OBSERVED_SIM = SimulationSettings(
     t0=0.5, t1=1.5, rtol=1e-9, atol=1e-9, sample_dt=0.01, output_dt=0.5, max_steps=4096
 )
 SETTLE = radp.config.MetricSettings(settle_fraction=0.2)
-HEALTHY = (0.1, 0.4)  # x0 below 1: x decays (f = x^2 - x)
-# x^2 overflows at the first trial step: the lockstep batch drops the variant as non-finite
-# and finishes the others ok. (A variant that escapes to infinity gradually, as from x0 = 3,
-# takes the common step to the step limit first, failing the whole batch.)
-OVERFLOWING = 1e200
+OBSERVED_HEALTHY = (0.1, 0.4)  # x0 below 1: x decays (f = x^2 - x)
+# f(x0) = x0^2 - x0 is finite, so the variant passes the plant's check at its initial state
+# (from 1e200 it is infinite there: invalid before any step), and x^2 overflows within its
+# first steps: the lockstep batch drops the variant as non-finite and finishes the others ok.
+# (A variant that escapes to infinity gradually, as from x0 = 3, takes the common step to the
+# step limit first, failing the whole batch.)
+OBSERVED_OVERFLOWING = 1e150
 
 
 @pytest.fixture(scope="module")
@@ -683,9 +685,9 @@ def observed_sweeps():
                           devices=one)  # fmt: skip
 
     return SimpleNamespace(
-        failing=run((*HEALTHY, OVERFLOWING), "lockstep"),
-        independent=run((*HEALTHY, OVERFLOWING), "independent"),
-        healthy=run((*HEALTHY, 0.25), "lockstep"),
+        failing=run((*OBSERVED_HEALTHY, OBSERVED_OVERFLOWING), "lockstep"),
+        independent=run((*OBSERVED_HEALTHY, OBSERVED_OVERFLOWING), "independent"),
+        healthy=run((*OBSERVED_HEALTHY, 0.25), "lockstep"),
     )
 
 
@@ -697,7 +699,7 @@ def test_the_observer_convergence_time_of_a_sweep_uses_its_settle_fraction(obser
         SETTLE.settle_fraction, _nondegenerate.regulator_rate(), OBSERVED_SIM.t0, 0.01
     )
     for data in (observed_sweeps.failing, observed_sweeps.independent, observed_sweeps.healthy):
-        times = data["observer_convergence_time"].sel(x0=list(HEALTHY)).values
+        times = data["observer_convergence_time"].sel(x0=list(OBSERVED_HEALTHY)).values
         np.testing.assert_allclose(times, expected, atol=1e-12)
 
 
@@ -711,8 +713,8 @@ def test_a_lockstep_batch_with_a_failing_variant_is_rerun_on_independent_steps(o
     assert failing["status"].values[2] != "ok"
     for name in ("status", "num_steps", "rmse", "energy", "observer_convergence_time"):
         np.testing.assert_array_equal(failing[name].values, independent[name].values, name)
-    healthy = observed_sweeps.healthy.sel(x0=list(HEALTHY))
-    own = independent.sel(x0=list(HEALTHY))
+    healthy = observed_sweeps.healthy.sel(x0=list(OBSERVED_HEALTHY))
+    own = independent.sel(x0=list(OBSERVED_HEALTHY))
     assert not np.array_equal(healthy["num_steps"].values, own["num_steps"].values)
     assert not np.array_equal(healthy["energy"].values, own["energy"].values)
 
@@ -724,7 +726,7 @@ def test_one_block_of_a_chunked_sweep_keeps_its_variants_states():
     dt)^k)` (the Euler recursion of `e' = -H e`), so `y = Delta_hat - scale L x` is that
     minus `3 x`, and the estimation error first falls to 20 % at step 5 (0.7^5 = 0.168)."""
     loop = _nondegenerate.observed_regulator()
-    values = (*HEALTHY, 0.25, 0.3)
+    values = (*OBSERVED_HEALTHY, 0.25, 0.3)
     euler = SimulationSettings(t0=0.5, t1=1.5, solver="euler", adaptive=False, dt=0.05,
                                sample_dt=0.05, output_dt=0.5)  # fmt: skip
     data = radp.sweep(loop, [radp.Grid("initial", values, name="x0")], sim=euler,
