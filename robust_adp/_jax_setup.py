@@ -5,6 +5,7 @@ does it for itself, and a Dask worker plugin for every worker."""
 import contextlib
 import os
 import re
+import sys
 from pathlib import Path
 
 _DEVICE_FLAG = re.compile(r"--xla_force_host_platform_device_count=\d+")
@@ -31,6 +32,7 @@ def configure_jax(cpu_devices=None, equinox_errors=None, cache=None) -> None:
     if cache is not None:
         from ._export_cache import set_directory
 
+        set_aside_irregular_entries(Path(cache))
         jax.config.update("jax_compilation_cache_dir", str(cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
         set_directory(Path(cache) / "exported")
@@ -39,6 +41,35 @@ def configure_jax(cpu_devices=None, equinox_errors=None, cache=None) -> None:
             import equinox._errors
 
             equinox._errors.EQX_ON_ERROR = equinox_errors
+
+
+# The names JAX's persistent cache gives its entries (`jax._src.lru_cache`).
+_JAX_ENTRY_SUFFIXES = ("-cache", "-atime")
+
+
+def set_aside_irregular_entries(cache: Path) -> None:
+    """Remove the entries of JAX's compilation cache in `cache` that are not regular files.
+    JAX reads an entry with a plain read: a FIFO there would block the process forever and a
+    link to a device would feed it without end. One warning line each."""
+    try:
+        entries = list(os.scandir(cache))
+    except OSError:
+        return
+    for entry in entries:
+        if not entry.name.endswith(_JAX_ENTRY_SUFFIXES):
+            continue
+        try:  # a directory there fails JAX's read, which JAX reports and survives
+            usable = entry.is_file() or entry.is_dir(follow_symlinks=False)
+        except OSError:
+            usable = False
+        if not usable:
+            print(
+                f"warning: compilation cache entry {entry.path} not used (not a regular "
+                "file); removed",
+                file=sys.stderr,
+            )
+            with contextlib.suppress(OSError):
+                os.unlink(entry.path)
 
 
 def default_cache() -> str:

@@ -189,6 +189,7 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("learning.PolynomialBasis", "min_degree"): (_USER + "test_polynomial_basis_size_and_jacobian_at_the_origin",),
     ("learning.FunctionBasis", "function"): (_USER + "test_a_user_basis_from_a_config",),
     ("learning.FunctionBasis", "num_terms"): (_USER + "test_a_user_basis_from_a_config",),
+    ("learning.FunctionBasis", "names"): (_USER + "test_a_function_basis_takes_names_for_its_terms",),
     ("learning.CovarianceReset", "phi0"): (_LEARNING + "test_covariance_reset_policy",),
     ("learning.CovarianceReset", "phi1"): (_LEARNING + "test_covariance_reset_policy",),
     # observers

@@ -223,6 +223,40 @@ def test_a_fifo_planted_as_a_cache_entry_is_set_aside_not_read(tmp_path, capfd):
     assert "FIFO, not a regular file" in capfd.readouterr().err
 
 
+def test_a_fifo_planted_in_the_compilation_cache_is_removed_before_jax_reads(tmp_path):
+    """JAX reads its own cache entries with a plain read, which a FIFO would block forever: the
+    process that sets the cache up removes every entry of JAX's naming that is not a regular
+    file (a FIFO, a link to a device), with one warning line each, and keeps the rest."""
+    cache = tmp_path / "cache"
+    cache.mkdir(mode=0o700)
+    fifo = cache / "jit_solve-0123abcd-cache"
+    os.mkfifo(fifo)
+    device = cache / "jit_solve-0123abcd-atime"
+    device.symlink_to("/dev/zero")
+    kept = cache / "jit_other-4567-cache"
+    kept.write_bytes(b"entry")
+    unrelated = cache / "notes.fifo"
+    os.mkfifo(unrelated)
+    script = (
+        "import sys; from robust_adp._jax_setup import configure_jax; "
+        "configure_jax(cache=sys.argv[1])"
+    )
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+    done = subprocess.run(
+        [sys.executable, "-c", script, str(cache)],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": path},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    assert not fifo.exists() and not device.is_symlink()
+    assert kept.read_bytes() == b"entry" and unrelated.is_fifo()
+    warnings = [line for line in done.stderr.splitlines() if "not a regular file" in line]
+    assert len(warnings) == 2 and all(str(cache) in line for line in warnings), done.stderr
+
+
 # --- local Dask workers ---------------------------------------------------------------------
 
 
