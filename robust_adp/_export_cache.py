@@ -36,6 +36,7 @@ root before doing anything.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import enum
 import functools
@@ -56,6 +57,8 @@ import equinox as eqx
 import jax
 import jax.tree_util as jtu
 import numpy as np
+
+from . import _phases as phases
 
 _FORMAT = "robust-adp-export-2"
 # Packages whose code may run while tracing: a change in any of them changes the key.
@@ -80,11 +83,165 @@ class _NotDescribable(Exception):
 
 
 def _qualified_name(obj) -> str:
+    """`module.qualname` of a function or class of a versioned package (whose source or
+    version is part of every key), or `user:<source>:<qualname>` of one from anywhere else,
+    described by its module's source (`_user_module`); raises `_NotDescribable` for one
+    that is neither (built at run time, from a module without a source file, ...)."""
     module = getattr(obj, "__module__", None) or ""
     qualname = getattr(obj, "__qualname__", None) or ""
-    if not qualname or "<" in qualname or module.split(".")[0] not in _TRUSTED_MODULES:
+    if not qualname or "<" in qualname:  # a lambda, a function defined inside a function
         raise _NotDescribable(f"{module}.{qualname or type(obj).__name__}")
-    return f"{module}.{qualname}"
+    if module.split(".")[0] in _TRUSTED_MODULES:
+        return f"{module}.{qualname}"
+    token = _user_module(module, f"{module}.{qualname}")
+    found = _attribute_path(sys.modules[module], qualname)
+    if found is not obj and not (
+        callable(found) and callable(obj) and inspect.unwrap(found) is inspect.unwrap(obj)
+    ):
+        raise _NotDescribable(f"{module}.{qualname} (not what its module holds under that name)")
+    return f"user:{token}:{qualname}"
+
+
+def _attribute_path(namespace, qualname: str):
+    """What `qualname` names in `namespace`, read with `vars`: nothing (no module
+    `__getattr__`, no descriptor, no import) runs on the way; None if nothing."""
+    found = namespace
+    for part in qualname.split("."):
+        if not part.isidentifier() or part.startswith("__") or not hasattr(found, "__dict__"):
+            return None
+        found = vars(found).get(part)
+    return found
+
+
+# The modules described by their source (`_user_module`), by their description (the last
+# described, where two hold the same source): a class an output's tree structure names by a
+# description is looked up only among these.
+_USER_MODULES: dict[str, types.ModuleType] = {}
+
+
+def _package_files(module) -> tuple[Path, list[Path]]:
+    """The root and the source files that describe `module`: every `.py` file of the
+    outermost regular package it belongs to (a folder with an `__init__.py`, imported as a
+    package), else its own file alone."""
+    file = Path(module.__file__).resolve()
+    root, name = None, module.__name__
+    if file.name != "__init__.py":
+        name = name.rpartition(".")[0]
+    while name:
+        origin = getattr(sys.modules.get(name), "__file__", None)
+        if not origin or Path(origin).name != "__init__.py":
+            break
+        root, name = Path(origin).resolve().parent, name.rpartition(".")[0]
+    if root is None:
+        return file.parent, [file]
+    return root, sorted(p for p in root.rglob("*.py") if p.is_file())
+
+
+def _stale(module, source: bytes, file: Path) -> bool:
+    """Whether `module` does not run what `source` (its file as it is now) says: a function or
+    method it defines whose code is not compiled from `source`, or a top-level name the
+    source assigns a literal (`GRAVITY = 9.81`, a dict of lists) whose value differs (the
+    file was edited after the module was imported, or the value was changed at run time)."""
+    stack = [compile(source, str(file), "exec", dont_inherit=True)]
+    codes = set()
+    while stack:
+        code = stack.pop()
+        codes.add(code)  # code objects compare by their instructions and constants
+        stack.extend(c for c in code.co_consts if isinstance(c, types.CodeType))
+    namespace = vars(module)
+    defined = [v for v in namespace.values() if getattr(v, "__module__", None) == module.__name__]
+    for value in list(defined):
+        if isinstance(value, type):
+            defined.extend(vars(value).values())
+    for value in defined:
+        code = getattr(inspect.unwrap(value), "__code__", None) if callable(value) else None
+        # Methods a decorator generates (a dataclass's `__init__`) come from elsewhere.
+        if isinstance(code, types.CodeType) and Path(code.co_filename).resolve() == file:
+            if code not in codes:
+                return True
+    literals = {}
+    for node in ast.parse(source).body:
+        target = node.targets[0] if isinstance(node, ast.Assign) else getattr(node, "target", None)
+        if not isinstance(node, (ast.Assign, ast.AnnAssign)) or not isinstance(target, ast.Name):
+            continue
+        try:
+            literals[target.id] = ast.literal_eval(node.value)
+        except (ValueError, TypeError, SyntaxError, MemoryError, RecursionError):
+            literals.pop(target.id, None)  # assigned something else last
+    for name, value in literals.items():
+        try:
+            if name in namespace and not bool(namespace[name] == value):
+                return True
+        except Exception:  # a value that does not compare as a plain one
+            return True
+    return False
+
+
+def _distribution_version(name: str) -> str | None:
+    """`dist==version` of the installed distribution of top-level package `name`, None where
+    there is none by that name or it is an editable install (its source can change unseen)."""
+    try:
+        distribution = importlib.metadata.distribution(name)
+        direct = json.loads(distribution.read_text("direct_url.json") or "{}")
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        return None
+    if isinstance(direct, dict) and (direct.get("dir_info") or {}).get("editable"):
+        return None
+    return f"{distribution.metadata['Name']}=={distribution.version}"
+
+
+def _imports(module, own: str, seen: set) -> list[str]:
+    """What `module` imports, outside the standard library, the versioned packages and its own
+    package `own`: each by its distribution's version, else by its source (`_user_module`)."""
+    names = set()
+    for value in vars(module).values():
+        if isinstance(value, types.ModuleType):
+            names.add(value.__name__.split(".")[0])
+        elif isinstance(value, type) or callable(value):
+            names.add((getattr(value, "__module__", None) or "").split(".")[0])
+    out = []
+    for name in sorted(names - {"", own, "__main__"}):
+        if name in sys.stdlib_module_names or name in sys.builtin_module_names:
+            continue  # Python's own version is part of every key
+        if name in _TRUSTED_MODULES:
+            continue
+        version = _distribution_version(name)
+        out.append(f"{name}={version or _user_module(name, name, seen)}")
+    return out
+
+
+def _user_module(name: str, what: str, seen: set | None = None) -> str:
+    """The description of module `name` (from outside the versioned packages): a digest of
+    its source (its package's every file, `_package_files`, as they are now), its file's path
+    in its package and what it imports (`_imports`), never its name (which the config loader
+    may choose). Raises `_NotDescribable` for a module without a source file and for one that
+    does not run what its file says (`_stale`: edited after it was imported, or its constants
+    changed since)."""
+    module = sys.modules.get(name)
+    if module is None or not getattr(module, "__file__", None):
+        raise _NotDescribable(f"{what} (its module has no source file)")
+    seen = set() if seen is None else seen
+    if name in seen:
+        return "cycle"
+    seen.add(name)
+    root, files = _package_files(module)
+    file = Path(module.__file__).resolve()
+    digest = hashlib.sha256()
+    try:
+        for path in files:
+            source = path.read_bytes()
+            digest.update(f"{path.relative_to(root)}\n{len(source)}\n".encode())
+            digest.update(source)
+            if path == file and file.suffix == ".py" and _stale(module, source, file):
+                raise _NotDescribable(f"{what} (it does not run what its source file says)")
+    except (OSError, SyntaxError, ValueError) as error:
+        raise _NotDescribable(f"{what} (its source: {type(error).__name__})") from None
+    for line in _imports(module, module.__name__.split(".")[0], seen):
+        digest.update(f"import {line}\n".encode())
+    location = "" if len(files) == 1 else str(file.relative_to(root))
+    token = f"{digest.hexdigest()}/{location}"
+    _USER_MODULES[token] = module
+    return token
 
 
 def describe(obj) -> str:
@@ -151,6 +308,7 @@ def _environment() -> str:
         [
             _FORMAT,
             _source_digest(),
+            f"python={sys.version}",
             *versions,
             *settings,
             f"device={device.platform}:{device.device_kind}:{jax.device_count()}",
@@ -198,26 +356,24 @@ def _class_name(cls: type) -> str:
         if _BUILTIN_CLASSES.get(cls.__name__) is not cls:
             raise _NotDescribable(f"builtins.{cls.__name__}")
         return f"builtins:{cls.__name__}"
-    _qualified_name(cls)  # raises for a class from outside the versioned packages
-    return f"{cls.__module__}:{cls.__qualname__}"
+    name = _qualified_name(cls)  # raises for a class it cannot describe
+    return name if name.startswith("user:") else f"{cls.__module__}:{cls.__qualname__}"
 
 
 def _find_class(name: str) -> type:
     """The class that `name` (`module:qualname`) names in an already imported module of this
-    package or a versioned one, or one of `_BUILTIN_CLASSES`; raises `ValueError` for
-    anything else."""
+    package or a versioned one, or one of `_BUILTIN_CLASSES`, or (`user:<source>:<qualname>`)
+    in a module this process has described by its source (`_user_module`): one the config
+    or the caller imported, whose source the key holds. Nothing is imported. Raises
+    `ValueError` for anything else."""
     module, _, qualname = name.partition(":")
     if module == "builtins":
         found = _BUILTIN_CLASSES.get(qualname)
+    elif module == "user":
+        token, _, qualname = qualname.rpartition(":")
+        found = _attribute_path(_USER_MODULES[token], qualname) if token in _USER_MODULES else None
     elif module.split(".")[0] in _TRUSTED_MODULES and module in sys.modules:
-        # Namespaces are read with `vars`, not `getattr`: nothing (no module `__getattr__`,
-        # no descriptor, no import) runs on the way to the class.
-        found = sys.modules[module]
-        for part in qualname.split("."):
-            if not part.isidentifier() or part.startswith("__"):
-                found = None
-                break
-            found = vars(found).get(part) if hasattr(found, "__dict__") else None
+        found = _attribute_path(sys.modules[module], qualname)
     else:
         found = None
     if not isinstance(found, type):
@@ -372,17 +528,23 @@ def _filter_jit(function: Callable) -> Callable:
     return eqx.filter_jit(function)
 
 
-def _traced(function: Callable, status: str, args: tuple | None = None) -> PreparedCall:
+def _traced(
+    function: Callable, status: str, args: tuple | None = None, what: str = ""
+) -> PreparedCall:
     """As by `eqx.filter_jit`: compiled on the first call and kept in memory, or at once
-    for `args` where given."""
+    for `args` where given (its phases announced, `_phases`)."""
     if args is None:
         return PreparedCall(_filter_jit(function), status)
     # A jit of its own, so the executable lives as long as the returned call: equinox's
     # wrappers share one jit per function name, whose caches keep every executable (each
     # holds its own mapped code, and a long process of tunings ran out of mappings).
     dynamic, static = eqx.partition(args, eqx.is_array)
-    compiled = jax.jit(lambda dynamic: function(*eqx.combine(dynamic, static)))
-    compiled = compiled.lower(dynamic).compile()
+    phases.enter("tracing", what)
+    traced = jax.jit(lambda dynamic: function(*eqx.combine(dynamic, static))).trace(dynamic)
+    phases.enter("lowering", what, shown=False)
+    lowered = traced.lower()
+    phases.enter("compiling", what)
+    compiled = lowered.compile()
 
     def run(*args):
         return compiled(eqx.filter(args, eqx.is_array))
@@ -390,7 +552,8 @@ def _traced(function: Callable, status: str, args: tuple | None = None) -> Prepa
     return PreparedCall(run, status, compiled)
 
 
-def _compiled_export(exported, out_tree, leaves, status: str) -> PreparedCall:
+def _compiled_export(exported, out_tree, leaves, status: str, what: str) -> PreparedCall:
+    phases.enter("compiling", what)
     compiled = jax.jit(exported.call).lower(*leaves).compile()
 
     def run(*args):
@@ -431,10 +594,11 @@ def _placement(leaves) -> tuple:
     return tuple(sorted(devices))
 
 
-def _exported(function, key: str, path: Path, leaves, in_tree, static):
+def _exported(function, key: str, path: Path, leaves, in_tree, static, what: str):
     """`(exported, out_tree, status)` of `key`: read from `path`, else traced, exported and
     written there; raises `_NotDescribable` or `_Uncached` where it cannot be exported."""
     if path.exists():
+        phases.enter("reading", f"{what} from the cache" if what else "the cache")
         try:
             exported, out_tree = _read_entry(path)
             return exported, out_tree, "hit"
@@ -452,6 +616,7 @@ def _exported(function, key: str, path: Path, leaves, in_tree, static):
         out_trees.append(out_tree)
         return out_leaves
 
+    phases.enter("tracing", what)  # and lowering: JAX's durations tell them apart
     try:
         serialized = jax.export.export(jax.jit(flat_function))(*leaves).serialize()
         # Run what a later process will load (serializing drops the outputs' weak types,
@@ -489,7 +654,9 @@ class _Uncached(Exception):
     """A function that cannot be exported (host callbacks, ...)."""
 
 
-def prepare(function: Callable, *args, directory: Path | None, eager: bool = False) -> PreparedCall:
+def prepare(
+    function: Callable, *args, directory: Path | None, eager: bool = False, what: str = ""
+) -> PreparedCall:
     """`function` compiled for `args` as by `eqx.filter_jit` (arrays traced, everything
     else static): loaded from `directory` if it is there, else traced, compiled and stored
     there. Without a directory, or where the cache cannot be used, `eqx.filter_jit`'s own
@@ -498,10 +665,11 @@ def prepare(function: Callable, *args, directory: Path | None, eager: bool = Fal
 
     Thread-safe: threads preparing the same call at once trace it once, then each compiles it
     for the devices its arguments are on (committed arrays), so one stored entry serves
-    every device."""
+    every device. Reading, tracing and compiling are announced as phases (`_phases`) of
+    `what` (`the solve`, say)."""
 
     def traced(status: str) -> PreparedCall:
-        return _traced(function, status, args if eager else None)
+        return _traced(function, status, args if eager else None, what)
 
     if directory is None:
         return traced("off")
@@ -521,12 +689,12 @@ def prepare(function: Callable, *args, directory: Path | None, eager: bool = Fal
         if key not in _EXPORTED:
             path = Path(directory) / f"{key}.jaxexport"
             try:
-                _EXPORTED[key] = _exported(function, key, path, leaves, in_tree, static)
+                _EXPORTED[key] = _exported(function, key, path, leaves, in_tree, static, what)
             except _NotDescribable as error:
                 return traced(f"uncached: cannot describe {error}")
             except _Uncached as error:
                 return traced(f"uncached: {error}")
         exported, out_tree, status = _EXPORTED[key]
-    prepared = _compiled_export(exported, out_tree, leaves, status)
+    prepared = _compiled_export(exported, out_tree, leaves, status, what)
     with _key_lock(key):
         return _PREPARED.setdefault(placement, prepared)

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
+from . import _phases as phases
 from . import metrics
 from ._atomic import atomic_directory, foreign_entry
 from ._closed_loop import ClosedLoop, Signals
@@ -54,54 +55,20 @@ def status_of(trajectory: Trajectory, finite: bool) -> str:
     return "failed"
 
 
-_COMPILE_EVENTS = (
-    "/jax/core/compile/jaxpr_trace_duration",
-    "/jax/core/compile/jaxpr_to_mlir_module_duration",
-    "/jax/core/compile/backend_compile_duration",
-)
-
-
-class _CompileTimer:
-    """The time JAX spent tracing, lowering and compiling while active: the union of the
-    intervals of its reported durations, which can overlap (added up, they exceeded the wall
-    time of an uncached plugin run)."""
-
-    def __enter__(self):
-        self._intervals = []
-        jax.monitoring.register_event_duration_secs_listener(self._listen)
-        return self
-
-    def _listen(self, event, duration, **kwargs):
-        if event in _COMPILE_EVENTS:
-            end = time.perf_counter()
-            self._intervals.append((end - duration, end))
-
-    def __exit__(self, *exc):
-        jax.monitoring.unregister_event_duration_listener(self._listen)
-
-    @property
-    def seconds(self) -> float:
-        total, reached = 0.0, -float("inf")
-        for begin, end in sorted(self._intervals):
-            total += max(0.0, end - max(begin, reached))
-            reached = max(reached, end)
-        return total
-
-
-def _solve(loop, sim, progress):
-    return simulate(loop, sim.t1, progress=progress, **sim.simulate_options())
-
-
-def _signals_and_metrics(loop, trajectory, metric_args):
-    """The signals on the output grid and the scalar metrics, compiled (evaluated op by op,
-    they took seconds after the solve). Separate from the solve, so that the solve starts
-    as soon as it is compiled."""
+def _simulate_and_measure(loop, sim, progress, metric_args):
+    """The solve, the signals on the output grid and the scalar metrics, in one compiled
+    function: traced and compiled once (evaluated op by op after the solve, the metrics took
+    seconds). Nothing is reverse-differentiated: the solve runs diffrax's plain loops, which
+    trace and compile faster than the checkpointed ones reverse mode needs."""
+    trajectory = simulate(
+        loop, sim.t1, progress=progress, adjoint=dfx.ForwardMode(), **sim.simulate_options()
+    )
     signals = jax.vmap(loop.signals)(trajectory.ts, trajectory.states)
     components, ideal, settle_fraction = metric_args
     scalars = metrics.trajectory_metrics(
         trajectory, components=components, ideal=ideal, settle_fraction=settle_fraction
     )
-    return signals, scalars, trajectory.final_finite
+    return trajectory, signals, scalars, trajectory.final_finite
 
 
 def _metric_args(config: Study):
@@ -158,25 +125,25 @@ def run_config(
     skips tracing too (None: traced in every process; a run with `progress` is never kept,
     its host callback cannot be exported)."""
     loop = config.loop
-    args = (loop, config.sim, progress)
+    args = (loop, config.sim, progress, _metric_args(config))
     start = time.perf_counter()
-    solve = prepare(_solve, *args, directory=None if progress else export_cache)
+    directory = None if progress else export_cache
+    solve = prepare(_simulate_and_measure, *args, directory=directory, eager=True, what="the solve")
     prepared = time.perf_counter()
     started_at = time.time()
-    with _CompileTimer() as compile_time:
-        trajectory = jax.block_until_ready(solve(*args))
+    phases.enter("simulating", f"{config.sim.t1 - config.sim.t0:g} s")
+    trajectory, signals, scalars, finite = jax.block_until_ready(solve(*args))
     wall = time.perf_counter() - start
-    metric_args = (loop, trajectory, _metric_args(config))
-    evaluate = prepare(_signals_and_metrics, *metric_args, directory=export_cache)
-    signals, scalars, finite = evaluate(*metric_args)
     result = compute_metrics(config, trajectory, scalars, finite)
     result["wall_time_s"] = wall
-    # Loading or tracing, lowering and compiling happen before the solve starts: in
-    # `prepare` for a cached solve, else in the first call (JAX reports their durations).
-    result["compile_time_s"] = (prepared - start) + compile_time.seconds
+    # Loading or tracing, lowering and compiling happen in `prepare`, before the solve.
+    result["compile_time_s"] = prepared - start
     result["simulate_time_s"] = wall - result["compile_time_s"]
-    result["simulation_started_unix"] = started_at + compile_time.seconds
-    result["executable_cache"] = {"solve": solve.status, "metrics": evaluate.status}
+    result["simulation_started_unix"] = started_at
+    result["executable_cache"] = {"solve": solve.status}
+    recorded = phases.active()
+    if recorded is not None:  # from the command line: the process's phases so far
+        result["process_phases_s"] = recorded.totals()
     result["provenance"] = provenance(seeds={})  # a run draws nothing at random
     return RunResult(
         config=config, loop=loop, trajectory=trajectory, signals=signals, metrics=result
@@ -530,6 +497,7 @@ def write_files(
     if figures:
         from ._figures import plot_run
 
+        phases.enter("drawing", "the figures", shown=False)
         plot_run(dataset, run.metrics, out_dir, figure_format)
 
 

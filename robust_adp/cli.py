@@ -178,20 +178,36 @@ def run(config, overrides, out_dir, no_figures, figure_format, quiet, progress):
         _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format)
 
 
-def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format):
-    export_cache = _setup_jax()  # float64 before the config's arrays are built
-    from ._run import replace_problem, run_config, write_run
-    from .config import ConfigError, load_config
+def _phase_line(message: str) -> None:
+    click.echo(message, err=True)
+    sys.stderr.flush()
 
-    _refuse_replacing(out, replace_problem(out))
-    try:
-        study = load_config(config, overrides)
-    except ConfigError as error:
-        _fail(str(error))
-    if not quiet:
-        click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
-    result = run_config(study, progress=progress, export_cache=export_cache)
-    write_run(result, out, figures=not no_figures, figure_format=figure_format)
+
+def _phase_echo(quiet: bool):
+    """Where the phase lines go (`_phases`): stderr, or nowhere with `--quiet`."""
+    return None if quiet else _phase_line
+
+
+def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format):
+    from . import _phases as phases
+
+    with phases.recording(_phase_echo(quiet)) as recorded:
+        export_cache = _setup_jax()  # float64 before the config's arrays are built
+        from ._run import replace_problem, run_config, write_run
+        from .config import ConfigError, load_config
+
+        recorded.enter("loading", str(config), shown=False)
+        _refuse_replacing(out, replace_problem(out))
+        try:
+            study = load_config(config, overrides)
+        except ConfigError as error:
+            _fail(str(error))
+        if not quiet:
+            click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
+        result = run_config(study, progress=progress, export_cache=export_cache)
+        recorded.enter("writing", str(out))
+        write_run(result, out, figures=not no_figures, figure_format=figure_format)
+        took = recorded.summary()
     m = result.metrics
     line = f"status {m['status']}  RMSE {m['rmse']:.5g}  E_T {m['energy']:.5g}"
     if "critic_weight_error" in m:
@@ -199,7 +215,7 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
             f"  CE critic {m['critic_weight_error']:.4g}  CE actor {m['actor_weight_error']:.4g}"
         )
     click.echo(line)
-    click.echo(f"wrote {out} ({m['wall_time_s']:.1f} s)")
+    click.echo(f"wrote {out} ({took})")
     if m["status"] != "ok":
         sys.exit(1)
 
@@ -377,7 +393,8 @@ class _SweepOut(click.Path):
     help="Run the chunks as tasks of a Dask cluster: a scheduler address (tcp://host:8786), "
     "or local:N for N local worker processes.",
 )
-def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
+@click.option("--quiet", is_flag=True, help="No phase lines (loading, tracing, ...) on stderr.")
+def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, quiet):
     """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices,
     written into one zarr store (OUT/results.zarr)."""
     shard_ = _parse_shard(shard)
@@ -408,11 +425,14 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
     index, shards = shard_
     # Shards of one sweep may write into one directory: each holds a lock of its own.
     lock = out if shards == 1 else out / f"shard-{index}-of-{shards}"
-    with _writing(lock, f"{out} unchanged"):
+    from . import _phases as phases
+
+    with _writing(lock, f"{out} unchanged"), phases.recording(_phase_echo(quiet)) as recorded:
         # float64 before the base configs are built (their arrays are made as they load).
         cache = _setup_jax()
         from .sweep import SpecError, export, run_sweep
 
+        recorded.enter("loading", str(spec), shown=False)
         try:
             if dask_address is None:
                 result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
@@ -421,14 +441,17 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address):
                     spec, out, overrides, shard_, dask_address, cpu_devices, cache
                 )
             if result is not None and netcdf is not None:
+                recorded.enter("writing", str(netcdf))
                 export(out, netcdf)
                 _echo(f"wrote {netcdf}")
         except SpecError as error:
             _fail(str(error))
+        took = recorded.summary()
     if result is not None:
         status = result["status"].values.astype(str).ravel()
         counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
         click.echo(f"{status.size} variants: {counts}")
+    click.echo(f"took {took}")
 
 
 def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
@@ -463,17 +486,23 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
 )
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override the base.")
 @click.option("--iterations", type=click.IntRange(min=0), default=None, help="Override the budget.")
-def tune(spec, out_dir, overrides, iterations):
+@click.option("--quiet", is_flag=True, help="No phase lines (loading, tracing, ...) on stderr.")
+def tune(spec, out_dir, overrides, iterations, quiet):
     """Tune loop leaves by gradient descent through the rollout, as the tuning SPEC says."""
+    from . import _phases as phases
+
     out = Path(out_dir) if out_dir else Path("runs") / "tune" / Path(spec).stem
-    with _writing(out, f"{out} unchanged"):
+    with _writing(out, f"{out} unchanged"), phases.recording(_phase_echo(quiet)) as recorded:
         _setup_jax()  # float64 before the base config's arrays are built
         from .tune import TuneError, run_tune
 
+        recorded.enter("loading", str(spec), shown=False)
         try:
             run_tune(spec, out, overrides=overrides, iterations=iterations, echo=_echo)
         except TuneError as error:
             _fail(str(error))
+        took = recorded.summary()
+    click.echo(f"took {took}")
 
 
 @main.command()

@@ -353,9 +353,10 @@ def test_cached_run_in_a_new_process_skips_tracing(configs_dir, tmp_path):
     first = run_process(cache, tmp_path / "first")
     again = run_process(cache, tmp_path / "again", "learner.kc=400")
     plain = run_process("", tmp_path / "plain", "learner.kc=400")
-    assert first["executable_cache"] == {"solve": "stored", "metrics": "stored"}
-    assert again["executable_cache"] == {"solve": "hit", "metrics": "hit"}
-    assert plain["executable_cache"] == {"solve": "off", "metrics": "off"}
+    # One compiled function: the solve with its signals and metrics.
+    assert first["executable_cache"] == {"solve": "stored"}
+    assert again["executable_cache"] == {"solve": "hit"}
+    assert plain["executable_cache"] == {"solve": "off"}
     for key in ("rmse", "energy", "final_critic_weights", "final_actor_weights", "num_steps"):
         assert again[key] == plain[key], key
     assert again["final_critic_weights"] != first["final_critic_weights"]
@@ -373,3 +374,43 @@ def test_run_records_the_software_that_produced_it(arm_run):
     for package in ("robust-adp", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy"):
         assert record["versions"][package] == importlib.metadata.version(package), package
     assert record["device"]["kind"] == jax.devices()[0].device_kind
+
+
+def test_a_run_shows_its_phases_as_they_happen_and_sums_them_up(tmp_path):
+    """On stderr, one line as each phase begins, with the time since the process started
+    (the loading is summed up in the first: a bad config's error stays the only line); the
+    last stdout line gives the process's wall time and its phases; --quiet keeps stderr
+    empty."""
+    import re
+    import sys
+
+    from . import _pendulum
+
+    config = _pendulum.write(tmp_path / "user")
+    out = tmp_path / "run"
+    try:
+        result = invoke(["run", str(config), "--no-figures", "--out", str(out)])
+        quiet = invoke(["run", str(config), "--no-figures", "--quiet", "--out", str(out)])
+    finally:
+        sys.modules.pop("pendulum", None)
+    assert result.exit_code == 0, result.output
+    lines = result.stderr.splitlines()
+    pattern = re.compile(r"^\[ *(\d+\.\d) s\] (\w+)")
+    phases = [pattern.match(line).group(2) for line in lines]
+    assert phases == ["tracing", "compiling", "simulating", "writing"], lines
+    assert lines[2].endswith("simulating 0.2 s") and lines[3].endswith(f"writing {out}")
+    times = [float(pattern.match(line).group(1)) for line in lines]
+    assert times == sorted(times) and times[0] > 0
+    wrote = result.stdout.splitlines()[-1]
+    match = re.fullmatch(rf"wrote {re.escape(str(out))} \((\d+\.\d) s: (.*)\)", wrote)
+    assert match, wrote
+    parts = dict(p.rsplit(" ", 2)[:2] for p in match.group(2).split(", "))
+    assert list(parts)[:3] == ["start-up", "loading", "tracing"]
+    assert {"compiling", "simulating", "writing"} <= set(parts)
+    # The phases add up to the wall time (each rounded to 0.1 s).
+    total = sum(float(v) for v in parts.values())
+    assert abs(total - float(match.group(1))) <= 0.05 * len(parts) + 0.1
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["process_phases_s"]) >= {"start-up", "loading", "tracing", "compiling"}
+    assert quiet.exit_code == 0 and quiet.stderr == ""
+    assert quiet.stdout.splitlines()[-1].startswith(f"wrote {out} (")

@@ -352,9 +352,9 @@ def test_a_sweep_is_traced_once_for_both_devices_and_loaded_bit_for_bit(monkeypa
     original = export_cache._traced
     statuses = []
 
-    def traced(function, status, args=None):
+    def traced(function, status, args=None, what=""):
         statuses.append(status)
-        return original(function, status, args)
+        return original(function, status, args, what)
 
     monkeypatch.setattr(export_cache, "_traced", traced)
     stored = run()
@@ -388,8 +388,9 @@ def test_a_tuning_is_loaded_bit_for_bit(monkeypatch, engine_cache):
     monkeypatch.setattr(export_cache, "_DIRECTORY", [engine_cache])
     fresh_process(monkeypatch)
     stored = run()
-    # The forward pass that normalises the objective, and the loss with its gradient.
-    assert len(list(engine_cache.glob("*.jaxexport"))) == 2
+    # One function: the loss with its gradient, which also gives the terms that normalise
+    # the objective (its scale is an array argument).
+    assert len(list(engine_cache.glob("*.jaxexport"))) == 1
     fresh_process(monkeypatch)
     monkeypatch.setattr(export_cache.jax.export, "export", _no_tracing)
     loaded = run()
@@ -419,3 +420,179 @@ def test_use_cache_sets_up_both_caches_in_a_private_directory(tmp_path, monkeypa
         radp.use_cache(shared)
     assert settings == {}
     assert export_cache.configured_directory() == cache / "exported"
+
+
+# --- User code: described by its source ---------------------------------------------------------
+
+USER_MODULE = """
+import equinox as eqx
+import jax.numpy as jnp
+
+GAIN = {gain}
+
+
+class Output(eqx.Module):
+    y: object
+
+
+def helper(x):
+    return GAIN * jnp.sin(x)
+
+
+def field(x):
+    return Output(helper(x))
+"""
+
+
+def _import_file(name, path):
+    """`path` imported as module `name`, as a config's plugin file is (`config._plugins`)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def user_modules(tmp_path):
+    """A plugin file, importable under names of the test's choosing (removed afterwards)."""
+    import sys
+
+    names = []
+
+    def load(name, gain=2.0, folder="plugin"):
+        path = tmp_path / folder / "user_field.py"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(USER_MODULE.format(gain=gain))
+        names.append(name)
+        return _import_file(name, path)
+
+    yield load
+    for name in names:
+        sys.modules.pop(name, None)
+
+
+def test_user_code_is_described_by_its_source_not_its_module_name(user_modules, tmp_path):
+    first = user_modules("user_field_a")
+    described = export_cache.describe(first.field)
+    # The same file under another (private) name, as a plugin loader may choose.
+    again = user_modules("_radp_plugin_1.user_field")
+    assert export_cache.describe(again.field) == described
+    assert described.startswith("function:user:")
+    assert "user_field_a" not in described
+    # Its module's other functions differ by name, and another source by its digest.
+    assert export_cache.describe(first.helper) != described
+    edited = user_modules("user_field_b", gain=3.0)  # the file rewritten, a constant changed
+    assert export_cache.describe(edited.field) != described
+    # `first` still runs the old source, which its file no longer holds: not describable.
+    with pytest.raises(export_cache._NotDescribable, match="does not run what its source"):
+        export_cache.describe(first.field)
+    # Nor is a module whose constant was changed at run time.
+    edited.GAIN = 4.0
+    with pytest.raises(export_cache._NotDescribable, match="does not run what its source"):
+        export_cache.describe(edited.field)
+
+
+def test_a_user_module_is_described_with_its_imports(user_modules, tmp_path):
+    module = user_modules("user_field_c")
+    (tmp_path / "plugin" / "user_helpers.py").write_text("SCALE = 1.0\n")
+    helpers = _import_file("user_helpers", tmp_path / "plugin" / "user_helpers.py")
+    try:
+        module.helpers = helpers  # as `import user_helpers` at its top would
+        before = export_cache.describe(module.field)
+        (tmp_path / "plugin" / "user_helpers.py").write_text("SCALE = 2.0\n")
+        _import_file("user_helpers", tmp_path / "plugin" / "user_helpers.py")
+        module.helpers = __import__("sys").modules["user_helpers"]
+        assert export_cache.describe(module.field) != before
+    finally:
+        __import__("sys").modules.pop("user_helpers", None)
+
+
+def test_a_user_class_in_the_output_tree_comes_back_from_its_described_module(
+    user_modules, monkeypatch, tmp_path
+):
+    module = user_modules("user_field_d")
+    cache = tmp_path / "cache"
+    x = jnp.linspace(0.0, 1.0, 4)
+    fresh_process(monkeypatch)
+    stored = export_cache.prepare(module.field, x, directory=cache)
+    assert stored.status == "stored"
+    fresh_process(monkeypatch)
+    monkeypatch.setattr(export_cache.jax.export, "export", _no_tracing)
+    loaded = export_cache.prepare(module.field, x + 1.0, directory=cache)
+    assert loaded.status == "hit"
+    out = loaded(module.field, x + 1.0)
+    assert type(out) is module.Output
+    np.testing.assert_array_equal(np.asarray(out.y), 2.0 * np.sin(np.asarray(x + 1.0)))
+    # The class is named by its module's description: an unknown one names no class.
+    name = export_cache._class_name(module.Output)
+    assert name.startswith("user:")
+    assert export_cache._find_class(name) is module.Output
+    token, _, qualname = name.removeprefix("user:").rpartition(":")
+    with pytest.raises(ValueError, match="not a class"):
+        export_cache._find_class(f"user:{'0' * 64}/:{qualname}")
+    with pytest.raises(ValueError, match="not a class"):
+        export_cache._find_class(f"user:{token}:helper")  # a function, not a class
+
+
+def test_user_code_built_at_run_time_is_not_described(user_modules):
+    import types
+
+    module = user_modules("user_field_e")
+    # A function made at run time under the name of one its module holds.
+    made = types.FunctionType(module.helper.__code__, vars(module), "field")
+    made.__qualname__ = "field"
+    with pytest.raises(export_cache._NotDescribable, match="not what its module holds"):
+        export_cache.describe(made)
+    counter = [0]
+
+    def counted(x):
+        counter[0] += 1
+        return x
+
+    with pytest.raises(export_cache._NotDescribable, match="closure"):
+        export_cache.describe(counted)
+    with pytest.raises(export_cache._NotDescribable, match="lambda"):
+        export_cache.describe(lambda x: x)
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_a_plugin_config_hits_the_cache_in_a_new_process_and_misses_once_edited(tmp_path):
+    """`robust-adp run` of a config with a plugin file: the second process loads the traced
+    solve (`hit`) and gives the first's numbers; after an edit of the plugin the next process
+    traces afresh (`stored`) and simulates the edited plant."""
+    import json
+    import subprocess
+    import sys
+
+    from . import _pendulum
+
+    config = _pendulum.write(tmp_path / "user")
+    cache = tmp_path / "cache"
+
+    def run(name):
+        out = tmp_path / name
+        proc = subprocess.run(
+            [sys.executable, "-P", "-m", "robust_adp.cli", "run", str(config), "--no-figures"]
+            + ["--quiet", "--out", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env={**os.environ, "ROBUST_ADP_CACHE": str(cache)},
+        )
+        assert proc.returncode == 0, proc.stderr
+        return json.loads((out / "metrics.json").read_text())
+
+    first, again = run("first"), run("again")
+    assert first["executable_cache"] == {"solve": "stored"}
+    assert again["executable_cache"] == {"solve": "hit"}
+    assert again["rmse"] == first["rmse"] and again["energy"] == first["energy"]
+    plugin = tmp_path / "user" / "pendulum.py"
+    plugin.write_text(plugin.read_text().replace("GRAVITY = 9.81", "GRAVITY = 1.62"))
+    edited = run("edited")
+    assert edited["executable_cache"] == {"solve": "stored"}
+    assert edited["energy"] != first["energy"]

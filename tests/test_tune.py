@@ -4,6 +4,7 @@ import csv
 import importlib.metadata
 import json
 import math
+import tomllib
 from types import SimpleNamespace
 
 import diffrax as dfx
@@ -128,19 +129,43 @@ def test_scenarios_are_variants_of_the_loop_aggregated_by_mean_or_worst_case(
 
 @pytest.mark.slow
 @pytest.mark.ci
-def test_a_normalised_metric_objective_starts_at_the_sum_of_its_weights(regulator_loop):
+def test_a_normalised_metric_objective_starts_at_the_sum_of_its_weights(
+    regulator_loop, monkeypatch
+):
+    """The terms that normalise the objective come from the compiled loss and gradient: one
+    trace of the rollout for the normalisation and every iteration (its scale is an array
+    argument, not part of the traced function)."""
+    from robust_adp.tune import _tune
+
+    traces = []
+    original = _tune.simulate
+
+    def counted(*args, **kwargs):
+        traces.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(_tune, "simulate", counted)
+    seen = []
     result = tune(
         regulator_loop,
         [TuneParameter("learner.R.0.0", log=True)],
         MetricObjective({"rmse": 1.0, "energy": 0.5}, normalise=True),
+        optax.sgd(0.1),
         sim=SimulationSettings(t1=0.1, output_dt=0.1),
         scenarios=[Grid("initial", (1.0, 2.0))],
         gradient="forward",
-        iterations=0,
+        iterations=2,
+        callback=lambda it: seen.append(len(traces)),
     )
+    assert len(result.history) == 3 and seen == [1, 1, 1]
     assert result.initial_loss == pytest.approx(1.5, rel=1e-12)
     # A larger R is a smaller gain: more error, less energy.
     assert result.history[0].gradient["learner.R.0.0"] != 0
+    # Each iteration keeps its scenarios' unscaled terms, from which the scale came.
+    first = result.history[0].aux
+    scale = result.loss.objective_with_scale().scale
+    assert scale == {k: pytest.approx(float(np.mean(first[k]))) for k in ("rmse", "energy")}
+    assert result.history[1].aux["rmse"].shape == (2,)
 
 
 def test_a_failed_rollout_at_the_start_is_an_error(regulator_loop):
@@ -944,3 +969,182 @@ def test_a_spec_states_the_seeds_of_its_draws(tmp_path):
     text = SMOOTH_ARM + '[optimizer]\nname = "noisy_sgd"\nkey = 3\n'
     spec, _ = read_tune_spec(_spec(tmp_path, text))
     assert spec.seeds() == {"optimizer.key": 3}  # a grid draws nothing
+
+
+# --- What a tuning run of a plugin config writes and says -------------------------------------
+
+PENDULUM_SPEC = """
+name = "pendulum"
+base = "user/pendulum.toml"
+set = ["sim.t1=1.0"]
+gradient = "forward"
+iterations = {iterations}
+[optimizer]
+name = "adam"
+learning_rate = 0.05
+[objective]
+rmse = 1.0
+energy = 1.0
+normalise = true
+[[param]]
+path = "controller.beta"
+log = true
+lower = 0.1
+upper = 50.0
+"""
+
+
+@pytest.fixture
+def pendulum_dir(tmp_path):
+    """The pendulum plugin and its config in `tmp_path/user` (`tests._pendulum`); the plugin
+    module is forgotten afterwards, as a new process would."""
+    import sys
+
+    from . import _pendulum
+
+    _pendulum.write(tmp_path / "user")
+    yield tmp_path
+    sys.modules.pop("pendulum", None)
+
+
+def _pendulum_tune(directory, out, *, iterations=1, sets=()):
+    spec = directory / "spec.toml"
+    spec.write_text(PENDULUM_SPEC.format(iterations=iterations))
+    args = ["tune", str(spec), "--out", str(out)] + [a for s in sets for a in ("--set", s)]
+    return CliRunner().invoke(main, args, env={"ROBUST_ADP_CACHE": ""})
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_the_gradient_check_names_a_disagreement_and_is_silent_on_agreement(pendulum_dir):
+    """An exact `sgn` (sign_width = 0) switches at times that move with `beta`, which the
+    derivative through the solve does not see: it differs from central differences, and the
+    run says so in one line with what to try. Smoothed, they agree and nothing is said."""
+    exact = pendulum_dir / "exact"
+    sets = ["controller.sign_width=0.0", "controller.beta=5.0"]
+    result = _pendulum_tune(pendulum_dir, exact, iterations=0, sets=sets)
+    assert result.exit_code == 0, result.output
+    (line,) = [x for x in result.stdout.splitlines() if x.startswith("gradient check")]
+    assert "differs from central differences" in line and "(in controller.beta)" in line
+    assert "sign_width = 0.05 in the spec" in line and "fixed steps" in line
+    report = json.loads((exact / "result.json").read_text())["gradient_check"]
+    assert not report["agrees"] and report["disagreement"] > report["tolerance"] == 1e-2
+    assert report["disagreeing"] == ["controller.beta"]
+
+    smooth = pendulum_dir / "smooth"
+    result = _pendulum_tune(pendulum_dir, smooth, iterations=0, sets=["controller.beta=5.0"])
+    assert result.exit_code == 0, result.output
+    assert "gradient check" not in result.output
+    report = json.loads((smooth / "result.json").read_text())["gradient_check"]
+    assert report["agrees"] and report["by_parameter"] == {}
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_a_tuned_config_names_its_plugin_relative_to_itself_and_runs_where_moved(pendulum_dir):
+    import shutil
+
+    out = pendulum_dir / "runs" / "tuned"
+    result = _pendulum_tune(pendulum_dir, out, iterations=1)
+    assert result.exit_code == 0, result.output
+    for name in ("tuned.toml", "best.toml", "initial.toml"):
+        plugins = tomllib.loads((out / name).read_text())["plugins"]
+        assert plugins == ["../../user/pendulum.py"], name
+    # The run directory and the plugin moved together, elsewhere: the tuned config runs.
+    moved = pendulum_dir / "elsewhere"
+    shutil.copytree(pendulum_dir / "user", moved / "user")
+    shutil.copytree(out, moved / "runs" / "tuned")
+    shutil.rmtree(pendulum_dir / "user")
+    tuned = moved / "runs" / "tuned" / "tuned.toml"
+    args = ["run", str(tuned), "--set", "sim.t1=0.05", "--no-figures", "--quiet"]
+    result = CliRunner().invoke(
+        main, [*args, "--out", str(moved / "run")], env={"ROBUST_ADP_CACHE": ""}
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "result.json").read_text())
+    assert float(load_config(tuned).loop.controller.beta) == report["tuned"]["controller.beta"]
+
+
+def test_best_toml_is_never_behind_the_history_after_a_kill(tmp_path, monkeypatch):
+    """A kill between writing best.toml and appending the history line of an improving
+    iteration (injected as Ctrl-C at the second of the two writes): best.toml holds a loss no
+    worse than every line history.csv keeps."""
+    from robust_adp import _atomic
+    from robust_adp.tune import _run
+
+    writes = []
+    original_write, original_append = _run.write_text, _atomic.LineLog.append
+
+    def interrupt_at_the_fourth():
+        writes.append(1)
+        if len(writes) == 4:  # the second write of iteration 1, whichever comes second
+            raise KeyboardInterrupt
+
+    def write_text(path, text):
+        if path.name == "best.toml":
+            interrupt_at_the_fourth()
+        original_write(path, text)
+
+    def append(log, line):
+        interrupt_at_the_fourth()
+        original_append(log, line)
+
+    monkeypatch.setattr(_run, "write_text", write_text)
+    monkeypatch.setattr(_atomic.LineLog, "append", append)
+    text = SEEDED_SPEC.replace("iterations = 0", "iterations = 3")
+    out = tmp_path / "run"
+    with pytest.raises(_atomic.Interrupted):
+        _run.run_tune(_spec(tmp_path, text, base="arm_pd.toml"), out, echo=lambda m: None)
+    with (out / "history.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    best = (out / "best.toml").read_text().splitlines()[0]
+    iteration, loss = best.removeprefix("# best so far: iteration ").split(", loss ")
+    assert len(writes) == 4 and rows
+    assert float(loss) <= min(float(r["loss"]) for r in rows) * (1 + 1e-6)
+    assert int(iteration) >= max(int(r["iteration"]) for r in rows)
+
+
+def test_the_loss_axis_is_plain_within_a_decade_and_logarithmic_beyond():
+    from robust_adp._figures import subplots
+    from robust_adp.tune._run import _loss_axis
+
+    fig, ax = subplots(figsize=(4, 3))
+    ax.plot([0, 1, 2], [2.0, 1.9975, 1.9950])
+    _loss_axis(ax, [2.0, 1.9975, 1.9950])
+    fig.canvas.draw()
+    labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    assert ax.get_yscale() == "linear" and labels
+    assert all("times" not in t and "10^" not in t and "e" not in t for t in labels), labels
+    fig, ax = subplots(figsize=(4, 3))
+    _loss_axis(ax, [2.0, 0.1])
+    assert ax.get_yscale() == "log"
+
+
+def test_the_figures_mark_the_best_iteration(tmp_path):
+    from robust_adp.tune._optimise import Iteration
+    from robust_adp.tune._run import _plot
+
+    history = [
+        Iteration(k, loss, {"k": 1.0 + k}, {"k": 0.0}, 0.0, 1.0, 0, 0.1)
+        for k, loss in enumerate([3.0, 2.0, 2.5])
+    ]
+    drawn = {}
+
+    def stage(path):
+        drawn[path.name] = path
+        return path
+
+    import matplotlib.figure
+
+    figures = []
+    original = matplotlib.figure.Figure.savefig
+    matplotlib.figure.Figure.savefig = lambda fig, *a, **k: figures.append(fig)
+    try:
+        _plot(history, ["k"], tmp_path, stage, {})
+    finally:
+        matplotlib.figure.Figure.savefig = original
+    assert len(figures) == 2
+    for figure in figures:  # the loss, then the parameter: 2.0 at iteration 1 in both
+        for ax in figure.axes:
+            (best,) = [line for line in ax.lines if line.get_label() == "best (tuned.toml)"]
+            assert list(best.get_xdata()) == [1] and list(best.get_ydata()) == [2.0]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _phases as phases
 from .._atomic import Interrupted, atomic_file, remove_temporaries, write_text
 from . import _store
 from ._metadata import apply_attributes
@@ -198,6 +199,7 @@ def run_sweep(
     index, count = shard
     mine = [t for t in every if t.number % count == index]
     laid_out = _store.store_path(out_dir).exists()
+    phases.enter("writing", "the store's layout", shown=False)
     store_layout = None if laid_out else layout(prepared, spec_text, overrides)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -219,6 +221,9 @@ def run_sweep(
             f"({len(mine) - len(todo)} of this shard's {len(mine)} already done){where}"
         )
         progress = Progress(len(every), [_variants(prepared, t) for t in todo], echo)
+        recorded = phases.active()
+        if recorded is not None:  # within a single chunk, say as each device finishes
+            recorded.notes = len(todo) == 1
         if client is None:
             for task in todo:
                 progress.done(run_task(task, devices))
@@ -259,6 +264,7 @@ class Progress:
 def finish(out_dir: Path, echo=print):
     """The results of `out_dir` once every block is done, with their summary statistics
     added to the store's attributes; None (after one line saying so) while some are not."""
+    phases.enter("writing", "the results")
     attrs = _store.read_attributes(out_dir)
     total = int(attrs["num_blocks"])
     finished = len(_store.done(out_dir))

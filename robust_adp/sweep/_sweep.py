@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Literal
 
 import diffrax as dfx
@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _phases as phases
 from .._abstract_closed_loop import AbstractClosedLoop
 from .._axes import Axis, MonteCarlo, apply, dimensions, stacked, variants
 from .._closed_loop import ClosedLoopState
@@ -148,7 +149,9 @@ def _run_piece(loop, paths, values, options) -> dict:
 
     def run(function, *args):
         # Kept across processes where `configure_jax` set a cache (the command line does).
-        out = prepare(function, loop, paths, values, *args, directory=directory)
+        what = "the batch" if function is _lockstep else "the variants"
+        out = prepare(function, loop, paths, values, *args, directory=directory, what=what)
+        phases.enter("simulating")
         return jax.tree.map(np.asarray, out(loop, paths, values, *args))
 
     def independent():
@@ -159,7 +162,16 @@ def _run_piece(loop, paths, values, options) -> dict:
     out = run(_lockstep, sim, settings, decimate)
     if np.all(out["status"] == STATUS.index("ok")):
         return out
+    failed = int(np.sum(out["status"] != STATUS.index("ok")))
+    phases.note(
+        f"{_plural(failed, 'variant')} of a lockstep batch not ok: rerunning its "
+        f"{len(values)} each on its own steps"
+    )
     return independent()
+
+
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def _run_chunk(loop, paths, values, devices, options) -> dict:
@@ -179,7 +191,12 @@ def _run_chunk(loop, paths, values, devices, options) -> dict:
 
     work = list(zip(np.array_split(values, len(devices)), devices, strict=True))
     with ThreadPoolExecutor(len(work)) as pool:
-        pieces = list(pool.map(one, work))
+        futures = {pool.submit(one, item): k for k, item in enumerate(work)}
+        for finished, future in enumerate(as_completed(futures), start=1):
+            if len(work) > 1 and future.exception() is None:
+                rows = len(work[futures[future]][0])
+                phases.note(f"{finished} of {len(work)} devices done ({_plural(rows, 'variant')})")
+        pieces = [future.result() for future in futures]
     return jax.tree.map(lambda *xs: np.concatenate(xs), *pieces)
 
 

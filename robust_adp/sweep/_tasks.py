@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _phases as phases
 from .._axes import variants
 from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
 from ._store import read_attributes, write_block
@@ -164,5 +165,6 @@ def run_task(task: BlockTask, devices=None) -> dict:
         "status": {s: int(np.sum(status == s)) for s in STATUS if np.any(status == s)},
     }
     summary["seconds"] = time.perf_counter() - began
+    phases.enter("writing", "the chunks", shown=False)
     write_block(out, dataset, region, summary)
     return summary

@@ -1,6 +1,7 @@
 """Gradient-based tuning of a few parameters of a rollout with optax."""
 
 import dataclasses
+import hashlib
 import math
 import time
 from collections.abc import Callable
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .. import _phases as phases
 from .._export_cache import configured_directory, prepare
 
 
@@ -59,12 +61,55 @@ class TuneParameter:
             raise TuneError(f"{name}: a log parameter needs a positive upper bound")
 
 
+@dataclasses.dataclass(frozen=True)
+class GradientCheck:
+    """The gradient at the initial values against central differences of the loss, in the
+    optimiser's coordinates (log(value) for a log parameter), each a difference of two
+    evaluations at `+- step` along one direction.
+
+    - `direction`: the unit direction first compared (random, by the parameters' names; only
+      the free ones, away from their bounds), `along_direction` the gradient's derivative
+      along it and `central_difference` the difference quotient's.
+    - `disagreement`: their difference relative to the gradient's norm; `agrees` when it is
+      at most `tolerance`.
+    - `by_parameter`: where they disagree, the same along each free parameter, by name:
+      `(gradient, central difference)`; empty when they agree.
+    - `skipped`: why nothing was compared (every parameter on a bound), else None.
+    """
+
+    tolerance: float
+    step: float
+    direction: dict[str, float]
+    along_direction: float
+    central_difference: float
+    disagreement: float
+    by_parameter: dict[str, tuple[float, float]]
+    skipped: str | None = None
+
+    @property
+    def agrees(self) -> bool:
+        return self.skipped is None and self.disagreement <= self.tolerance
+
+    def disagreeing(self) -> list[str]:
+        """The parameters whose derivatives disagree by more than `tolerance` of the larger
+        of the two (components below 1e-3 of the largest are not judged)."""
+        largest = max((max(abs(g), abs(c)) for g, c in self.by_parameter.values()), default=0.0)
+        out = []
+        for name, (g, c) in self.by_parameter.items():
+            size = max(abs(g), abs(c))
+            if size > 1e-3 * largest and abs(g - c) > self.tolerance * size:
+                out.append(name)
+        return out
+
+
 @dataclasses.dataclass
 class Iteration:
     """One accepted iterate: `loss`, `values` by name, the `gradient` by name and its free norm
     (both in the optimiser's coordinates: d loss / d log(value) for a log parameter), the step
     scale that was accepted (1 unless halved after non-finite trials), the number of rejected
-    trials before it, and the wall time of the iteration."""
+    trials before it, and the wall time of the iteration. `aux` is what the loss returned
+    beside its value (for `tune`: each scenario's terms and solver steps), as NumPy arrays;
+    `check` the `GradientCheck` of iteration 0 where one was asked for."""
 
     iteration: int
     loss: float
@@ -74,6 +119,8 @@ class Iteration:
     step_scale: float
     rejected: int
     seconds: float
+    aux: Any = None
+    check: GradientCheck | None = None
 
 
 @dataclasses.dataclass
@@ -92,6 +139,7 @@ class TuneResult:
     - `compile_seconds`: the time to compile the gradient; `gradient`: `reverse`/`forward`;
       `temp_bytes`: the compiled gradient's temporary memory (XLA's memory analysis).
     - `loop`: from `tune`, the loop with the `best` values set (None from `minimise`).
+    - `loss`: the loss minimised (after `rescale`).
     """
 
     best: dict[str, float]
@@ -103,6 +151,12 @@ class TuneResult:
     gradient: str
     temp_bytes: int | None = None
     loop: Any = None
+    loss: Any = None
+
+    @property
+    def best_iteration(self) -> "Iteration":
+        """The first accepted iterate with the lowest loss (the one `best` holds)."""
+        return min(self.history, key=lambda h: h.loss)
 
     @property
     def initial_loss(self) -> float:
@@ -153,18 +207,116 @@ def _values_of(z, bounds, names) -> dict:
 
 
 def _value_and_gradient(loss, z, bounds, names, adjoint, gradient):
-    """The loss at the optimiser's coordinates `z` and its gradient in them (reverse or
-    forward mode, as `gradient` says)."""
+    """The loss at the optimiser's coordinates `z`, its gradient in them (reverse or forward
+    mode, as `gradient` says) and what the loss returns beside its value (None for a loss that
+    returns its value alone)."""
 
     def objective(z):
-        value = loss(_values_of(z, bounds, names), adjoint)
-        return value, value
+        out = loss(_values_of(z, bounds, names), adjoint)
+        value, aux = out if isinstance(out, tuple) else (out, None)
+        return value, (value, aux)
 
     if gradient == "reverse":
-        (value, _), grad = jax.value_and_grad(objective, has_aux=True)(z)
-        return value, grad
-    grad, value = jax.jacfwd(objective, has_aux=True)(z)
-    return value, grad
+        (_, (value, aux)), grad = jax.value_and_grad(objective, has_aux=True)(z)
+        return value, grad, aux
+    grad, (value, aux) = jax.jacfwd(objective, has_aux=True)(z)
+    return value, grad, aux
+
+
+class _Evaluation:
+    """The loss and its gradient at the optimiser's coordinates, compiled once for the loss's
+    structure (`_export_cache.prepare`: kept across processes where a cache is configured and
+    the loss can be described): a loss of the same structure with other array values (a
+    rescaled objective) runs the same executable."""
+
+    def __init__(self, loss, parameters: list[TuneParameter], gradient: str, checkpoints):
+        self.names = tuple(p.label for p in parameters)
+        logs = np.array([p.log for p in parameters])
+        lower = np.array([p.lower for p in parameters], dtype=float)
+        upper = np.array([p.upper for p in parameters], dtype=float)
+        with np.errstate(divide="ignore"):
+            self.z_lower = np.where(logs, np.log(np.maximum(lower, 0.0)), lower)
+            self.z_upper = np.where(logs, np.log(upper), upper)
+        initial = np.array([p.initial for p in parameters], dtype=float)
+        self.z0 = jnp.asarray(np.where(logs, np.log(np.where(logs, initial, 1.0)), initial))
+        self.bounds = (jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper))
+        self.fixed = (self.bounds, self.names, ADJOINTS[gradient](checkpoints), gradient)
+        began = time.perf_counter()
+        # Kept across processes where `configure_jax` set a cache and `loss` can be described
+        # (a `tune` loss can; a closure cannot, and is traced in this process).
+        self.compiled = prepare(
+            _value_and_gradient,
+            loss,
+            self.z0,
+            *self.fixed,
+            directory=configured_directory(),
+            eager=True,
+            what=f"the {gradient}-mode gradient",
+        )
+        self.compile_seconds = time.perf_counter() - began
+        analysis = self.compiled.compiled.memory_analysis()
+        self.temp_bytes = None if analysis is None else int(analysis.temp_size_in_bytes)
+
+    def __call__(self, loss, z) -> tuple[float, np.ndarray, Any]:
+        value, grad, aux = self.compiled(loss, jnp.asarray(z), *self.fixed)
+        return float(value), np.asarray(grad), jax.tree.map(np.asarray, aux)
+
+    def values(self, z) -> dict[str, float]:
+        return {n: float(v) for n, v in _values_of(jnp.asarray(z), self.bounds, self.names).items()}
+
+
+# The step of the central differences in the optimiser's coordinates: relative for a log
+# parameter, scaled by the value's size (at least 1) for a plain one.
+CHECK_STEP = 1e-3
+
+
+def check_gradient(evaluate, loss, z, grad, tolerance: float) -> GradientCheck:
+    """Compare `grad` (at the optimiser's coordinates `z`) with central differences of the
+    loss, first along one random direction of the free parameters (those at least a step
+    from their bounds), then, if they disagree by more than `tolerance` of the gradient's
+    norm, along each free parameter (`GradientCheck`). `evaluate(loss, z)` gives
+    `(value, gradient, aux)`."""
+    names = evaluate.names
+    z = np.asarray(z, dtype=float)
+    scale = np.where(np.asarray(evaluate.bounds[0]), 1.0, np.maximum(np.abs(z), 1.0))
+    step = CHECK_STEP * scale
+    free = (z - step >= evaluate.z_lower) & (z + step <= evaluate.z_upper)
+    if not np.any(free):
+        return GradientCheck(
+            tolerance, CHECK_STEP, {}, 0.0, 0.0, 0.0, {}, "every parameter on a bound"
+        )
+
+    def difference(direction):
+        # `direction` in units of each parameter's step
+        plus = evaluate(loss, z + step * direction)[0]
+        minus = evaluate(loss, z - step * direction)[0]
+        return (plus - minus) / (2 * CHECK_STEP)
+
+    # A direction drawn from the parameters' names: the same for every run of one problem.
+    seed = int.from_bytes(hashlib.sha256("\0".join(names).encode()).digest()[:4], "little")
+    direction = np.where(free, np.random.default_rng(seed).standard_normal(len(names)), 0.0)
+    direction /= np.linalg.norm(direction)
+    scaled = grad * step / CHECK_STEP  # the gradient in units of the steps
+    along = float(scaled @ direction)
+    central = difference(direction)
+    norm = float(np.linalg.norm(np.where(free, scaled, 0.0)))
+    disagreement = abs(central - along) / norm if norm > 0 else float(central != along)
+    by_parameter = {}
+    if not disagreement <= tolerance:
+        for i, name in enumerate(names):
+            if free[i]:
+                unit = np.zeros(len(names))
+                unit[i] = 1.0
+                by_parameter[name] = (float(grad[i]), difference(unit) * CHECK_STEP / step[i])
+    return GradientCheck(
+        tolerance,
+        CHECK_STEP,
+        {n: float(d) for n, d in zip(names, direction, strict=True)},
+        along,
+        central,
+        disagreement,
+        by_parameter,
+    )
 
 
 def minimise(
@@ -180,6 +332,8 @@ def minimise(
     patience: int = 3,
     max_halvings: int = 8,
     callback: Callable[[Iteration], None] | None = None,
+    rescale: Callable[[Any, Any], Any] | None = None,
+    check_tolerance: float | None = None,
 ) -> TuneResult:
     """Minimise `loss` over `parameters` by projected gradient descent with optax.
 
@@ -188,6 +342,7 @@ def minimise(
     - `loss`: `loss(values, adjoint) -> scalar`, a pure JAX function of the parameter values
       (a dict of scalars by label); it must pass `adjoint` to `simulate` (or `diffeqsolve`),
       which is how the gradient mode reaches the solver. A failed rollout should return NaN.
+      It may return `(scalar, aux)`: `aux` (arrays) is kept in each `Iteration`.
     - `parameters`: the `TuneParameter`s, each with its `initial` value.
     - `optimizer`: an optax optimiser (default `optax.adam(0.05)`).
     - `iterations`: the most optimiser steps.
@@ -209,9 +364,17 @@ def minimise(
       halved, up to this many times; then the run stops with status `non_finite`, keeping the
       last good values. A non-finite value is never passed to the optimiser.
     - `callback`: called with every accepted `Iteration` (progress, writing files).
+    - `rescale`: `rescale(loss, aux) -> loss`, called once with the `aux` at the initial
+      values; the loss it returns (of the same structure, other array values: the
+      normalisation of an objective) is the one minimised, by the same compiled function.
+    - `check_tolerance`: compare the first gradient with central differences of the loss
+      (`check_gradient`, two more evaluations, more where they disagree by more than this
+      fraction of the gradient's norm); the `GradientCheck` is iteration 0's `check`.
 
     Every iterate satisfies the bounds: each optax update is followed by a projection onto
-    the box (`optax.projections.projection_box`).
+    the box (`optax.projections.projection_box`). The loss and its gradient are compiled once
+    (and kept across processes where `configure_jax` set a cache): every evaluation, the
+    rescaled loss's and the check's included, runs that executable.
     """
     if not parameters:
         raise TuneError("no parameters to tune")
@@ -222,56 +385,40 @@ def minimise(
         raise TuneError(f"parameter {next(n for n in names if names.count(n) > 1)!r} appears twice")
     for parameter in parameters:
         parameter.check()
-    logs = np.array([p.log for p in parameters])
-    lower = np.array([p.lower for p in parameters], dtype=float)
-    upper = np.array([p.upper for p in parameters], dtype=float)
-    with np.errstate(divide="ignore"):
-        z_lower = jnp.asarray(np.where(logs, np.log(np.maximum(lower, 0.0)), lower))
-        z_upper = jnp.asarray(np.where(logs, np.log(upper), upper))
-    initial = np.array([p.initial for p in parameters], dtype=float)
-    z = jnp.asarray(np.where(logs, np.log(np.where(logs, initial, 1.0)), initial))
-    adjoint = ADJOINTS[gradient](checkpoints)
-    bounds = (jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper))
-    args = (loss, z, bounds, tuple(names), adjoint, gradient)
-    began = time.perf_counter()
-    # Kept across processes where `configure_jax` set a cache and `loss` can be described
-    # (a `tune` loss can; a closure cannot, and is traced in this process).
-    compiled = prepare(_value_and_gradient, *args, directory=configured_directory(), eager=True)
-    compile_seconds = time.perf_counter() - began
-    analysis = compiled.compiled.memory_analysis()
-    temp_bytes = None if analysis is None else int(analysis.temp_size_in_bytes)
+    evaluate = _Evaluation(loss, parameters, gradient, checkpoints)
+    z_lower, z_upper = jnp.asarray(evaluate.z_lower), jnp.asarray(evaluate.z_upper)
+    z = evaluate.z0
 
-    def evaluate(z):
-        value, grad = compiled(loss, z, bounds, tuple(names), adjoint, gradient)
-        return float(value), np.asarray(grad)
-
-    def as_values(z):
-        return {n: float(v) for n, v in _values_of(z, bounds, names).items()}
-
-    def iterate(k, z, value, grad, scale, rejected, began):
+    def iterate(k, z, value, grad, aux, scale, rejected, began, check=None):
         gradient = {n: float(g) for n, g in zip(names, grad, strict=True)}
         norm = free_norm(z, grad)
         seconds = time.perf_counter() - began
-        return Iteration(k, value, as_values(z), gradient, norm, scale, rejected, seconds)
+        values = evaluate.values(z)
+        return Iteration(k, value, values, gradient, norm, scale, rejected, seconds, aux, check)
 
     def free_norm(z, grad):
         # Components pinned at a bound with the gradient pushing outwards do not count.
         z = np.asarray(z)
-        pinned = ((z <= np.asarray(z_lower)) & (grad > 0)) | (
-            (z >= np.asarray(z_upper)) & (grad < 0)
-        )
+        pinned = ((z <= evaluate.z_lower) & (grad > 0)) | ((z >= evaluate.z_upper) & (grad < 0))
         return float(np.linalg.norm(np.where(pinned, 0.0, grad)))
 
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
     state = optimizer.init(z)
+    phases.enter("tuning", f"{len(names)} parameter(s), {iterations} iteration(s) at most")
     began = time.perf_counter()
-    value, grad = evaluate(z)
+    value, grad, aux = evaluate(loss, z)
+    if rescale is not None:
+        loss = rescale(loss, aux)
+        value, grad, aux = evaluate(loss, z)
     if not _finite(value, grad):
         raise TuneError(
-            f"the loss or its gradient is not finite at the initial values {as_values(z)} "
+            f"the loss or its gradient is not finite at the initial values {evaluate.values(z)} "
             "(a failed rollout? check the base config runs)"
         )
-    history = [iterate(0, z, value, grad, 1.0, 0, began)]
+    check = None
+    if check_tolerance is not None:
+        check = check_gradient(evaluate, loss, z, grad, check_tolerance)
+    history = [iterate(0, z, value, grad, aux, 1.0, 0, began, check)]
     if callback is not None:
         callback(history[-1])
     best_z, best_loss = z, value
@@ -286,7 +433,7 @@ def minimise(
             scale, rejected = 1.0, 0
             while True:
                 trial = optax.projections.projection_box(z + scale * updates, z_lower, z_upper)
-                trial_value, trial_grad = evaluate(trial)
+                trial_value, trial_grad, trial_aux = evaluate(loss, trial)
                 if _finite(trial_value, trial_grad):
                     break
                 rejected += 1
@@ -299,7 +446,7 @@ def minimise(
                 break
             previous = value
             z, value, grad, state = trial, trial_value, trial_grad, new_state
-            history.append(iterate(k, z, value, grad, scale, rejected, began))
+            history.append(iterate(k, z, value, grad, trial_aux, scale, rejected, began))
             if callback is not None:
                 callback(history[-1])
             if value < best_loss:
@@ -314,12 +461,13 @@ def minimise(
     except KeyboardInterrupt:
         status = "interrupted"
     return TuneResult(
-        best=as_values(best_z),
+        best=evaluate.values(best_z),
         best_loss=best_loss,
         history=history,
         status=status,
         rejected=rejected_total,
-        compile_seconds=compile_seconds,
+        compile_seconds=evaluate.compile_seconds,
         gradient=gradient,
-        temp_bytes=temp_bytes,
+        temp_bytes=evaluate.temp_bytes,
+        loss=loss,
     )

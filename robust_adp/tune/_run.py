@@ -3,6 +3,8 @@
 import csv
 import io
 import json
+import math
+import os
 import resource
 import time
 from pathlib import Path
@@ -12,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
+from .. import _phases as phases
 from .._atomic import Interrupted, LineLog, atomic_files, remove_temporaries, write_text
 from .._leaf_path import leaf_path
 from .._provenance import provenance
@@ -50,10 +53,25 @@ TUNE_FILES = (
 _HISTORY_COLUMNS = ("gradient_norm", "step_scale", "rejected", "seconds")
 
 
-def _toml(raw: dict, header: str, record: dict) -> str:
+def _relative_plugins(raw: dict, directory: Path) -> dict:
+    """`raw` with its plugin files (absolute once read, `config.read_raw`) relative to
+    `directory`, where the TOML is written: a run directory moved or shared with its plugins
+    beside it still runs."""
+    plugins = raw.get("plugins")
+    if not isinstance(plugins, list):
+        return raw
+    here = Path(os.path.abspath(directory))
+    relative = [
+        os.path.relpath(p, here) if isinstance(p, str) and p.endswith(".py") else p for p in plugins
+    ]
+    return {**raw, "plugins": relative}
+
+
+def _toml(raw: dict, header: str, record: dict, directory: Path) -> str:
     """The config `raw` as TOML after the comment `header` and the provenance `record` as a
-    comment line `# provenance: {...}` (JSON)."""
-    return header + f"# provenance: {json.dumps(record)}\n" + tomli_w.dumps(raw)
+    comment line `# provenance: {...}` (JSON), its plugin files relative to `directory`."""
+    body = tomli_w.dumps(_relative_plugins(raw, directory))
+    return header + f"# provenance: {json.dumps(record)}\n" + body
 
 
 def _csv_line(row: list) -> str:
@@ -62,26 +80,46 @@ def _csv_line(row: list) -> str:
     return line.getvalue()
 
 
+def _loss_axis(ax, losses: list[float]) -> None:
+    """A logarithmic loss axis where the loss spans a decade or more; within one, a linear
+    axis with plain tick labels (`_figures.plain_ticks`; a log axis labels such a range
+    `1.9975 x 10^0`)."""
+    finite = [v for v in losses if v > 0 and math.isfinite(v)]
+    if finite and max(finite) >= 10 * min(finite):
+        ax.set_yscale("log")
+
+
+def _mark_best(ax, best: Iteration, value: float) -> None:
+    ax.axvline(best.iteration, color="0.6", lw=0.8, ls="--", zorder=0)
+    ax.plot([best.iteration], [value], "*", ms=9, color="C3", label="best (tuned.toml)")
+
+
 def _plot(history: list[Iteration], names: list[str], out: Path, stage, record: dict) -> None:
     from matplotlib.ticker import MaxNLocator
 
     from .._figures import save, subplots
 
     its = [h.iteration for h in history]
+    best = min(history, key=lambda h: h.loss)
     fig, ax = subplots(figsize=(6, 3.5))
-    ax.semilogy(its, [h.loss for h in history], "o-", ms=3)
+    ax.plot(its, [h.loss for h in history], "o-", ms=3)
+    _loss_axis(ax, [h.loss for h in history])
+    _mark_best(ax, best, best.loss)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
     save(fig, stage(out / "loss.png"), provenance=record)
     fig, axes = subplots(len(names), 1, figsize=(6, 2 + 1.6 * len(names)), squeeze=False)
     for ax, name in zip(axes[:, 0], names, strict=True):
         ax.plot(its, [h.values[name] for h in history], "o-", ms=3)
+        _mark_best(ax, best, best.values[name])
         ax.set_xlabel("iteration")
         ax.set_ylabel(name, fontsize=8)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
+    axes[0, 0].legend(loc="best", fontsize=8)
     save(fig, stage(out / "parameters.png"), provenance=record)
 
 
@@ -143,16 +181,17 @@ class _Progress:
 def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -> dict:
     """Run a tuning spec and write `out_dir`: `history.csv` (loss and every parameter per
     iteration, one whole line appended and synced per iteration), `best.toml` (the best
-    config so far, replaced atomically on every improvement), `tuned.toml`, `initial.toml`,
-    `result.json` (before/after metrics, status, costs) and `loss.png`, `parameters.png`.
-    Returns the result dict.
+    config so far, replaced atomically on every improvement, before the history line that
+    reports it), `tuned.toml`, `initial.toml`, `result.json` (before/after metrics, status,
+    the gradient check, costs) and `loss.png`, `parameters.png`; the TOML files name their
+    plugin files relative to `out_dir`. Returns the result dict.
 
     Every spec error (a path, a bound, an initial value outside its bounds, an optimiser that
     cannot step) is a one-line `TuneError` raised before anything is compiled or written; a
-    base config whose rollout fails at the initial values is one after the forward compile,
-    still before anything is written. Then the files of an earlier run in `out_dir` are
-    removed, so that it never mixes two runs. The final files (`tuned.toml`, `result.json`,
-    the figures) appear together once the run has finished. On Ctrl-C, `_atomic.Interrupted`
+    base config whose rollout fails at the initial values is one after the compile, still
+    before anything is written. Then the files of an earlier run in `out_dir` are removed,
+    so that it never mixes two runs. The final files (`tuned.toml`, `result.json`, the
+    figures) appear together once the run has finished. On Ctrl-C, `_atomic.Interrupted`
     says what the directory keeps."""
     spec, study = read_tune_spec(spec_path, list(overrides))
     if iterations is not None:
@@ -169,6 +208,51 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
     return result
 
 
+# The relative disagreement of the first gradient with central differences beyond which a
+# run says so (`GradientCheck`, in units of the gradient's norm).
+CHECK_TOLERANCE = 1e-2
+
+# What each status says in the last line and in tuned.toml's header.
+_STATUS = {
+    "converged": "converged",
+    "iterations": "iteration budget spent",
+    "non_finite": "stopped where every halved step stayed non-finite",
+    "interrupted": "interrupted",
+}
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
+def _check_line(check, study, gradient: str, sign_width: float | None) -> str | None:
+    """The line a `GradientCheck` gets: None where the gradient agrees."""
+    if check is None or check.agrees:
+        return None
+    if check.skipped is not None:
+        return f"gradient check skipped: {check.skipped}"
+    where = check.disagreeing()
+    at = f" (in {', '.join(where)})" if where else ""
+    try:
+        exact = float(leaf_path(study.loop, "controller.sign_width").get(study.loop)) == 0
+    except ValueError:
+        exact = False
+    sim = study.sim
+    tries = []
+    if exact and sign_width is None:
+        tries.append("sign_width = 0.05 in the spec (the exact sgn has no derivative)")
+    if sim.adaptive:
+        tries.append("fixed steps (set = ['sim.adaptive=false', 'sim.dt=...'])")
+        tries.append(f"a tighter sim.rtol (now {sim.rtol:g})")
+    elif sign_width is not None or not exact:
+        tries.append("a smaller sim.dt or a larger sign_width")
+    return (
+        f"gradient check: the {gradient}-mode gradient differs from central differences by "
+        f"{check.disagreement:.2g} of its norm (tolerance {check.tolerance:g}){at}; "
+        f"try {' or '.join(tries)}"
+    )
+
+
 def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
     objective, aggregate = spec.objective.objective(), spec.objective.aggregate
     out = progress.out
@@ -182,37 +266,63 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         f"{spec.gradient} mode, {spec.optimizer.name} lr={spec.optimizer.learning_rate:g}"
         + ("" if sign_width is None else f", sgn smoothed to tanh(x / {sign_width:g})")
     )
+    checkpoints, forward_compile, terms_at = None, None, None
+    if spec.gradient == "reverse":
+        checkpoints = {"default": None}.get(spec.checkpoints, spec.checkpoints)
+    if spec.gradient == "reverse" and spec.checkpoints == "auto":
+        # A checkpoint for every step of the initial rollout with 50 % headroom, so the
+        # backward pass recomputes (almost) nothing; memory is that many copies of the state.
+        # The count is part of the compiled gradient, so a forward rollout comes first.
+        began = time.perf_counter()
+        terms_at = ForwardTerms(rollout, objective, study.metrics)
+        forward_compile = time.perf_counter() - began
+        initial = terms_at(rollout.initial)
+        checkpoints = int(1.5 * int(np.max(initial.pop("num_steps")))) + 64
+        if not all(np.all(np.isfinite(v)) for v in initial.values()):
+            raise TuneError("the rollout fails at the initial values; check the base config runs")
+        if objective.normalise:
+            objective = objective.with_scale(initial, aggregate)
+    history = []
 
-    # The terms of the unscaled objective: its scale is set from them below.
-    began = time.perf_counter()
-    terms_at = ForwardTerms(rollout, objective, study.metrics)
-    forward_compile = time.perf_counter() - began
-    before = terms_at(rollout.initial)
-    steps = int(np.max(before.pop("num_steps")))
-    if not all(np.all(np.isfinite(v)) for v in before.values()):
-        raise TuneError("the rollout fails at the initial values; check the base config runs")
-    if objective.normalise:
-        objective = objective.with_scale(before, aggregate)
-    # "auto": a checkpoint for every step of the initial rollout with 50 % headroom, so the
-    # backward pass recomputes (almost) nothing; memory is that many copies of the state.
-    checkpoints = {"auto": int(1.5 * steps) + 64, "default": None}.get(
-        spec.checkpoints, spec.checkpoints
-    )
-    initial_raw = _raw_at(study.raw, rollout, rollout.initial)
-    out.mkdir(parents=True, exist_ok=True)
-    remove_temporaries(out)
-    progress.started = True
-    for name in TUNE_FILES:
-        (out / name).unlink(missing_ok=True)
-    write_text(
-        out / "initial.toml",
-        _toml(initial_raw, "# the config the tuning started from\n", record),
-    )
-    header = _csv_line(["iteration", "loss", *names, *_HISTORY_COLUMNS])
-    history = LineLog(out / "history.csv", header)
+    def start_writing() -> None:
+        """The run directory, once the first gradient is known: nothing is written before."""
+        out.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(out)
+        progress.started = True
+        for name in TUNE_FILES:
+            (out / name).unlink(missing_ok=True)
+        write_text(
+            out / "initial.toml",
+            _toml(
+                _raw_at(study.raw, rollout, rollout.initial),
+                "# the config the tuning started from\n",
+                record,
+                out,
+            ),
+        )
+        header = _csv_line(["iteration", "loss", *names, *_HISTORY_COLUMNS])
+        history.append(LineLog(out / "history.csv", header))
 
     def on_iteration(it: Iteration) -> None:
-        history.append(
+        if it.iteration == 0:
+            start_writing()
+            line = _check_line(it.check, study, spec.gradient, sign_width)
+            if line is not None:
+                echo(line)
+        if progress.best is None or it.loss < progress.best.loss:
+            # Before the history line that reports it: after a kill between the two,
+            # best.toml is not behind history.csv.
+            write_text(
+                out / "best.toml",
+                _toml(
+                    _raw_at(study.raw, rollout, it.values),
+                    f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
+                    record,
+                    out,
+                ),
+            )
+            progress.best = it
+        history[0].append(
             _csv_line(
                 [
                     it.iteration,
@@ -226,21 +336,10 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
             )
         )
         progress.iterations = it.iteration
-        if progress.best is None or it.loss < progress.best.loss:
-            write_text(
-                out / "best.toml",
-                _toml(
-                    _raw_at(study.raw, rollout, it.values),
-                    f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
-                    record,
-                ),
-            )
-            progress.best = it
         shown = "  ".join(f"{n}={it.values[n]:.6g}" for n in names)
         extra = f"  ({it.rejected} non-finite step(s) halved)" if it.rejected else ""
         echo(f"  it {it.iteration:3d}  loss {it.loss:.6g}  {shown}  [{it.seconds:.2f} s]{extra}")
 
-    echo(f"compiling the {spec.gradient}-mode gradient ...")
     try:
         result = tune(
             rollout.loop,
@@ -259,62 +358,94 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
             patience=spec.patience,
             max_halvings=spec.max_halvings,
             callback=on_iteration,
+            check_tolerance=CHECK_TOLERANCE if spec.gradient_check else None,
         )
     finally:
-        history.close()
+        if history:
+            history[0].close()
     if result.status == "interrupted":  # `minimise` stops its loop on Ctrl-C
         raise KeyboardInterrupt
-    after = terms_at(result.best)
-    after.pop("num_steps")
+    phases.enter("writing", str(out))
+    objective = result.loss.objective_with_scale()
 
+    def terms(iteration: Iteration) -> dict:
+        return {k: v for k, v in iteration.aux.items() if k != "num_steps"}
+
+    before, after = terms(result.history[0]), terms(result.best_iteration)
+    check = result.history[0].check
+    iterations = len(result.history) - 1
     report = {
         "name": spec.name,
         "provenance": record,
         "status": result.status,
-        "iterations": len(result.history) - 1,
+        "iterations": iterations,
         "gradient": spec.gradient,
         "checkpoints": checkpoints if spec.gradient == "reverse" else None,
         "sign_width": sign_width,
         "scenarios": rollout.scenarios,
         "initial_loss": result.initial_loss,
         "best_loss": result.best_loss,
+        "best_iteration": result.best_iteration.iteration,
         "reduction_factor": result.reduction,
         "rejected_steps": result.rejected,
         "initial": rollout.initial,
         "tuned": result.best,
         "terms": {k: TERMS_DOC[k] for k in objective.weights},
         "weights": objective.weights,
-        "normalised_by": objective.scale,
+        "normalised_by": objective.scale if spec.objective.normalise else None,
         "before": {k: _summary(v) for k, v in before.items()},
         "after": {k: _summary(v) for k, v in after.items()},
+        "gradient_check": None if check is None else _check_report(check),
         "seconds_per_iteration": float(np.median([h.seconds for h in result.history[1:]]))
         if len(result.history) > 1
         else None,
+        "first_iteration_seconds": result.history[0].seconds,
         "gradient_compile_seconds": result.compile_seconds,
         "forward_compile_seconds": forward_compile,
     }
     if spec.measure_cost:
+        if terms_at is None:
+            terms_at = ForwardTerms(rollout, objective, study.metrics)
         report.update(_costs(result, terms_at.prepared, terms_at.args(rollout.initial)))
     report["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    status = _STATUS.get(result.status, result.status)
     tuned = _toml(
         _raw_at(study.raw, rollout, result.best),
         f"# tuned by robust-adp tune ({spec.name}): loss {result.initial_loss:.6g} -> "
-        f"{result.best_loss:.6g} in {report['iterations']} iterations, {result.status}\n"
+        f"{result.best_loss:.6g} at iteration {report['best_iteration']} of "
+        f"{_count(iterations, 'iteration')} ({status})\n"
         + ("" if sign_width is None else f"# with sgn smoothed to width {sign_width:g}\n"),
         record,
+        out,
     )
     with atomic_files() as stage:
         _plot(result.history, names, out, stage, record)
         stage(out / "result.json").write_text(json.dumps(report, indent=2) + "\n")
         stage(out / "tuned.toml").write_text(tuned)
     echo(
-        f"{result.status}: loss {result.initial_loss:.6g} -> {result.best_loss:.6g} "
-        f"(x{result.reduction:.3g} lower) in {report['iterations']} iterations; "
-        f"tuned config {out / 'tuned.toml'}"
+        f"{status}: loss {result.initial_loss:.6g} -> {result.best_loss:.6g} "
+        f"(x{result.reduction:.3g} lower) in {_count(iterations, 'iteration')}, "
+        f"best at iteration {report['best_iteration']}; tuned config {out / 'tuned.toml'}"
     )
     for k in objective.weights:
         echo(f"  {k}: {report['before'][k]['mean']:.6g} -> {report['after'][k]['mean']:.6g}")
     return report
+
+
+def _check_report(check) -> dict:
+    """A `GradientCheck` as JSON values for result.json."""
+    return {
+        "agrees": check.agrees,
+        "tolerance": check.tolerance,
+        "step": check.step,
+        "direction": check.direction,
+        "gradient_along_direction": check.along_direction,
+        "central_difference": check.central_difference,
+        "disagreement": check.disagreement,
+        "by_parameter": {k: list(v) for k, v in check.by_parameter.items()},
+        "disagreeing": check.disagreeing(),
+        "skipped": check.skipped,
+    }
 
 
 def _summary(values: np.ndarray) -> dict:

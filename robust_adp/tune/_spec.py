@@ -113,7 +113,8 @@ class TuneSpec(StrictTable):
     patience: Annotated[int, Field(gt=0)] = 3
     max_halvings: Annotated[int, Field(ge=0)] = 8
     scenarios: AxesTables | None = None  # the robust option: the objective over variants
-    measure_cost: bool = True
+    measure_cost: bool = False
+    gradient_check: bool = True
 
     @model_validator(mode="after")
     def _unique_names(self):

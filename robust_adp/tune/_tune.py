@@ -142,27 +142,66 @@ class ForwardTerms:
 class RolloutLoss(eqx.Module):
     """The loss `tune` minimises: `aggregate` over the scenarios of `objective(trajectory)`
     (NaN for a failed rollout). A Module rather than a closure, so that the compiled gradient
-    can be kept across processes."""
+    can be kept across processes.
+
+    For a `MetricObjective` the loss is `sum_k weights[k] term_k / scale[k]` with `scale` an
+    array field (one per term, in the objective's order; ones until `rescaled`), so that the
+    normalised loss is the same compiled function as the unnormalised one; the loss also
+    returns each scenario's terms and solver steps (`aux`)."""
 
     rollout: Rollout
     objective: Callable = eqx.field(static=True)
     metrics: MetricSettings
     aggregate: str = eqx.field(static=True)
+    scale: jax.Array
 
-    def _scalar(self, traj):
+    def __init__(self, rollout, objective, metrics, aggregate):
+        self.rollout, self.metrics, self.aggregate = rollout, metrics, aggregate
+        terms = list(objective.weights) if isinstance(objective, MetricObjective) else []
+        given = (objective.scale or {}) if isinstance(objective, MetricObjective) else {}
+        self.scale = jnp.asarray([float(given.get(k, 1.0)) for k in terms], dtype=float)
+        if isinstance(objective, MetricObjective):
+            # The scale is this Module's array; the static objective keeps the weights only.
+            objective = dataclasses.replace(objective, scale=None)
+        self.objective = objective
+
+    def _scenario(self, traj):
         objective = self.objective
         if isinstance(objective, MetricObjective):
-            value = objective(traj, settings=self.metrics)
-        else:
-            value = objective(traj)
-        value = jnp.asarray(value)
+            terms = objective.terms(traj, self.metrics)
+            names = list(objective.weights)  # the order of `scale` (a dict's leaves are sorted)
+            weights = jnp.asarray([objective.weights[k] for k in names])
+            value = jnp.sum(weights * jnp.stack([terms[k] for k in names]) / self.scale)
+            return value, {**terms, "num_steps": traj.num_steps}
+        value = jnp.asarray(objective(traj))
         if value.shape != ():
             raise TuneError(f"objective: must return a scalar, got shape {value.shape}")
-        return masked(traj, value)
+        return masked(traj, value), {"num_steps": traj.num_steps}
 
-    def __call__(self, values: dict, adjoint: dfx.AbstractAdjoint) -> jax.Array:
+    def __call__(self, values: dict, adjoint: dfx.AbstractAdjoint):
         reduce = jnp.max if self.aggregate == "max" else jnp.mean
-        return reduce(self.rollout.map(self._scalar, values, adjoint))
+        values, aux = self.rollout.map(self._scenario, values, adjoint)
+        return reduce(values), aux
+
+    def rescaled(self, aux) -> "RolloutLoss":
+        """This loss with its `MetricObjective` normalised by the terms in `aux` (each
+        scenario's, at the initial values), aggregated as the loss is: the initial loss is
+        then the sum of the weights. `TuneError` where a term is not finite or is zero."""
+        objective = self.objective
+        terms = {k: v for k, v in aux.items() if k != "num_steps"}
+        if not all(np.all(np.isfinite(v)) for v in terms.values()):
+            raise TuneError("the rollout fails at the initial values; check the base config runs")
+        scale = objective.with_scale(terms, self.aggregate).scale
+        return eqx.tree_at(
+            lambda loss: loss.scale, self, jnp.asarray([scale[k] for k in objective.weights])
+        )
+
+    def objective_with_scale(self):
+        """The objective as it is minimised (a `MetricObjective` with its `scale`)."""
+        if not isinstance(self.objective, MetricObjective):
+            return self.objective
+        scale = dict(zip(self.objective.weights, np.asarray(self.scale).tolist(), strict=True))
+        return dataclasses.replace(self.objective, scale=scale)
 
 
 def tune(
@@ -183,6 +222,7 @@ def tune(
     patience: int = 3,
     max_halvings: int = 8,
     callback: Callable[[Iteration], None] | None = None,
+    check_tolerance: float | None = None,
 ) -> TuneResult:
     """Tune numeric leaves of a closed loop by gradient descent through its rollouts.
 
@@ -206,8 +246,14 @@ def tune(
     - `aggregate`: `"mean"` or `"max"` (the worst case) over the scenarios.
     - `gradient`: `"reverse"` (diffrax's recursive checkpointing; `checkpoints` per solve) or
       `"forward"` (`dfx.ForwardMode`, one tangent per parameter: cheaper for a few).
-    - `iterations`, `checkpoints`, `rtol`, `gtol`, `patience`, `max_halvings`, `callback`:
-      as `minimise`.
+    - `iterations`, `checkpoints`, `rtol`, `gtol`, `patience`, `max_halvings`, `callback`,
+      `check_tolerance` (compare the first gradient with central differences): as
+      `minimise`.
+
+    One function is compiled: the loss with its gradient. A normalised `MetricObjective`
+    takes its scale from the terms of the first evaluation, then runs the same executable
+    (its scale is an array argument). Each iteration's `aux` holds each scenario's terms
+    (unweighted, unscaled) and solver steps.
 
     **Returns:**
 
@@ -216,12 +262,12 @@ def tune(
     if aggregate not in ("mean", "max"):
         raise TuneError(f"aggregate: {aggregate!r} is not one of ['max', 'mean']")
     rollout = Rollout(loop, params, sim, scenarios, gradient)
-    if isinstance(objective, MetricObjective) and objective.normalise and objective.scale is None:
-        terms = ForwardTerms(rollout, objective, metrics)(rollout.initial)
-        terms.pop("num_steps")
-        objective = objective.with_scale(terms, aggregate)
+    loss = RolloutLoss(rollout, objective, metrics, aggregate)
+    normalise = (
+        isinstance(objective, MetricObjective) and objective.normalise and objective.scale is None
+    )
     result = minimise(
-        RolloutLoss(rollout, objective, metrics, aggregate),
+        loss,
         list(rollout.parameters),
         optimizer=optimizer,
         iterations=iterations,
@@ -232,5 +278,7 @@ def tune(
         patience=patience,
         max_halvings=max_halvings,
         callback=callback,
+        rescale=(lambda loss, aux: loss.rescaled(aux)) if normalise else None,
+        check_tolerance=check_tolerance,
     )
     return dataclasses.replace(result, loop=rollout.loop_at(result.best))
