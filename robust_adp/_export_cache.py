@@ -10,17 +10,24 @@ determines the trace instead:
   value of everything else (`eqx.filter_jit`'s split between traced and static);
 - the source of this package (a digest of every `.py` file in it) and the versions of the
   packages that trace it (JAX, diffrax, equinox, ...);
-- every JAX configuration value but the cache's own, the device kind and count, `XLA_FLAGS`,
-  and equinox's error mode.
+- a function or class from anywhere else (a plugin's `M`, a user's plant class) by its
+  module's source (`_user_module`: a digest of its file, or of every file of its package, its
+  place there, its qualified name and what it imports), never by the module's name, which
+  the config loader chooses; a module that does not run what its file says (edited after it
+  was imported, a top-level constant changed at run time) cannot be described;
+- every JAX configuration value but the cache's own, Python's version, the device kind and
+  count, `XLA_FLAGS`, and equinox's error mode.
 
 A stored function is a `jax.export.Exported` of the flattened call (its own flatbuffer
 serialization) with the output's tree structure as JSON: each node's class by module and
 name, its auxiliary data as plain values. Loading reads data only, nothing is unpickled: a
 class is looked up only among the already imported modules of this package and the versioned
-ones, and must be a registered pytree node or a value class the tree held when written.
-Anything the key cannot describe faithfully (a function or class from outside the versioned
-packages, whose source could change unseen; an object without a value repr) is not cached:
-the call is traced as usual. So is a function that cannot be exported (host callbacks: a
+ones, or, for a user class, among the modules this process imported and described for the
+key (by their description, not their name), and must be a registered pytree node or a value
+class the tree held when written: an entry cannot make this process import anything, nor
+reach a module the caller's own code did not import. Anything the key cannot describe
+faithfully (a lambda, a closure, a function made at run time, a module without a source
+file; an object without a value repr) is not cached: the call is traced as usual. So is a function that cannot be exported (host callbacks: a
 progress bar, equinox's checks in their default `raise` mode), and an output whose tree
 structure holds values JSON cannot give back.
 

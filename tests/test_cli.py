@@ -379,8 +379,8 @@ def test_run_records_the_software_that_produced_it(arm_run):
 def test_a_run_shows_its_phases_as_they_happen_and_sums_them_up(tmp_path):
     """On stderr, one line as each phase begins, with the time since the process started
     (the loading is summed up in the first: a bad config's error stays the only line); the
-    last stdout line gives the process's wall time and its phases; --quiet keeps stderr
-    empty."""
+    last stdout line gives the process's wall time and its phases (--quiet keeps stderr
+    empty: `test_run_exits_zero`)."""
     import re
     import sys
 
@@ -390,7 +390,6 @@ def test_a_run_shows_its_phases_as_they_happen_and_sums_them_up(tmp_path):
     out = tmp_path / "run"
     try:
         result = invoke(["run", str(config), "--no-figures", "--out", str(out)])
-        quiet = invoke(["run", str(config), "--no-figures", "--quiet", "--out", str(out)])
     finally:
         sys.modules.pop("pendulum", None)
     assert result.exit_code == 0, result.output
@@ -412,5 +411,3 @@ def test_a_run_shows_its_phases_as_they_happen_and_sums_them_up(tmp_path):
     assert abs(total - float(match.group(1))) <= 0.05 * len(parts) + 0.1
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["process_phases_s"]) >= {"start-up", "loading", "tracing", "compiling"}
-    assert quiet.exit_code == 0 and quiet.stderr == ""
-    assert quiet.stdout.splitlines()[-1].startswith(f"wrote {out} (")

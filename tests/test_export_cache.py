@@ -440,7 +440,7 @@ def helper(x):
 
 
 def field(x):
-    return Output(helper(x))
+    return Output({body})
 """
 
 
@@ -463,10 +463,10 @@ def user_modules(tmp_path):
 
     names = []
 
-    def load(name, gain=2.0, folder="plugin"):
+    def load(name, gain=2.0, folder="plugin", body="helper(x)"):
         path = tmp_path / folder / "user_field.py"
         path.parent.mkdir(exist_ok=True)
-        path.write_text(USER_MODULE.format(gain=gain))
+        path.write_text(USER_MODULE.format(gain=gain, body=body))
         names.append(name)
         return _import_file(name, path)
 
@@ -494,6 +494,14 @@ def test_user_code_is_described_by_its_source_not_its_module_name(user_modules, 
     edited.GAIN = 4.0
     with pytest.raises(export_cache._NotDescribable, match="does not run what its source"):
         export_cache.describe(edited.field)
+    # Nor one whose function was edited in its file since (its constants unchanged).
+    body = user_modules("user_field_f", gain=3.0)
+    assert export_cache.describe(body.field) == export_cache.describe(
+        user_modules("user_field_g", gain=3.0).field
+    )
+    user_modules("user_field_h", gain=3.0, body="helper(x) + 1.0")
+    with pytest.raises(export_cache._NotDescribable, match="does not run what its source"):
+        export_cache.describe(body.field)
 
 
 def test_a_user_module_is_described_with_its_imports(user_modules, tmp_path):

@@ -64,11 +64,34 @@ values = [2.0, 5.0]
 """
 
 
+# The solves `grid_sweep` traced, by the engine function's name, in the order traced.
+GRID_TRACES: list[str] = []
+
+
 @pytest.fixture(scope="module")
 def grid_sweep(tmp_path_factory):
+    from robust_adp.sweep import _sweep
+
     directory = tmp_path_factory.mktemp("grid")
     spec = write_spec(directory, GRID)
-    return spec, run_sweep(spec, directory / "out", echo=lambda m: None)
+    with pytest.MonkeyPatch.context() as patch:
+        for name in ("simulate", "simulate_lockstep"):
+
+            def counted(*args, _name=name, _original=getattr(_sweep, name), **kwargs):
+                GRID_TRACES.append(_name)
+                return _original(*args, **kwargs)
+
+            patch.setattr(_sweep, name, counted)
+        result = run_sweep(spec, directory / "out", echo=lambda m: None)
+    return spec, result
+
+
+def test_a_sweep_traces_its_solve_once_for_every_block_and_device(grid_sweep):
+    """Six variants in chunks of 4: two blocks, each split over the two host devices, all
+    run by the lockstep batch traced once (its blocks padded to one shape)."""
+    _, result = grid_sweep
+    assert result["status"].size == 6 and len(jax.local_devices()) == 2
+    assert GRID_TRACES == ["simulate_lockstep"]
 
 
 def test_sweep_equals_a_loop_of_single_runs(grid_sweep):

@@ -4,6 +4,7 @@ import csv
 import importlib.metadata
 import json
 import math
+import re
 import tomllib
 from types import SimpleNamespace
 
@@ -718,6 +719,77 @@ def test_objective_terms_are_the_metrics_of_the_trajectory():
     assert float(weighted(traj, settings)) == pytest.approx(total, rel=1e-13)
 
 
+def test_the_loss_divides_each_term_by_its_own_scale():
+    """`RolloutLoss` weighs and scales the terms in the objective's order, whatever order the
+    terms come in (a dict's leaves are sorted: energy before rmse), and `rescaled` takes each
+    scale from its own term."""
+    from robust_adp.tune._tune import RolloutLoss
+
+    traj = _terms_trajectory()
+    settings = MetricSettings()
+    terms = metric_terms(traj, ["rmse", "energy"], settings)
+    objective = MetricObjective({"rmse": 2.0, "energy": 0.5}, normalise=True)
+    loss = RolloutLoss(None, objective, settings, "mean")
+    aux = {k: np.array([float(v), 3.0 * float(v)]) for k, v in terms.items()}
+    scaled = loss.rescaled({**aux, "num_steps": np.array([1, 1])})
+    value, out = scaled._scenario(traj)
+    rmse, energy = float(terms["rmse"]), float(terms["energy"])
+    assert rmse != energy
+    # Each scale is the mean over the two scenarios of its own term: 2 x the one-trajectory one.
+    expected = 2.0 * rmse / (2.0 * rmse) + 0.5 * energy / (2.0 * energy)
+    assert float(value) == pytest.approx(expected, rel=1e-13)
+    assert scaled.objective_with_scale().scale == {
+        "rmse": pytest.approx(2.0 * rmse),
+        "energy": pytest.approx(2.0 * energy),
+    }
+
+
+@jax.custom_jvp
+def _squared_with_a_wrong_derivative(x):
+    return x**2
+
+
+@_squared_with_a_wrong_derivative.defjvp
+def _wrong_derivative(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return x**2, 3.0 * x * dx  # 2x is right
+
+
+def _check_loss(values, adjoint):
+    return _squared_with_a_wrong_derivative(values["a"] - 1.0) + (values["b"] - 2.0) ** 2
+
+
+def test_the_gradient_check_finds_a_wrong_derivative_and_which_parameter_has_it():
+    parameters = [TuneParameter("a", initial=3.0), TuneParameter("b", initial=0.5, log=True)]
+    result = minimise(_check_loss, parameters, iterations=0, check_tolerance=1e-2)
+    check = result.history[0].check
+    assert not check.agrees and check.disagreeing() == ["a"]
+    # d/da by the (wrong) derivative 3 (a - 1) = 6, by central differences 2 (a - 1) = 4
+    # (exact for a quadratic); b is right: d/d log b = 2 (b - 2) b = -1.5.
+    assert check.by_parameter["a"] == pytest.approx((6.0, 4.0), rel=1e-9)
+    assert check.by_parameter["b"] == pytest.approx((-1.5, -1.5), rel=1e-6)
+
+    def right(values, adjoint):
+        return (values["a"] - 1.0) ** 2 + (values["b"] - 2.0) ** 2
+
+    check = minimise(right, parameters, iterations=0, check_tolerance=1e-2).history[0].check
+    assert check.agrees and check.by_parameter == {} and check.disagreement < 1e-6
+    # A parameter on its bound is left out; with every one there, nothing is compared.
+    pinned = [TuneParameter("a", initial=3.0, upper=3.0), TuneParameter("b", 2.0, upper=2.0)]
+    check = minimise(right, pinned, iterations=0, check_tolerance=1e-2).history[0].check
+    assert check.skipped and not check.agrees
+    assert minimise(right, parameters, iterations=0).history[0].check is None
+
+
+def test_plugin_files_are_written_relative_to_the_directory_of_the_toml(tmp_path):
+    from robust_adp.tune._run import _relative_plugins
+
+    raw = {"plugins": [str(tmp_path / "user" / "p.py"), "mypkg.systems"], "sim": {"t1": 1.0}}
+    relative = _relative_plugins(raw, tmp_path / "runs" / "tune")
+    assert relative["plugins"] == ["../../user/p.py", "mypkg.systems"]
+    assert relative["sim"] == raw["sim"] and raw["plugins"][0].startswith("/")
+
+
 @pytest.mark.parametrize("finite, ok", [(False, True), (True, False)])
 def test_a_failed_or_non_finite_rollout_makes_every_term_nan(finite, ok):
     traj = _terms_trajectory(finite=finite, ok=ok)
@@ -1021,10 +1093,18 @@ def test_the_gradient_check_names_a_disagreement_and_is_silent_on_agreement(pend
     derivative through the solve does not see: it differs from central differences, and the
     run says so in one line with what to try. Smoothed, they agree and nothing is said."""
     exact = pendulum_dir / "exact"
-    sets = ["controller.sign_width=0.0", "controller.beta=5.0"]
-    result = _pendulum_tune(pendulum_dir, exact, iterations=0, sets=sets)
+    # A faster reference than the config's: more switches of sgn(s) in 2 s.
+    sets = ["controller.beta=5.0", "sim.t1=2.0", "reference.parameters.frequency=[6.0]"]
+    result = _pendulum_tune(
+        pendulum_dir, exact, iterations=0, sets=["controller.sign_width=0.0", *sets]
+    )
     assert result.exit_code == 0, result.output
-    (line,) = [x for x in result.stdout.splitlines() if x.startswith("gradient check")]
+    lines = result.stdout.splitlines()
+    (line,) = [x for x in lines if x.startswith("gradient check")]
+    assert lines.index(line) == 1  # before the first iteration's line
+    # The phases on stderr, in order: one compiled function, then the iterations.
+    phases = [re.match(r"^\[ *\d+\.\d s\] (\w+)", x).group(1) for x in result.stderr.splitlines()]
+    assert phases == ["tracing", "compiling", "tuning", "writing"], result.stderr
     assert "differs from central differences" in line and "(in controller.beta)" in line
     assert "sign_width = 0.05 in the spec" in line and "fixed steps" in line
     report = json.loads((exact / "result.json").read_text())["gradient_check"]
@@ -1032,7 +1112,7 @@ def test_the_gradient_check_names_a_disagreement_and_is_silent_on_agreement(pend
     assert report["disagreeing"] == ["controller.beta"]
 
     smooth = pendulum_dir / "smooth"
-    result = _pendulum_tune(pendulum_dir, smooth, iterations=0, sets=["controller.beta=5.0"])
+    result = _pendulum_tune(pendulum_dir, smooth, iterations=0, sets=sets)
     assert result.exit_code == 0, result.output
     assert "gradient check" not in result.output
     report = json.loads((smooth / "result.json").read_text())["gradient_check"]

@@ -303,25 +303,19 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         header = _csv_line(["iteration", "loss", *names, *_HISTORY_COLUMNS])
         history.append(LineLog(out / "history.csv", header))
 
-    def on_iteration(it: Iteration) -> None:
-        if it.iteration == 0:
-            start_writing()
-            line = _check_line(it.check, study, spec.gradient, sign_width)
-            if line is not None:
-                echo(line)
-        if progress.best is None or it.loss < progress.best.loss:
-            # Before the history line that reports it: after a kill between the two,
-            # best.toml is not behind history.csv.
-            write_text(
-                out / "best.toml",
-                _toml(
-                    _raw_at(study.raw, rollout, it.values),
-                    f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
-                    record,
-                    out,
-                ),
-            )
-            progress.best = it
+    def record_best(it: Iteration) -> None:
+        write_text(
+            out / "best.toml",
+            _toml(
+                _raw_at(study.raw, rollout, it.values),
+                f"# best so far: iteration {it.iteration}, loss {it.loss:.6g}\n",
+                record,
+                out,
+            ),
+        )
+        progress.best = it
+
+    def record_history(it: Iteration) -> None:
         history[0].append(
             _csv_line(
                 [
@@ -336,6 +330,18 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
             )
         )
         progress.iterations = it.iteration
+
+    def on_iteration(it: Iteration) -> None:
+        if it.iteration == 0:
+            start_writing()
+            line = _check_line(it.check, study, spec.gradient, sign_width)
+            if line is not None:
+                echo(line)
+        # best.toml before the history line that reports it: after a kill between the two,
+        # best.toml is not behind history.csv.
+        if progress.best is None or it.loss < progress.best.loss:
+            record_best(it)
+        record_history(it)
         shown = "  ".join(f"{n}={it.values[n]:.6g}" for n in names)
         extra = f"  ({it.rejected} non-finite step(s) halved)" if it.rejected else ""
         echo(f"  it {it.iteration:3d}  loss {it.loss:.6g}  {shown}  [{it.seconds:.2f} s]{extra}")
