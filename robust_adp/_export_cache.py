@@ -27,9 +27,10 @@ key (by their description, not their name), and must be a registered pytree node
 class the tree held when written: an entry cannot make this process import anything, nor
 reach a module the caller's own code did not import. Anything the key cannot describe
 faithfully (a lambda, a closure, a function made at run time, a module without a source
-file; an object without a value repr) is not cached: the call is traced as usual. So is a function that cannot be exported (host callbacks: a
-progress bar, equinox's checks in their default `raise` mode), and an output whose tree
-structure holds values JSON cannot give back.
+file; an object without a value repr) is not cached: the call is traced as usual. So is a
+function that cannot be exported (host callbacks: a progress bar, equinox's checks in their
+default `raise` mode), and an output whose tree structure holds values JSON cannot give
+back.
 
 Each entry records the sha256 of its contents when written (entries are written to a
 temporary file, synced and renamed into place, so a reader sees a whole entry or none). An

@@ -265,9 +265,10 @@ def test_tv_rise_gradients_through_an_overflowed_rejected_step_agree():
     central = _central(loss, x0, relative=1e-3)
     assert np.all(np.abs(central) > 0), "every gain must matter, or the check is empty"
     norm = np.linalg.norm(central)
-    # tsit5 in reverse mode, tsit5_unrolled in forward mode, each differentiating its own
-    # discrete steps through these overflowing trial steps: three components agree to 4e-6 of
-    # themselves; alpha0[1]'s (1e-4 of the norm) by 2e-7 of the norm, 1.2e-3 of itself.
+    # Reverse and forward mode, each differentiating the discrete steps through these
+    # overflowing trial steps (measured with tsit5_unrolled in forward mode, which a tuning of
+    # several scenarios takes): three components agree to 4e-6 of themselves; alpha0[1]'s
+    # (1e-4 of the norm) by 2e-7 of the norm, 1.2e-3 of itself.
     np.testing.assert_allclose(
         gradients["reverse"], gradients["forward"], rtol=3e-5, atol=1e-6 * norm
     )

@@ -242,6 +242,8 @@ def _check_line(check, study, gradient: str, sign_width: float | None) -> str | 
     if exact and sign_width is None:
         tries.append("sign_width = 0.05 in the spec (the exact sgn has no derivative)")
     if sim.adaptive:
+        if gradient == "forward":
+            tries.append('gradient = "reverse"')
         tries.append("fixed steps (set = ['sim.adaptive=false', 'sim.dt=...'])")
         tries.append(f"a tighter sim.rtol (now {sim.rtol:g})")
     elif sign_width is not None or not exact:

@@ -47,8 +47,10 @@ class Rollout(eqx.Module):
     differentiated in them wherever they enter. Scenarios run under `jax.vmap` (`lax.map`
     where the loop has events: vmap would step every lane to the next event of any).
 
-    A forward-mode rollout integrates `tsit5` as `tsit5_unrolled` (the same steps, faster
-    under vmap; `SimulationSettings.without_reverse_mode`).
+    A forward-mode rollout over several scenarios (vmapped) integrates `tsit5` as
+    `tsit5_unrolled` (the same steps, faster under vmap;
+    `SimulationSettings.without_reverse_mode`); a single rollout keeps diffrax's Tsit5, which
+    traces, compiles and runs a forward-mode gradient faster (docs/performance.md).
     """
 
     paths: tuple[LeafPath, ...] = eqx.field(static=True)
@@ -83,7 +85,8 @@ class Rollout(eqx.Module):
                 if a.overlaps(b):
                     raise TuneError(f"param {a.path!r}: overlaps {b.path!r} (tuned or a scenario)")
         self.scenarios = 1 if self.rows is None else len(self.rows)
-        self.sim = sim.without_reverse_mode() if gradient == "forward" else sim
+        vmapped = self.rows is not None and not self.loop.has_events
+        self.sim = sim.without_reverse_mode() if gradient == "forward" and vmapped else sim
 
     @property
     def initial(self) -> dict[str, float]:
@@ -129,7 +132,11 @@ class ForwardTerms:
         self._fixed = (rollout, objective, metrics)
         start = self.args(rollout.initial)
         self.prepared = prepare(
-            objective_terms, *start, directory=configured_directory(), eager=True
+            objective_terms,
+            *start,
+            directory=configured_directory(),
+            eager=True,
+            what="the forward rollout",
         )
 
     def args(self, values: dict) -> tuple:
