@@ -70,8 +70,8 @@ class GradientCheck:
     - `direction`: the unit direction first compared (random, by the parameters' names; only
       the free ones, away from their bounds), `along_direction` the gradient's derivative
       along it and `central_difference` the difference quotient's.
-    - `disagreement`: their difference relative to the gradient's norm; `agrees` when it is
-      at most `tolerance`.
+    - `disagreement`: their difference relative to the larger of the two (at least a tenth
+      of the gradient's norm); `agrees` when it is at most `tolerance`.
     - `by_parameter`: where they disagree, the same along each free parameter, by name:
       `(gradient, central difference)`; empty when they agree.
     - `skipped`: why nothing was compared (every parameter on a bound), else None.
@@ -273,8 +273,8 @@ CHECK_STEP = 1e-3
 def check_gradient(evaluate, loss, z, grad, tolerance: float) -> GradientCheck:
     """Compare `grad` (at the optimiser's coordinates `z`) with central differences of the
     loss, first along one random direction of the free parameters (those at least a step
-    from their bounds), then, if they disagree by more than `tolerance` of the gradient's
-    norm, along each free parameter (`GradientCheck`). `evaluate(loss, z)` gives
+    from their bounds), then, if they disagree by more than `tolerance` (relative), along
+    each free parameter (`GradientCheck`). `evaluate(loss, z)` gives
     `(value, gradient, aux)`."""
     names = evaluate.names
     z = np.asarray(z, dtype=float)
@@ -299,8 +299,12 @@ def check_gradient(evaluate, loss, z, grad, tolerance: float) -> GradientCheck:
     scaled = grad * step / CHECK_STEP  # the gradient in units of the steps
     along = float(scaled @ direction)
     central = difference(direction)
+    # Relative to the derivative along the direction, or to a tenth of the gradient's norm
+    # where the direction happens to be almost orthogonal to the gradient (there the quotient
+    # is mostly the solver's noise).
     norm = float(np.linalg.norm(np.where(free, scaled, 0.0)))
-    disagreement = abs(central - along) / norm if norm > 0 else float(central != along)
+    size = max(abs(central), abs(along), 0.1 * norm)
+    disagreement = abs(central - along) / size if size > 0 else float(central != along)
     by_parameter = {}
     if not disagreement <= tolerance:
         for i, name in enumerate(names):

@@ -209,7 +209,7 @@ def run_tune(spec_path, out_dir, *, overrides=(), iterations=None, echo=print) -
 
 
 # The relative disagreement of the first gradient with central differences beyond which a
-# run says so (`GradientCheck`, in units of the gradient's norm).
+# run says so (`GradientCheck`).
 CHECK_TOLERANCE = 1e-2
 
 # What each status says in the last line and in tuned.toml's header.
@@ -250,7 +250,7 @@ def _check_line(check, study, gradient: str, sign_width: float | None) -> str | 
         tries.append("a smaller sim.dt or a larger sign_width")
     return (
         f"gradient check: the {gradient}-mode gradient differs from central differences by "
-        f"{check.disagreement:.2g} of its norm (tolerance {check.tolerance:g}){at}; "
+        f"{check.disagreement:.2g} relative (tolerance {check.tolerance:g}){at}; "
         f"try {' or '.join(tries)}"
     )
 
