@@ -2,6 +2,7 @@
 
 import contextlib
 import os
+import re
 import signal
 import sys
 import threading
@@ -34,6 +35,10 @@ def _setup_jax() -> Path | None:
     return Path(cache) / "exported"
 
 
+# An --out path: what it must be (a directory, or one that can be made) is checked by
+# `_check_out`, which says it in one line, rather than by click (a usage message).
+_OUT = click.Path()
+
 _figure_format_option = click.option(
     "--figure-format",
     type=click.Choice(["png", "pdf", "svg"]),
@@ -50,42 +55,71 @@ _progress_option = click.option(
 )
 
 
-def _echo(message: str) -> None:
-    click.echo(message)
-    sys.stdout.flush()
+# C0 and C1 control characters but tab and newline, and DEL: printed as they are, a config's
+# description or a path could move the cursor or retitle the terminal (an OSC sequence).
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+
+
+def _printable(text: str) -> str:
+    """`text` with its control characters (`_CONTROL`) written as escapes (`\\x1b`)."""
+    return _CONTROL.sub(lambda match: f"\\x{ord(match[0]):02x}", str(text))
+
+
+def _echo(message: str, err: bool = False) -> None:
+    click.echo(_printable(message), err=err)
+    (sys.stderr if err else sys.stdout).flush()
 
 
 def _fail(message: str) -> None:
-    click.echo(f"error: {message}", err=True)
+    _echo(f"error: {message}", err=True)
     sys.exit(2)
 
 
-def _check_out(out: Path, *, inside: bool = True) -> None:
+def _where(out: Path, option: str | None) -> str:
+    return f"{option} {out}" if option else f"{out}"
+
+
+def _check_out(
+    out: Path, *, inside: bool = True, file: bool = False, option: str | None = "--out"
+) -> None:
     """Exit 2 with one line unless `out` can be created and written (`_atomic.unwritable`):
-    checked before any work, so that a run does not fail at its end."""
+    checked before any work, so that a run does not fail at its end. `option`: the argument
+    `out` was given as, for the message (None: a positional argument)."""
     from ._atomic import unwritable
 
-    reason = unwritable(out, inside=inside)
+    reason = unwritable(out, inside=inside, file=file)
     if reason is not None:
-        _fail(f"--out {out}: {reason}")
+        _fail(f"{_where(out, option)}: {reason}")
+
+
+def _kept(kept) -> str:
+    return kept() if callable(kept) else kept
 
 
 @contextlib.contextmanager
-def _writing(out: Path, kept: str, *, inside: bool = True):
+def _writing(
+    out: Path, kept, *, inside: bool = True, file: bool = False, option: str | None = "--out"
+):
     """Check `out`, hold its `OutputLock` for the block, and turn Ctrl-C into exit status 130
-    after one line saying what is kept: `kept`, or what the interrupted step says
-    (`_atomic.Interrupted`). `inside`: the command writes into `out` (not only beside it)."""
-    from ._atomic import Interrupted, OutputLock, OutputLocked
+    after one line saying what is kept: what the interrupted step says
+    (`_atomic.Interrupted`), else `kept` (a string, or a function giving it at that moment);
+    a write the disk refuses (`_atomic.WriteFailed`, or an `OSError` of
+    `_atomic.DISK_ERRORS`) into exit status 2 after one line saying which and what is kept.
+    `inside`: the command writes into `out` (not only beside it); `file`: `out` is a file;
+    `option`: as for `_check_out`."""
+    from ._atomic import Interrupted, OutputLock, OutputLocked, write_failure
 
+    where = _where(out, option)
     lock = OutputLock(out)
     try:
-        _check_out(out, inside=inside)
+        _check_out(out, inside=inside, file=file, option=option)
         try:
             lock.acquire()
         except OutputLocked as error:
-            _fail(f"--out {out}: {error}")
+            _fail(f"{where}: {error}")
         except OSError as error:
-            _fail(f"--out {out}: {error.strerror or error}")
+            failure = write_failure(error, lock.file)
+            _fail(f"{where}: {failure or error.strerror or error}")
         yield
     except KeyboardInterrupt as error:
         if _Commands.exiting_at_once:
@@ -93,15 +127,45 @@ def _writing(out: Path, kept: str, *, inside: bool = True):
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         lock.release()
         said = str(error) if isinstance(error, Interrupted) else ""
-        click.echo(f"interrupted: {said or kept}", err=True)
+        _echo(f"interrupted: {said or _kept(kept)}", err=True)
         sys.exit(130)
+    except OSError as error:
+        failure = write_failure(error, out)
+        if failure is None:
+            raise
+        lock.release()
+        _fail(f"{where}: {failure}; {failure.kept or _kept(kept)}")
     finally:
         lock.release()
 
 
-def _refuse_replacing(out: Path, problem: str | None) -> None:
+def _refuse_replacing(out: Path, problem: str | None, option: str | None = "--out") -> None:
     if problem is not None:
-        _fail(f"--out {out}: {problem}")
+        _fail(f"{_where(out, option)}: {problem}")
+
+
+# The tables that only a sweep spec or a tuning spec has at its top level (both have `base`).
+_SPEC_TABLES = {"sweep": ("axis", "monte_carlo"), "tune": ("param", "objective")}
+
+
+def _not_a_config(path) -> str | None:
+    """The one line for a sweep or tuning spec given where a config is expected (its
+    top-level `base` and its axes or parameters say which); None for any other file."""
+    from .config._load import load_toml
+
+    try:
+        table = load_toml(Path(path), ValueError, "config")
+    except ValueError:
+        return None
+    if "base" not in table:
+        return None
+    for command, keys in _SPEC_TABLES.items():
+        if any(key in table for key in keys):
+            kind = "sweep" if command == "sweep" else "tuning"
+            return (
+                f"{path}: is a {kind} spec, not a config; run it with robust-adp {command} {path}"
+            )
+    return None
 
 
 def _default_configs() -> Path:
@@ -144,6 +208,16 @@ class _Commands(click.Group):
                 os._exit(130)
             raise
 
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        finally:
+            if type(self).exiting_at_once:
+                # The command has said all it has to say: a Ctrl-C from here on (click's exit,
+                # the interpreter's teardown) would only replace its exit status, without a
+                # word (130) or with click's "Aborted!" (1).
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+
 
 @click.group(cls=_Commands)
 @click.version_option(package_name="robust-adp")
@@ -163,7 +237,7 @@ def main() -> None:
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default=None,
     help="Run directory (default runs/<config name>).",
 )
@@ -179,8 +253,7 @@ def run(config, overrides, out_dir, no_figures, figure_format, quiet, progress):
 
 
 def _phase_line(message: str) -> None:
-    click.echo(message, err=True)
-    sys.stderr.flush()
+    _echo(message, err=True)
 
 
 def _phase_echo(quiet: bool):
@@ -201,21 +274,23 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
         try:
             study = load_config(config, overrides)
         except ConfigError as error:
-            _fail(str(error))
+            _fail(_not_a_config(config) or str(error))
         if not quiet:
-            click.echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
+            _echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
         result = run_config(study, progress=progress, export_cache=export_cache)
         recorded.enter("writing", str(out))
         write_run(result, out, figures=not no_figures, figure_format=figure_format)
         took = recorded.summary()
+    from ._run_summary import lqr_lines, notes, result_line
+
     m = result.metrics
-    line = f"status {m['status']}  RMSE {m['rmse']:.5g}  E_T {m['energy']:.5g}"
-    if "critic_weight_error" in m:
-        line += (
-            f"  CE critic {m['critic_weight_error']:.4g}  CE actor {m['actor_weight_error']:.4g}"
-        )
-    click.echo(line)
-    click.echo(f"wrote {out} ({took})")
+    _echo(result_line(m))
+    if not quiet:
+        for line in lqr_lines(m["lqr"]) if "lqr" in m else []:
+            _echo(line)
+        for note in notes(m, result.config.loop):
+            _echo(f"note: {note}")
+    _echo(f"wrote {out} ({took})")
     if m["status"] != "ok":
         sys.exit(1)
 
@@ -224,21 +299,31 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
 @click.argument("table", required=False)
 def kinds(table):
     """List the kinds a config can name in each TABLE (e.g. controller, learner.basis), with
-    their keys, read from the components' constructors."""
+    their keys, read from the components' constructors, and what each key means (and its
+    unit), read from their docstrings."""
+    import textwrap
+
+    from .config import key_meanings
     from .config import kinds as all_kinds
 
     tables = all_kinds()
     if table is not None and table not in tables:
         _fail(f"table: unknown {table!r} (one of {', '.join(tables)})")
+    meanings = key_meanings()
     for name, entries in tables.items():
         if table is not None and name != table:
             continue
-        click.echo(f"[{name}]")
+        _echo(f"[{name}]")
         for kind, keys in entries.items():
             if kind:
-                click.echo(f"  kind = {kind!r}")
+                _echo(f"  kind = {kind!r}")
+            indent = "    " if kind else "  "
             for key, text in keys.items():
-                click.echo(f"{'    ' if kind else '  '}{key}: {text}")
+                _echo(f"{indent}{key}: {text}")
+                meaning = meanings[name][kind].get(key)
+                if meaning:
+                    pad = indent + "    "
+                    _echo(textwrap.fill(meaning, 100, initial_indent=pad, subsequent_indent=pad))
 
 
 @main.command()
@@ -252,7 +337,7 @@ def kinds(table):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default="runs/reproduce",
     help="Output directory.",
 )
@@ -274,12 +359,12 @@ def reproduce(config_dir, out_dir, quiet, progress):
                 Path(out_dir),
                 progress=progress,
                 export_cache=export_cache,
-                echo=click.echo,
+                echo=_echo,
                 quiet=quiet,
             )
         except ConfigError as error:
             _fail(str(error))
-    click.echo(f"wrote {out_dir}/table.txt")
+    _echo(f"wrote {out_dir}/table.txt")
 
 
 @main.command()
@@ -294,7 +379,7 @@ def reproduce(config_dir, out_dir, quiet, progress):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default="runs/compare",
     help="Output directory: a run directory per config and the table.",
 )
@@ -314,6 +399,9 @@ def compare(configs, overrides, out_dir, no_figures, figure_format, quiet, progr
         from ._compare import labels, replace_problem
 
         _refuse_replacing(out, replace_problem(out, labels(configs)))
+        specs = [_not_a_config(config) for config in configs]
+        if any(specs):
+            _fail(next(spec for spec in specs if spec))
         try:
             rows = run_all(
                 configs,
@@ -323,12 +411,12 @@ def compare(configs, overrides, out_dir, no_figures, figure_format, quiet, progr
                 figure_format=figure_format,
                 progress=progress,
                 export_cache=export_cache,
-                echo=click.echo,
+                echo=_echo,
                 quiet=quiet,
             )
         except ConfigError as error:
             _fail(str(error))
-    click.echo(f"wrote {out}/table.txt")
+    _echo(f"wrote {out}/table.txt")
     if any(row["status"] != "ok" for row in rows):
         sys.exit(1)
 
@@ -343,24 +431,12 @@ def _parse_shard(text: str) -> tuple[int, int]:
     return index, count
 
 
-class _SweepOut(click.Path):
-    """A sweep directory, or a netCDF file to write at the end (a path ending in .nc)."""
-
-    def convert(self, value, param, ctx):
-        kind = (
-            click.Path(dir_okay=False)
-            if str(value).endswith(".nc")
-            else click.Path(file_okay=False)
-        )
-        return kind.convert(value, param, ctx)
-
-
 @main.command()
 @click.argument("spec", type=click.Path(dir_okay=False))
 @click.option(
     "--out",
     "out_dir",
-    type=_SweepOut(),
+    type=_OUT,
     default=None,
     help="Sweep directory (default runs/sweeps/<spec name>); rerun to resume. A path ending "
     "in .nc writes that netCDF file at the end, the sweep directory beside it as <name>.sweep.",
@@ -391,10 +467,15 @@ class _SweepOut(click.Path):
     default=None,
     metavar="ADDRESS",
     help="Run the chunks as tasks of a Dask cluster: a scheduler address (tcp://host:8786), "
-    "or local:N for N local worker processes.",
+    "or local:N for N local worker processes (at most one per core).",
+)
+@click.option(
+    "--force-workers",
+    is_flag=True,
+    help="With --dask local:N, start N workers even where N exceeds the cores.",
 )
 @click.option("--quiet", is_flag=True, help="No phase lines (loading, tracing, ...) on stderr.")
-def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, quiet):
+def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_workers, quiet):
     """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices,
     written into one zarr store (OUT/results.zarr)."""
     shard_ = _parse_shard(shard)
@@ -402,13 +483,15 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, quiet):
         from .sweep._dask import parse_address
 
         try:
-            parse_address(dask_address)
+            parse_address(dask_address, force=force_workers)
         except ValueError as error:
             _fail(str(error))
     out = Path(out_dir) if out_dir else Path("runs") / "sweeps" / Path(spec).stem
     netcdf = None
     if out.suffix == ".nc":
         netcdf, out = out, out.with_suffix(".sweep")
+        if netcdf.is_dir():
+            _fail(f"--out {netcdf}: is a directory (a path ending in .nc names a netCDF file)")
     _check_out(out)  # before the restart below
     # XLA runs a CPU computation on one core unless the batch is split over host devices
     # (README, Performance). The flag is read when JAX is imported, which has
@@ -425,36 +508,62 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, quiet):
     index, shards = shard_
     # Shards of one sweep may write into one directory: each holds a lock of its own.
     lock = out if shards == 1 else out / f"shard-{index}-of-{shards}"
+    # What a Ctrl-C keeps where the sweep's own steps do not say (before it starts, after it
+    # has finished): read from the store, since it may land between any two statements.
+    netcdf_written = []
+
+    def kept() -> str:
+        from .sweep import _store
+
+        try:
+            attrs = _store.read_attributes(out)
+            finished = len(_store.done(out)) >= int(attrs["num_blocks"]) and "summary" in attrs
+        except (ValueError, KeyError, TypeError, OSError):
+            finished = False
+        if not finished:
+            return f"{out} unchanged"
+        said = f"the sweep had finished: {out / 'results.zarr'} holds every variant"
+        if netcdf is None:
+            return said
+        if netcdf_written:
+            return f"{said}, as does {netcdf}"
+        return f"{said}; {netcdf} not written (robust-adp export writes it)"
+
     from . import _phases as phases
 
-    with _writing(lock, f"{out} unchanged"), phases.recording(_phase_echo(quiet)) as recorded:
+    with _writing(lock, kept), phases.recording(_phase_echo(quiet)) as recorded:
         # float64 before the base configs are built (their arrays are made as they load).
         cache = _setup_jax()
         from .sweep import SpecError, export, run_sweep
+        from .sweep._chunks import export_problem, replace_problem
 
         recorded.enter("loading", str(spec), shown=False)
+        _refuse_replacing(out, replace_problem(out))
+        if netcdf is not None:
+            _refuse_replacing(netcdf, export_problem(netcdf))
         try:
             if dask_address is None:
                 result = run_sweep(spec, out, overrides=overrides, shard=shard_, echo=_echo)
             else:
                 result = _sweep_on_dask(
-                    spec, out, overrides, shard_, dask_address, cpu_devices, cache
+                    spec, out, overrides, shard_, dask_address, cpu_devices, cache, force_workers
                 )
-            if result is not None and netcdf is not None:
-                recorded.enter("writing", str(netcdf))
-                export(out, netcdf)
-                _echo(f"wrote {netcdf}")
+            if result is not None:
+                if netcdf is not None:
+                    recorded.enter("writing", str(netcdf))
+                    export(out, netcdf)
+                    netcdf_written.append(netcdf)
+                    _echo(f"wrote {netcdf}")
+                status = result["status"].values.astype(str).ravel()
+                counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
+                _echo(f"{status.size} variants: {counts}")
         except SpecError as error:
             _fail(str(error))
         took = recorded.summary()
-    if result is not None:
-        status = result["status"].values.astype(str).ravel()
-        counts = ", ".join(f"{s} {int((status == s).sum())}" for s in sorted(set(status)))
-        click.echo(f"{status.size} variants: {counts}")
-    click.echo(f"took {took}")
+    _echo(f"took {took}")
 
 
-def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
+def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache, force_workers):
     """`run_sweep` with its chunks as tasks of the Dask cluster at `address`, once the spec
     has been checked (before any cluster is started or reached)."""
     from .sweep._dask import WorkerFailed, dask_client
@@ -466,7 +575,11 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
     cache = None if cache is None else cache.parent
     try:
         with dask_client(
-            address, cpu_devices=cpu_devices, equinox_errors="nan", cache=cache
+            address,
+            cpu_devices=cpu_devices,
+            equinox_errors="nan",
+            cache=cache,
+            force_workers=force_workers,
         ) as client:
             return run_sweep(spec, out, overrides=overrides, shard=shard, echo=_echo, client=client)
     except WorkerFailed as error:
@@ -480,7 +593,7 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default=None,
     help="Run directory (default runs/tune/<spec name>).",
 )
@@ -510,7 +623,7 @@ def tune(spec, out_dir, overrides, iterations, quiet):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     required=True,
     help="The sweep directory to merge into (may be one of SOURCES).",
 )
@@ -521,7 +634,7 @@ def merge(sources, out_dir):
         from .sweep import merge as merge_sweep
 
         try:
-            if merge_sweep([Path(s) for s in sources], Path(out_dir), echo=click.echo) is None:
+            if merge_sweep([Path(s) for s in sources], Path(out_dir), echo=_echo) is None:
                 sys.exit(1)
         except (SpecError, FileNotFoundError) as error:
             _fail(str(error))
@@ -529,12 +642,14 @@ def merge(sources, out_dir):
 
 @main.command()
 @click.argument("source", type=click.Path(exists=True))
-@click.argument("netcdf", type=click.Path(dir_okay=False))
+@click.argument("netcdf", type=click.Path())
 def export(source, netcdf):
     """Write the results of the finished sweep SOURCE (its directory or results.zarr) to the
     netCDF file NETCDF (whole, or not at all)."""
     path = Path(netcdf)
-    with _writing(path, f"{path} unchanged", inside=False):
+    if path.is_dir():
+        _fail(f"NETCDF {path}: is a directory, not a netCDF file")
+    with _writing(path, f"{path} unchanged", file=True, option=None):
         from .sweep import SpecError
         from .sweep import export as export_results
 
@@ -542,7 +657,7 @@ def export(source, netcdf):
             export_results(Path(source), path)
         except SpecError as error:
             _fail(str(error))
-    click.echo(f"wrote {path}")
+    _echo(f"wrote {path}")
 
 
 @main.command()
@@ -550,7 +665,7 @@ def export(source, netcdf):
 @click.option(
     "--out",
     "out_dir",
-    type=click.Path(file_okay=False),
+    type=_OUT,
     default=None,
     help="Where to write the figures (default: next to the results).",
 )
@@ -574,7 +689,7 @@ def plot(result, out_dir, figure_format):
         except SpecError as error:
             _fail(str(error))
     for figure in written:
-        click.echo(f"wrote {figure}")
+        _echo(f"wrote {figure}")
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import textwrap
 
 import numpy as np
 import pytest
+import xarray as xr
 from click.testing import CliRunner
 
 from robust_adp.cli import main
@@ -89,6 +90,25 @@ def test_run_metrics(arm_run):
         rtol=1e-12,
     )
     assert metrics["num_samples"] == round(T1 / metrics["sample_dt"]) + 1
+
+
+def test_the_result_line_gives_every_scalar_with_its_unit(arm_run):
+    """The arm's joints are revolute: its tracking error is in rad, its input in N m, and
+    the weights (of a value function in the cost's units) are dimensionless."""
+    result, out = arm_run
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["units"] == {
+        "rmse": "rad",
+        "energy": "N m",
+        "critic_weight_error": "1",
+        "actor_weight_error": "1",
+    }
+    (line,) = [line for line in result.stdout.splitlines() if line.startswith("status")]
+    assert line == (
+        f"status ok  RMSE {metrics['rmse']:.5g} [rad]  E_T {metrics['energy']:.5g} [N m]  "
+        f"CE critic {metrics['critic_weight_error']:.4g} [-]  "
+        f"CE actor {metrics['actor_weight_error']:.4g} [-]"
+    )
 
 
 NETCDF_CHECK = textwrap.dedent(
@@ -262,6 +282,11 @@ def test_kinds_lists_a_table_and_refuses_an_unknown_one():
     assert result.exit_code == 0, result.output
     assert "[controller]" in result.output and "kind = 'tv_rise'" in result.output
     assert "    ks0: a number or an array" in result.output
+    # Under each key, what it means, as the Module's docstring says it.
+    lines = result.output.splitlines()
+    assert lines[lines.index("    kp: a number or an array") + 1] == (
+        "        proportional gain (N m / rad)."
+    )
     bad = invoke(["kinds", "controler"])
     assert bad.exit_code == 2
     assert bad.stderr.startswith("error: table: unknown 'controler'")
@@ -411,3 +436,186 @@ def test_a_run_shows_its_phases_as_they_happen_and_sums_them_up(tmp_path):
     assert abs(total - float(match.group(1))) <= 0.05 * len(parts) + 0.1
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["process_phases_s"]) >= {"start-up", "loading", "tracing", "compiling"}
+
+
+# --- One-line messages: a file as --out, a spec as a config, Ctrl-C after a finished sweep ---
+
+
+def _one_line(result, start: str) -> str:
+    from .test_outputs import one_line
+
+    return one_line(result, start)
+
+
+def test_an_out_that_is_a_file_is_one_line(tmp_path, monkeypatch):
+    """`compare --out FILE`: one `error:` line, not click's usage block (the other commands
+    are in the bad-input corpus, `tests/test_bad_inputs.py`, OUT)."""
+    import robust_adp._run
+
+    monkeypatch.setattr(robust_adp._run, "run_config", lambda *a, **k: pytest.fail("ran"))
+    arm = str(pathlib.Path(__file__).parent.parent / "configs" / "arm_rise.toml")
+    out = tmp_path / "a-file"
+    out.write_text("mine")
+    result = invoke(["compare", arm, "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert _one_line(result, "error: ") == f"error: --out {out}: {out} is not a directory"
+    assert out.read_text() == "mine"
+
+
+def test_a_directory_named_as_a_netcdf_file_is_one_line(tmp_path):
+    from .test_outputs import SWEEP, fake_sweep_dir
+
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    (tmp_path / "results.nc").mkdir()
+    result = invoke(["sweep", str(tmp_path / "sweep.toml"), "--out", str(tmp_path / "results.nc")])
+    assert result.exit_code == 2, result.output
+    assert _one_line(result, "error: --out ").endswith(
+        "results.nc: is a directory (a path ending in .nc names a netCDF file)"
+    )
+    result = invoke(
+        ["export", str(fake_sweep_dir(tmp_path / "swept")), str(tmp_path / "results.nc")]
+    )
+    assert result.exit_code == 2, result.output
+    assert _one_line(result, "error: NETCDF ").endswith(
+        "results.nc: is a directory, not a netCDF file"
+    )
+
+
+@pytest.mark.parametrize("command", ["run", "compare"])
+@pytest.mark.parametrize("kind", ["sweep", "tuning"])
+def test_a_spec_given_as_a_config_names_the_command_that_runs_it(command, kind, tmp_path):
+    from .test_outputs import SWEEP, TUNE
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SWEEP if kind == "sweep" else TUNE)
+    result = invoke([command, str(spec), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2, result.output
+    runner = "sweep" if kind == "sweep" else "tune"
+    assert _one_line(result, "error: ") == (
+        f"error: {spec}: is a {kind} spec, not a config; run it with robust-adp {runner} {spec}"
+    )
+    assert not (tmp_path / "out").exists()
+
+
+class _CtrlCOnReading(dict):
+    """A sweep's results whose first read is interrupted by Ctrl-C."""
+
+    def __getitem__(self, key):
+        raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("netcdf", [False, True])
+def test_ctrl_c_after_a_sweep_has_finished_says_its_results_are_complete(
+    netcdf, tmp_path, monkeypatch
+):
+    """The Ctrl-C lands after the store is complete (while the status counts are printed, or
+    while the netCDF file is written): exit status 130 and one line that says so."""
+    import importlib
+
+    from robust_adp.sweep import _chunks, _tasks
+
+    from .test_outputs import SWEEP, fake_run_block, without_phases
+
+    sweeps = importlib.import_module("robust_adp.sweep")  # `robust_adp.sweep` is the function
+
+    monkeypatch.setattr(_tasks, "run_block", fake_run_block)
+    monkeypatch.setattr(_chunks, "run_task", _tasks.run_task)
+    real = sweeps.run_sweep
+
+    def finished(*args, **kwargs):
+        assert real(*args, **kwargs) is not None  # every chunk done, the store complete
+        return _CtrlCOnReading()
+
+    monkeypatch.setattr(sweeps, "run_sweep", finished)
+
+    def interrupted_export(source, path):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sweeps, "export", interrupted_export)
+    (tmp_path / "sweep.toml").write_text(SWEEP)
+    out = tmp_path / ("results.nc" if netcdf else "out")
+    result = invoke(["sweep", str(tmp_path / "sweep.toml"), "--out", str(out)])
+    assert result.exit_code == 130, result.output
+    (line,) = without_phases(result.stderr)
+    store = (out.with_suffix(".sweep") if netcdf else out) / "results.zarr"
+    expected = f"interrupted: the sweep had finished: {store} holds every variant"
+    if netcdf:
+        expected += f"; {out} not written (robust-adp export writes it)"
+    assert line == expected
+    assert xr.open_zarr(store)["status"].values.tolist() == ["ok", "ok"]
+
+
+def test_a_ctrl_c_in_the_teardown_after_a_command_keeps_its_exit_status():
+    """Once a command has finished, a Ctrl-C during the interpreter's teardown is ignored:
+    the exit status stays the command's (0), not 130 without a word."""
+    script = textwrap.dedent(
+        """
+        import os, signal, sys, time
+        from robust_adp.cli import main
+        # Python's own Ctrl-C, whatever the parent process left (an ignored SIGINT is inherited).
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        sys.argv = ["robust-adp", "kinds", "sim"]
+        try:
+            main()
+        finally:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.2)
+            print("still running")
+        """
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "ROBUST_ADP_CACHE": ""},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.rstrip().endswith("still running")
+    assert proc.stderr == ""
+
+
+# The arm of arm_rise.toml held at rest under RISE alone, its exact sgn (sign_width = 0)
+# chattering once s is near zero.
+AT_REST = [
+    'learner="none"',
+    'probing="none"',
+    'disturbance="zero"',
+    "reference.generator=[[0.0, 0.0], [0.0, 0.0]]",
+    "reference.initial=[0.3, 0.2]",
+    "initial.q=[0.3, 0.2]",
+    "initial.dq=[0.0, 0.0]",
+]
+
+
+def test_a_run_that_rejects_most_of_its_steps_gets_a_hint(configs_dir, tmp_path):
+    out = tmp_path / "run"
+    sets = [item for value in [*AT_REST, "sim.t1=0.3"] for item in ("--set", value)]
+    result = invoke(
+        ["run", str(configs_dir / "arm_rise.toml"), *sets, "--no-figures", "--out", str(out)]
+    )
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    steps, rejected = metrics["num_steps"], metrics["num_rejected_steps"]
+    assert rejected > 0.5 * steps  # measured: 73 % over 0.5 s
+    notes = [line for line in result.stdout.splitlines() if line.startswith("note: ")]
+    assert notes == [
+        f"note: {round(100 * rejected / steps)} % of the solver's {steps} steps were rejected: "
+        "the step size chatters on the exact sgn of the controller (sign_width = 0); set "
+        "controller.sign_width > 0 (a smoothed sgn, tanh(s / width)), or take fixed steps "
+        "(sim.adaptive = false with a small sim.dt)"
+    ]
+
+
+def test_the_rejected_steps_hint_names_sign_width_only_where_it_is_zero(configs_dir):
+    from robust_adp._run_summary import rejected_note
+
+    rise = load_config(configs_dir / "arm_rise.toml").loop
+    smooth = load_config(configs_dir / "arm_rise.toml", ["controller.sign_width=0.05"]).loop
+    pd = load_config(configs_dir / "arm_pd.toml").loop
+    assert rejected_note({"num_steps": 100, "num_rejected_steps": 50}, rise) is None
+    assert "sign_width = 0" in rejected_note({"num_steps": 100, "num_rejected_steps": 51}, rise)
+    for loop in (smooth, pd):
+        note = rejected_note({"num_steps": 100, "num_rejected_steps": 70}, loop)
+        assert note.startswith("70 % of the solver's 100 steps were rejected")
+        assert "a discontinuity in the loop" in note and "sign_width" not in note

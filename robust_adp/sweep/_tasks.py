@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from .. import _phases as phases
-from .._axes import variants
+from .._axes import MAX_VARIANTS, variant_count, variants
+from .._variant_checks import invalid_reason
 from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
 from ._store import read_attributes, write_block
 from ._summary import STATUS
-from ._sweep import _invalid_reason, block_dataset, plan_sweep, run_block
+from ._sweep import block_dataset, plan_sweep, run_block
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +54,7 @@ class Prepared:
 def _check_variants(spec, studies, tables, axes) -> None:
     """What `sweep` would refuse in a block, checked for every base before anything is
     written: `decimate` must divide the output steps, and some variant must pass the checks
-    of the Modules its values set (`_sweep._invalid_reason`; the invalid ones are flagged,
+    of the Modules its values set (`_variant_checks.invalid_reason`; the invalid ones are flagged,
     not run)."""
     for label, study in studies.items():
         sim = study.sim
@@ -67,7 +68,7 @@ def _check_variants(spec, studies, tables, axes) -> None:
         _, paths, _ = variants(study.loop, axes)
         first = ""
         for row in tables[label]:
-            reason = _invalid_reason(study.loop, paths, row)
+            reason = invalid_reason(study.loop, paths, row)
             if not reason:
                 break
             first = first or reason
@@ -75,11 +76,19 @@ def _check_variants(spec, studies, tables, axes) -> None:
             raise SpecError(f"base {label!r}: every variant is invalid, e.g. {first}")
 
 
-def prepare(spec_path, overrides=()) -> Prepared:
+# Variants per base beyond which `prepare` says that it is drawing them (seconds or more).
+ANNOUNCED_VARIANTS = 10**6
+
+
+def prepare(spec_path, overrides=(), echo=None) -> Prepared:
     """Read the spec, check it against every base (axes, `decimate`, some valid variant) and
     plan each base's sweep (`plan_sweep`); `SpecError` (one line) for anything refused.
-    Float64 must be on."""
+    Float64 must be on. `echo`: where to say, for more than `ANNOUNCED_VARIANTS` variants,
+    that they are being drawn and checked."""
     spec, studies = read_spec(spec_path, list(overrides))
+    count = variant_count(spec_axes(spec))
+    if echo is not None and ANNOUNCED_VARIANTS < count <= MAX_VARIANTS:
+        echo(f"sweep {spec.name}: drawing and checking {count:.3g} variants per base ...")
     tables = expand(spec, studies)
     axes = spec_axes(spec)
     _check_variants(spec, studies, tables, axes)
