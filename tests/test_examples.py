@@ -333,8 +333,9 @@ def test_the_arm_sweep_spec_runs(tmp_path):
 @pytest.mark.slow
 @pytest.mark.ci
 def test_the_arm_tune_spec_runs(tmp_path):
-    """The tuning spec, one iteration of 0.5 s (about 45 s: compiling the forward-mode
-    gradient of the arm's loop takes most of it)."""
+    """The tuning spec, one iteration of 0.5 s (compiling the reverse-mode gradient of the
+    arm's loop takes most of it), on its adaptive steps: its first gradient agrees with
+    central differences there, and the run says nothing about it."""
     result = invoke(
         [
             "tune",
@@ -352,6 +353,8 @@ def test_the_arm_tune_spec_runs(tmp_path):
     assert (tmp_path / "tune" / "tuned.toml").is_file()
     assert outcome["status"] == "iterations", outcome["status"]  # the budget was spent
     assert np.isfinite(outcome["best_loss"])
+    assert outcome["gradient"] == "reverse" and outcome["gradient_check"]["agrees"]
+    assert "gradient check" not in result.output
 
 
 # ----------------------------------------------------------------------------------------

@@ -765,3 +765,41 @@ def test_one_block_of_a_chunked_sweep_keeps_its_variants_states():
     np.testing.assert_allclose(x[:, 0], [0.25, 0.3], atol=1e-15)
     np.testing.assert_allclose(data["observer_convergence_time"].values, 0.5 + 5 * 0.05, atol=1e-12)
     assert list(data["status"].values) == ["ok", "ok"]
+
+
+@pytest.mark.parametrize("values", [[150.0, 210.0], [150.0, 210.0, 260.0, 300.0]])
+def test_a_sweep_of_one_chunk_says_as_each_device_finishes(values, tmp_path, monkeypatch):
+    """In chunks of 2 on the two host devices: a sweep of one chunk prints a line within it as
+    each device's share finishes; with two chunks, the chunks' own progress lines say enough
+    and nothing is printed within them. (The engine is replaced by the results' placeholders.)"""
+    from robust_adp import _phases
+    from robust_adp.sweep import _sweep, _tasks
+
+    planned = []
+
+    def block(plan, number, devices=None):
+        planned.append(plan)
+        return _sweep.run_block(plan, number, devices)
+
+    def piece(loop, paths, values, options):
+        return _sweep.placeholder_results(planned[-1], len(values))
+
+    monkeypatch.setattr(_tasks, "run_block", block)
+    monkeypatch.setattr(_sweep, "_run_piece", piece)
+    spec = write_spec(
+        tmp_path,
+        f'base = "{ARM.as_posix()}"\nname = "notes"\nset = ["sim.t1=0.2"]\nchunk_size = 2\n'
+        f'[[axis]]\npath = "controller.ks"\nvalues = {values}\n',
+    )
+    lines = []
+    with _phases.recording(lines.append):
+        result = run_sweep(spec, tmp_path / "out", echo=lambda m: None)
+    assert result["status"].size == len(values)
+    within = [line.split("]", 1)[1] for line in lines if "devices done" in line]
+    if len(values) == 2:
+        assert within == [
+            "   1 of 2 devices done (1 variant)",
+            "   2 of 2 devices done (1 variant)",
+        ]
+    else:
+        assert within == []

@@ -34,6 +34,7 @@ from robust_adp.tune import (
     read_tune_spec,
     tune,
 )
+from robust_adp.tune._run import _STATUS, _count
 from robust_adp.tune._tune import Rollout
 
 from . import _nondegenerate
@@ -783,6 +784,45 @@ def test_the_gradient_check_finds_a_wrong_derivative_and_which_parameter_has_it(
     assert minimise(right, parameters, iterations=0).history[0].check is None
 
 
+@jax.custom_jvp
+def _squared_with_a_derivative_5_percent_large(x):
+    return x**2
+
+
+@_squared_with_a_derivative_5_percent_large.defjvp
+def _large_derivative(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return x**2, 2.1 * x * dx  # 2x is right
+
+
+def _sum_of_squares_5_percent_off(values, adjoint):
+    return sum(_squared_with_a_derivative_5_percent_large(values[n]) for n in "abc")
+
+
+def test_the_gradient_check_is_relative_to_the_derivative_along_its_direction():
+    """Every derivative 5 % large, at a point whose gradient is almost orthogonal to the
+    check's direction d: the difference is 5 % of the derivative along d, though only 0.5 % of
+    the gradient's norm; the check reports it against the larger of the two derivatives along
+    d and a tenth of the norm (central differences are exact for a quadratic)."""
+
+    def check_at(x):
+        parameters = [TuneParameter(n, initial=float(v)) for n, v in zip("abc", x, strict=True)]
+        result = minimise(_sum_of_squares_5_percent_off, parameters, iterations=0,
+                          check_tolerance=1e-2)  # fmt: skip
+        return result.history[0].check
+
+    d = np.array([check_at([0.5, 0.5, 0.5]).direction[n] for n in "abc"])  # from the names
+    e = np.eye(3)[int(np.argmin(np.abs(d)))]
+    x = 0.5 * (e - (e @ d) * d) / np.linalg.norm(e - (e @ d) * d) + 0.05 * d  # |x| < 1
+    check = check_at(x)
+    assert check.along_direction == pytest.approx(2.1 * 0.05, rel=1e-9)
+    assert check.central_difference == pytest.approx(2.0 * 0.05, rel=1e-6)
+    norm = 2.1 * np.linalg.norm(x)
+    expected = 0.1 * 0.05 / max(2.1 * 0.05, 0.1 * norm)
+    assert expected > 0.04 and check.disagreement == pytest.approx(expected, rel=1e-5)
+    assert not check.agrees
+
+
 def test_plugin_files_are_written_relative_to_the_directory_of_the_toml(tmp_path):
     from robust_adp.tune._run import _relative_plugins
 
@@ -957,6 +997,20 @@ def test_cli_tune_writes_the_run_directory(tmp_path):
     np.testing.assert_allclose(tuned.error_system.a1, expected, rtol=1e-15)
     for name in ("loss.png", "parameters.png", "best.toml", "initial.toml"):
         assert (out / name).exists()
+    # The last line and tuned.toml's header count the iterations in words, once.
+    (line,) = [x for x in result.stdout.splitlines() if x.startswith(tuple(_STATUS.values()))]
+    count = len(rows) - 1
+    assert f" in {count} iterations, best at iteration {report['best_iteration']};" in line
+    header = (out / "tuned.toml").read_text().splitlines()[0]
+    assert header.endswith(f" of {count} iterations ({_STATUS[report['status']]})"), header
+
+
+def test_a_count_of_one_is_singular():
+    assert [_count(n, "iteration") for n in (0, 1, 2)] == [
+        "0 iterations",
+        "1 iteration",
+        "2 iterations",
+    ]
 
 
 def test_cli_tune_bad_spec_exits_2_and_writes_nothing(tmp_path):
@@ -1348,6 +1402,8 @@ def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
         callback=callback,
     )
     ((loss, parameters, settings),) = calls
+    # Not normalised and no check asked for: neither a rescaling nor a gradient check.
+    assert settings.pop("rescale") is None and settings.pop("check_tolerance") is None
     assert settings == dict(optimizer=optimizer, iterations=7, gradient="forward",
                             checkpoints=11, rtol=1e-3, gtol=1e-4, patience=5, max_halvings=2,
                             callback=callback)  # fmt: skip
