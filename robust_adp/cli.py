@@ -252,20 +252,35 @@ def run(config, overrides, out_dir, no_figures, figure_format, quiet, progress):
         _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format)
 
 
-def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format):
-    export_cache = _setup_jax()  # float64 before the config's arrays are built
-    from ._run import replace_problem, run_config, write_run
-    from .config import ConfigError, load_config
+def _phase_line(message: str) -> None:
+    _echo(message, err=True)
 
-    _refuse_replacing(out, replace_problem(out))
-    try:
-        study = load_config(config, overrides)
-    except ConfigError as error:
-        _fail(_not_a_config(config) or str(error))
-    if not quiet:
-        _echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
-    result = run_config(study, progress=progress, export_cache=export_cache)
-    write_run(result, out, figures=not no_figures, figure_format=figure_format)
+
+def _phase_echo(quiet: bool):
+    """Where the phase lines go (`_phases`): stderr, or nowhere with `--quiet`."""
+    return None if quiet else _phase_line
+
+
+def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format):
+    from . import _phases as phases
+
+    with phases.recording(_phase_echo(quiet)) as recorded:
+        export_cache = _setup_jax()  # float64 before the config's arrays are built
+        from ._run import replace_problem, run_config, write_run
+        from .config import ConfigError, load_config
+
+        recorded.enter("loading", str(config), shown=False)
+        _refuse_replacing(out, replace_problem(out))
+        try:
+            study = load_config(config, overrides)
+        except ConfigError as error:
+            _fail(_not_a_config(config) or str(error))
+        if not quiet:
+            _echo(f"simulating {config}: {study.sim.t1 - study.sim.t0:g} s ...")
+        result = run_config(study, progress=progress, export_cache=export_cache)
+        recorded.enter("writing", str(out))
+        write_run(result, out, figures=not no_figures, figure_format=figure_format)
+        took = recorded.summary()
     from ._run_summary import lqr_lines, notes, result_line
 
     m = result.metrics
@@ -275,7 +290,7 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
             _echo(line)
         for note in notes(m, result.config.loop):
             _echo(f"note: {note}")
-    _echo(f"wrote {out} ({m['wall_time_s']:.1f} s)")
+    _echo(f"wrote {out} ({took})")
     if m["status"] != "ok":
         sys.exit(1)
 
@@ -459,7 +474,8 @@ def _parse_shard(text: str) -> tuple[int, int]:
     is_flag=True,
     help="With --dask local:N, start N workers even where N exceeds the cores.",
 )
-def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_workers):
+@click.option("--quiet", is_flag=True, help="No phase lines (loading, tracing, ...) on stderr.")
+def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_workers, quiet):
     """Run (or resume) the sweep SPEC: every variant vmapped, chunks sharded over devices,
     written into one zarr store (OUT/results.zarr)."""
     shard_ = _parse_shard(shard)
@@ -513,12 +529,15 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_work
             return f"{said}, as does {netcdf}"
         return f"{said}; {netcdf} not written (robust-adp export writes it)"
 
-    with _writing(lock, kept):
+    from . import _phases as phases
+
+    with _writing(lock, kept), phases.recording(_phase_echo(quiet)) as recorded:
         # float64 before the base configs are built (their arrays are made as they load).
         cache = _setup_jax()
         from .sweep import SpecError, export, run_sweep
         from .sweep._chunks import export_problem, replace_problem
 
+        recorded.enter("loading", str(spec), shown=False)
         _refuse_replacing(out, replace_problem(out))
         if netcdf is not None:
             _refuse_replacing(netcdf, export_problem(netcdf))
@@ -531,6 +550,7 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_work
                 )
             if result is not None:
                 if netcdf is not None:
+                    recorded.enter("writing", str(netcdf))
                     export(out, netcdf)
                     netcdf_written.append(netcdf)
                     _echo(f"wrote {netcdf}")
@@ -539,6 +559,8 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_work
                 _echo(f"{status.size} variants: {counts}")
         except SpecError as error:
             _fail(str(error))
+        took = recorded.summary()
+    _echo(f"took {took}")
 
 
 def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache, force_workers):
@@ -577,17 +599,23 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache, for
 )
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override the base.")
 @click.option("--iterations", type=click.IntRange(min=0), default=None, help="Override the budget.")
-def tune(spec, out_dir, overrides, iterations):
+@click.option("--quiet", is_flag=True, help="No phase lines (loading, tracing, ...) on stderr.")
+def tune(spec, out_dir, overrides, iterations, quiet):
     """Tune loop leaves by gradient descent through the rollout, as the tuning SPEC says."""
+    from . import _phases as phases
+
     out = Path(out_dir) if out_dir else Path("runs") / "tune" / Path(spec).stem
-    with _writing(out, f"{out} unchanged"):
+    with _writing(out, f"{out} unchanged"), phases.recording(_phase_echo(quiet)) as recorded:
         _setup_jax()  # float64 before the base config's arrays are built
         from .tune import TuneError, run_tune
 
+        recorded.enter("loading", str(spec), shown=False)
         try:
             run_tune(spec, out, overrides=overrides, iterations=iterations, echo=_echo)
         except TuneError as error:
             _fail(str(error))
+        took = recorded.summary()
+    click.echo(f"took {took}")
 
 
 @main.command()

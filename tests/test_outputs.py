@@ -11,6 +11,7 @@ import fcntl
 import json
 import os
 import pathlib
+import re
 import shutil
 import signal
 import subprocess
@@ -62,6 +63,11 @@ lower = 1.0
 def invoke(args):
     # As in test_cli: no persistent compilation cache, so the tests leave ~/.cache alone.
     return CliRunner().invoke(main, [str(a) for a in args], env={"ROBUST_ADP_CACHE": ""})
+
+
+def without_phases(text: str) -> list[str]:
+    """The lines of a command's stderr less its phase lines (`[  12.3 s] tracing ...`)."""
+    return [line for line in text.splitlines() if not re.match(r"\[ *\d+\.\d s\] ", line)]
 
 
 def one_line(result, start: str) -> str:
@@ -641,7 +647,7 @@ def test_tune_replaces_best_toml_instead_of_rewriting_it(interrupted_tune):
 def test_ctrl_c_of_a_tune_exits_130_keeping_history_and_best(interrupted_tune):
     result, out = interrupted_tune.result, interrupted_tune.out
     assert result.exit_code == 130, result.output
-    last = result.stderr.splitlines()
+    last = without_phases(result.stderr)
     assert len(last) == 1 and "Traceback" not in result.output
     iteration = int((out / "best.toml").read_text().split()[5].rstrip(","))
     assert last[0].startswith(

@@ -4,6 +4,8 @@ import csv
 import importlib.metadata
 import json
 import math
+import re
+import tomllib
 from types import SimpleNamespace
 
 import diffrax as dfx
@@ -32,6 +34,7 @@ from robust_adp.tune import (
     read_tune_spec,
     tune,
 )
+from robust_adp.tune._run import _STATUS, _count
 from robust_adp.tune._tune import Rollout
 
 from . import _nondegenerate
@@ -129,19 +132,43 @@ def test_scenarios_are_variants_of_the_loop_aggregated_by_mean_or_worst_case(
 
 @pytest.mark.slow
 @pytest.mark.ci
-def test_a_normalised_metric_objective_starts_at_the_sum_of_its_weights(regulator_loop):
+def test_a_normalised_metric_objective_starts_at_the_sum_of_its_weights(
+    regulator_loop, monkeypatch
+):
+    """The terms that normalise the objective come from the compiled loss and gradient: one
+    trace of the rollout for the normalisation and every iteration (its scale is an array
+    argument, not part of the traced function)."""
+    from robust_adp.tune import _tune
+
+    traces = []
+    original = _tune.simulate
+
+    def counted(*args, **kwargs):
+        traces.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(_tune, "simulate", counted)
+    seen = []
     result = tune(
         regulator_loop,
         [TuneParameter("learner.R.0.0", log=True)],
         MetricObjective({"rmse": 1.0, "energy": 0.5}, normalise=True),
+        optax.sgd(0.1),
         sim=SimulationSettings(t1=0.1, output_dt=0.1),
         scenarios=[Grid("initial", (1.0, 2.0))],
         gradient="forward",
-        iterations=0,
+        iterations=2,
+        callback=lambda it: seen.append(len(traces)),
     )
+    assert len(result.history) == 3 and seen == [1, 1, 1]
     assert result.initial_loss == pytest.approx(1.5, rel=1e-12)
     # A larger R is a smaller gain: more error, less energy.
     assert result.history[0].gradient["learner.R.0.0"] != 0
+    # Each iteration keeps its scenarios' unscaled terms, from which the scale came.
+    first = result.history[0].aux
+    scale = result.loss.objective_with_scale().scale
+    assert scale == {k: pytest.approx(float(np.mean(first[k]))) for k in ("rmse", "energy")}
+    assert result.history[1].aux["rmse"].shape == (2,)
 
 
 def test_a_failed_rollout_at_the_start_is_an_error(regulator_loop):
@@ -240,9 +267,10 @@ def test_tv_rise_gradients_through_an_overflowed_rejected_step_agree():
     central = _central(loss, x0, relative=1e-3)
     assert np.all(np.abs(central) > 0), "every gain must matter, or the check is empty"
     norm = np.linalg.norm(central)
-    # tsit5 in reverse mode, tsit5_unrolled in forward mode, each differentiating its own
-    # discrete steps through these overflowing trial steps: three components agree to 4e-6 of
-    # themselves; alpha0[1]'s (1e-4 of the norm) by 2e-7 of the norm, 1.2e-3 of itself.
+    # Reverse and forward mode, each differentiating the discrete steps through these
+    # overflowing trial steps (measured with tsit5_unrolled in forward mode, which a tuning of
+    # several scenarios takes): three components agree to 4e-6 of themselves; alpha0[1]'s
+    # (1e-4 of the norm) by 2e-7 of the norm, 1.2e-3 of itself.
     np.testing.assert_allclose(
         gradients["reverse"], gradients["forward"], rtol=3e-5, atol=1e-6 * norm
     )
@@ -694,6 +722,116 @@ def test_objective_terms_are_the_metrics_of_the_trajectory():
     assert float(weighted(traj, settings)) == pytest.approx(total, rel=1e-13)
 
 
+def test_the_loss_divides_each_term_by_its_own_scale():
+    """`RolloutLoss` weighs and scales the terms in the objective's order, whatever order the
+    terms come in (a dict's leaves are sorted: energy before rmse), and `rescaled` takes each
+    scale from its own term."""
+    from robust_adp.tune._tune import RolloutLoss
+
+    traj = _terms_trajectory()
+    settings = MetricSettings()
+    terms = metric_terms(traj, ["rmse", "energy"], settings)
+    objective = MetricObjective({"rmse": 2.0, "energy": 0.5}, normalise=True)
+    loss = RolloutLoss(None, objective, settings, "mean")
+    aux = {k: np.array([float(v), 3.0 * float(v)]) for k, v in terms.items()}
+    scaled = loss.rescaled({**aux, "num_steps": np.array([1, 1])})
+    value, out = scaled._scenario(traj)
+    rmse, energy = float(terms["rmse"]), float(terms["energy"])
+    assert rmse != energy
+    # Each scale is the mean over the two scenarios of its own term: 2 x the one-trajectory one.
+    expected = 2.0 * rmse / (2.0 * rmse) + 0.5 * energy / (2.0 * energy)
+    assert float(value) == pytest.approx(expected, rel=1e-13)
+    assert scaled.objective_with_scale().scale == {
+        "rmse": pytest.approx(2.0 * rmse),
+        "energy": pytest.approx(2.0 * energy),
+    }
+
+
+@jax.custom_jvp
+def _squared_with_a_wrong_derivative(x):
+    return x**2
+
+
+@_squared_with_a_wrong_derivative.defjvp
+def _wrong_derivative(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return x**2, 3.0 * x * dx  # 2x is right
+
+
+def _check_loss(values, adjoint):
+    return _squared_with_a_wrong_derivative(values["a"] - 1.0) + (values["b"] - 2.0) ** 2
+
+
+def test_the_gradient_check_finds_a_wrong_derivative_and_which_parameter_has_it():
+    parameters = [TuneParameter("a", initial=3.0), TuneParameter("b", initial=0.5, log=True)]
+    result = minimise(_check_loss, parameters, iterations=0, check_tolerance=1e-2)
+    check = result.history[0].check
+    assert not check.agrees and check.disagreeing() == ["a"]
+    # d/da by the (wrong) derivative 3 (a - 1) = 6, by central differences 2 (a - 1) = 4
+    # (exact for a quadratic); b is right: d/d log b = 2 (b - 2) b = -1.5.
+    assert check.by_parameter["a"] == pytest.approx((6.0, 4.0), rel=1e-9)
+    assert check.by_parameter["b"] == pytest.approx((-1.5, -1.5), rel=1e-6)
+
+    def right(values, adjoint):
+        return (values["a"] - 1.0) ** 2 + (values["b"] - 2.0) ** 2
+
+    check = minimise(right, parameters, iterations=0, check_tolerance=1e-2).history[0].check
+    assert check.agrees and check.by_parameter == {} and check.disagreement < 1e-6
+    # A parameter on its bound is left out; with every one there, nothing is compared.
+    pinned = [TuneParameter("a", initial=3.0, upper=3.0), TuneParameter("b", 2.0, upper=2.0)]
+    check = minimise(right, pinned, iterations=0, check_tolerance=1e-2).history[0].check
+    assert check.skipped and not check.agrees
+    assert minimise(right, parameters, iterations=0).history[0].check is None
+
+
+@jax.custom_jvp
+def _squared_with_a_derivative_5_percent_large(x):
+    return x**2
+
+
+@_squared_with_a_derivative_5_percent_large.defjvp
+def _large_derivative(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    return x**2, 2.1 * x * dx  # 2x is right
+
+
+def _sum_of_squares_5_percent_off(values, adjoint):
+    return sum(_squared_with_a_derivative_5_percent_large(values[n]) for n in "abc")
+
+
+def test_the_gradient_check_is_relative_to_the_derivative_along_its_direction():
+    """Every derivative 5 % large, at a point whose gradient is almost orthogonal to the
+    check's direction d: the difference is 5 % of the derivative along d, though only 0.5 % of
+    the gradient's norm; the check reports it against the larger of the two derivatives along
+    d and a tenth of the norm (central differences are exact for a quadratic)."""
+
+    def check_at(x):
+        parameters = [TuneParameter(n, initial=float(v)) for n, v in zip("abc", x, strict=True)]
+        result = minimise(_sum_of_squares_5_percent_off, parameters, iterations=0,
+                          check_tolerance=1e-2)  # fmt: skip
+        return result.history[0].check
+
+    d = np.array([check_at([0.5, 0.5, 0.5]).direction[n] for n in "abc"])  # from the names
+    e = np.eye(3)[int(np.argmin(np.abs(d)))]
+    x = 0.5 * (e - (e @ d) * d) / np.linalg.norm(e - (e @ d) * d) + 0.05 * d  # |x| < 1
+    check = check_at(x)
+    assert check.along_direction == pytest.approx(2.1 * 0.05, rel=1e-9)
+    assert check.central_difference == pytest.approx(2.0 * 0.05, rel=1e-6)
+    norm = 2.1 * np.linalg.norm(x)
+    expected = 0.1 * 0.05 / max(2.1 * 0.05, 0.1 * norm)
+    assert expected > 0.04 and check.disagreement == pytest.approx(expected, rel=1e-5)
+    assert not check.agrees
+
+
+def test_plugin_files_are_written_relative_to_the_directory_of_the_toml(tmp_path):
+    from robust_adp.tune._run import _relative_plugins
+
+    raw = {"plugins": [str(tmp_path / "user" / "p.py"), "mypkg.systems"], "sim": {"t1": 1.0}}
+    relative = _relative_plugins(raw, tmp_path / "runs" / "tune")
+    assert relative["plugins"] == ["../../user/p.py", "mypkg.systems"]
+    assert relative["sim"] == raw["sim"] and raw["plugins"][0].startswith("/")
+
+
 @pytest.mark.parametrize("finite, ok", [(False, True), (True, False)])
 def test_a_failed_or_non_finite_rollout_makes_every_term_nan(finite, ok):
     traj = _terms_trajectory(finite=finite, ok=ok)
@@ -859,6 +997,20 @@ def test_cli_tune_writes_the_run_directory(tmp_path):
     np.testing.assert_allclose(tuned.error_system.a1, expected, rtol=1e-15)
     for name in ("loss.png", "parameters.png", "best.toml", "initial.toml"):
         assert (out / name).exists()
+    # The last line and tuned.toml's header count the iterations in words, once.
+    (line,) = [x for x in result.stdout.splitlines() if x.startswith(tuple(_STATUS.values()))]
+    count = len(rows) - 1
+    assert f" in {count} iterations, best at iteration {report['best_iteration']};" in line
+    header = (out / "tuned.toml").read_text().splitlines()[0]
+    assert header.endswith(f" of {count} iterations ({_STATUS[report['status']]})"), header
+
+
+def test_a_count_of_one_is_singular():
+    assert [_count(n, "iteration") for n in (0, 1, 2)] == [
+        "0 iterations",
+        "1 iteration",
+        "2 iterations",
+    ]
 
 
 def test_cli_tune_bad_spec_exits_2_and_writes_nothing(tmp_path):
@@ -949,6 +1101,193 @@ def test_a_spec_states_the_seeds_of_its_draws(tmp_path):
     text = SMOOTH_ARM + '[optimizer]\nname = "noisy_sgd"\nkey = 3\n'
     spec, _ = read_tune_spec(_spec(tmp_path, text))
     assert spec.seeds() == {"optimizer.key": 3}  # a grid draws nothing
+
+
+# --- What a tuning run of a plugin config writes and says -------------------------------------
+
+PENDULUM_SPEC = """
+name = "pendulum"
+base = "user/pendulum.toml"
+set = ["sim.t1=1.0"]
+gradient = "forward"
+iterations = {iterations}
+[optimizer]
+name = "adam"
+learning_rate = 0.05
+[objective]
+rmse = 1.0
+energy = 1.0
+normalise = true
+[[param]]
+path = "controller.beta"
+log = true
+lower = 0.1
+upper = 50.0
+"""
+
+
+@pytest.fixture
+def pendulum_dir(tmp_path):
+    """The pendulum plugin and its config in `tmp_path/user` (`tests._pendulum`); the plugin
+    module is forgotten afterwards, as a new process would."""
+    import sys
+
+    from . import _pendulum
+
+    _pendulum.write(tmp_path / "user")
+    yield tmp_path
+    sys.modules.pop("pendulum", None)
+
+
+def _pendulum_tune(directory, out, *, iterations=1, sets=()):
+    spec = directory / "spec.toml"
+    spec.write_text(PENDULUM_SPEC.format(iterations=iterations))
+    args = ["tune", str(spec), "--out", str(out)] + [a for s in sets for a in ("--set", s)]
+    return CliRunner().invoke(main, args, env={"ROBUST_ADP_CACHE": ""})
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_the_gradient_check_names_a_disagreement_and_is_silent_on_agreement(pendulum_dir):
+    """An exact `sgn` (sign_width = 0) switches at times that move with `beta`, which the
+    derivative through the solve does not see: it differs from central differences, and the
+    run says so in one line with what to try. Smoothed, they agree and nothing is said."""
+    exact = pendulum_dir / "exact"
+    # A faster reference than the config's: more switches of sgn(s) in 2 s.
+    sets = ["controller.beta=5.0", "sim.t1=2.0", "reference.parameters.frequency=[6.0]"]
+    result = _pendulum_tune(
+        pendulum_dir, exact, iterations=0, sets=["controller.sign_width=0.0", *sets]
+    )
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    (line,) = [x for x in lines if x.startswith("gradient check")]
+    assert lines.index(line) == 1  # before the first iteration's line
+    # The phases on stderr, in order: one compiled function, then the iterations.
+    phases = [re.match(r"^\[ *\d+\.\d s\] (\w+)", x).group(1) for x in result.stderr.splitlines()]
+    assert phases == ["tracing", "compiling", "tuning", "writing"], result.stderr
+    assert "differs from central differences" in line and "(in controller.beta)" in line
+    assert "sign_width = 0.05 in the spec" in line and "fixed steps" in line
+    report = json.loads((exact / "result.json").read_text())["gradient_check"]
+    assert not report["agrees"] and report["disagreement"] > report["tolerance"] == 1e-2
+    assert report["disagreeing"] == ["controller.beta"]
+
+    smooth = pendulum_dir / "smooth"
+    result = _pendulum_tune(pendulum_dir, smooth, iterations=0, sets=sets)
+    assert result.exit_code == 0, result.output
+    assert "gradient check" not in result.output
+    report = json.loads((smooth / "result.json").read_text())["gradient_check"]
+    assert report["agrees"] and report["by_parameter"] == {}
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_a_tuned_config_names_its_plugin_relative_to_itself_and_runs_where_moved(pendulum_dir):
+    import shutil
+
+    out = pendulum_dir / "runs" / "tuned"
+    result = _pendulum_tune(pendulum_dir, out, iterations=1)
+    assert result.exit_code == 0, result.output
+    for name in ("tuned.toml", "best.toml", "initial.toml"):
+        plugins = tomllib.loads((out / name).read_text())["plugins"]
+        assert plugins == ["../../user/pendulum.py"], name
+    # The run directory and the plugin moved together, elsewhere: the tuned config runs.
+    moved = pendulum_dir / "elsewhere"
+    shutil.copytree(pendulum_dir / "user", moved / "user")
+    shutil.copytree(out, moved / "runs" / "tuned")
+    shutil.rmtree(pendulum_dir / "user")
+    tuned = moved / "runs" / "tuned" / "tuned.toml"
+    args = ["run", str(tuned), "--set", "sim.t1=0.05", "--no-figures", "--quiet"]
+    result = CliRunner().invoke(
+        main, [*args, "--out", str(moved / "run")], env={"ROBUST_ADP_CACHE": ""}
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads((out / "result.json").read_text())
+    assert float(load_config(tuned).loop.controller.beta) == report["tuned"]["controller.beta"]
+
+
+def test_best_toml_is_never_behind_the_history_after_a_kill(tmp_path, monkeypatch):
+    """A kill between writing best.toml and appending the history line of an improving
+    iteration (injected as Ctrl-C at the second of the two writes): best.toml holds a loss no
+    worse than every line history.csv keeps."""
+    from robust_adp import _atomic
+    from robust_adp.tune import _run
+
+    writes = []
+    original_write, original_append = _run.write_text, _atomic.LineLog.append
+
+    def interrupt_at_the_fourth():
+        writes.append(1)
+        if len(writes) == 4:  # the second write of iteration 1, whichever comes second
+            raise KeyboardInterrupt
+
+    def write_text(path, text):
+        if path.name == "best.toml":
+            interrupt_at_the_fourth()
+        original_write(path, text)
+
+    def append(log, line):
+        interrupt_at_the_fourth()
+        original_append(log, line)
+
+    monkeypatch.setattr(_run, "write_text", write_text)
+    monkeypatch.setattr(_atomic.LineLog, "append", append)
+    text = SEEDED_SPEC.replace("iterations = 0", "iterations = 3")
+    out = tmp_path / "run"
+    with pytest.raises(_atomic.Interrupted):
+        _run.run_tune(_spec(tmp_path, text, base="arm_pd.toml"), out, echo=lambda m: None)
+    with (out / "history.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    best = (out / "best.toml").read_text().splitlines()[0]
+    iteration, loss = best.removeprefix("# best so far: iteration ").split(", loss ")
+    assert len(writes) == 4 and rows
+    assert float(loss) <= min(float(r["loss"]) for r in rows) * (1 + 1e-6)
+    assert int(iteration) >= max(int(r["iteration"]) for r in rows)
+
+
+def test_the_loss_axis_is_plain_within_a_decade_and_logarithmic_beyond():
+    from robust_adp._figures import subplots
+    from robust_adp.tune._run import _loss_axis
+
+    fig, ax = subplots(figsize=(4, 3))
+    ax.plot([0, 1, 2], [2.0, 1.9975, 1.9950])
+    _loss_axis(ax, [2.0, 1.9975, 1.9950])
+    fig.canvas.draw()
+    labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    assert ax.get_yscale() == "linear" and labels
+    assert all("times" not in t and "10^" not in t and "e" not in t for t in labels), labels
+    fig, ax = subplots(figsize=(4, 3))
+    _loss_axis(ax, [2.0, 0.1])
+    assert ax.get_yscale() == "log"
+
+
+def test_the_figures_mark_the_best_iteration(tmp_path):
+    from robust_adp.tune._optimise import Iteration
+    from robust_adp.tune._run import _plot
+
+    history = [
+        Iteration(k, loss, {"k": 1.0 + k}, {"k": 0.0}, 0.0, 1.0, 0, 0.1)
+        for k, loss in enumerate([3.0, 2.0, 2.5])
+    ]
+    drawn = {}
+
+    def stage(path):
+        drawn[path.name] = path
+        return path
+
+    import matplotlib.figure
+
+    figures = []
+    original = matplotlib.figure.Figure.savefig
+    matplotlib.figure.Figure.savefig = lambda fig, *a, **k: figures.append(fig)
+    try:
+        _plot(history, ["k"], tmp_path, stage, {})
+    finally:
+        matplotlib.figure.Figure.savefig = original
+    assert len(figures) == 2
+    for figure in figures:  # the loss, then the parameter: 2.0 at iteration 1 in both
+        for ax in figure.axes:
+            (best,) = [line for line in ax.lines if line.get_label() == "best (tuned.toml)"]
+            assert list(best.get_xdata()) == [1] and list(best.get_ydata()) == [2.0]
 
 
 # --- Every aggregate, a normalised objective, Monte Carlo scenarios, a run from t0 != 0 -------
@@ -1063,6 +1402,8 @@ def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
         callback=callback,
     )
     ((loss, parameters, settings),) = calls
+    # Not normalised and no check asked for: neither a rescaling nor a gradient check.
+    assert settings.pop("rescale") is None and settings.pop("check_tolerance") is None
     assert settings == dict(optimizer=optimizer, iterations=7, gradient="forward",
                             checkpoints=11, rtol=1e-3, gtol=1e-4, patience=5, max_halvings=2,
                             callback=callback)  # fmt: skip

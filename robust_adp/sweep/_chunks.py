@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import _phases as phases
 from .._atomic import (
     Interrupted,
     atomic_file,
@@ -258,6 +259,7 @@ def run_sweep(
     laid_out = _store.store_path(out_dir).exists()
     if laid_out:
         _check_layout(out_dir, grid)  # before anything is written
+    phases.enter("writing", "the store's layout", shown=False)
     store_layout = None if laid_out else layout(prepared, spec_text, overrides)
     created = not out_dir.exists()
     try:
@@ -281,6 +283,9 @@ def run_sweep(
             f"({len(mine) - len(todo)} of this shard's {len(mine)} already done){where}"
         )
         progress = Progress(len(every), [_variants(prepared, t) for t in todo], echo)
+        recorded = phases.active()
+        if recorded is not None:  # within a single chunk, say as each device finishes
+            recorded.notes = len(todo) == 1
         if client is None:
             for task in todo:
                 progress.done(run_task(task, devices))
@@ -328,6 +333,7 @@ def finish(out_dir: Path, echo=print):
     """The results of `out_dir` once every block is done, with their summary statistics
     added to the store's attributes and its metadata consolidated (`_store.consolidate`);
     None (after one line saying so) while some are not."""
+    phases.enter("writing", "the results")
     attrs = _store.read_attributes(out_dir)
     grid = _store.block_grid(out_dir)
     total, finished = grid.num_blocks, len(_store.done(out_dir, grid))
