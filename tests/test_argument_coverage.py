@@ -234,7 +234,7 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("sweep", "devices"): (FAILING_BATCH,),
     ("sweep", "sensitivities"): (_SWEEP + "test_sensitivities_of_nonlinear_leaves_agree_with_central_differences",),
     **{("tune", name): (WORST_CASE, TUNED_LOOP) for name in ("loop", "params", "objective", "optimizer", "sim", "scenarios", "aggregate", "iterations")},
-    **{("tune", name): (HANDED,) for name in ("metrics", "checkpoints", "rtol", "gtol", "patience", "max_halvings", "callback")},
+    **{("tune", name): (HANDED,) for name in ("metrics", "checkpoints", "rtol", "gtol", "patience", "max_halvings", "callback", "check_tolerance")},
     ("tune", "gradient"): (WORST_CASE, HANDED),
     # axes, tuning parameters and objectives
     ("Grid", "path"): (PYTHON_SWEEP,),

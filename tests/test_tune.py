@@ -1400,13 +1400,14 @@ def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
         patience=5,
         max_halvings=2,
         callback=callback,
+        check_tolerance=0.05,
     )
     ((loss, parameters, settings),) = calls
-    # Not normalised and no check asked for: neither a rescaling nor a gradient check.
-    assert settings.pop("rescale") is None and settings.pop("check_tolerance") is None
+    # Not normalised: no rescaling.
+    assert settings.pop("rescale") is None
     assert settings == dict(optimizer=optimizer, iterations=7, gradient="forward",
                             checkpoints=11, rtol=1e-3, gtol=1e-4, patience=5, max_halvings=2,
-                            callback=callback)  # fmt: skip
+                            callback=callback, check_tolerance=0.05)  # fmt: skip
     assert loss.aggregate == "max" and loss.metrics is metrics
     assert loss.rollout.scenarios == 2 and loss.rollout.sim.solver == "tsit5_unrolled"
     assert [(p.label, p.initial, p.lower) for p in parameters] == [("scale", 3.0, 1.0)]
