@@ -32,6 +32,10 @@ import scipy_reference as ref  # noqa: E402
 
 # Tsit5 evaluates the vector field 6 times per step attempt (7 stages, first same as last).
 EVALS_PER_STEP = 6
+# Our modes in the headline: the variants on a device sharing their steps (the sweep
+# default) with the metrics from the 1 ms samples or from their integrals beside the state
+# (`[metrics] integrals = true`), and each variant on its own steps.
+MODES = ("lockstep", "lockstep, integrals", "independent")
 
 
 def gains(count: int) -> list[tuple[float, float]]:
@@ -105,6 +109,41 @@ def scan(report, args):
                     "variants_per_s": n / wall,
                     "ms_per_variant": 1e3 * wall / n,
                     "rhs_evals_per_s": EVALS_PER_STEP * steps / wall,
+                }
+            )
+
+
+def vessel_scan(report, args):
+    """The vessel with the observer (covariance resets: each variant's own, in lockstep)
+    against batch size, over both devices: the sweep's chunk."""
+    t1 = 0.5 if args.quick else 2.0
+    sizes = [8, 16] if args.quick else [16, 64, 256, 1024]
+    for n in sizes:
+        scales = list(np.linspace(300.0, 480.0, n))
+        axes = [Grid("observer.gain.scale", scales)]
+        for integrals in (False, True):
+            extra = ["metrics.integrals=true"] if integrals else []
+            compile_s, wall, out = run_batch(
+                study(t1, 1e-8, name="vessel_ndo", extra=extra),
+                axes,
+                jax.local_devices(),
+                args.repeats,
+            )
+            steps = float(np.mean(out["num_steps"]))
+            report.emit(
+                {
+                    "case": "vessel_scan",
+                    "devices": len(jax.local_devices()),
+                    "batch": n,
+                    "t1": t1,
+                    "metrics": "integrals" if integrals else "samples",
+                    "compile_s": compile_s,
+                    "wall_s": wall,
+                    "variants_per_s": n / wall,
+                    "ms_per_variant": 1e3 * wall / n,
+                    "steps": steps,
+                    "events": float(np.mean(out["num_events"])),
+                    "rhs_evals_per_s": EVALS_PER_STEP * steps * n / wall,
                 }
             )
 
@@ -223,22 +262,24 @@ def headline(report, args, system: str = "arm"):
     # Ours: the sweep default (lockstep: the variants on a device share their steps) and each
     # variant on its own steps (vmapped solves); the first variant's error inside its batch.
     runs, errors, steps = {}, {}, {}
-    for stepping in ("lockstep", "independent"):
-        call = _ours(study(t1, tolerance, name=name), axes, n, stepping)
+    for mode in MODES:
+        stepping = mode.split(",")[0]
+        extra = ["metrics.integrals=true"] if "integrals" in mode else []
+        call = _ours(study(t1, tolerance, name=name, extra=extra), axes, n, stepping)
         began = time.perf_counter()
         out = call()
         compile_s = time.perf_counter() - began
-        runs[stepping] = call
-        errors[stepping] = rel(weights(out, 0), w_ref)
-        steps[stepping] = EVALS_PER_STEP * float(np.mean(out["num_steps"]))
+        runs[mode] = call
+        errors[mode] = rel(weights(out, 0), w_ref)
+        steps[mode] = EVALS_PER_STEP * float(np.mean(out["num_steps"]))
         report.emit(
             {
                 "case": "headline_setting",
                 "system": system,
-                "method": f"robust-adp tsit5 rtol={tolerance:g}, {stepping}",
+                "method": f"robust-adp tsit5 rtol={tolerance:g}, {mode}",
                 "first_call_s": compile_s,
-                "weights_rel_error": errors[stepping],
-                "rhs_evals_per_variant": steps[stepping],
+                "weights_rel_error": errors[mode],
+                "rhs_evals_per_variant": steps[mode],
             }
         )
 
@@ -369,12 +410,14 @@ def headline(report, args, system: str = "arm"):
 
 def main():
     p = parser(__doc__.splitlines()[0])
-    p.add_argument("--only", choices=["scan", "headline", "vessel"], default=None)
+    p.add_argument("--only", choices=["scan", "vessel_scan", "headline", "vessel"], default=None)
     p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of the headline")
     args = p.parse_args()
     report = Reporter("throughput", args)
     if args.only in (None, "scan"):
         scan(report, args)
+    if args.only in (None, "vessel_scan"):
+        vessel_scan(report, args)
     if args.only in (None, "headline"):
         headline(report, args, "arm")
     if args.only in (None, "vessel"):
@@ -391,6 +434,22 @@ def main():
         ],
         "Throughput against batch size (arm RISE, tsit5 rtol=1e-7)",
         cases={"scan"},
+    )
+    report.table(
+        [
+            "devices",
+            "batch",
+            "t1",
+            "metrics",
+            "compile_s",
+            "ms_per_variant",
+            "variants_per_s",
+            "steps",
+            "events",
+            "rhs_evals_per_s",
+        ],
+        "Throughput against batch size (vessel with the observer, tsit5 rtol=1e-8, lockstep)",
+        cases={"vessel_scan"},
     )
     report.table(
         [

@@ -1,6 +1,8 @@
 import abc
 
 import equinox as eqx
+import jax
+import jax.numpy as jnp
 
 from ._custom_types import Array, PyTree, ScalarLike
 
@@ -18,6 +20,15 @@ class Samples(eqx.Module):
     tracking_error: Array
     plant_input: Array
     estimation_error: Array
+
+
+class MetricIntegrands(eqx.Module):
+    """What the integral forms of the RMSE (3.44) and the energy (3.45) integrate, at one
+    instant: the squared tracking error and the absolute plant input, per component (or,
+    integrated over a run, their integrals)."""
+
+    squared_tracking_error: Array
+    absolute_plant_input: Array
 
 
 class AbstractClosedLoop(eqx.Module):
@@ -58,3 +69,26 @@ class AbstractClosedLoop(eqx.Module):
     @abc.abstractmethod
     def jump_times(self) -> Array:
         """Times at which the vector field is discontinuous (declared to adaptive solvers)."""
+
+    @property
+    def lanes(self) -> tuple[int, ...]:
+        """The shape of `event_condition`'s value: `()` for one loop, `(n,)` for a batch of
+        `n` integrated together, each with its own events."""
+        return ()
+
+    def apply_events(self, state: PyTree, mask: Array) -> PyTree:
+        """The state after the events of the lanes where `mask` (of shape `lanes`)."""
+        jumped = self.apply_event(state)
+        return jax.tree.map(lambda a, b: jnp.where(mask, a, b), jumped, state)
+
+    def vector_field_with_integrands(
+        self, t: ScalarLike, state: PyTree
+    ) -> tuple[PyTree, MetricIntegrands]:
+        """The vector field and the metrics' integrands at `(t, state)` (one evaluation of
+        the loop where it can; here the vector field and the samples)."""
+        samples = self.samples(t, state)
+        integrands = MetricIntegrands(
+            squared_tracking_error=samples.tracking_error**2,
+            absolute_plant_input=jnp.abs(samples.plant_input),
+        )
+        return self.vector_field(t, state), integrands

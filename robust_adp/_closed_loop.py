@@ -2,7 +2,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._abstract_closed_loop import AbstractClosedLoop, Samples
+from ._abstract_closed_loop import AbstractClosedLoop, MetricIntegrands, Samples
 from ._components_fit import check_components
 from ._custom_types import Array, PyTree, ScalarLike
 from ._linalg import left_inverse
@@ -162,6 +162,16 @@ class ClosedLoop(AbstractClosedLoop):
     def vector_field(self, t: ScalarLike, state: ClosedLoopState, args=None) -> ClosedLoopState:
         """The closed-loop right-hand side, in diffrax's `(t, y, args)` convention."""
         return self._evaluate(t, state)[0]
+
+    def vector_field_with_integrands(self, t: ScalarLike, state: ClosedLoopState):
+        """The vector field and the metrics' integrands `|e|^2`, `|tau|` per component, from
+        one evaluation of the loop."""
+        derivative, signals, _, _ = self._evaluate(t, state)
+        integrands = MetricIntegrands(
+            squared_tracking_error=signals.tracking_error**2,
+            absolute_plant_input=jnp.abs(signals.plant_input),
+        )
+        return derivative, integrands
 
     def observed_uncertainty(self, t: ScalarLike, state: ClosedLoopState) -> Array:
         """The `Delta` the observer's model leaves unexplained along the true motion:

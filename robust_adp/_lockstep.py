@@ -9,7 +9,7 @@ from jax.tree_util import tree_leaves
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
 from ._closed_loop import ClosedLoop, ClosedLoopState
 from ._custom_types import Array, ScalarLike
-from ._simulate import AbstractWrappedController, Trajectory, simulate
+from ._simulate import AbstractWrappedController, Trajectory, _NormOfState, simulate
 
 
 def _lanes_finite(tree) -> Array:
@@ -30,6 +30,10 @@ def _lane_rms(error) -> Array:
     leaves = [x.reshape(x.shape[0], -1) for x in tree_leaves(error)]
     size = sum(x.shape[1] for x in leaves)
     return jnp.sqrt(sum(jnp.sum(x**2, axis=1) for x in leaves) / size)
+
+
+def _batch_size(loops) -> int:
+    return jax.tree.leaves(eqx.filter(loops, eqx.is_array))[0].shape[0]
 
 
 def lane_max_rms_norm(error) -> Array:
@@ -66,7 +70,10 @@ class LockstepController(AbstractWrappedController):
     dead_dt: float = eqx.field(static=True)
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
-        guess = eqx.tree_at(lambda c: c.norm, self.controller, _finite_lanes_max_rms_norm)
+        norm = _finite_lanes_max_rms_norm
+        if isinstance(self.controller.norm, _NormOfState):  # of the state, not the integrals
+            norm = _NormOfState(norm)
+        guess = eqx.tree_at(lambda c: c.norm, self.controller, norm)
         return guess.init(terms, t0, t1, y0, dt0, args, func, error_order)
 
     def adapt_step_size(
@@ -101,8 +108,12 @@ class LockstepBatch(AbstractClosedLoop):
     also leaves its mark: one left out as non-finite first shrank the common steps, which
     changes the others' values at the level of the solver's error, and it is reported
     non-finite where on its own steps it would reach the step limit. So the sweep engine reruns
-    any batch with a variant that is not ok as per-variant solves. No events: a covariance
-    reset stops the solve, which cannot happen for one variant alone here.
+    any batch with a variant that is not ok as per-variant solves.
+
+    Events (covariance resets) are each variant's own: the batch's steps stop at the earliest
+    crossing among its variants, the variants whose condition has crossed there jump, the
+    others go on unchanged, and the solve continues from there (`simulate` with
+    `dfx.ForwardMode()`, whose integration loop locates events inside the step).
 
     **Arguments:**
 
@@ -111,13 +122,13 @@ class LockstepBatch(AbstractClosedLoop):
 
     loops: ClosedLoop
 
-    def __check_init__(self):
-        if self.loops.has_events:
-            raise ValueError("a lockstep batch cannot hold loops with events")
-
     @property
     def has_events(self) -> bool:
-        return False
+        return self.loops.has_events
+
+    @property
+    def lanes(self) -> tuple[int, ...]:
+        return (_batch_size(self.loops),)
 
     def init(self) -> ClosedLoopState:
         return eqx.filter_vmap(lambda loop: loop.init())(self.loops)
@@ -128,11 +139,20 @@ class LockstepBatch(AbstractClosedLoop):
     def samples(self, t: ScalarLike, state: ClosedLoopState) -> Samples:
         return eqx.filter_vmap(lambda loop, y: loop.samples(t, y))(self.loops, state)
 
+    def vector_field_with_integrands(self, t: ScalarLike, state: ClosedLoopState):
+        return eqx.filter_vmap(lambda loop, y: loop.vector_field_with_integrands(t, y))(
+            self.loops, state
+        )
+
     def event_condition(self, state: ClosedLoopState) -> Array:
-        return jnp.ones(())
+        """Each variant's event condition (one per variant)."""
+        return eqx.filter_vmap(lambda loop, y: loop.event_condition(y))(self.loops, state)
 
     def apply_event(self, state: ClosedLoopState) -> ClosedLoopState:
-        return state
+        return eqx.filter_vmap(lambda loop, y: loop.apply_event(y))(self.loops, state)
+
+    def apply_events(self, state: ClosedLoopState, mask: Array) -> ClosedLoopState:
+        return eqx.filter_vmap(lambda loop, y, m: loop.apply_events(y, m))(self.loops, state, mask)
 
     def jump_times(self) -> Array:
         """Every variant's jump times, sorted (the common steps stop at each of them)."""
@@ -150,10 +170,12 @@ def simulate_lockstep(
     """`simulate` for a stacked batch of loops, integrated in lockstep (`LockstepBatch`).
 
     Takes `simulate`'s keywords and returns what `jax.vmap(simulate)` would: a `Trajectory`
-    whose every leaf has the variant axis first. The step statistics and `result` are the
-    batch's, repeated for each variant: a step limit fails the whole batch. A
-    `dfx.PIDController` becomes a `LockstepController` with its tolerances (each variant's
-    error controlled); a `dfx.ConstantStepSize` is used as it is.
+    whose every leaf has the variant axis first. The step statistics are the batch's,
+    repeated for each variant, and so is a failure of the batch's solve (a step limit fails
+    the whole batch); the events, their limit (`max_events` per variant) and the integrals
+    are each variant's own. A `dfx.PIDController` becomes a `LockstepController` with its
+    tolerances (each variant's error controlled); a `dfx.ConstantStepSize` is used as it is.
+    Loops with events need `adjoint=dfx.ForwardMode()` (`simulate`).
     """
     batch = LockstepBatch(loops)
     span = t1 - kwargs.get("t0", 0.0)
@@ -166,7 +188,7 @@ def simulate_lockstep(
             f"dfx.ConstantStepSize, got {type(stepsize_controller).__name__}"
         )
     traj = simulate(batch, t1, stepsize_controller=stepsize_controller, **kwargs)
-    size = jax.tree.leaves(eqx.filter(loops, eqx.is_array))[0].shape[0]
+    size = _batch_size(loops)
 
     def variant_first(x):
         return jnp.moveaxis(x, 1, 0)
@@ -182,10 +204,11 @@ def simulate_lockstep(
         plant_input=variant_first(traj.plant_input),
         estimation_error=variant_first(traj.estimation_error),
         final_state=traj.final_state,
-        event_times=repeated(traj.event_times),
-        num_events=repeated(traj.num_events),
+        event_times=traj.event_times,
+        num_events=traj.num_events,
         num_steps=repeated(traj.num_steps),
         num_accepted_steps=repeated(traj.num_accepted_steps),
         num_rejected_steps=repeated(traj.num_rejected_steps),
-        result=jax.tree.map(repeated, traj.result),
+        result=traj.result,
+        integrals=traj.integrals,
     )

@@ -5,13 +5,15 @@ import diffrax as dfx
 import equinox as eqx
 import equinox.internal as eqxi
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._abstract_closed_loop import AbstractClosedLoop, Samples
+from ._abstract_closed_loop import AbstractClosedLoop, MetricIntegrands, Samples
 from ._closed_loop import ClosedLoopState
-from ._custom_types import Array
+from ._custom_types import Array, PyTree
+from ._integrate import LaneEvents, SaveGrid, integrate
 from ._rk4 import RK4
 from ._tsit5 import UnrolledTsit5
 
@@ -41,6 +43,10 @@ class Trajectory(eqx.Module):
     - `event_times`: times of the applied events, padded with `inf`; `num_events`.
     - `num_steps`, `num_accepted_steps`, `num_rejected_steps`: solver statistics.
     - `result`: diffrax's result code of the last solve (`dfx.RESULTS.successful` if fine).
+    - `integrals`: with `simulate(..., integrals=True)`, the integrals over the run of the
+      metrics' integrands (`MetricIntegrands`: `|e|^2` and `|tau|` per component), else None.
+
+    Without a sample grid (`sample_dt=None`) the metric samples have no rows.
     """
 
     ts: Array
@@ -56,6 +62,7 @@ class Trajectory(eqx.Module):
     num_accepted_steps: Array
     num_rejected_steps: Array
     result: dfx.RESULTS
+    integrals: MetricIntegrands | None = None
 
     @property
     def ok(self) -> Array:
@@ -122,10 +129,6 @@ def _zero_cotangent_safe_bwd(fn, static, pullback, cotangent):
 _zero_cotangent_safe_call.defvjp(_zero_cotangent_safe_fwd, _zero_cotangent_safe_bwd)
 
 
-def _vector_field(t, y, loop):
-    return loop.vector_field(t, y)
-
-
 def _all_finite(tree) -> Array:
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
     return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
@@ -189,15 +192,24 @@ class DivergenceStop(AbstractWrappedController):
         return keep, next_t0, next_t1, made_jump, state, result
 
 
+def _stopped_on_divergence(controller: dfx.AbstractStepSizeController, span: float):
+    """An adaptive controller stopped on divergence (`DivergenceStop`, at a step of
+    `1e-12 * span`), unless it is a wrapped one already (lockstep's own rule)."""
+    if not isinstance(controller, dfx.AbstractAdaptiveStepSizeController):
+        return controller
+    if isinstance(controller, AbstractWrappedController):
+        return controller
+    return DivergenceStop(controller, dead_dt=1e-12 * span)
+
+
 def _clipped_at_jumps(
     loop: AbstractClosedLoop, controller: dfx.AbstractStepSizeController, span: float
 ):
     """An adaptive controller whose steps end exactly at the loop's jump times, stopped on
     divergence (`DivergenceStop`, at a step of `1e-12 * span`)."""
+    controller = _stopped_on_divergence(controller, span)
     if not isinstance(controller, dfx.AbstractAdaptiveStepSizeController):
         return controller
-    if not isinstance(controller, AbstractWrappedController):  # e.g. lockstep's own rule
-        controller = DivergenceStop(controller, dead_dt=1e-12 * span)
     # Where the steps stop is not differentiated: with a derivative, every step time depends
     # on the jump times, and the zero cotangent of a rejected trial step pulls `dt * f` back
     # as `0 * inf = nan` where `f` overflowed (see `zero_cotangent_safe`) into `t_off`.
@@ -205,6 +217,144 @@ def _clipped_at_jumps(
     if jumps.shape[0] == 0:
         return controller
     return dfx.ClipStepSizeController(controller, jump_ts=jumps)
+
+
+class _WithIntegrals(eqx.Module):
+    """The integrated state: the loop's state (as it is, or packed) with the integrals of the
+    metrics' integrands beside it (None without them)."""
+
+    state: PyTree
+    integrals: MetricIntegrands | None
+
+
+class _NormOfState(eqx.Module):
+    """A controller's norm of the loop's own state only: the integrals beside it follow the
+    steps the state's error sets."""
+
+    norm: Callable = eqx.field(static=True)
+
+    def __call__(self, error: _WithIntegrals):
+        return self.norm(error.state)
+
+
+def _norm_of_state(controller):
+    if isinstance(controller, dfx.PIDController):
+        return eqx.tree_at(lambda c: c.norm, controller, _NormOfState(controller.norm))
+    if isinstance(controller, AbstractWrappedController | dfx.ClipStepSizeController):
+        inner = _norm_of_state(controller.controller)
+        return eqx.tree_at(lambda c: c.controller, controller, inner)
+    return controller
+
+
+# At most this many float64 entries (512 bytes) per packed piece of one loop's state. XLA's
+# CPU runtime runs a loop body's operations one after another in the calling thread only
+# while every buffer they use is at most 512 bytes; one larger buffer and it schedules the
+# whole body as a task graph on its thread pool, at a cost per operation.
+_PIECE = 64
+
+
+class _Packing(eqx.Module):
+    """The loop's state as a few flat arrays, so that the solver's own work per step (its
+    stage combinations, error norm, accept/reject) is a few operations, not a few per leaf:
+    for one loop, pieces of at most `_PIECE` entries; for a batch (`lanes`), one
+    `(lanes, size)` array."""
+
+    unravel: Callable = eqx.field(static=True)
+    bounds: tuple[int, ...] = eqx.field(static=True)
+    lanes: tuple[int, ...] = eqx.field(static=True)
+
+    def pack(self, tree) -> tuple:
+        if self.lanes == ():
+            flat = jax.flatten_util.ravel_pytree(tree)[0]
+            return tuple(flat[a:b] for a, b in zip(self.bounds[:-1], self.bounds[1:], strict=True))
+        return (jax.vmap(lambda one: jax.flatten_util.ravel_pytree(one)[0])(tree),)
+
+    def unpack(self, pieces: tuple):
+        if self.lanes == ():
+            return self.unravel(jnp.concatenate(pieces))
+        return jax.vmap(self.unravel)(pieces[0])
+
+
+def _packing(y0, lanes: tuple[int, ...]) -> _Packing | None:
+    """How to pack `y0`; None where its leaves are not all of one floating dtype."""
+    leaves = jax.tree.leaves(y0)
+    dtypes = {jnp.result_type(x) for x in leaves}
+    if len(dtypes) != 1 or not jnp.issubdtype(dtypes.pop(), jnp.floating):
+        return None
+    one = y0 if lanes == () else jax.tree.map(lambda x: x[0], y0)
+    flat, unravel = jax.flatten_util.ravel_pytree(one)
+    size = flat.shape[0]
+    if lanes == ():
+        bounds = (*range(0, size, _PIECE), size)
+    else:
+        bounds = (0, size)
+    return _Packing(unravel, bounds, lanes)
+
+
+class _Problem(eqx.Module):
+    """What both integration loops integrate: the initial state, the vector field, and how
+    to read the loop's state from the integrated one (packed or not, with the integrals
+    beside it or not)."""
+
+    y0: _WithIntegrals
+    sampled: tuple[str, ...] = eqx.field(static=True)
+    packing: _Packing | None
+
+    @property
+    def integrals(self) -> bool:
+        return self.y0.integrals is not None
+
+    def samples(self, t, y, loop) -> dict:
+        """The sampled fields of the loop's samples at `(t, y)`."""
+        samples = loop.samples(t, self.state(y))
+        return {name: getattr(samples, name) for name in self.sampled}
+
+    def field(self, t, y, loop):
+        state = self.state(y)
+        if self.integrals:
+            derivative, integrands = loop.vector_field_with_integrands(t, state)
+        else:
+            derivative, integrands = loop.vector_field(t, state), None
+        return _WithIntegrals(self._pack(derivative), integrands)
+
+    def state(self, y):
+        return y.state if self.packing is None else self.packing.unpack(y.state)
+
+    def with_state(self, y, state):
+        return _WithIntegrals(self._pack(state), y.integrals)
+
+    def _pack(self, tree):
+        return tree if self.packing is None else self.packing.pack(tree)
+
+
+def _problem(
+    loop: AbstractClosedLoop, t0: float, integrals: bool, sampled, packed: bool = False
+) -> _Problem:
+    y0 = loop.init()
+    zeros = None
+    if integrals:
+        shapes = jax.eval_shape(lambda: loop.vector_field_with_integrands(t0, y0)[1])
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    packing = _packing(y0, loop.lanes) if packed else None
+    state = y0 if packing is None else packing.pack(y0)
+    return _Problem(_WithIntegrals(state, zeros), sampled, packing)
+
+
+def _no_samples(loop: AbstractClosedLoop, t0: float, y0) -> Samples:
+    one = jax.eval_shape(lambda: loop.samples(t0, y0))
+    return jax.tree.map(lambda x: jnp.zeros((0,) + x.shape, x.dtype), one)
+
+
+def _with_samples(loop: AbstractClosedLoop, t0: float, y0, saved: dict | None) -> Samples:
+    """The saved fields on their grid, the others without rows."""
+    empty = _no_samples(loop, t0, y0)
+    if saved is None:
+        return empty
+    return Samples(**{name: saved.get(name, getattr(empty, name)) for name in SAMPLED})
+
+
+# The fields of `Samples`, which `simulate` may keep on its sample grid.
+SAMPLED = ("tracking_error", "plant_input", "estimation_error")
 
 
 _STAT_KEYS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
@@ -220,6 +370,7 @@ def _trajectory(
     num_events,
     stats,
     result,
+    integrals=None,
 ) -> Trajectory:
     return Trajectory(
         ts=output_ts,
@@ -235,15 +386,8 @@ def _trajectory(
         num_accepted_steps=stats[1],
         num_rejected_steps=stats[2],
         result=result,
+        integrals=integrals,
     )
-
-
-def _sample(t, y, loop: AbstractClosedLoop) -> Samples:
-    return loop.samples(t, y)
-
-
-def _save_state(t, y, loop):
-    return y
 
 
 class _SegmentCarry(eqx.Module):
@@ -252,8 +396,8 @@ class _SegmentCarry(eqx.Module):
     statistics and the last solve's result."""
 
     t_start: Array
-    state: ClosedLoopState
-    samples: Samples
+    state: PyTree
+    samples: dict | None
     states: ClosedLoopState
     event_times: Array
     num_events: Array
@@ -271,21 +415,32 @@ def simulate(
     dt0: float | None = None,
     max_steps: int = 2_000_000,
     max_events: int = 256,
-    sample_dt: float = 1e-3,
+    sample_dt: float | None = 1e-3,
     output_dt: float = 1e-2,
     progress: bool = False,
     adjoint: dfx.AbstractAdjoint = dfx.RecursiveCheckpointAdjoint(),
+    integrals: bool = False,
+    sampled: tuple[str, ...] = SAMPLED,
 ) -> Trajectory:
     """Integrate a closed loop from `t0` to `t1` with diffrax.
 
     Metrics are sampled exactly on the grid `t0, t0 + sample_dt, ..., t1` (the thesis's
     sums over samples every 1 ms, (3.44)-(3.45)); the full state is kept every `output_dt`.
     Discrete events declared by the loop (covariance resets, (3.25)) are located by root
-    finding; the solve stops there, the jump is applied, and the solve restarts, so the reset is
-    exact. Failures (step limit, non-finite values) are reported in `result`, never raised, so
-    one diverging variant in a `vmap` leaves the others intact.
+    finding and the jump is applied there, so the reset is exact. Failures (step limit,
+    non-finite values) are reported in `result`, never raised, so one diverging variant in a
+    `vmap` leaves the others intact.
 
     Pure and traceable: wrap in `eqx.filter_jit`, `jax.vmap` over loops, differentiate.
+
+    Two integration loops, the same method and tolerances: with `adjoint=dfx.ForwardMode()`
+    (forward-mode derivatives, or none) a plain `lax` loop over the solver's steps
+    (`robust_adp/_integrate.py`): the grids are saved from each step's dense output, an
+    event is located inside the step that crossed and the solve goes on from it; with the
+    default adjoint (reverse mode) or `progress`, `diffrax.diffeqsolve`, restarted after
+    each event. Their results agree to the solver's error (not bit for bit: their step
+    sequences differ in the last digits). A batch integrated together with events
+    (`LockstepBatch`) needs the first.
 
     **Arguments:**
 
@@ -294,38 +449,189 @@ def simulate(
     - `solver`, `stepsize_controller`, `dt0`, `max_steps`, `adjoint`: as for
       `diffrax.diffeqsolve` (`dt0` is the fixed step of a `dfx.ConstantStepSize`, or the first
       step of an adaptive solve; None lets diffrax choose it). An adaptive controller's steps
-      are clipped at the loop's jump times (`dfx.ClipStepSizeController`). The default adjoint
-      supports reverse mode; pass `dfx.ForwardMode()` for `jax.jvp`/`jax.jacfwd` (cheaper
-      with few parameters).
-    - `max_events`: the most discrete events one run may apply (more is reported as a step
-      limit).
-    - `sample_dt`, `output_dt`: the metric sampling step and the stored state's step.
+      are clipped at the loop's jump times. The default adjoint supports reverse mode; pass
+      `dfx.ForwardMode()` for `jax.jvp`/`jax.jacfwd` (cheaper with few parameters) or where
+      nothing is differentiated.
+    - `max_events`: the most discrete events one run (one variant of a batch) may apply
+      (more is reported as a step limit).
+    - `sample_dt`, `output_dt`: the metric sampling step (None: no samples) and the stored
+      state's step. `sampled`: which fields of `Samples` the grid keeps (the others have
+      no rows).
     - `progress`: show diffrax's progress bar.
+    - `integrals`: also integrate the metrics' integrands (`MetricIntegrands`) beside the
+      state, without their own error control (`Trajectory.integrals`): the RMSE and energy
+      without a sample grid (`metrics.trajectory_metrics`).
     """
     if isinstance(stepsize_controller, dfx.ConstantStepSize) and dt0 is None:
         raise ValueError("dt0: a fixed-step solve (dfx.ConstantStepSize) needs dt0")
-    sample_ts = jnp.asarray(time_grid(t0, t1, sample_dt))
+    unknown = sorted(set(sampled) - set(SAMPLED))
+    if unknown:
+        raise ValueError(f"sampled: {unknown[0]!r} is not one of {', '.join(SAMPLED)}")
+    if not sampled:
+        sample_dt = None
+    sample_ts = None if sample_dt is None else jnp.asarray(time_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(time_grid(t0, t1, output_dt))
+    controller = _norm_of_state(stepsize_controller)
+    if isinstance(adjoint, dfx.ForwardMode) and not progress:
+        problem = _problem(loop, t0, integrals, tuple(sampled), packed=loop.lanes != ())
+        return _simulate_lean(
+            loop,
+            problem,
+            t0,
+            t1,
+            solver,
+            controller,
+            dt0,
+            max_steps,
+            max_events,
+            sample_ts,
+            output_ts,
+        )
+    if loop.lanes != () and loop.has_events:
+        raise ValueError(
+            "adjoint: a batch with events integrated together needs dfx.ForwardMode() "
+            "(and no progress bar)"
+        )
+    problem = _problem(loop, t0, integrals, tuple(sampled))
+    traj = _simulate_diffrax(
+        loop,
+        problem,
+        t0,
+        t1,
+        solver,
+        controller,
+        dt0,
+        max_steps,
+        max_events,
+        sample_ts,
+        output_ts,
+        progress,
+        adjoint,
+    )
+    if loop.lanes == ():
+        return traj
+    return eqx.tree_at(
+        lambda tr: (tr.event_times, tr.num_events, tr.result),
+        traj,
+        (
+            jnp.broadcast_to(traj.event_times, loop.lanes + traj.event_times.shape),
+            jnp.broadcast_to(traj.num_events, loop.lanes),
+            jax.tree.map(lambda x: jnp.broadcast_to(x, loop.lanes), traj.result),
+        ),
+    )
+
+
+def _simulate_lean(
+    loop, problem, t0, t1, solver, controller, dt0, max_steps, max_events, sample_ts, output_ts
+) -> Trajectory:
+    """`simulate` through the integration loop of `robust_adp/_integrate.py`."""
+    controller = _stopped_on_divergence(controller, t1 - t0)
+    grids = []
+    if sample_ts is not None:
+        grids.append(SaveGrid(sample_ts, lambda t, y: problem.samples(t, y, loop), 8))
+    # Only the ends: the initial and final states, without a grid.
+    keep_states = output_ts.shape[0] > 2
+    if keep_states:
+        grids.append(SaveGrid(output_ts, lambda t, y: problem.state(y), 2))
+    events = None
+    if loop.has_events:
+        events = LaneEvents(
+            condition=lambda y: loop.event_condition(problem.state(y)),
+            apply=lambda y, mask: problem.with_state(y, loop.apply_events(problem.state(y), mask)),
+            max_events=max_events,
+        )
+    out = integrate(
+        problem.field,
+        problem.y0,
+        t0,
+        t1,
+        args=loop,
+        solver=solver,
+        controller=controller,
+        dt0=dt0,
+        max_steps=max_steps,
+        grids=tuple(grids),
+        jump_ts=loop.jump_times(),
+        events=events,
+        lanes=loop.lanes,
+    )
+    final_state = problem.state(out.final_state)
+    y0 = problem.state(problem.y0)
+    samples = _with_samples(loop, t0, y0, None if sample_ts is None else out.saved[0])
+    if sample_ts is None:
+        sample_ts = jnp.zeros((0,))
+    if keep_states:
+        states = out.saved[-1]
+    else:
+        states = jax.tree.map(lambda a, b: jnp.stack([a, b]), y0, final_state)
+
+    def lane_result(failed):
+        return dfx.RESULTS.where(failed, dfx.RESULTS.max_steps_reached, out.result)
+
+    # A lane past its event limit failed as if it had reached a step limit.
+    result = (
+        lane_result(out.lane_failed) if loop.lanes == () else jax.vmap(lane_result)(out.lane_failed)
+    )
+    stats = (out.num_steps, out.num_accepted_steps, out.num_rejected_steps)
+    return _trajectory(
+        output_ts,
+        sample_ts,
+        samples,
+        states,
+        final_state,
+        out.event_times,
+        out.num_events,
+        stats,
+        result,
+        out.final_state.integrals,
+    )
+
+
+def _simulate_diffrax(
+    loop,
+    problem,
+    t0,
+    t1,
+    solver,
+    stepsize_controller,
+    dt0,
+    max_steps,
+    max_events,
+    sample_ts,
+    output_ts,
+    progress,
+    adjoint,
+) -> Trajectory:
+    """`simulate` through `diffrax.diffeqsolve`, restarted after each event."""
     # Reverse mode (the checkpointed adjoint) gets NaN-safe pullbacks of rejected trial steps.
     # An implicit solver differentiates the vector field forwards (its Newton Jacobian), which
     # a custom VJP does not allow, so it gets the plain vector field.
     reverse_safe = isinstance(adjoint, dfx.RecursiveCheckpointAdjoint) and not isinstance(
         solver, dfx.AbstractImplicitSolver
     )
-    sample = zero_cotangent_safe(_sample) if reverse_safe else _sample
-    term = dfx.ODETerm(zero_cotangent_safe(_vector_field) if reverse_safe else _vector_field)
+
+    def sample_fn(t, y, loop):
+        return problem.samples(t, y, loop)
+
+    def save_state(t, y, loop):
+        return problem.state(y)
+
+    def field(t, y, loop):
+        return problem.field(t, y, loop)
+
+    sample = zero_cotangent_safe(sample_fn) if reverse_safe else sample_fn
+    term = dfx.ODETerm(zero_cotangent_safe(field) if reverse_safe else field)
     controller = _clipped_at_jumps(loop, stepsize_controller, t1 - t0)
-    y0 = loop.init()
+    y0 = problem.y0
     meter = dfx.TqdmProgressMeter() if progress else dfx.NoProgressMeter()
 
     def solve(t_start, y_start, event):
-        saveat = dfx.SaveAt(
-            subs=[
-                dfx.SubSaveAt(ts=jnp.maximum(sample_ts, t_start), fn=sample),
-                dfx.SubSaveAt(ts=jnp.maximum(output_ts, t_start), fn=_save_state),
-                dfx.SubSaveAt(t1=True),
-            ]
-        )
+        subs = [
+            dfx.SubSaveAt(ts=jnp.maximum(output_ts, t_start), fn=save_state),
+            dfx.SubSaveAt(t1=True),
+        ]
+        if sample_ts is not None:
+            subs.insert(0, dfx.SubSaveAt(ts=jnp.maximum(sample_ts, t_start), fn=sample))
         return dfx.diffeqsolve(
             term,
             solver,
@@ -334,7 +640,7 @@ def simulate(
             dt0,
             y_start,
             args=loop,
-            saveat=saveat,
+            saveat=dfx.SaveAt(subs=subs),
             stepsize_controller=controller,
             event=event,
             max_steps=max_steps,
@@ -343,14 +649,30 @@ def simulate(
             adjoint=adjoint,
         )
 
+    def outputs(sol):
+        """(samples or None, states, final state) of a solve."""
+        if sample_ts is None:
+            return None, sol.ys[0], sol.ys[1]
+        return sol.ys
+
+    y0_state = problem.state(y0)
     if not loop.has_events:
         sol = solve(t0, y0, None)
-        samples, states, final = sol.ys
+        samples, states, final = outputs(sol)
         stats = jnp.stack([sol.stats[k] for k in _STAT_KEYS])
         no_events = jnp.full((max_events,), jnp.inf)
-        final_state = jax.tree.map(lambda x: x[-1], final)
+        final = jax.tree.map(lambda x: x[-1], final)
         return _trajectory(
-            output_ts, sample_ts, samples, states, final_state, no_events, 0, stats, sol.result
+            output_ts,
+            jnp.zeros((0,)) if sample_ts is None else sample_ts,
+            _with_samples(loop, t0, y0_state, samples),
+            states,
+            problem.state(final),
+            no_events,
+            0,
+            stats,
+            sol.result,
+            final.integrals,
         )
 
     # Bisection within the step that crossed, not Newton: it needs no derivative of the
@@ -359,13 +681,13 @@ def simulate(
     # rather than detected, because diffrax also runs it for the variants of a vmap that had
     # no event, on `t_next - t`, which has no sign change.
     event = dfx.Event(
-        cond_fn=lambda t, y, args, **kwargs: args.event_condition(y),
+        cond_fn=lambda t, y, args, **kwargs: args.event_condition(problem.state(y)),
         root_finder=optx.Bisection(rtol=1e-10, atol=1e-12, flip=True),
         direction=False,
     )
     # The accumulators of the segment loop: one sample and one state per grid point (from a
     # single evaluation; tracing a whole solve for its output shapes doubled the tracing).
-    one_sample = jax.eval_shape(lambda: _sample(sample_ts[0], y0, loop))
+    one_sample = jax.eval_shape(lambda: problem.samples(t0, y0, loop))
 
     def empty(one, count):
         return jax.tree.map(lambda s: jnp.zeros((count,) + s.shape, s.dtype), one)
@@ -385,20 +707,24 @@ def simulate(
 
     def body(carry: _SegmentCarry) -> _SegmentCarry:
         sol = solve(carry.t_start, carry.state, event)
-        new_samples, new_states, final = sol.ys
-        t_end = sol.ts[2][-1]
+        new_samples, new_states, final = outputs(sol)
+        t_end = sol.ts[-1][-1]
         y_end = jax.tree.map(lambda x: x[-1], final)
         fired = sol.event_mask & (t_end < t1)
-        y_next = jax.tree.map(lambda a, b: jnp.where(fired, a, b), loop.apply_event(y_end), y_end)
+        jumped = problem.with_state(y_end, loop.apply_event(problem.state(y_end)))
+        y_next = jax.tree.map(lambda a, b: jnp.where(fired, a, b), jumped, y_end)
         slot = jnp.arange(max_events) == carry.num_events
         # An event is a successful end of this segment.
         result = dfx.RESULTS.where(
             sol.result == dfx.RESULTS.event_occurred, dfx.RESULTS.successful, sol.result
         )
+        samples = carry.samples
+        if sample_ts is not None:
+            samples = merge(carry.samples, new_samples, sample_ts, carry.t_start)
         return _SegmentCarry(
             t_start=jnp.where(fired, t_end, jnp.asarray(t1, t_end.dtype)),
             state=y_next,
-            samples=merge(carry.samples, new_samples, sample_ts, carry.t_start),
+            samples=samples,
             states=merge(carry.states, new_states, output_ts, carry.t_start),
             event_times=jnp.where(fired & slot, t_end, carry.event_times),
             num_events=carry.num_events + fired.astype(jnp.int32),
@@ -407,11 +733,11 @@ def simulate(
         )
 
     init = _SegmentCarry(
-        t_start=jnp.asarray(t0, dtype=sample_ts.dtype),
+        t_start=jnp.asarray(t0, dtype=output_ts.dtype),
         state=y0,
-        samples=empty(one_sample, sample_ts.shape[0]),
-        states=empty(y0, output_ts.shape[0]),
-        event_times=jnp.full((max_events,), jnp.inf, dtype=sample_ts.dtype),
+        samples=None if sample_ts is None else empty(one_sample, sample_ts.shape[0]),
+        states=empty(problem.state(y0), output_ts.shape[0]),
+        event_times=jnp.full((max_events,), jnp.inf, dtype=output_ts.dtype),
         num_events=jnp.zeros((), dtype=jnp.int32),
         stats=jnp.zeros((3,), dtype=jnp.int32),
         result=dfx.RESULTS.successful,
@@ -430,12 +756,13 @@ def simulate(
     result = dfx.RESULTS.where(out.t_start < t1, dfx.RESULTS.max_steps_reached, out.result)
     return _trajectory(
         output_ts,
-        sample_ts,
-        out.samples,
+        jnp.zeros((0,)) if sample_ts is None else sample_ts,
+        _with_samples(loop, t0, y0_state, out.samples),
         out.states,
-        out.state,
+        problem.state(out.state),
         out.event_times,
         out.num_events,
         out.stats,
         result,
+        out.state.integrals,
     )

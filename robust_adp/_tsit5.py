@@ -89,6 +89,11 @@ class UnrolledTsit5(dfx.AbstractERK):
         # rejected on the backward pass and the reverse gradient went through the wrong
         # branch. Behind the loop's custom VJP, the primal is the same computation forwards
         # and backwards.
+        if self.scan_kind == "lax":
+            # Forward mode (`dfx.ForwardMode`, `simulate`'s plain loops) recomputes nothing.
+            y1, y_error, k, f = stages()
+            dense_info = dict(y0=y0, y1=y1, k=k)
+            return y1, y_error, dense_info, (jnp.array(False), f), dfx.RESULTS.successful
         out_struct = jax.eval_shape(stages)
         init = (jnp.array(0), jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_struct))
         _, (y1, y_error, k, f) = eqxi.while_loop(

@@ -24,6 +24,21 @@ def energy(plant_input: Array) -> Array:
     return jnp.sum(jnp.abs(plant_input), axis=(-2, -1))
 
 
+def rmse_of_integral(squared_error_integral: Array, duration) -> Array:
+    """`sqrt(1/T int |e|^2 dt)`: the RMSE (3.44) in continuous time, from the integral of
+    the squared error over a run of length `T` (per component, summed over its last axis).
+    The sampled RMSE tends to it as the sampling step falls (they differ by the sampling's
+    own error: its endpoint terms and the sum's quadrature error)."""
+    return jnp.sqrt(jnp.sum(squared_error_integral, axis=-1) / duration)
+
+
+def energy_of_integral(absolute_input_integral: Array, sample_dt) -> Array:
+    """`1/dt int sum_i |tau_i| dt`: the energy (3.45) from the integral of the absolute
+    input; the sampled sum over samples every `dt` (`sample_dt`) tends to it as `dt`
+    falls."""
+    return jnp.sum(absolute_input_integral, axis=-1) / sample_dt
+
+
 def weight_error(weights: Array, ideal: Array) -> Array:
     """`CE = ||W_hat - W||_2`.
 
@@ -54,18 +69,34 @@ def rmse_against_length(tracking_error: Array) -> Array:
 
 
 def trajectory_metrics(
-    trajectory, *, components=None, ideal=None, settle_fraction: float = 0.05
+    trajectory, *, components=None, ideal=None, settle_fraction: float = 0.05, sample_dt=None
 ) -> dict[str, Array]:
     """The scalar metrics of one `Trajectory` (traceable; `jax.vmap` it over a batch).
 
     `rmse` (3.44) over the error `components` (all if None), `energy` (3.45), and where the
     loop has them: `critic_weight_error`, `actor_weight_error` (3.46) against `ideal`, the
     final weights, and the observer's `observer_convergence_time` (`settling_time`).
+
+    From the samples, or, where the trajectory has them (`simulate(..., integrals=True)`),
+    from its integrals (`rmse_of_integral`, `energy_of_integral`; the energy's sampling
+    step `sample_dt` is then required).
     """
-    error = trajectory.tracking_error
-    if components is not None:
-        error = error[..., components]
-    out = {"rmse": rmse(error), "energy": energy(trajectory.plant_input)}
+    if trajectory.integrals is not None:
+        if sample_dt is None:
+            raise ValueError("sample_dt: the energy's sampling step is needed with integrals")
+        squared = trajectory.integrals.squared_tracking_error
+        if components is not None:
+            squared = squared[..., components]
+        duration = trajectory.ts[..., -1] - trajectory.ts[..., 0]
+        out = {
+            "rmse": rmse_of_integral(squared, duration),
+            "energy": energy_of_integral(trajectory.integrals.absolute_plant_input, sample_dt),
+        }
+    else:
+        error = trajectory.tracking_error
+        if components is not None:
+            error = error[..., components]
+        out = {"rmse": rmse(error), "energy": energy(trajectory.plant_input)}
     learner = trajectory.final_state.learner
     if learner is not None:
         out["final_critic_weights"] = learner.critic_weights
@@ -82,7 +113,9 @@ def trajectory_metrics(
 
 __all__ = [
     "energy",
+    "energy_of_integral",
     "rmse",
+    "rmse_of_integral",
     "rmse_against_length",
     "settling_time",
     "trajectory_metrics",

@@ -123,11 +123,18 @@ class MetricSettings(eqx.Module):
       below this fraction of its initial value (`metrics.settling_time`).
     - `ideal_weights`: the known optimal critic weights, for the weight-error metric (the
       arm's (3.39)); None where no closed form is known.
+    - `integrals`: the RMSE and the energy in their continuous-time forms, integrated with
+      the ODE (`sqrt(1/T int |e|^2 dt)`, `1/sample_dt int sum |tau| dt`,
+      `metrics.rmse_of_integral`, `metrics.energy_of_integral`), instead of sums over the
+      samples every `sample_dt` (the thesis's (3.44)-(3.45), the default). The two agree to
+      the sampling's own error; the integrals need no sample grid, so a sweep then
+      samples only what else it measures (the observer's convergence time).
     """
 
     error_components: tuple[int, ...] | None = eqx.field(static=True, default=None)
     settle_fraction: float = eqx.field(static=True, default=0.01)
     ideal_weights: Float[Array, " N"] | None = None
+    integrals: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.error_components is not None:
@@ -139,6 +146,7 @@ class MetricSettings(eqx.Module):
                     "error_components: must be a non-empty list of non-negative integers, "
                     f"got {list(self.error_components)}"
                 )
+        _checks.boolean("integrals", self.integrals)
         if not 0 < self.settle_fraction < 1:
             raise ValueError(f"settle_fraction: must be in (0, 1), got {self.settle_fraction}")
         if self.ideal_weights is not None:

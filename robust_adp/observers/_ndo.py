@@ -45,6 +45,13 @@ class LinearObserverGain(AbstractObserverGain):
         k = self.matrix.shape[1]
         return self.scale * (self.matrix @ state[self.start : self.start + k])
 
+    def jacobian(self, state):
+        """`dP/dX = scale [0 L 0]`, constant: written out rather than differentiated."""
+        k = self.matrix.shape[1]
+        block = self.scale * self.matrix
+        zeros = jnp.zeros((block.shape[0], state.shape[0]), jnp.result_type(block, state))
+        return zeros.at[:, self.start : self.start + k].set(block)
+
 
 class NDOState(eqx.Module):
     """The observer's internal variable `y`."""

@@ -30,7 +30,7 @@ from .._observables import CONVENTIONS
 from .._provenance import provenance_attrs
 from .._simulate import simulate, time_grid
 from ..config import MetricSettings, SimulationSettings
-from ..metrics import energy, rmse, trajectory_metrics
+from ..metrics import energy, energy_of_integral, rmse, rmse_of_integral, trajectory_metrics
 from ._grid import SweepGrid
 from ._metadata import result_attributes
 from ._results import (
@@ -72,7 +72,7 @@ def _status_code(traj) -> jax.Array:
     return jnp.where(ok & finite, 0, jnp.where(ok | diverged, 1, jnp.where(step_limit, 2, 3)))
 
 
-def _measure(traj, settings: MetricSettings, keep_states: bool) -> dict:
+def _measure(traj, settings: MetricSettings, sim: SimulationSettings, keep_states: bool) -> dict:
     """The metrics, step counts and status of one trajectory (all arrays, so it vmaps)."""
     components = settings.error_components
     components = None if components is None else np.asarray(components)
@@ -82,7 +82,16 @@ def _measure(traj, settings: MetricSettings, keep_states: bool) -> dict:
             components=components,
             ideal=settings.ideal_weights,
             settle_fraction=settings.settle_fraction,
+            sample_dt=sim.sample_dt,
         )
+    elif traj.integrals is not None:
+        # Another loop has the integrands every loop declares, but no learner or observer.
+        squared = traj.integrals.squared_tracking_error
+        squared = squared if components is None else squared[..., components]
+        out = {
+            "rmse": rmse_of_integral(squared, sim.t1 - sim.t0),
+            "energy": energy_of_integral(traj.integrals.absolute_plant_input, sim.sample_dt),
+        }
     else:
         # Another loop has the samples every loop declares, but no learner or observer state.
         error = traj.tracking_error if components is None else traj.tracking_error[..., components]
@@ -91,6 +100,17 @@ def _measure(traj, settings: MetricSettings, keep_states: bool) -> dict:
     if keep_states:
         out["trajectory"] = traj.states
     return out
+
+
+def _metric_options(loop, settings: MetricSettings) -> dict:
+    """`simulate`'s options for what the metrics read: with integrals, the integrands beside
+    the state and, on the sample grid, only the observer's estimation error (its
+    convergence time is a sampled definition), or no grid at all."""
+    if not settings.integrals:
+        return {}
+    state = eqx.filter_eval_shape(loop.init)
+    observed = isinstance(state, ClosedLoopState) and state.observer is not None
+    return {"integrals": True, "sampled": ("estimation_error",) if observed else ()}
 
 
 def _output_dt(sim: SimulationSettings, decimate: int | None) -> float:
@@ -105,13 +125,14 @@ def _independent(loop, paths, values, sim, settings, decimate, sensitivities):
     # made the longest compile of any sweep, so those keep diffrax's (benchmarks/RESULTS.md).
     options = (sim if sensitivities else sim.without_reverse_mode()).simulate_options()
     options["output_dt"] = _output_dt(sim, decimate)
+    options.update(_metric_options(loop, settings))
 
     def run(row):
         # Nothing is reverse-differentiated: plain loops, whose tracing is far cheaper than
         # the checkpointed ones reverse mode needs.
         loop_row = apply(loop, paths, row)
         traj = simulate(loop_row, sim.t1, adjoint=dfx.ForwardMode(), **options)
-        out = _measure(traj, settings, decimate is not None)
+        out = _measure(traj, settings, sim, decimate is not None)
         return {k: out[k] for k in _DIFFERENTIABLE if k in out}, out
 
     def with_sensitivities(row):
@@ -122,17 +143,19 @@ def _independent(loop, paths, values, sim, settings, decimate, sensitivities):
 
 
 def _lockstep(loop, paths, values, sim, settings, decimate):
-    """The rows integrated as one ODE with common steps (`LockstepBatch`)."""
+    """The rows integrated as one ODE with common steps (`LockstepBatch`); each row's events
+    (covariance resets) are its own."""
     options = sim.simulate_options() | {"output_dt": _output_dt(sim, decimate)}
+    options.update(_metric_options(loop, settings))
     batch = stacked(loop, paths, values)
     trajs = simulate_lockstep(batch, sim.t1, adjoint=dfx.ForwardMode(), **options)
-    return jax.vmap(lambda traj: _measure(traj, settings, decimate is not None))(trajs)
+    return jax.vmap(lambda traj: _measure(traj, settings, sim, decimate is not None))(trajs)
 
 
 def _run_piece(loop, paths, values, options) -> dict:
     """One device's rows: in lockstep where that applies, else each on its own steps.
 
-    Lockstep needs no events and no sensitivities, and one row gains nothing from it. A
+    Lockstep needs no sensitivities, and one row gains nothing from it. A
     lockstep batch is kept only if every row in it is ok; otherwise the whole batch is rerun
     with each row on its own steps. A failing row's lockstep outcome says how the common steps
     went, not how the row fares: one that turns non-finite is dropped from the common steps
@@ -154,7 +177,7 @@ def _run_piece(loop, paths, values, options) -> dict:
     def independent():
         return run(_independent, sim, settings, decimate, sensitivities)
 
-    if len(values) == 1 or stepping == "independent" or loop.has_events or sensitivities:
+    if len(values) == 1 or stepping == "independent" or sensitivities:
         return independent()
     out = run(_lockstep, sim, settings, decimate)
     if np.all(out["status"] == STATUS.index("ok")):
