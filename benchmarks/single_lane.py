@@ -13,7 +13,9 @@ one evaluation of the field alone, measured in a jitted loop of evaluations) and
 loop's bookkeeping). numba's Dormand-Prince at the loosest tolerance at least as accurate in
 the final weights (against Dopri8 at 1e-11) runs the same trajectory on one thread. All
 cases are timed once per round in an order rotated round by round, in one process; each
-ratio is formed within a round and its median and range over the rounds reported.
+ratio is formed within a round and its median and range over the rounds reported, of the
+wall times and of the process's CPU times (which a machine shared with other work inflates
+less).
 """
 
 import sys
@@ -100,11 +102,13 @@ def main():
     calls["vector field alone"] = field
     order = list(calls)
     times = {key: [] for key in order}
+    cpu = {key: [] for key in order}
     for r in range(rounds):
         for key in order[r % len(order) :] + order[: r % len(order)]:
-            began = time.perf_counter()
+            began, began_cpu = time.perf_counter(), time.process_time()
             value = calls[key]()
             times[key].append(value if key == "vector field alone" else time.perf_counter() - began)
+            cpu[key].append(time.process_time() - began_cpu)
     field_us = float(np.median(times["vector field alone"]))
     for name in compiled:
         per = times[name]
@@ -117,15 +121,18 @@ def main():
             "steps": steps[name],
             "s": wall,
             "s_rounds": per,
+            "cpu_s": float(np.median(cpu[name])),
             "us_per_step": per_step,
             "field_us_per_step": EVALS_PER_STEP * field_us,
             "rest_us_per_step": per_step - EVALS_PER_STEP * field_us,
         }
         if baseline is not None:
             ratios = [o / b for o, b in zip(per, times[dp5_label], strict=True)]
+            cpu_ratios = [o / b for o, b in zip(cpu[name], cpu[dp5_label], strict=True)]
             row.update(
                 times_dp5=float(np.median(ratios)),
                 times_dp5_range=[min(ratios), max(ratios)],
+                cpu_times_dp5=float(np.median(cpu_ratios)),
             )
         report.emit(row)
     report.emit({"case": "field", "what": "vector field alone (one lane)", "us_per_eval": field_us})
@@ -137,6 +144,7 @@ def main():
                 "t1": t1,
                 "s": float(np.median(times[dp5_label])),
                 "s_rounds": times[dp5_label],
+                "cpu_s": float(np.median(cpu[dp5_label])),
             }
         )
     report.table(
@@ -148,6 +156,7 @@ def main():
             "field_us_per_step",
             "rest_us_per_step",
             "times_dp5",
+            "cpu_times_dp5",
         ],
         f"One lane of the arm, {t1:g} s (median of {rounds} interleaved rounds)",
         cases={"lane"},

@@ -81,16 +81,17 @@ def trajectory_metrics(
     from its integrals (`rmse_of_integral`, `energy_of_integral`; the energy's sampling
     step `sample_dt` is then required).
     """
-    if trajectory.integrals is not None:
+    integrals = getattr(trajectory, "integrals", None)  # any object with a Trajectory's fields
+    if integrals is not None:
         if sample_dt is None:
             raise ValueError("sample_dt: the energy's sampling step is needed with integrals")
-        squared = trajectory.integrals.squared_tracking_error
+        squared = integrals.squared_tracking_error
         if components is not None:
             squared = squared[..., components]
         duration = trajectory.ts[..., -1] - trajectory.ts[..., 0]
         out = {
             "rmse": rmse_of_integral(squared, duration),
-            "energy": energy_of_integral(trajectory.integrals.absolute_plant_input, sample_dt),
+            "energy": energy_of_integral(integrals.absolute_plant_input, sample_dt),
         }
     else:
         error = trajectory.tracking_error

@@ -51,6 +51,31 @@ def test_events_are_located_inside_the_step_and_the_solve_goes_on():
     np.testing.assert_allclose(traj.states[:, 0], np.exp(-rate * since), rtol=1e-9)
 
 
+class DecayWithSwitch(Decay):
+    """`Decay` whose rate triples at `switch` (a declared jump of the vector field)."""
+
+    switch: float = eqx.field(static=True, default=0.3)
+
+    def vector_field(self, t, state, args=None):
+        return -jnp.where(t < self.switch, 1.0, 3.0) * self.rate * state
+
+    def jump_times(self):
+        return jnp.array([self.switch])
+
+
+def test_a_jump_in_the_vector_field_is_stepped_to_and_restarted_from():
+    """The steps end just before the jump and restart just after it with a fresh derivative
+    (the first-same-as-last one is stale there): the solution is exact on both sides, and
+    the jump costs no string of rejected steps."""
+    loop = DecayWithSwitch(rate=2.0, reset=False)
+    traj = simulate(loop, 1.0, **EXACT, output_dt=0.1)
+    t = np.asarray(traj.ts)
+    exact = np.where(t < 0.3, np.exp(-2.0 * t), np.exp(-0.6) * np.exp(-6.0 * (t - 0.3)))
+    np.testing.assert_allclose(traj.states[:, 0], exact, rtol=1e-9)
+    smooth = simulate(Decay(rate=2.0, reset=False), 1.0, **EXACT, output_dt=0.1)
+    assert int(traj.num_rejected_steps) <= int(smooth.num_rejected_steps) + 2
+
+
 def test_the_event_time_has_its_implicit_function_derivative():
     """x(1) = exp(-r (1 - t_K)) with t_K = K ln 2 / r, so x(1) = 2^K exp(-r) and
     dx(1)/dr = -x(1): the derivative through the event time (which moves with r) is exact

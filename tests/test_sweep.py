@@ -509,9 +509,11 @@ def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
 
 @pytest.mark.slow
 @pytest.mark.ci
-def test_loops_with_resets_sweep_like_single_runs(tmp_path):
-    """Covariance-reset loops are vmapped with their own steps (no lockstep); results equal
-    single runs. (About two minutes: 6 s of the vessel, each variant also at rtol 1e-11.)"""
+@pytest.mark.parametrize("stepping", ["independent", "lockstep"])
+def test_loops_with_resets_sweep_like_single_runs(tmp_path, stepping):
+    """Covariance-reset loops, each variant on its own steps (vmapped) or in lockstep (each
+    variant's resets its own): the results equal single runs to the solver's error. (About
+    two minutes each: 6 s of the vessel, each variant also at rtol 1e-11.)"""
     vessel = CONFIGS / "vessel_no_ndo.toml"
     spec = write_spec(
         tmp_path,
@@ -520,6 +522,7 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
         base = "{vessel}"
         set = ["sim.t1=6.0"]
         chunk_size = 4
+        stepping = "{stepping}"
         [[axis]]
         path = "learner.kc"
         values = [0.5, 1.0, 2.0]
@@ -537,16 +540,25 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path):
             for s in (sim, dataclasses.replace(sim, rtol=1e-11, atol=1e-11))
         )
         assert int(data["num_events"][i]) == int(traj.num_events)
-        # The vmapped code rounds differently from the single run's, which flips borderline
-        # step acceptances (349 against 342 steps for kc = 0.5): equal at the level of the
-        # solver's own global error, measured here against rtol 1e-11 (2e-7 to 3e-7 in the
-        # weights at the config's rtol of 1e-8), not to the last bits (measured: 1.3e-8 in
-        # RMSE, 3e-9 to 4e-8 in the weights).
-        np.testing.assert_allclose(data["rmse"][i], metrics.rmse(traj.tracking_error), rtol=1e-7)
         weights = traj.final_state.learner.critic_weights
         own_error = np.max(np.abs(weights - tight.final_state.learner.critic_weights))
         gap = np.max(np.abs(data["final_critic_weights"][i] - weights))
-        assert gap <= own_error
+        rmse = metrics.rmse(traj.tracking_error)
+        if stepping == "independent":
+            # The vmapped code rounds differently from the single run's, which flips
+            # borderline step acceptances (349 against 342 steps for kc = 0.5): equal at the
+            # level of the solver's own global error, measured here against rtol 1e-11 (2e-7
+            # to 3e-7 in the weights at the config's rtol of 1e-8), not to the last bits
+            # (measured: 1.3e-8 in RMSE, 3e-9 to 4e-8 in the weights).
+            np.testing.assert_allclose(data["rmse"][i], rmse, rtol=1e-7)
+            assert gap <= own_error
+        else:
+            # Common steps, the smallest any variant needs: a variant's local error is within
+            # tolerance at every step, its global error of the same order as alone.
+            np.testing.assert_allclose(data["rmse"][i], rmse, rtol=1e-6)
+            tight_weights = tight.final_state.learner.critic_weights
+            lockstep_error = np.max(np.abs(data["final_critic_weights"][i] - tight_weights))
+            assert lockstep_error <= 5 * own_error
 
 
 # A loop built in Python (no config): RISE on the arm, no learner, a smooth sign so that the
