@@ -17,9 +17,11 @@ import numpy as np
 import tomli_w
 
 from . import metrics
-from ._atomic import atomic_directory, foreign_entry
+from ._atomic import atomic_directory, foreign_entry, write_netcdf
 from ._closed_loop import ClosedLoop, Signals
 from ._export_cache import prepare
+from ._lqr_record import lqr_record
+from ._metric_units import metric_units
 from ._observables import CONVENTIONS, WEIGHT, Dimension, Observable, Observables, concatenated
 from ._provenance import provenance, provenance_attrs
 from ._simulate import Trajectory, simulate
@@ -114,9 +116,20 @@ def _metric_args(config: Study):
     )
 
 
+def weight_labels(loop, size: int) -> list[str]:
+    """The label of each of the learner's `size` weights, as its dimension in
+    `trajectory.nc` holds them: the basis term each multiplies (`term_labels`), else
+    `W1, ..., WN`."""
+    observable = observables(loop).get("state.learner.critic_weights")
+    if observable is None or observable.dimension is None:
+        return list(WEIGHT.coordinate_labels(size))
+    return list(observable.dimension.coordinate_labels(size))
+
+
 def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> dict:
     """The metrics of `metrics.json` (plain Python values), from the trajectory and its
-    `metrics.trajectory_metrics` and final-state finiteness."""
+    `metrics.trajectory_metrics` and final-state finiteness, with the `units` of each scalar
+    metric (`_metric_units.metric_units`)."""
     scalars = jax.tree.map(np.asarray, scalars)
     ideal = config.metrics.ideal_weights
     components = config.metrics.error_components
@@ -134,6 +147,7 @@ def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> d
         "num_samples": int(trajectory.sample_ts.shape[0]),
     }
     if "final_critic_weights" in scalars:
+        out["weight_labels"] = weight_labels(config.loop, len(scalars["final_critic_weights"]))
         out["final_critic_weights"] = scalars["final_critic_weights"].tolist()
         out["final_actor_weights"] = scalars["final_actor_weights"].tolist()
         if ideal is not None:
@@ -145,6 +159,7 @@ def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> d
         out["observer_settle_fraction"] = config.metrics.settle_fraction
     events = np.asarray(trajectory.event_times)
     out["event_times"] = events[np.isfinite(events)].tolist()
+    out["units"] = metric_units(config.loop, config.metrics, trajectory, list(out))
     return out
 
 
@@ -170,6 +185,9 @@ def run_config(
     evaluate = prepare(_signals_and_metrics, *metric_args, directory=export_cache)
     signals, scalars, finite = evaluate(*metric_args)
     result = compute_metrics(config, trajectory, scalars, finite)
+    lqr = lqr_record(loop, directory=export_cache)  # an LQR baseline's K, eigenvalues, (A, B)
+    if lqr is not None:
+        result["lqr"] = lqr
     result["wall_time_s"] = wall
     # Loading or tracing, lowering and compiling happen before the solve starts: in
     # `prepare` for a cached solve, else in the first call (JAX reports their durations).
@@ -215,12 +233,24 @@ def observables(loop) -> dict[str, Observable]:
         loop.reference.observables(None if tracks is None else plant[f"state.{tracks}"])
     )
     errors = Observables(loop.error_system.observables(plant, reference))
+    signals = eqx.filter_eval_shape(
+        lambda: loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
+    )
+    blocks = [(errors[f"state.{name}"], stop - start) for name, start, stop in signals.state_blocks]
+    if blocks:
+        state = concatenated("learner state X", blocks)
+        dimension = Dimension("learner_state", "component of the learner state X", state.labels)
+        state = state._replace(dimension=dimension)
+    else:
+        state = errors["state"]
     declared = {
         "plant": plant,
         "reference": reference,
         "error_system": errors,
         "controller": Observables(loop.controller.observables(plant, errors)),
-        "learner": Observables(loop.learner.observables()),
+        "learner": Observables(
+            loop.learner.observables(state.channel_labels(signals.state.shape[0]))
+        ),
         "observer": Observables(loop.observer.observables(plant)),
     }
     out = {}
@@ -233,16 +263,7 @@ def observables(loop) -> dict[str, Observable]:
     out["signals.control"] = Observable(
         "learner's control u", inputs.units, "u", dimension=inputs.dimension
     )
-    signals = eqx.filter_eval_shape(
-        lambda: loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
-    )
-    blocks = [(errors[f"state.{name}"], stop - start) for name, start, stop in signals.state_blocks]
-    if blocks:
-        state = concatenated("learner state X", blocks)
-        dimension = Dimension("learner_state", "component of the learner state X", state.labels)
-        out["signals.state"] = state._replace(dimension=dimension)
-    else:
-        out["signals.state"] = errors["state"]
+    out["signals.state"] = state
     if tracks is not None:
         out["signals.reference_position"] = reference["position"]
     out["sample.tracking_error"] = out["signals.tracking_error"]
@@ -519,18 +540,20 @@ def replace_problem(out_dir: Path) -> str | None:
 
 def write_files(
     run: RunResult, out_dir: Path, *, figures: bool = True, figure_format: str = "png"
-) -> None:
+) -> xr.Dataset:
     """Write `config.toml`, `metrics.json`, `trajectory.nc` and the figures (as
-    `figure_format`: png, pdf or svg) into the existing directory `out_dir`."""
+    `figure_format`: png, pdf or svg) into the existing directory `out_dir`; returns the
+    dataset of `trajectory.nc`."""
     out_dir = Path(out_dir)
     (out_dir / "config.toml").write_text(tomli_w.dumps(run.config.raw))
     (out_dir / "metrics.json").write_text(json.dumps(run.metrics, indent=2) + "\n")
     dataset = trajectory_dataset(run)
-    dataset.to_netcdf(out_dir / "trajectory.nc", engine="h5netcdf")
+    write_netcdf(out_dir / "trajectory.nc", dataset)
     if figures:
         from ._figures import plot_run
 
         plot_run(dataset, run.metrics, out_dir, figure_format)
+    return dataset
 
 
 def write_run(
