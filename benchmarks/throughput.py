@@ -115,37 +115,58 @@ def scan(report, args):
 
 def vessel_scan(report, args):
     """The vessel with the observer (covariance resets: each variant's own, in lockstep)
-    against batch size, over both devices: the sweep's chunk."""
+    against batch size, over both devices: the sweep's chunk. Every size is compiled first,
+    then all are timed once per round in an order rotated round by round, so that a load
+    that changes over the run falls on every size alike; per size the median over the
+    rounds of the wall time per variant, and its ratio to the largest batch's within each
+    round. The metrics from the samples (the default) at every size, and from their
+    integrals (`[metrics] integrals = true`) at one."""
     t1 = 0.5 if args.quick else 2.0
     sizes = [8, 16] if args.quick else [16, 64, 256, 1024]
-    for n in sizes:
+    cases = [(n, False) for n in sizes] + [(sizes[-2], True)]
+    runs, compiles, outs = {}, {}, {}
+    for n, integrals in cases:
         scales = list(np.linspace(300.0, 480.0, n))
-        axes = [Grid("observer.gain.scale", scales)]
-        for integrals in (False, True):
-            extra = ["metrics.integrals=true"] if integrals else []
-            compile_s, wall, out = run_batch(
-                study(t1, 1e-8, name="vessel_ndo", extra=extra),
-                axes,
-                jax.local_devices(),
-                args.repeats,
-            )
-            steps = float(np.mean(out["num_steps"]))
-            report.emit(
-                {
-                    "case": "vessel_scan",
-                    "devices": len(jax.local_devices()),
-                    "batch": n,
-                    "t1": t1,
-                    "metrics": "integrals" if integrals else "samples",
-                    "compile_s": compile_s,
-                    "wall_s": wall,
-                    "variants_per_s": n / wall,
-                    "ms_per_variant": 1e3 * wall / n,
-                    "steps": steps,
-                    "events": float(np.mean(out["num_events"])),
-                    "rhs_evals_per_s": EVALS_PER_STEP * steps * n / wall,
-                }
-            )
+        extra = ["metrics.integrals=true"] if integrals else []
+        run = _ours(
+            study(t1, 1e-8, name="vessel_ndo", extra=extra),
+            [Grid("observer.gain.scale", scales)],
+            n,
+            "lockstep",
+        )
+        began = time.perf_counter()
+        outs[n, integrals] = run()
+        compiles[n, integrals] = time.perf_counter() - began
+        runs[n, integrals] = run
+    times = {case: [] for case in cases}
+    for r in range(args.repeats):
+        for case in cases[r % len(cases) :] + cases[: r % len(cases)]:
+            began = time.perf_counter()
+            runs[case]()
+            times[case].append((time.perf_counter() - began) / case[0])
+    largest = (sizes[-1], False)
+    for n, integrals in cases:
+        per = times[n, integrals]
+        out = outs[n, integrals]
+        steps = float(np.mean(out["num_steps"]))
+        ratios = [a / b for a, b in zip(per, times[largest], strict=True)]
+        report.emit(
+            {
+                "case": "vessel_scan",
+                "devices": len(jax.local_devices()),
+                "batch": n,
+                "t1": t1,
+                "metrics": "integrals" if integrals else "samples",
+                "compile_s": compiles[n, integrals] - float(np.median(per)) * n,
+                "ms_per_variant": 1e3 * float(np.median(per)),
+                "ms_per_variant_rounds": [1e3 * x for x in per],
+                "times_largest": float(np.median(ratios)),
+                "variants_per_s": 1.0 / float(np.median(per)),
+                "steps": steps,
+                "events": float(np.mean(out["num_events"])),
+                "rhs_evals_per_s": EVALS_PER_STEP * steps / float(np.median(per)),
+            }
+        )
 
 
 def scipy_run(ks, beta, t1, rtol):
@@ -443,6 +464,7 @@ def main():
             "metrics",
             "compile_s",
             "ms_per_variant",
+            "times_largest",
             "variants_per_s",
             "steps",
             "events",

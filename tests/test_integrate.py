@@ -111,6 +111,23 @@ def test_a_lockstep_batch_applies_each_variants_own_events(decay_batch):
         np.testing.assert_allclose(traj.tracking_error[i, :, 0], np.exp(-rate * since), rtol=1e-9)
 
 
+def test_crossings_of_two_variants_inside_one_step_are_each_their_own():
+    """Rates 2 and 2 (1 + 1e-4): their crossings, 3.5e-5 s apart, fall inside one common
+    step. The step stops at the earlier, only that variant jumps, and the other crosses in
+    the next step: each variant's event times and solution are its own closed form."""
+    rates = (2.0, 2.0 * (1 + 1e-4))
+    traj = lockstep(_stack([Decay(rate=r, reset=True) for r in rates]), 1.0, **EXACT)
+    assert bool(jnp.all(traj.ok))
+    for i, rate in enumerate(rates):
+        times = _decay_events(rate)
+        assert int(traj.num_events[i]) == len(times)
+        np.testing.assert_allclose(traj.event_times[i, : len(times)], times, rtol=1e-10)
+        last = np.concatenate([[0.0], times])
+        t = np.asarray(traj.sample_ts[i])
+        since = t - last[np.searchsorted(last, t, side="right") - 1]
+        np.testing.assert_allclose(traj.tracking_error[i, :, 0], np.exp(-rate * since), rtol=1e-9)
+
+
 def test_a_variants_event_limit_fails_that_variant_alone(decay_batch):
     """Rate 2 needs two events, rate 3 four: with `max_events = 2` only the second fails,
     as it does alone, and the first ends as it does alone."""
