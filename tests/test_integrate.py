@@ -189,14 +189,19 @@ def test_the_forward_loop_agrees_with_the_independent_scipy_implementation():
 
 def test_integrals_of_a_closed_form_loop_are_exact():
     """With resets, x = exp(-r (t - t_k)): int x^2 and int |r x| over each segment."""
-    rate = 2.0
-    traj = simulate(Decay(rate=rate, reset=True), 1.0, **EXACT, integrals=True, sample_dt=None)
-    segments = np.diff(np.concatenate([[0.0], _decay_events(rate), [1.0]]))
+    rate, t1 = 2.0, 0.8
+    traj = simulate(Decay(rate=rate, reset=True), t1, **EXACT, integrals=True, sample_dt=None)
+    segments = np.diff(np.concatenate([[0.0], _decay_events(rate, t1), [t1]]))
     squared = np.sum((1 - np.exp(-2 * rate * segments)) / (2 * rate))
     absolute = np.sum(1 - np.exp(-rate * segments))
     assert float(traj.integrals.squared_tracking_error[0]) == pytest.approx(squared, rel=1e-9)
     assert float(traj.integrals.absolute_plant_input[0]) == pytest.approx(absolute, rel=1e-9)
     assert traj.tracking_error.shape == (0, 1)
+    # The RMSE over the run's length, the energy per sampling step.
+    rmse = metrics.rmse_of_integral(traj.integrals.squared_tracking_error, t1)
+    energy = metrics.energy_of_integral(traj.integrals.absolute_plant_input, 1e-3)
+    assert float(rmse) == pytest.approx(np.sqrt(squared / t1), rel=1e-9)
+    assert float(energy) == pytest.approx(absolute / 1e-3, rel=1e-9)
 
 
 def test_integrals_take_the_steps_of_the_state_alone(arm_short):
