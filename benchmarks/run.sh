@@ -7,7 +7,7 @@ cd "$(dirname "$0")"
 out=results
 [[ " $* " == *" --quick "* ]] && out=results/quick
 mkdir -p "$out"
-for script in latency throughput single_lane work_precision gradient step_cost stiffness dot_lowering; do
+for script in latency throughput single_lane work_precision gradient step_cost stiffness observer_step dot_lowering; do
     rm -f "$out/$script.jsonl"
     python "$script.py" --jsonl "$out/$script.jsonl" "$@" 2> >(tee "$out/$script.txt" >&2)
 done
