@@ -97,9 +97,14 @@ def _signals_and_metrics(loop, trajectory, metric_args):
     they took seconds after the solve). Separate from the solve, so that the solve starts
     as soon as it is compiled."""
     signals = jax.vmap(loop.signals)(trajectory.ts, trajectory.states)
-    components, ideal, settle_fraction = metric_args
+    components, ideal, settle_fraction, reduction, window = metric_args
     scalars = metrics.trajectory_metrics(
-        trajectory, components=components, ideal=ideal, settle_fraction=settle_fraction
+        trajectory,
+        components=components,
+        ideal=ideal,
+        settle_fraction=settle_fraction,
+        rmse_reduction=reduction,
+        rmse_window=window,
     )
     return signals, scalars, trajectory.final_finite
 
@@ -111,6 +116,8 @@ def _metric_args(config: Study):
         None if components is None else np.asarray(components),
         None if ideal is None else jnp.asarray(ideal),
         config.metrics.settle_fraction,
+        config.metrics.rmse_reduction,
+        config.metrics.rmse_window,
     )
 
 
@@ -120,9 +127,12 @@ def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> d
     scalars = jax.tree.map(np.asarray, scalars)
     ideal = config.metrics.ideal_weights
     components = config.metrics.error_components
+    window = config.metrics.rmse_window
     out = {
         "rmse": float(scalars["rmse"]),
         "rmse_error_components": None if components is None else list(components),
+        "rmse_reduction": config.metrics.rmse_reduction,
+        "rmse_window": None if window is None else list(window),
         "energy": float(scalars["energy"]),
         "t_final": float(config.sim.t1),
         "solver": config.sim.describe(),

@@ -7,13 +7,50 @@ import jax.numpy as jnp
 
 from ._custom_types import Array
 
+# How `rmse` combines the error components (the columns of the samples).
+RMSE_REDUCTIONS = ("norm", "mean", "sum")
 
-def rmse(tracking_error: Array) -> Array:
-    """`sqrt(1/N sum_i |e(i)|^2)` over the samples (rows) of `tracking_error`.
+
+def rmse(tracking_error: Array, *, reduction: str = "norm", mask: Array | None = None) -> Array:
+    """The RMS of `tracking_error` (samples in rows, components in columns) over its samples.
+
+    With `m_j = 1/N sum_i e_j(i)^2`, the mean square of component `j` over the `N` samples:
+
+    - `"norm"` (the default): `sqrt(sum_j m_j) = sqrt(1/N sum_i |e(i)|^2)`, the RMS of the
+      error vector's Euclidean norm, as (3.44) is printed;
+    - `"mean"`: `sqrt(1/n sum_j m_j)`, the RMS over samples and components alike (`"norm"`
+      divided by `sqrt(n)` for `n` components);
+    - `"sum"`: `sum_j sqrt(m_j)`, the sum of the components' own RMS values.
+
+    `mask` (one boolean per sample) keeps only the samples where it is true, and `N` counts
+    those (`window_mask` makes one for a time window).
 
     Thesis: eq. (3.44) (the error summed over the joints, averaged over samples).
     """
-    return jnp.sqrt(jnp.mean(jnp.sum(tracking_error**2, axis=-1), axis=-1))
+    squared = tracking_error**2
+    if mask is None:
+        per_component = jnp.mean(squared, axis=-2)
+    else:
+        kept = mask[..., None]
+        per_component = jnp.sum(jnp.where(kept, squared, 0.0), axis=-2) / jnp.sum(kept, axis=-2)
+    if reduction == "norm":
+        return jnp.sqrt(jnp.sum(per_component, axis=-1))
+    if reduction == "mean":
+        return jnp.sqrt(jnp.mean(per_component, axis=-1))
+    if reduction == "sum":
+        return jnp.sum(jnp.sqrt(per_component), axis=-1)
+    raise ValueError(f"reduction: must be one of {list(RMSE_REDUCTIONS)}, got {reduction!r}")
+
+
+def window_mask(sample_ts: Array, window: tuple[float, float] | None) -> Array | None:
+    """The samples at `window[0] <= t <= window[1]` (None for no window: every sample). The
+    ends are matched to 1e-9 of the window's largest end, so that a window ending on a grid
+    point keeps it whatever its rounding."""
+    if window is None:
+        return None
+    start, stop = window
+    slack = 1e-9 * max(1.0, abs(start), abs(stop))
+    return (sample_ts >= start - slack) & (sample_ts <= stop + slack)
 
 
 def energy(plant_input: Array) -> Array:
@@ -54,18 +91,30 @@ def rmse_against_length(tracking_error: Array) -> Array:
 
 
 def trajectory_metrics(
-    trajectory, *, components=None, ideal=None, settle_fraction: float = 0.05
+    trajectory,
+    *,
+    components=None,
+    ideal=None,
+    settle_fraction: float = 0.05,
+    rmse_reduction: str = "norm",
+    rmse_window: tuple[float, float] | None = None,
 ) -> dict[str, Array]:
     """The scalar metrics of one `Trajectory` (traceable; `jax.vmap` it over a batch).
 
-    `rmse` (3.44) over the error `components` (all if None), `energy` (3.45), and where the
-    loop has them: `critic_weight_error`, `actor_weight_error` (3.46) against `ideal`, the
-    final weights, and the observer's `observer_convergence_time` (`settling_time`).
+    `rmse` (3.44) over the error `components` (all if None), combined as `rmse_reduction`
+    says and over the samples inside `rmse_window` (all if None; see `rmse`), `energy`
+    (3.45), and where the loop has them: `critic_weight_error`, `actor_weight_error` (3.46)
+    against `ideal`, the final weights, and the observer's `observer_convergence_time`
+    (`settling_time`).
     """
     error = trajectory.tracking_error
     if components is not None:
         error = error[..., components]
-    out = {"rmse": rmse(error), "energy": energy(trajectory.plant_input)}
+    mask = window_mask(trajectory.sample_ts, rmse_window)
+    out = {
+        "rmse": rmse(error, reduction=rmse_reduction, mask=mask),
+        "energy": energy(trajectory.plant_input),
+    }
     learner = trajectory.final_state.learner
     if learner is not None:
         out["final_critic_weights"] = learner.critic_weights
@@ -81,10 +130,12 @@ def trajectory_metrics(
 
 
 __all__ = [
+    "RMSE_REDUCTIONS",
     "energy",
     "rmse",
     "rmse_against_length",
     "settling_time",
     "trajectory_metrics",
     "weight_error",
+    "window_mask",
 ]

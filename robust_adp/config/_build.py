@@ -32,6 +32,8 @@ from .. import (
     references,
 )
 from .._closed_loop import ClosedLoop
+from .._simulate import time_grid
+from ..metrics import window_mask
 from ._load import ConfigError
 from ._plugins import import_function, import_kind, is_import_path, load_plugins
 from ._settings import MetricSettings, SimulationSettings
@@ -341,7 +343,7 @@ def build_study(raw: dict) -> Study:
         raise ConfigError("sim: missing required table")
     sim = build_module(SimulationSettings, raw["sim"], "sim")
     metrics = build_module(MetricSettings, raw.get("metrics", {}), "metrics")
-    _check_metrics(metrics, loop)
+    _check_metrics(metrics, loop, sim)
     _check_fits_in_memory(loop, sim)
     return Study(loop=loop, sim=sim, metrics=metrics, description=description, raw=raw)
 
@@ -380,7 +382,21 @@ def _check_fits_in_memory(loop: ClosedLoop, sim: SimulationSettings) -> None:
         )
 
 
-def _check_metrics(metrics: MetricSettings, loop: ClosedLoop) -> None:
+def _check_metrics(metrics: MetricSettings, loop: ClosedLoop, sim: SimulationSettings) -> None:
+    if metrics.rmse_window is not None:
+        start, stop = metrics.rmse_window
+        slack = 1e-9 * max(1.0, abs(sim.t0), abs(sim.t1))
+        if start < sim.t0 - slack or stop > sim.t1 + slack:
+            raise ConfigError(
+                f"metrics.rmse_window: [{start:g}, {stop:g}] must lie within the run, "
+                f"[sim.t0, sim.t1] = [{sim.t0:g}, {sim.t1:g}]"
+            )
+        ts = time_grid(sim.t0, sim.t1, sim.sample_dt)
+        if not np.any(window_mask(ts, metrics.rmse_window)):
+            raise ConfigError(
+                f"metrics.rmse_window: [{start:g}, {stop:g}] holds no metric sample (every "
+                f"sim.sample_dt = {sim.sample_dt:g} s from {sim.t0:g})"
+            )
     samples = jax.eval_shape(lambda: loop.samples(0.0, loop.init()))
     size = samples.tracking_error.shape[0]
     if metrics.error_components and max(metrics.error_components) >= size:

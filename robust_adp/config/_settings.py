@@ -10,6 +10,7 @@ from jaxtyping import Array, Float
 
 from .. import _checks
 from .._simulate import SOLVERS
+from ..metrics import RMSE_REDUCTIONS
 
 # Grid indices are 32-bit in parts of XLA; a grid this long is far beyond any memory anyway.
 _MAX_GRID_POINTS = 2**31 - 1
@@ -119,6 +120,11 @@ class MetricSettings(eqx.Module):
     **Arguments:**
 
     - `error_components`: which tracking-error components the RMSE (3.44) sums (None: all).
+    - `rmse_reduction`: how the RMSE combines them (`metrics.rmse`): `"norm"` (default, the
+      RMS of the error vector's norm, (3.44) as printed), `"mean"` (the RMS over samples and
+      components alike) or `"sum"` (the sum of the components' RMS values).
+    - `rmse_window`: `[start, stop]`, the RMSE over the samples at `start <= t <= stop` only
+      (None: the whole run). The energy (3.45) always sums every sample.
     - `settle_fraction`: the observer counts as converged once `|Delta - Delta_hat|` stays
       below this fraction of its initial value (`metrics.settling_time`).
     - `ideal_weights`: the known optimal critic weights, for the weight-error metric (the
@@ -126,6 +132,8 @@ class MetricSettings(eqx.Module):
     """
 
     error_components: tuple[int, ...] | None = eqx.field(static=True, default=None)
+    rmse_reduction: str = eqx.field(static=True, default="norm")
+    rmse_window: tuple[float, ...] | None = eqx.field(static=True, default=None)
     settle_fraction: float = eqx.field(static=True, default=0.01)
     ideal_weights: Float[Array, " N"] | None = None
 
@@ -138,6 +146,21 @@ class MetricSettings(eqx.Module):
                 raise ValueError(
                     "error_components: must be a non-empty list of non-negative integers, "
                     f"got {list(self.error_components)}"
+                )
+        _checks.one_of("rmse_reduction", self.rmse_reduction, RMSE_REDUCTIONS)
+        if self.rmse_window is not None:
+            window = self.rmse_window
+            if not (
+                len(window) == 2
+                and all(
+                    isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t)
+                    for t in window
+                )
+                and window[0] < window[1]
+            ):
+                raise ValueError(
+                    "rmse_window: must be [start, stop], two finite numbers with start < stop, "
+                    f"got {list(window)}"
                 )
         if not 0 < self.settle_fraction < 1:
             raise ValueError(f"settle_fraction: must be in (0, 1), got {self.settle_fraction}")

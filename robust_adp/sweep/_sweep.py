@@ -30,7 +30,7 @@ from .._observables import CONVENTIONS
 from .._provenance import provenance_attrs
 from .._simulate import simulate, time_grid
 from ..config import MetricSettings, SimulationSettings
-from ..metrics import energy, rmse, trajectory_metrics
+from ..metrics import energy, rmse, trajectory_metrics, window_mask
 from ._grid import SweepGrid
 from ._metadata import result_attributes
 from ._results import (
@@ -82,11 +82,17 @@ def _measure(traj, settings: MetricSettings, keep_states: bool) -> dict:
             components=components,
             ideal=settings.ideal_weights,
             settle_fraction=settings.settle_fraction,
+            rmse_reduction=settings.rmse_reduction,
+            rmse_window=settings.rmse_window,
         )
     else:
         # Another loop has the samples every loop declares, but no learner or observer state.
         error = traj.tracking_error if components is None else traj.tracking_error[..., components]
-        out = {"rmse": rmse(error), "energy": energy(traj.plant_input)}
+        mask = window_mask(traj.sample_ts, settings.rmse_window)
+        out = {
+            "rmse": rmse(error, reduction=settings.rmse_reduction, mask=mask),
+            "energy": energy(traj.plant_input),
+        }
     out.update(num_steps=traj.num_steps, num_events=traj.num_events, status=_status_code(traj))
     if keep_states:
         out["trajectory"] = traj.states

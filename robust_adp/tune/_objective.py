@@ -26,7 +26,9 @@ def _ideal(traj, settings, term):
 
 
 def _rmse(traj, settings):
-    return _metrics.rmse(_error(traj, settings))
+    window = settings.rmse_window
+    mask = None if window is None else _metrics.window_mask(traj.sample_ts, window)
+    return _metrics.rmse(_error(traj, settings), reduction=settings.rmse_reduction, mask=mask)
 
 
 def _energy(traj, settings):
@@ -62,7 +64,7 @@ TERMS = {
     "observer_error": _observer,
 }
 TERMS_DOC = {
-    "rmse": "RMSE of the tracking error over the metric samples (3.44)",
+    "rmse": "RMSE of the tracking error over the metric samples (3.44), as [metrics] defines it",
     "energy": "E_T, the sum of |tau| over the samples and channels (3.45)",
     "critic_weight_error": "|Wc(T) - W| against the config's ideal weights (3.46)",
     "actor_weight_error": "|Wa(T) - W| (3.46)",
@@ -87,24 +89,31 @@ def metric_terms(
 
 @dataclasses.dataclass(frozen=True)
 class MetricObjective:
-    """A weighted sum of metric terms: `sum_k weights[k] term_k / scale[k]`.
+    """A weighted sum of metric terms: `sum_k weights[k] term_k / scale[k]`, or with
+    `targets`, the weighted squared relative distance to them,
+    `sum_k weights[k] ((term_k - targets[k]) / targets[k])^2`.
 
     The terms are the keys of `TERMS` (`rmse` (3.44), `energy` (3.45), `critic_weight_error`
     and `actor_weight_error` (3.46), `terminal_error`, `observer_error`), measured as the
-    `MetricSettings` passed to `tune` say (error components, ideal weights). With
-    `normalise = True` and no `scale`, `tune` divides each term by its value at the initial
-    parameters (aggregated over the scenarios as the loss is), so the weights are relative
-    and the initial loss is their sum.
+    `MetricSettings` passed to `tune` say (error components, RMSE definition, ideal weights).
+    With `normalise = True` and no `scale`, `tune` divides each term by its value at the
+    initial parameters (aggregated over the scenarios as the loss is), so the weights are
+    relative and the initial loss is their sum. `targets` (a nonzero value for every weighted
+    term) makes the objective a distance to given values, for matching published numbers; its
+    terms are relative to their targets already, so it takes neither `normalise` nor `scale`.
     """
 
     weights: dict[str, float]
     normalise: bool = False
     scale: dict[str, float] | None = None
+    targets: dict[str, float] | None = None
 
     def __hash__(self):
         # A static argument of the compiled loss is hashed; the dicts by their items.
-        scale = None if self.scale is None else tuple(sorted(self.scale.items()))
-        return hash((tuple(sorted(self.weights.items())), self.normalise, scale))
+        def items(table):
+            return None if table is None else tuple(sorted(table.items()))
+
+        return hash((items(self.weights), self.normalise, items(self.scale), items(self.targets)))
 
     def __post_init__(self):
         unknown = sorted(set(self.weights) - set(TERMS))
@@ -115,6 +124,24 @@ class MetricObjective:
         object.__setattr__(self, "weights", {k: w for k, w in self.weights.items() if w > 0})
         if not self.weights:
             raise TuneError(f"objective: give a positive weight to one of {', '.join(TERMS)}")
+        if self.targets is not None:
+            self._check_targets()
+
+    def _check_targets(self):
+        targets = dict(self.targets)
+        for key, value in targets.items():
+            if key not in self.weights:
+                raise TuneError(f"objective.targets.{key}: a target for a term with no weight")
+            if not (np.isfinite(value) and value != 0):
+                raise TuneError(f"objective.targets.{key}: must be finite and nonzero, got {value}")
+        missing = [k for k in self.weights if k not in targets]
+        if missing:
+            raise TuneError(f"objective.targets: no target for the weighted term {missing[0]}")
+        if self.normalise or self.scale is not None:
+            raise TuneError(
+                "objective.normalise: not with targets (each term is relative to its target)"
+            )
+        object.__setattr__(self, "targets", {k: float(v) for k, v in targets.items()})
 
     def terms(self, traj: Trajectory, settings: MetricSettings) -> dict[str, jax.Array]:
         """The weighted terms of one trajectory, unweighted and unscaled."""
@@ -131,7 +158,15 @@ class MetricObjective:
             )
         return dataclasses.replace(self, scale=scale)
 
-    def __call__(self, traj: Trajectory, settings: MetricSettings) -> jax.Array:
-        terms = self.terms(traj, settings)
+    def of_terms(self, terms: dict) -> jax.Array:
+        """The objective's value at given terms (a dict by name, arrays or floats)."""
+        if self.targets is not None:
+            return sum(
+                w * ((terms[k] - self.targets[k]) / self.targets[k]) ** 2
+                for k, w in self.weights.items()
+            )
         scale = self.scale or {}
         return sum(w * terms[k] / scale.get(k, 1.0) for k, w in self.weights.items())
+
+    def __call__(self, traj: Trajectory, settings: MetricSettings) -> jax.Array:
+        return self.of_terms(self.terms(traj, settings))

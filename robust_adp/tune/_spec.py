@@ -61,7 +61,10 @@ class ParamSpec(StrictTable):
 class ObjectiveSpec(StrictTable):
     """Weights of the metric terms (see `TERMS`); `normalise` divides each term by its value
     at the initial parameters, so the weights are relative and the initial loss is their sum;
-    `aggregate` combines the scenarios (`mean`, or `max` for the worst case)."""
+    `aggregate` combines the scenarios (`mean`, or `max` for the worst case). `targets` (a
+    table of values by term) makes the objective the weighted squared relative distance to
+    them, `sum_k w_k ((term_k - target_k) / target_k)^2`, each targeted term weighted 1 unless
+    its weight is given; every weighted term then needs a target, and `normalise` is off."""
 
     model_config = _STRICT
 
@@ -73,15 +76,35 @@ class ObjectiveSpec(StrictTable):
     observer_error: Annotated[float, Field(ge=0)] = 0.0
     normalise: bool = True
     aggregate: Literal["mean", "max"] = "mean"
+    targets: dict[str, Annotated[float, pydantic.Strict()]] | None = None
 
     @model_validator(mode="after")
     def _some_term(self):
-        if not any(getattr(self, k) > 0 for k in TERMS):
+        if self.targets is not None:
+            unknown = sorted(set(self.targets) - set(TERMS))
+            if unknown:
+                raise ValueError(f"targets.{unknown[0]}: unknown term (one of {', '.join(TERMS)})")
+            if "normalise" in self.model_fields_set and self.normalise:
+                raise ValueError(
+                    "normalise: not with targets (each term is relative to its target)"
+                )
+            untargeted = [k for k in TERMS if getattr(self, k) > 0 and k not in self.targets]
+            if untargeted:
+                raise ValueError(f"{untargeted[0]}: a weighted term needs a target in targets")
+            try:
+                self.objective()
+            except TuneError as error:
+                raise ValueError(str(error).removeprefix("objective.")) from None
+        elif not any(getattr(self, k) > 0 for k in TERMS):
             raise ValueError(f"give a positive weight to at least one of {', '.join(TERMS)}")
         return self
 
     def objective(self) -> MetricObjective:
-        return MetricObjective({k: getattr(self, k) for k in TERMS}, normalise=self.normalise)
+        if self.targets is None:
+            weights = {k: getattr(self, k) for k in TERMS}
+            return MetricObjective(weights, normalise=self.normalise)
+        weights = {k: getattr(self, k) or 1.0 for k in self.targets}
+        return MetricObjective(weights, targets=dict(self.targets))
 
 
 class OptimizerSpec(StrictTable):
