@@ -17,7 +17,7 @@ from . import (
     references,
 )
 from ._abstract_closed_loop import AbstractClosedLoop, Samples
-from ._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip
+from ._axes import Grid, LogUniform, MonteCarlo, Normal, Percent, Uniform, Zip
 from ._closed_loop import ClosedLoop, ClosedLoopState, Signals
 from ._jax_setup import use_cache
 from ._observables import Dimension, Observable
@@ -34,6 +34,7 @@ __all__ = [
     "ClosedLoopState",
     "Dimension",
     "Grid",
+    "LogUniform",
     "MetricObjective",
     "MonteCarlo",
     "Normal",

@@ -79,6 +79,24 @@ class Uniform:
 
 
 @dataclasses.dataclass(frozen=True)
+class LogUniform:
+    """A Monte Carlo parameter whose logarithm is uniform: `exp(U(log low, log high))`, for a
+    positive value spanning decades (a threshold, a gain)."""
+
+    path: str
+    low: float
+    high: float
+    name: str | None = None
+
+    def __post_init__(self):
+        if not 0 < self.low <= self.high:
+            raise ValueError(f"{self.name or self.path}: loguniform needs 0 < low <= high")
+
+    def draw(self, rng, samples, base) -> np.ndarray:
+        return np.exp(rng.uniform(np.log(self.low), np.log(self.high), size=samples))
+
+
+@dataclasses.dataclass(frozen=True)
 class Normal:
     """A Monte Carlo parameter drawn from `N(mean, std^2)`."""
 
@@ -120,7 +138,7 @@ class MonteCarlo:
     """`samples` seeded draws of `params` (a product with the grid factors)."""
 
     samples: int
-    params: tuple[Uniform | Normal | Percent, ...]
+    params: tuple[Uniform | LogUniform | Normal | Percent, ...]
     seed: int = 0
 
     def __post_init__(self):

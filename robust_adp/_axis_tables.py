@@ -7,7 +7,17 @@ import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ._axes import MAX_VARIANTS, Axis, Grid, MonteCarlo, Normal, Percent, Uniform, Zip
+from ._axes import (
+    MAX_VARIANTS,
+    Axis,
+    Grid,
+    LogUniform,
+    MonteCarlo,
+    Normal,
+    Percent,
+    Uniform,
+    Zip,
+)
 
 
 class StrictTable(BaseModel):
@@ -66,28 +76,35 @@ class AxisTable(StrictTable):
 
 class RandomParamTable(StrictTable):
     """A Monte Carlo parameter: exactly one of `uniform = [low, high]`,
-    `normal = [mean, std]`, `percent = p` (uniform within +/- p % of the base value)."""
+    `loguniform = [low, high]` (its logarithm uniform, 0 < low), `normal = [mean, std]`,
+    `percent = p` (uniform within +/- p % of the base value)."""
 
     path: str
     uniform: tuple[Number, Number] | None = None
+    loguniform: tuple[Number, Number] | None = None
     normal: tuple[Number, Number] | None = None
     percent: Annotated[Number, Field(gt=0)] | None = None
     name: str | None = None
 
     @model_validator(mode="after")
     def _one_distribution(self):
-        given = [k for k in ("uniform", "normal", "percent") if getattr(self, k) is not None]
+        kinds = ("uniform", "loguniform", "normal", "percent")
+        given = [k for k in kinds if getattr(self, k) is not None]
         if len(given) != 1:
-            raise ValueError("give exactly one of uniform, normal, percent")
+            raise ValueError("give exactly one of uniform, loguniform, normal, percent")
         if self.normal is not None and self.normal[1] < 0:
             raise ValueError("normal std must be non-negative")
         if self.uniform is not None and self.uniform[1] < self.uniform[0]:
             raise ValueError("uniform needs low <= high")
+        if self.loguniform is not None and not 0 < self.loguniform[0] <= self.loguniform[1]:
+            raise ValueError("loguniform needs 0 < low <= high")
         return self
 
-    def axis(self) -> Uniform | Normal | Percent:
+    def axis(self) -> Uniform | LogUniform | Normal | Percent:
         if self.uniform is not None:
             return Uniform(self.path, *self.uniform, self.name)
+        if self.loguniform is not None:
+            return LogUniform(self.path, *self.loguniform, self.name)
         if self.normal is not None:
             return Normal(self.path, *self.normal, self.name)
         return Percent(self.path, self.percent, self.name)

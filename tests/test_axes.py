@@ -1,6 +1,7 @@
 """Sweep axes: two axes may not set the same element of a leaf."""
 
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from robust_adp._axes import Grid, MonteCarlo, Uniform, Zip, variants
@@ -57,3 +58,19 @@ def test_a_batch_beyond_the_variant_limit_is_refused_before_drawing():
 def test_grid_values_must_be_finite():
     with pytest.raises(ValueError, match="k: values must be finite, got inf"):
         Grid("k", [1.0, float("inf")])
+
+
+def test_a_loguniform_draw_is_uniform_in_the_logarithm():
+    """`loguniform = [1e-4, 1]`: every draw inside, and each of the four decades holds a
+    quarter of 4000 draws (within 5 binomial standard deviations, sqrt(4000 * 3/16) = 27)."""
+    from robust_adp._axis_tables import RandomParamTable
+
+    table = RandomParamTable(path="k.0", loguniform=(1e-4, 1.0))
+    _, _, values = variants(_gains(), [MonteCarlo(4000, (table.axis(),), seed=3)])
+    drawn = values[:, 0]
+    assert drawn.min() >= 1e-4 and drawn.max() <= 1.0
+    counts = [np.sum((drawn >= 10.0**-k) & (drawn < 10.0 ** (1 - k))) for k in (4, 3, 2, 1)]
+    assert all(abs(c - 1000) < 5 * 27 for c in counts), counts
+    for low, high in ((0.0, 1.0), (-1.0, 1.0), (2.0, 1.0)):
+        with pytest.raises(ValueError, match="loguniform needs 0 < low <= high"):
+            RandomParamTable(path="k.0", loguniform=(low, high))

@@ -5,7 +5,7 @@ spec file (base configs and axes) block by block into one resumable zarr store, 
 combines shards' stores and `export` writes the results as netCDF.
 """
 
-from .._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip
+from .._axes import Grid, LogUniform, MonteCarlo, Normal, Percent, Uniform, Zip
 from ._chunks import export, merge, run_sweep
 from ._results import SCALAR_METRICS, STATUS
 from ._spec import SpecError, SweepSpec, expand, read_spec, spec_axes
@@ -16,6 +16,7 @@ __all__ = [
     "SCALAR_METRICS",
     "STATUS",
     "Grid",
+    "LogUniform",
     "MonteCarlo",
     "Normal",
     "Percent",
