@@ -1,0 +1,271 @@
+"""The Table 3.1 maps beside the thesis's numbers: tables and the figures of
+docs/reproduction.md, from finished `sweeps/table31_*.toml` sweeps and runs.
+
+    python tools/table31_maps.py runs/maps                          # tables
+    python tools/table31_maps.py runs/maps --figures docs/figures   # and the figures
+
+`runs/maps/<name>` is the sweep directory of `sweeps/table31_<name>.toml` (maps not run yet are
+skipped); `runs/maps/run_<label>` are run directories (`robust-adp run ... --out`) whose
+1 ms samples give the RMSE definitions. docs/reproduction.md lists the commands.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from robust_adp import metrics
+from robust_adp._figures import save, subplots
+from robust_adp._thesis import TABLE_3_1
+from robust_adp.sweep._plot import read_results
+
+# The three quantities of each column of Table 3.1 (the actor's CE is reported beside them).
+QUANTITIES = (("rmse", "RMSE"), ("energy", "E_T"), ("critic_weight_error", "CE critic"))
+THESIS_KEY = {"rmse": "rmse", "energy": "energy", "critic_weight_error": "ce"}
+THESIS_KEY["actor_weight_error"] = "ce"
+BASES = ("rise", "tv_rise")
+COLOURS = {"rise": "#1f77b4", "tv_rise": "#d62728"}
+LABELS = {"rise": "RISE", "tv_rise": "TV-RISE"}
+
+
+def thesis(base: str, key: str) -> float:
+    return TABLE_3_1[base][THESIS_KEY[key]]
+
+
+def relative_errors(ds: xr.Dataset) -> dict[str, xr.DataArray]:
+    """`(ours - thesis) / thesis` of each quantity, per base."""
+    out = {}
+    for key in (*THESIS_KEY,):
+        target = xr.DataArray([thesis(b, key) for b in ds["base"].values], dims="base")
+        out[key] = (ds[key] - target) / target
+    return out
+
+
+def distance(ds: xr.DataArray | xr.Dataset) -> xr.DataArray:
+    """The RMS of the relative errors of RMSE, E_T and CE critic (one column of the table):
+    `sqrt(L / 3)` for the tuning objective `L` with those three targets."""
+    errors = relative_errors(ds)
+    return np.sqrt(sum(errors[k] ** 2 for k, _ in QUANTITIES) / len(QUANTITIES))
+
+
+def load_maps(root: Path) -> dict[str, xr.Dataset]:
+    maps = {}
+    for directory in sorted(Path(root).iterdir()):
+        if (directory / "results.zarr").exists():
+            try:
+                maps[directory.name] = read_results(directory)
+            except ValueError as error:  # not finished yet
+                print(f"skipped {directory.name}: {error}")
+    return maps
+
+
+def _coordinates(ds: xr.Dataset) -> list[str]:
+    dims = [d for d in ds["status"].dims if d != "base"]
+    names = []
+    for dim in dims:
+        names.append(
+            dim if dim in ds.coords else next(c for c in ds.coords if ds[c].dims == (dim,))
+        )
+    return names
+
+
+def table(name: str, ds: xr.Dataset) -> str:
+    """Every variant of one map with its metrics, their relative errors and its distance."""
+    lines = [f"## {name}: {ds.attrs.get('description', '')}"]
+    dims = [d for d in ds["status"].dims if d != "base"]
+    coords = {d: [c for c in ds.coords if ds[c].dims == (d,)] for d in dims}
+    head = "  ".join(f"{c:>12}" for d in dims for c in coords[d][:1])
+    lines.append(
+        f"{'base':8} {head}  {'RMSE':>8} {'E_T':>10} {'CE crit':>8} {'CE act':>8} {'dist':>6}"
+        " status"
+    )
+    for base in ds["base"].values:
+        one = ds.sel(base=base)
+        d = distance(ds).sel(base=base)
+        for index in np.ndindex(*[one.sizes[k] for k in dims]):
+            at = dict(zip(dims, index, strict=True))
+            row = one.isel(at)
+            values = "  ".join(f"{float(row[coords[k][0]]):12.5g}" for k in dims)
+            lines.append(
+                f"{str(base):8} {values}  {float(row['rmse']):8.4f} {float(row['energy']):10.5g} "
+                f"{float(row['critic_weight_error']):8.4f} {float(row['actor_weight_error']):8.4f} "
+                f"{float(d.isel(at)):6.3f} {row['status'].values}"
+            )
+        best = d.where(one["status"] == "ok")
+        if bool(best.notnull().any()):
+            at = {k: int(v) for k, v in best.argmin(dim=dims).items()}
+            where = ", ".join(
+                f"{coords[k][0]}={float(one[coords[k][0]].isel({k: at[k]})):.4g}" for k in dims
+            )
+            lines.append(f"  best {base}: distance {float(best.isel(at)):.3f} at {where}")
+        ce = one["critic_weight_error"].where(one["status"] == "ok")
+        if bool(ce.notnull().any()):
+            printed = thesis(str(base), "critic_weight_error")
+            lines.append(f"  lowest CE critic {base}: {float(ce.min()):.4f} (thesis {printed})")
+    return "\n".join(lines)
+
+
+def _thesis_lines(ax, key, log=False):
+    for base in BASES:
+        ax.axhline(thesis(base, key), color=COLOURS[base], ls="--", lw=0.8)
+
+
+def _curve(ax, x, ds, key, dim, fixed=None):
+    for base in BASES:
+        one = ds.sel(base=base)
+        if fixed:
+            one = one.isel(fixed)
+        y = one[key].where(one["status"] == "ok")
+        ax.plot(x, y.values, "o-", ms=3, color=COLOURS[base], label=LABELS[base])
+
+
+# The one-at-a-time maps: (map, dimension, coordinate shown, its label, log x, other dims fixed).
+ONE_AT_A_TIME = (
+    ("normaliser", "v", "v", "normaliser v (printed 1)", True, None),
+    ("kc", "kc", "kc", "critic gain kc (printed 800)", True, None),
+    ("covariance0", "covariance_scale", "covariance0_0", "lam(0)_11 (printed 100)", True, None),
+    ("probing", "amplitude", "amplitude", "probing amplitude (printed 75)", False, {"t_off": 2}),
+    ("probing", "t_off", "t_off", "probing off at [s] (25)", False, {"amplitude": 3}),
+    ("frequency", "frequency_scale", "frequency_0_0_1", "probing frequency 28 scaled", True, None),
+    ("model", "model_scale", "zeta_0", "model zeta_1 (plant 5)", False, None),
+    ("a1", "a1_22", "a1_22", "a1_22 (printed 10.6)", False, {"actor_factor": 1}),
+    ("actor_gains", "ka1", "ka1", "ka1 (printed 0.02)", True, {"ka2": 1}),
+    ("actor_gains", "ka2", "ka2", "ka2 (printed 2)", True, {"ka1": 2}),
+)
+
+
+def one_at_a_time_figure(maps, path, record):
+    panels = [p for p in ONE_AT_A_TIME if p[0] in maps]
+    if not panels:
+        return None
+    fig, axes = subplots(3, len(panels), figsize=(2.3 * len(panels), 6.4), squeeze=False)
+    for j, (name, dim, coord, label, log, fixed) in enumerate(panels):
+        ds = maps[name]
+        x = ds[coord].values
+        for i, (key, title) in enumerate(QUANTITIES):
+            ax = axes[i, j]
+            _curve(ax, x, ds, key, dim, fixed)
+            _thesis_lines(ax, key)
+            if log:
+                ax.set_xscale("log")
+            if key == "critic_weight_error":
+                ax.set_yscale("log")
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.set_ylabel(title)
+            if i == 2:
+                ax.set_xlabel(label, fontsize=8)
+            ax.tick_params(labelsize=7)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("One choice at a time, no covariance resetting (dashed: the thesis)", fontsize=9)
+    return save(fig, path, provenance=record)
+
+
+def reset_figure(ds, path, record):
+    fig, axes = subplots(1, 2, figsize=(9, 3.6), squeeze=False)
+    for ax, base in zip(axes[0], BASES, strict=True):
+        one = ds.sel(base=base)
+        ce = one["critic_weight_error"].where(one["status"] == "ok").transpose("phi0", "phi1")
+        image = ax.imshow(np.log10(ce.values), origin="lower", aspect="auto", cmap="viridis")
+        ax.set_xticks(range(one.sizes["phi1"]), [f"{v:g}" for v in one["phi1"].values])
+        ax.set_yticks(range(one.sizes["phi0"]), [f"{v:.3g}" for v in one["phi0"].values])
+        ax.set_xlabel("phi1 (reset when lambda_min(lam) falls to it)")
+        ax.set_ylabel("phi0 (reset to phi0 I)")
+        for (i, k), value in np.ndenumerate(ce.values):
+            text = "-" if not np.isfinite(value) else f"{value:.2g}"
+            ax.text(k, i, text, ha="center", va="center", fontsize=7, color="w")
+        ax.set_title(
+            f"{LABELS[base]}: CE critic (thesis {thesis(base, 'critic_weight_error')})", fontsize=9
+        )
+        fig.colorbar(image, ax=ax, label="log10 CE")
+    return save(fig, path, provenance=record)
+
+
+def rmse_definitions(run_dir: Path, components=None):
+    """RMSE over [0, T] against T for each reduction, from a run's 1 ms samples."""
+    with xr.open_dataset(run_dir / "trajectory.nc", engine="h5netcdf") as data:
+        error = data["sample.tracking_error"].values
+        ts = data["sample_time"].values
+    if components is not None:
+        error = error[:, components]
+    ends = np.linspace(1.0, ts[-1], 69)
+    out = {}
+    for reduction in metrics.RMSE_REDUCTIONS:
+        out[reduction] = np.array(
+            [
+                float(
+                    metrics.rmse(
+                        error, reduction=reduction, mask=metrics.window_mask(ts, (ts[0], t))
+                    )
+                )
+                for t in ends
+            ]
+        )
+    return ends, out
+
+
+def rmse_figure(runs: dict[str, Path], path, record):
+    fig, axes = subplots(1, 2, figsize=(9, 3.4), squeeze=False)
+    styles = {"norm": "-", "mean": ":", "sum": "-."}
+    for ax, (variant, suffix) in zip(
+        axes[0], (("default", ""), ("no s(0) term", "_no_s0")), strict=True
+    ):
+        for base in BASES:
+            run = runs.get(base + suffix)
+            if run is None:
+                continue
+            ends, curves = rmse_definitions(run)
+            for reduction, curve in curves.items():
+                ax.plot(
+                    ends,
+                    curve,
+                    styles[reduction],
+                    color=COLOURS[base],
+                    label=f"{LABELS[base]}, {reduction}",
+                )
+        _thesis_lines(ax, "rmse")
+        ax.axvline(35.0, color="0.6", lw=0.6)
+        ax.set_xlabel("window [0, T]: T [s]")
+        ax.set_ylabel("RMSE [rad]")
+        ax.set_title(f"{variant} (dashed: the thesis)", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=6, ncol=2)
+    return save(fig, path, provenance=record)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("maps", type=Path)
+    parser.add_argument("--figures", type=Path)
+    args = parser.parse_args(argv)
+    maps = load_maps(args.maps)
+    for name, ds in maps.items():
+        print(table(name, ds))
+        print()
+    if args.figures is None:
+        return
+    args.figures.mkdir(parents=True, exist_ok=True)
+    record = {
+        "maps": {
+            name: json.loads(ds.attrs.get("sweep_overrides", "[]")) for name, ds in maps.items()
+        }
+    }
+    first = next(iter(maps.values()), None)
+    if first is not None:
+        record["git_commit"] = first.attrs.get("provenance_git_commit")
+    one_at_a_time_figure(maps, args.figures / "table31_one_at_a_time.png", record)
+    if "reset" in maps:
+        reset_figure(maps["reset"], args.figures / "table31_reset.png", record)
+    runs = {
+        p.name.removeprefix("run_"): p
+        for p in args.maps.glob("run_*")
+        if (p / "trajectory.nc").exists()
+    }
+    if runs:
+        rmse_figure(runs, args.figures / "table31_rmse_definitions.png", record)
+
+
+if __name__ == "__main__":
+    main()
