@@ -13,6 +13,7 @@ import tomli_w
 from robust_adp._run import run_config
 from robust_adp.config import load_config
 from robust_adp.sweep import run_sweep
+from robust_adp.sweep._spec import expand, read_spec
 
 from .conftest import ROOT
 
@@ -35,13 +36,16 @@ def _cut(spec: dict) -> dict:
     cut["axis"] = axes
     if "monte_carlo" in spec:
         cut["monte_carlo"] = dict(spec["monte_carlo"], samples=2)
-    bases = spec["base"] if isinstance(spec["base"], dict) else {"base": spec["base"]}
-    absolute = {k: str((ROOT / "sweeps" / v).resolve()) for k, v in bases.items()}
-    cut["base"] = absolute if isinstance(spec["base"], dict) else absolute["base"]
+    # One base: the axes reach both (`test_every_map_...`), and each base is one more compile.
+    cut["base"] = {"tv_rise": str((ROOT / "sweeps" / spec["base"]["tv_rise"]).resolve())}
     return cut
 
 
+@pytest.mark.slow
+@pytest.mark.ci
 def test_every_map_names_both_columns_of_the_table_and_the_thesis_values():
+    """Both controllers, the thesis's numbers in the comments, and every axis resolved on
+    both loops (as `robust-adp sweep` resolves them before it compiles)."""
     assert len(SPECS) >= 10
     for path in SPECS:
         spec = tomllib.loads(path.read_text())
@@ -49,6 +53,10 @@ def test_every_map_names_both_columns_of_the_table_and_the_thesis_values():
         assert spec["name"] == path.stem
         text = path.read_text()
         assert all(value in text for value in THESIS), path.name
+        parsed, studies = read_spec(path)
+        tables = expand(parsed, studies)
+        assert set(tables) == {"rise", "tv_rise"}, path.name
+        assert tables["rise"].shape == tables["tv_rise"].shape, path.name
 
 
 @pytest.mark.slow
@@ -61,9 +69,10 @@ def test_a_map_runs_and_its_last_variant_is_a_single_run(path, tmp_path):
     overrides = [f"sim.t1={T1}"]
     results = run_sweep(cut, tmp_path / "out", overrides=overrides, echo=lambda *a: None)
     assert set(results["status"].values.ravel()) == {"ok"}, path.name
-    # The last variant of the TV-RISE base: every axis at its last value.
+    # The last variant: every axis at its last value.
     variant = {d: -1 for d in results["status"].dims if d != "base"}
-    chosen = results.sel(base="tv_rise").isel(variant)
+    chosen = results.sel(base="tv_rise") if "base" in results.dims else results
+    chosen = chosen.isel(variant)
     sets = [f"{axis['path']}={axis['values'][-1]!r}" for axis in _cut(spec)["axis"]]
     config = load_config(
         ROOT / "sweeps" / spec["base"]["tv_rise"], [*spec.get("set", []), *overrides, *sets]

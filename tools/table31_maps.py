@@ -50,15 +50,28 @@ def distance(ds: xr.DataArray | xr.Dataset) -> xr.DataArray:
     return np.sqrt(sum(errors[k] ** 2 for k, _ in QUANTITIES) / len(QUANTITIES))
 
 
-def load_maps(root: Path) -> dict[str, xr.Dataset]:
+def load_maps(root: Path, prefix: str = "table31_") -> dict[str, xr.Dataset]:
+    """The finished sweeps under `root` whose spec's name starts with `prefix`, by directory."""
     maps = {}
     for directory in sorted(Path(root).iterdir()):
         if (directory / "results.zarr").exists():
             try:
-                maps[directory.name] = read_results(directory)
+                ds = read_results(directory)
             except ValueError as error:  # not finished yet
                 print(f"skipped {directory.name}: {error}")
+                continue
+            if ds.attrs.get("title", "").startswith(prefix):
+                maps[directory.name] = ds
     return maps
+
+
+def weights_gap(ds: xr.Dataset) -> xr.DataArray:
+    """`|Wc(T) - W_table|`: the learned critic weights against the weights Table 3.1 prints
+    for the same controller (not the ideal W of (3.39), which CE measures against)."""
+    printed = xr.DataArray(
+        [TABLE_3_1[str(b)]["weights"] for b in ds["base"].values], dims=("base", "weight")
+    )
+    return np.sqrt(((ds["final_critic_weights"] - printed) ** 2).sum("weight"))
 
 
 def _coordinates(ds: xr.Dataset) -> list[str]:
@@ -79,11 +92,13 @@ def table(name: str, ds: xr.Dataset) -> str:
     head = "  ".join(f"{c:>12}" for d in dims for c in coords[d][:1])
     lines.append(
         f"{'base':8} {head}  {'RMSE':>8} {'E_T':>10} {'CE crit':>8} {'CE act':>8} {'dist':>6}"
-        " status"
+        f" {'|W-Wtab|':>8} status"
     )
+    gap = weights_gap(ds)
     for base in ds["base"].values:
         one = ds.sel(base=base)
         d = distance(ds).sel(base=base)
+        g = gap.sel(base=base)
         for index in np.ndindex(*[one.sizes[k] for k in dims]):
             at = dict(zip(dims, index, strict=True))
             row = one.isel(at)
@@ -91,7 +106,7 @@ def table(name: str, ds: xr.Dataset) -> str:
             lines.append(
                 f"{str(base):8} {values}  {float(row['rmse']):8.4f} {float(row['energy']):10.5g} "
                 f"{float(row['critic_weight_error']):8.4f} {float(row['actor_weight_error']):8.4f} "
-                f"{float(d.isel(at)):6.3f} {row['status'].values}"
+                f"{float(d.isel(at)):6.3f} {float(g.isel(at)):8.4f} {row['status'].values}"
             )
         best = d.where(one["status"] == "ok")
         if bool(best.notnull().any()):
