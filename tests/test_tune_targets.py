@@ -13,7 +13,14 @@ import pytest
 import robust_adp as radp
 from robust_adp import learning
 from robust_adp.config import MetricSettings, SimulationSettings
-from robust_adp.tune import MetricObjective, TuneError, TuneParameter, read_tune_spec, tune
+from robust_adp.tune import (
+    MetricObjective,
+    TuneError,
+    TuneParameter,
+    metric_terms,
+    read_tune_spec,
+    tune,
+)
 
 from .conftest import CONFIGS
 
@@ -164,3 +171,18 @@ def test_tuning_towards_closed_form_targets_recovers_the_gain(gradient):
     assert result.history[0].values == {"R": 1.0}
     assert result.best["R"] == pytest.approx(0.5, rel=1e-6)
     assert result.best_loss < 1e-9 < 0.1 < result.initial_loss
+
+
+@pytest.mark.parametrize("reduction", ["norm", "mean", "sum"])
+def test_the_rmse_term_follows_the_metric_settings(reduction):
+    """A tuning objective's RMSE is the one [metrics] defines: its reduction and window."""
+    traj = _trajectory()
+    settings = MetricSettings(rmse_reduction=reduction, rmse_window=(0.2, 0.6))
+    error = np.asarray(traj.tracking_error)[2:7]  # t = 0.2, ..., 0.6 of the 0.1 s grid
+    per = np.mean(error**2, axis=0)
+    expected = {
+        "norm": np.sqrt(per.sum()),
+        "mean": np.sqrt(per.mean()),
+        "sum": np.sqrt(per).sum(),
+    }[reduction]
+    assert float(metric_terms(traj, ["rmse"], settings)["rmse"]) == pytest.approx(expected)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import xarray as xr
+from matplotlib.ticker import NullFormatter
 
 from robust_adp import metrics
 from robust_adp._figures import save, subplots
@@ -122,18 +123,18 @@ def table(name: str, ds: xr.Dataset) -> str:
     return "\n".join(lines)
 
 
-def _thesis_lines(ax, key, log=False):
+def _thesis_lines(ax, key, scale=1.0):
     for base in BASES:
-        ax.axhline(thesis(base, key), color=COLOURS[base], ls="--", lw=0.8)
+        ax.axhline(scale * thesis(base, key), color=COLOURS[base], ls="--", lw=0.8)
 
 
-def _curve(ax, x, ds, key, dim, fixed=None):
+def _curve(ax, x, ds, key, dim, fixed=None, scale=1.0):
     for base in BASES:
         one = ds.sel(base=base)
         if fixed:
             one = one.isel(fixed)
         y = one[key].where(one["status"] == "ok")
-        ax.plot(x, y.values, "o-", ms=3, color=COLOURS[base], label=LABELS[base])
+        ax.plot(x, scale * y.values, "o-", ms=2, lw=1, color=COLOURS[base], label=LABELS[base])
 
 
 # The one-at-a-time maps: (map, dimension, coordinate shown, its label, log x, other dims fixed).
@@ -143,7 +144,7 @@ ONE_AT_A_TIME = (
     ("covariance0", "covariance_scale", "covariance0_0", "lam(0)_11 (printed 100)", True, None),
     ("probing", "amplitude", "amplitude", "probing amplitude (printed 75)", False, {"t_off": 2}),
     ("probing", "t_off", "t_off", "probing off at [s] (25)", False, {"amplitude": 3}),
-    ("frequency", "frequency_scale", "frequency_0_0_1", "probing frequency 28 scaled", True, None),
+    ("frequency", "frequency_scale", "frequency_0_0_1", "probing frequencies x k", True, None),
     ("model", "model_scale", "zeta_0", "model zeta_1 (plant 5)", False, None),
     ("a1", "a1_22", "a1_22", "a1_22 (printed 10.6)", False, {"actor_factor": 1}),
     ("actor_gains", "ka1", "ka1", "ka1 (printed 0.02)", True, {"ka2": 1}),
@@ -155,26 +156,32 @@ def one_at_a_time_figure(maps, path, record):
     panels = [p for p in ONE_AT_A_TIME if p[0] in maps]
     if not panels:
         return None
-    fig, axes = subplots(3, len(panels), figsize=(2.3 * len(panels), 6.4), squeeze=False)
+    fig, axes = subplots(3, len(panels), figsize=(1.55 * len(panels), 5.0), squeeze=False)
+    titles = {"rmse": "RMSE [rad]", "energy": "E_T [1e6]", "critic_weight_error": "CE critic"}
     for j, (name, dim, coord, label, log, fixed) in enumerate(panels):
         ds = maps[name]
         x = ds[coord].values
-        for i, (key, title) in enumerate(QUANTITIES):
+        if name == "frequency":
+            x = x / 28.0
+        for i, (key, _) in enumerate(QUANTITIES):
             ax = axes[i, j]
-            _curve(ax, x, ds, key, dim, fixed)
-            _thesis_lines(ax, key)
+            scale = 1e-6 if key == "energy" else 1.0
+            _curve(ax, x, ds, key, dim, fixed, scale)
+            _thesis_lines(ax, key, scale)
+            title = titles[key]
             if log:
                 ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(NullFormatter())
             if key == "critic_weight_error":
                 ax.set_yscale("log")
             ax.grid(alpha=0.3)
             if j == 0:
-                ax.set_ylabel(title)
+                ax.set_ylabel(title, fontsize=8)
             if i == 2:
-                ax.set_xlabel(label, fontsize=8)
-            ax.tick_params(labelsize=7)
-    axes[0, 0].legend(fontsize=7)
-    fig.suptitle("One choice at a time, no covariance resetting (dashed: the thesis)", fontsize=9)
+                ax.set_xlabel(label, fontsize=6)
+            ax.tick_params(labelsize=5)
+    axes[0, 0].legend(fontsize=5)
+    fig.suptitle("One choice at a time, no covariance resetting (dashed: the thesis)", fontsize=8)
     return save(fig, path, provenance=record)
 
 
@@ -190,63 +197,140 @@ def reset_figure(ds, path, record):
         ax.set_ylabel("phi0 (reset to phi0 I)")
         for (i, k), value in np.ndenumerate(ce.values):
             text = "-" if not np.isfinite(value) else f"{value:.2g}"
-            ax.text(k, i, text, ha="center", va="center", fontsize=7, color="w")
-        ax.set_title(
-            f"{LABELS[base]}: CE critic (thesis {thesis(base, 'critic_weight_error')})", fontsize=9
+            light = np.isfinite(value) and np.log10(value) > -1.5
+            ax.text(k, i, text, ha="center", va="center", fontsize=7, color="k" if light else "w")
+        level = np.log10(thesis(base, "critic_weight_error"))
+        ax.contour(
+            np.log10(ce.values), levels=[level], colors="r", linewidths=1.2, linestyles="solid"
         )
+        printed = thesis(base, "critic_weight_error")
+        ax.set_title(f"{LABELS[base]}: CE critic (red line: the thesis's {printed})", fontsize=9)
         fig.colorbar(image, ax=ax, label="log10 CE")
     return save(fig, path, provenance=record)
 
 
-def rmse_definitions(run_dir: Path, components=None):
-    """RMSE over [0, T] against T for each reduction, from a run's 1 ms samples."""
-    with xr.open_dataset(run_dir / "trajectory.nc", engine="h5netcdf") as data:
-        error = data["sample.tracking_error"].values
-        ts = data["sample_time"].values
-    if components is not None:
-        error = error[:, components]
-    ends = np.linspace(1.0, ts[-1], 69)
-    out = {}
-    for reduction in metrics.RMSE_REDUCTIONS:
-        out[reduction] = np.array(
-            [
-                float(
-                    metrics.rmse(
-                        error, reduction=reduction, mask=metrics.window_mask(ts, (ts[0], t))
-                    )
-                )
-                for t in ends
-            ]
+def covariance_figure(ds, path, record):
+    """CE against the scale of lam(0), without resetting (the printed lam(0) at 1)."""
+    fig, ax = subplots(figsize=(4.6, 3.2))
+    scale = ds["covariance0_0"].values / 100.0
+    _curve(ax, scale, ds, "critic_weight_error", "covariance_scale")
+    _thesis_lines(ax, "critic_weight_error")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("k: lam(0) = k diag(100, 300, 300, 1, ...)")
+    ax.set_ylabel("CE critic")
+    ax.set_title("No resetting (dashed: the thesis)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return save(fig, path, provenance=record)
+
+
+def monte_carlo_figure(ds, path, record, x="phi1", colour="phi0"):
+    """Each draw's CE against one of its parameters (coloured by another), and its RMSE and
+    E_T errors, both controllers; the thesis's values dashed."""
+    fig, axes = subplots(1, 2, figsize=(9, 3.6), squeeze=False)
+    left, right = axes[0]
+    markers = {"rise": "o", "tv_rise": "^"}
+    for base in BASES:
+        one = ds.sel(base=base)
+        ok = (one["status"] == "ok").values
+        values = one[x].values[ok]
+        shade = np.log10(one[colour].values[ok])
+        ce = one["critic_weight_error"].values[ok]
+        image = left.scatter(
+            values, ce, c=shade, marker=markers[base], s=18, cmap="viridis", label=LABELS[base]
         )
-    return ends, out
+        errors = relative_errors(one)
+        right.scatter(
+            100 * errors["rmse"].values[ok],
+            100 * errors["energy"].values[ok],
+            c=np.log10(ce),
+            marker=markers[base],
+            s=18,
+            cmap="magma",
+            label=LABELS[base],
+        )
+    _thesis_lines(left, "critic_weight_error")
+    left.set_xscale("log")
+    left.set_yscale("log")
+    left.set_xlabel(x)
+    left.set_ylabel("CE critic")
+    fig.colorbar(image, ax=left, label=f"log10 {colour}")
+    left.legend(fontsize=7)
+    right.axhline(0, color="0.5", lw=0.6)
+    right.axvline(0, color="0.5", lw=0.6)
+    right.set_xlabel("RMSE - thesis [%]")
+    right.set_ylabel("E_T - thesis [%]")
+    right.set_title("colour: log10 CE critic", fontsize=9)
+    for ax in (left, right):
+        ax.grid(alpha=0.3)
+    return save(fig, path, provenance=record)
+
+
+# The RMSE definitions compared: (label, reduction, window as fractions of the run or times).
+DEFINITIONS = (
+    ("norm (3.44)", "norm", None),
+    ("mean", "mean", None),
+    ("sum", "sum", None),
+    ("norm, 0-25 s", "norm", (0.0, 25.0)),
+    ("norm, 1-35 s", "norm", (1.0, 35.0)),
+)
+
+
+def run_samples(run_dir: Path):
+    with xr.open_dataset(run_dir / "trajectory.nc", engine="h5netcdf") as data:
+        return data["sample_time"].values, data["sample.tracking_error"].values
+
+
+def rmse_of(ts, error, reduction, window):
+    mask = None if window is None else metrics.window_mask(ts, window)
+    return float(metrics.rmse(error, reduction=reduction, mask=mask))
+
+
+def rmse_table(runs: dict[str, Path]) -> str:
+    """Every definition of `DEFINITIONS` on each run's 1 ms samples."""
+    lines = ["## RMSE definitions (1 ms samples of the runs)"]
+    lines.append(f"{'run':16}" + "".join(f"{label:>15}" for label, *_ in DEFINITIONS))
+    for name, run in sorted(runs.items()):
+        ts, error = run_samples(run)
+        values = [rmse_of(ts, error, r, w) for _, r, w in DEFINITIONS]
+        lines.append(f"{name:16}" + "".join(f"{v:15.4f}" for v in values))
+    return "\n".join(lines)
 
 
 def rmse_figure(runs: dict[str, Path], path, record):
-    fig, axes = subplots(1, 2, figsize=(9, 3.4), squeeze=False)
-    styles = {"norm": "-", "mean": ":", "sum": "-."}
-    for ax, (variant, suffix) in zip(
-        axes[0], (("default", ""), ("no s(0) term", "_no_s0")), strict=True
-    ):
-        for base in BASES:
-            run = runs.get(base + suffix)
-            if run is None:
-                continue
-            ends, curves = rmse_definitions(run)
-            for reduction, curve in curves.items():
-                ax.plot(
-                    ends,
-                    curve,
-                    styles[reduction],
-                    color=COLOURS[base],
-                    label=f"{LABELS[base]}, {reduction}",
-                )
-        _thesis_lines(ax, "rmse")
-        ax.axvline(35.0, color="0.6", lw=0.6)
-        ax.set_xlabel("window [0, T]: T [s]")
-        ax.set_ylabel("RMSE [rad]")
-        ax.set_title(f"{variant} (dashed: the thesis)", fontsize=9)
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=6, ncol=2)
+    """The RMSE definitions side by side for both controllers, under the default reading and
+    without RISE's s(0) term, against the thesis's 0.2073 / 0.2072."""
+    fig, ax = subplots(figsize=(7.5, 3.4))
+    groups = [
+        (base + suffix, f"{LABELS[base]}{text}")
+        for suffix, text in (("", ""), ("_no_s0", ", no s(0) term"))
+        for base in BASES
+    ]
+    groups = [g for g in groups if g[0] in runs]
+    width = 0.8 / max(1, len(groups))
+    hatches = {"": None, "_no_s0": "//"}
+    for k, (name, label) in enumerate(groups):
+        ts, error = run_samples(runs[name])
+        values = [rmse_of(ts, error, r, w) for _, r, w in DEFINITIONS]
+        base = name.removesuffix("_no_s0")
+        hatch = hatches["_no_s0" if name.endswith("_no_s0") else ""]
+        ax.bar(
+            np.arange(len(DEFINITIONS)) + (k - (len(groups) - 1) / 2) * width,
+            values,
+            width,
+            color=COLOURS[base],
+            alpha=0.85,
+            hatch=hatch,
+            edgecolor="w",
+            label=label,
+        )
+    _thesis_lines(ax, "rmse")
+    ax.set_xticks(range(len(DEFINITIONS)), [label for label, *_ in DEFINITIONS], fontsize=8)
+    ax.set_ylabel("RMSE [rad]")
+    ax.set_title("RMSE definitions, 35 s runs (dashed: the thesis)", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, axis="y")
     return save(fig, path, provenance=record)
 
 
@@ -259,6 +343,13 @@ def main(argv=None):
     for name, ds in maps.items():
         print(table(name, ds))
         print()
+    runs = {
+        p.name.removeprefix("run_"): p
+        for p in args.maps.glob("run_*")
+        if (p / "trajectory.nc").exists() and not p.name.startswith("run_vessel")
+    }
+    if runs:
+        print(rmse_table(runs))
     if args.figures is None:
         return
     args.figures.mkdir(parents=True, exist_ok=True)
@@ -273,11 +364,10 @@ def main(argv=None):
     one_at_a_time_figure(maps, args.figures / "table31_one_at_a_time.png", record)
     if "reset" in maps:
         reset_figure(maps["reset"], args.figures / "table31_reset.png", record)
-    runs = {
-        p.name.removeprefix("run_"): p
-        for p in args.maps.glob("run_*")
-        if (p / "trajectory.nc").exists()
-    }
+    if "covariance0" in maps:
+        covariance_figure(maps["covariance0"], args.figures / "table31_covariance0.png", record)
+    if "monte_carlo" in maps:
+        monte_carlo_figure(maps["monte_carlo"], args.figures / "table31_monte_carlo.png", record)
     if runs:
         rmse_figure(runs, args.figures / "table31_rmse_definitions.png", record)
 
