@@ -36,7 +36,7 @@ from robust_adp.sweep import (
 )
 from robust_adp.sweep._sweep import _status_code
 
-from . import _arm
+from . import _arm, _nondegenerate
 from .conftest import CONFIGS, ROOT
 
 ARM = CONFIGS / "arm_rise.toml"
@@ -201,7 +201,7 @@ def test_plot_writes_curves_and_heatmaps_of_a_grid(grid_sweep, tmp_path):
     assert result.exit_code == 0, result.output
     names = {p.name for p in tmp_path.iterdir()}
     assert {"curve_rmse_ks.png", "curve_rmse_beta.png"} <= names, names
-    assert any(name.startswith("heatmap_rmse_") for name in names), names
+    assert "heatmap_rmse.png" in names, names  # one base: no label in the name
     for name in names:
         assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 
@@ -654,3 +654,91 @@ def test_sweep_results_record_the_software_that_produced_them(grid_sweep):
     assert data.attrs["provenance_diffrax_version"] == importlib.metadata.version("diffrax")
     assert data.attrs["provenance_device_platform"] == jax.devices()[0].platform
     assert data.attrs["Conventions"] == "CF-1.10"
+
+
+# --- A non-default settle fraction, a failing variant in a lockstep batch, t0 != 0 ------------
+
+OBSERVED_SIM = SimulationSettings(
+    t0=0.5, t1=1.5, rtol=1e-9, atol=1e-9, sample_dt=0.01, output_dt=0.5, max_steps=4096
+)
+SETTLE = radp.config.MetricSettings(settle_fraction=0.2)
+HEALTHY = (0.1, 0.4)  # x0 below 1: x decays (f = x^2 - x)
+# x^2 overflows at the first trial step: the lockstep batch drops the variant as non-finite
+# and finishes the others ok. (A variant that escapes to infinity gradually, as from x0 = 3,
+# takes the common step to the step limit first, failing the whole batch.)
+OVERFLOWING = 1e200
+
+
+@pytest.fixture(scope="module")
+def observed_sweeps():
+    """Sweeps of `initial` over `_nondegenerate.observed_regulator`, all on one device (one
+    batch): in lockstep with an overflowing variant, independent with the same variants, and in
+    lockstep with healthy ones only. The three share two compiled engines."""
+    loop = _nondegenerate.observed_regulator()
+    one = jax.local_devices()[:1]
+
+    def run(values, stepping):
+        axes = [radp.Grid("initial", values, name="x0")]
+        return radp.sweep(loop, axes, sim=OBSERVED_SIM, metrics=SETTLE, stepping=stepping,
+                          devices=one)  # fmt: skip
+
+    return SimpleNamespace(
+        failing=run((*HEALTHY, OVERFLOWING), "lockstep"),
+        independent=run((*HEALTHY, OVERFLOWING), "independent"),
+        healthy=run((*HEALTHY, 0.25), "lockstep"),
+    )
+
+
+def test_the_observer_convergence_time_of_a_sweep_uses_its_settle_fraction(observed_sweeps):
+    """The estimation error is `d exp(-H (t - t0))` whatever `x` does (`H = 6`): it is at
+    most 20 % of its initial value from the first sample at or after `t0 + ln(5) / 6`, in
+    every healthy variant of every sweep (at the default fraction, 1 %, it would be later)."""
+    expected = _nondegenerate.first_sample_at_or_below(
+        SETTLE.settle_fraction, _nondegenerate.regulator_rate(), OBSERVED_SIM.t0, 0.01
+    )
+    for data in (observed_sweeps.failing, observed_sweeps.independent, observed_sweeps.healthy):
+        times = data["observer_convergence_time"].sel(x0=list(HEALTHY)).values
+        np.testing.assert_allclose(times, expected, atol=1e-12)
+
+
+def test_a_lockstep_batch_with_a_failing_variant_is_rerun_on_independent_steps(observed_sweeps):
+    """A batch in which any variant is not ok is kept only from the per-variant solves: the
+    lockstep sweep with the overflowing variant equals the independent sweep bit for bit, its
+    status included. Lockstep steps alone would not give that: the steps and values of the
+    healthy variants in a healthy lockstep batch differ from their own."""
+    failing, independent = observed_sweeps.failing, observed_sweeps.independent
+    assert list(failing["status"].values[:2]) == ["ok", "ok"]
+    assert failing["status"].values[2] != "ok"
+    for name in ("status", "num_steps", "rmse", "energy", "observer_convergence_time"):
+        np.testing.assert_array_equal(failing[name].values, independent[name].values, name)
+    healthy = observed_sweeps.healthy.sel(x0=list(HEALTHY))
+    own = independent.sel(x0=list(HEALTHY))
+    assert not np.array_equal(healthy["num_steps"].values, own["num_steps"].values)
+    assert not np.array_equal(healthy["energy"].values, own["energy"].values)
+
+
+def test_one_block_of_a_chunked_sweep_keeps_its_variants_states():
+    """`chunk_size = 2`, `block = 1` of four healthy variants, on forward Euler's fixed steps
+    (the cheapest compile): the block holds the last two, with their states kept every
+    `decimate` output steps from `t0`; there the observer's estimate is `d (1 - (1 - H
+    dt)^k)` (the Euler recursion of `e' = -H e`), so `y = Delta_hat - scale L x` is that
+    minus `3 x`, and the estimation error first falls to 20 % at step 5 (0.7^5 = 0.168)."""
+    loop = _nondegenerate.observed_regulator()
+    values = (*HEALTHY, 0.25, 0.3)
+    euler = SimulationSettings(t0=0.5, t1=1.5, solver="euler", adaptive=False, dt=0.05,
+                               sample_dt=0.05, output_dt=0.5)  # fmt: skip
+    data = radp.sweep(loop, [radp.Grid("initial", values, name="x0")], sim=euler,
+                      metrics=SETTLE, stepping="independent", chunk_size=2, block=1,
+                      trajectories=True, decimate=1, devices=jax.local_devices()[:1])  # fmt: skip
+    np.testing.assert_array_equal(data["x0"].values, [0.25, 0.3])
+    np.testing.assert_allclose(data["time"].values, [0.5, 1.0, 1.5], atol=1e-14)
+    steps = np.round((data["time"].values - euler.t0) / euler.dt)
+    estimate = _nondegenerate.REGULATOR_D * (
+        1 - (1 - _nondegenerate.regulator_rate() * 0.05) ** steps
+    )
+    x = data["trajectory.plant"].values[..., 0]
+    y = data["trajectory.observer.y"].values[..., 0]
+    np.testing.assert_allclose(y + _nondegenerate.REGULATOR_SCALE * x, [estimate] * 2, atol=1e-14)
+    np.testing.assert_allclose(x[:, 0], [0.25, 0.3], atol=1e-15)
+    np.testing.assert_allclose(data["observer_convergence_time"].values, 0.5 + 5 * 0.05, atol=1e-12)
+    assert list(data["status"].values) == ["ok", "ok"]
