@@ -7,9 +7,11 @@ checked against central differences of the loss.
     python tools/table31_search.py --out runs/search                 # the specs' own start
     python tools/table31_search.py --out runs/search --start phi0=1000,phi1=0.01 --start ...
     python tools/table31_search.py --out runs/search --set controller.subtract_initial=false
+    python tools/table31_search.py --out runs/search --no-spec-start --start phi0=1000 --check v
 
 Writes `OUT/search.json` (each start's history, its end and the six numbers there, the
-gradient check) as each start finishes. With `ROBUST_ADP_CACHE` set, the compiled gradient is
+gradient check, `--check` naming the parameters it covers) after every iteration, so that an
+interrupted search keeps what it found. With `ROBUST_ADP_CACHE` set, the compiled gradient is
 kept there (`robust_adp.use_cache`).
 """
 
@@ -32,6 +34,7 @@ if os.environ.get("ROBUST_ADP_CACHE"):
 else:
     jax.config.update("jax_enable_x64", True)
 
+from robust_adp._atomic import write_text  # noqa: E402
 from robust_adp._provenance import provenance  # noqa: E402
 from robust_adp.tune import make_optimizer, minimise, read_tune_spec  # noqa: E402
 from robust_adp.tune._tune import ForwardTerms, Rollout, RolloutLoss  # noqa: E402
@@ -84,12 +87,15 @@ def terms(columns, values) -> dict:
     return out
 
 
-def gradient_check(columns, parameters, values, gradient, step=1e-3):
+def gradient_check(columns, parameters, values, gradient, step=1e-3, names=None):
     """The search's first gradient (`gradient`, by name: d loss / d log(value) for a log
     parameter, d loss / d value otherwise) against central differences of the loss at
-    `value * exp(+-step)` (log) or `value +- h`, `h = step * max(1, |value|)`."""
+    `value * exp(+-step)` (log) or `value +- h`, `h = step * max(1, |value|)`; only the
+    parameters `names` if given."""
     check = {}
     for p in parameters:
+        if names and p.label not in names:
+            continue
         h = step if p.log else step * max(1.0, abs(values[p.label]))
         shifted = []
         for sign in (1.0, -1.0):
@@ -109,16 +115,24 @@ def main(argv=None):
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--start", action="append", default=[], help="name=value,... (repeat)")
     parser.add_argument("--iterations", type=int)
+    parser.add_argument("--no-spec-start", action="store_true", help="only the --start points")
     parser.add_argument("--no-check", action="store_true")
+    parser.add_argument("--check", action="append", default=[], help="check only NAME (repeat)")
     args = parser.parse_args(argv)
     columns = build(args.overrides)
     first = next(iter(columns.values()))
     spec, parameters = first["spec"], list(first["rollout"].parameters)
     base = {p.label: p.initial for p in parameters}
-    starts = [base] + [
+    starts = [] if args.no_spec_start else [base]
+    starts += [
         base | {k: float(v) for k, v in (item.split("=") for item in text.split(","))}
         for text in args.start
     ]
+    if not starts:
+        parser.error("--no-spec-start needs a --start")
+    unknown = {k for values in starts for k in values} - set(base) | set(args.check) - set(base)
+    if unknown:
+        parser.error(f"--start/--check: no parameter named {sorted(unknown)}; tuned: {list(base)}")
     optimizer = make_optimizer(spec.optimizer.name, spec.optimizer.settings())
     joint = JointLoss(tuple(c["loss"] for c in columns.values()))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -128,9 +142,25 @@ def main(argv=None):
         "provenance": provenance(seeds={}),
         "starts": [],
     }
+
+    def write():
+        write_text(args.out / "search.json", json.dumps(record, indent=2) + "\n")
+
     for values in starts:
         began = time.perf_counter()
         start = [dataclasses.replace(p, initial=values[p.label]) for p in parameters]
+        partial = {"start": values, "status": "running", "history": []}
+        record["starts"].append(partial)
+
+        def progress(it, partial=partial):
+            print(
+                f"  it {it.iteration:2d} loss {it.loss:.5g} "
+                + " ".join(f"{k}={v:.4g}" for k, v in it.values.items()),
+                flush=True,
+            )
+            partial["history"].append(dataclasses.asdict(it))
+            write()
+
         result = minimise(
             joint,
             start,
@@ -138,31 +168,26 @@ def main(argv=None):
             iterations=args.iterations or spec.iterations,
             gradient=spec.gradient,
             rtol=spec.rtol,
-            callback=lambda it: print(
-                f"  it {it.iteration:2d} loss {it.loss:.5g} "
-                + " ".join(f"{k}={v:.4g}" for k, v in it.values.items()),
-                flush=True,
-            ),
+            callback=progress,
         )
-        record["starts"].append(
-            {
-                "start": values,
-                "status": result.status,
-                "best": result.best,
-                "best_loss": result.best_loss,
-                "history": [dataclasses.asdict(h) for h in result.history],
-                "numbers_at_start": terms(columns, values),
-                "numbers_at_best": terms(columns, result.best),
-                "seconds": time.perf_counter() - began,
-            }
-        )
+        record["starts"][-1] = {
+            "start": values,
+            "status": result.status,
+            "best": result.best,
+            "best_loss": result.best_loss,
+            "history": [dataclasses.asdict(h) for h in result.history],
+            "numbers_at_start": terms(columns, values),
+            "numbers_at_best": terms(columns, result.best),
+            "seconds": time.perf_counter() - began,
+        }
+        write()
         print(json.dumps(record["starts"][-1]["numbers_at_best"]), flush=True)
         if not args.no_check and "gradient_check" not in record:
             record["gradient_check"] = gradient_check(
-                columns, parameters, values, result.history[0].gradient
+                columns, parameters, values, result.history[0].gradient, names=args.check
             )
             print("gradient check:", json.dumps(record["gradient_check"]), flush=True)
-        (args.out / "search.json").write_text(json.dumps(record, indent=2) + "\n")
+        write()
 
 
 if __name__ == "__main__":
