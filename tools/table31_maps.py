@@ -123,6 +123,66 @@ def table(name: str, ds: xr.Dataset) -> str:
     return "\n".join(lines)
 
 
+def joint_distance(ds: xr.Dataset) -> xr.DataArray:
+    """The RMS of the six relative errors (RMSE, E_T and CE critic of both columns) of each
+    variant: a map that gives both controllers the same values, as every table31 map does."""
+    errors = relative_errors(ds)
+    total = sum((errors[k] ** 2).sum("base") for k, _ in QUANTITIES)
+    ok = (ds["status"] == "ok").all("base")
+    return np.sqrt(total / (2 * len(QUANTITIES))).where(ok)
+
+
+def sensitivity(maps: dict[str, xr.Dataset]) -> str:
+    """Per map and controller, the range of each quantity over the map's variants (relative to
+    the thesis for RMSE and E_T), and the variant closest to all six numbers."""
+    lines = ["## Sensitivity: each quantity's range over each map (ok variants)"]
+    lines.append(
+        f"{'map':22} {'base':8} {'RMSE range':>18} {'vs thesis':>16} {'E_T vs thesis':>16}"
+        f" {'CE critic range':>18}"
+    )
+    for name, ds in maps.items():
+        errors = relative_errors(ds)
+        for base in BASES:
+            if base not in ds["base"].values:
+                continue
+            ok = ds["status"].sel(base=base) == "ok"
+            rmse = ds["rmse"].sel(base=base).where(ok)
+            de = 100 * errors["energy"].sel(base=base).where(ok)
+            dr = 100 * errors["rmse"].sel(base=base).where(ok)
+            ce = ds["critic_weight_error"].sel(base=base).where(ok)
+            lines.append(
+                f"{name:22} {base:8} {float(rmse.min()):8.4f}-{float(rmse.max()):.4f}"
+                f" {float(dr.min()):+7.1f}..{float(dr.max()):+5.1f}%"
+                f" {float(de.min()):+7.1f}..{float(de.max()):+5.1f}%"
+                f" {float(ce.min()):9.4f}-{float(ce.max()):.4f}"
+            )
+    lines.append("")
+    lines.append("## Closest variant of each map to all six numbers (RMS of the relative errors)")
+    for name, ds in maps.items():
+        if set(ds["base"].values) != set(BASES):
+            continue
+        joint = joint_distance(ds)
+        if not bool(joint.notnull().any()):
+            continue
+        dims = list(joint.dims)
+        at = {k: int(v) for k, v in joint.argmin(dim=dims).items()}
+        row = ds.isel(at)
+        shown = [
+            c
+            for d in dims
+            for c in [c for c in ds.coords if ds[c].dims == (d,)][: None if d == "sample" else 1]
+        ]
+        where = ", ".join(f"{c}={float(row[c]):.4g}" for c in shown)
+        numbers = "  ".join(
+            f"{LABELS[b]}: RMSE {float(row['rmse'].sel(base=b)):.4f} "
+            f"E_T {float(row['energy'].sel(base=b)):.4e} "
+            f"CE {float(row['critic_weight_error'].sel(base=b)):.4f}"
+            for b in BASES
+        )
+        lines.append(f"{name:22} {float(joint.isel(at)):.3f}  {numbers}  at {where}")
+    return "\n".join(lines)
+
+
 def _thesis_lines(ax, key, scale=1.0):
     for base in BASES:
         ax.axhline(scale * thesis(base, key), color=COLOURS[base], ls="--", lw=0.8)
@@ -240,7 +300,7 @@ def monte_carlo_figure(ds, path, record, x="phi1", colour="phi0"):
         image = left.scatter(
             values, ce, c=shade, marker=markers[base], s=18, cmap="viridis", label=LABELS[base]
         )
-        errors = relative_errors(one)
+        errors = {k: v.sel(base=base) for k, v in relative_errors(ds).items()}
         right.scatter(
             100 * errors["rmse"].values[ok],
             100 * errors["energy"].values[ok],
@@ -334,6 +394,57 @@ def rmse_figure(runs: dict[str, Path], path, record):
     return save(fig, path, provenance=record)
 
 
+# The x axis and the colour of each Monte Carlo's figure.
+MONTE_CARLO_AXES = {"monte_carlo": ("phi1", "phi0"), "monte_carlo_no_reset": ("kc", "v")}
+
+# The vessel's RMSE (Section 4.4): its error components, the thesis's values.
+VESSEL_COMPONENTS = {"(x, y, psi)": None, "(x, y)": [0, 1]}
+VESSEL_THESIS = {"vessel_no_ndo": 2.38, "vessel_ndo": 0.81}
+VESSEL_LENGTHS = (10.0, 20.0, 2 * np.pi / 0.2, 40.0, 62.8)
+
+
+def vessel_table(runs: dict[str, Path]) -> str:
+    """The vessel's RMSE over [0, T] for several T and both sets of error components."""
+    lines = ["## Vessel RMSE over [0, T] (1 ms samples; the thesis: 2.38 without, 0.81 with)"]
+    lines.append(
+        f"{'run':15} {'errors':12}" + "".join(f"{f'T={t:.2f}':>10}" for t in VESSEL_LENGTHS)
+    )
+    for name, run in sorted(runs.items()):
+        ts, error = run_samples(run)
+        for label, components in VESSEL_COMPONENTS.items():
+            e = error if components is None else error[:, components]
+            values = [
+                rmse_of(ts, e, "norm", (ts[0], t)) if t <= ts[-1] + 1e-9 else float("nan")
+                for t in VESSEL_LENGTHS
+            ]
+            lines.append(f"{name:15} {label:12}" + "".join(f"{v:10.4f}" for v in values))
+    return "\n".join(lines)
+
+
+def vessel_figure(runs: dict[str, Path], path, record):
+    """The vessel's RMSE over [0, T] against T, both error sets, the thesis's values dashed."""
+    fig, ax = subplots(figsize=(6, 3.4))
+    colours = {"vessel_no_ndo": "#1f77b4", "vessel_ndo": "#d62728"}
+    styles = {"(x, y, psi)": "-", "(x, y)": ":"}
+    for name, run in sorted(runs.items()):
+        ts, error = run_samples(run)
+        ends = np.linspace(2.0, ts[-1], 120)
+        for label, components in VESSEL_COMPONENTS.items():
+            e = error if components is None else error[:, components]
+            curve = [rmse_of(ts, e, "norm", (ts[0], t)) for t in ends]
+            ax.plot(ends, curve, styles[label], color=colours.get(name), label=f"{name}, {label}")
+        if name in VESSEL_THESIS:
+            ax.axhline(VESSEL_THESIS[name], color=colours.get(name), ls="--", lw=0.8)
+    ax.axvline(2 * np.pi / 0.2, color="0.6", lw=0.6)
+    ax.set_yscale("log")
+    ax.set_xlabel("T [s] (grey: one revolution, 31.42 s)")
+    ax.set_ylabel("RMSE over [0, T]")
+    ax.set_title("Surface vessel (dashed: the thesis)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return save(fig, path, provenance=record)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("maps", type=Path)
@@ -348,8 +459,16 @@ def main(argv=None):
         for p in args.maps.glob("run_*")
         if (p / "trajectory.nc").exists() and not p.name.startswith("run_vessel")
     }
+    if maps:
+        print(sensitivity(maps))
+        print()
     if runs:
         print(rmse_table(runs))
+    vessels = {p.name.removeprefix("run_"): p for p in args.maps.glob("run_vessel*")}
+    vessels = {k: v for k, v in vessels.items() if (v / "trajectory.nc").exists()}
+    if vessels:
+        print()
+        print(vessel_table(vessels))
     if args.figures is None:
         return
     args.figures.mkdir(parents=True, exist_ok=True)
@@ -366,10 +485,14 @@ def main(argv=None):
         reset_figure(maps["reset"], args.figures / "table31_reset.png", record)
     if "covariance0" in maps:
         covariance_figure(maps["covariance0"], args.figures / "table31_covariance0.png", record)
-    if "monte_carlo" in maps:
-        monte_carlo_figure(maps["monte_carlo"], args.figures / "table31_monte_carlo.png", record)
+    for name, (x, colour) in MONTE_CARLO_AXES.items():
+        if name in maps:
+            path = args.figures / f"table31_{name}.png"
+            monte_carlo_figure(maps[name], path, record, x=x, colour=colour)
     if runs:
         rmse_figure(runs, args.figures / "table31_rmse_definitions.png", record)
+    if vessels:
+        vessel_figure(vessels, args.figures / "vessel_rmse_length.png", record)
 
 
 if __name__ == "__main__":
