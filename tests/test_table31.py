@@ -74,6 +74,14 @@ def test_a_map_runs_and_its_last_variant_is_a_single_run(path, tmp_path):
     chosen = results.sel(base="tv_rise") if "base" in results.dims else results
     chosen = chosen.isel(variant)
     sets = [f"{axis['path']}={axis['values'][-1]!r}" for axis in _cut(spec)["axis"]]
+    # A Monte Carlo's drawn values, from the variant's coordinates (each names its leaf).
+    prefix = "swept value of "
+    for name, coordinate in chosen.coords.items():
+        label = coordinate.attrs.get("long_name", "")
+        if label.startswith(prefix) and "sample" in results[name].dims:
+            sets.append(f"{label.removeprefix(prefix)}={float(coordinate)!r}")
+    if "monte_carlo" in spec:
+        assert len(sets) == len(spec["monte_carlo"]["param"]) + len(spec.get("axis", []))
     config = load_config(
         ROOT / "sweeps" / spec["base"]["tv_rise"], [*spec.get("set", []), *overrides, *sets]
     )
