@@ -118,6 +118,7 @@ def main(argv=None):
     parser.add_argument("--no-spec-start", action="store_true", help="only the --start points")
     parser.add_argument("--no-check", action="store_true")
     parser.add_argument("--check", action="append", default=[], help="check only NAME (repeat)")
+    parser.add_argument("--check-step", type=float, default=1e-3, help="relative step (1e-3)")
     args = parser.parse_args(argv)
     columns = build(args.overrides)
     first = next(iter(columns.values()))
@@ -184,7 +185,12 @@ def main(argv=None):
         print(json.dumps(record["starts"][-1]["numbers_at_best"]), flush=True)
         if not args.no_check and "gradient_check" not in record:
             record["gradient_check"] = gradient_check(
-                columns, parameters, values, result.history[0].gradient, names=args.check
+                columns,
+                parameters,
+                values,
+                result.history[0].gradient,
+                step=args.check_step,
+                names=args.check,
             )
             print("gradient check:", json.dumps(record["gradient_check"]), flush=True)
         write()
