@@ -63,6 +63,8 @@ _DISTURBANCES = "tests/test_disturbances.py::"
 _METRICS = "tests/test_metrics.py::"
 _AXES = "tests/test_axes.py::"
 _TUNE = "tests/test_tune.py::"
+_TARGETS = "tests/test_tune_targets.py::"
+_OPTIONS = "tests/test_metric_options.py::"
 _SWEEP = "tests/test_sweep.py::"
 _SIMULATE = "tests/test_simulate.py::"
 
@@ -246,6 +248,19 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("Uniform", "low"): (DRAWS,),
     ("Uniform", "high"): (DRAWS,),
     ("Uniform", "name"): (AXIS_NAMES,),
+    ("LogUniform", "path"): (DRAWS,),
+    ("LogUniform", "low"): (DRAWS,),
+    ("LogUniform", "high"): (DRAWS,),
+    ("LogUniform", "name"): (AXIS_NAMES,),
+    ("MetricObjective", "targets"): (_TARGETS + "test_the_objective_is_the_weighted_squared_relative_distance",),
+    ("config.MetricSettings", "rmse_reduction"): (_TARGETS + "test_the_rmse_term_follows_the_metric_settings", _OPTIONS + "test_a_run_reports_its_rmse_definition_over_its_saved_samples"),
+    ("config.MetricSettings", "rmse_window"): (_TARGETS + "test_the_rmse_term_follows_the_metric_settings", _OPTIONS + "test_a_run_reports_its_rmse_definition_over_its_saved_samples"),
+    ("metrics.rmse", "reduction"): (_OPTIONS + "test_each_reduction_against_numpy", _OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included"),
+    ("metrics.rmse", "mask"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
+    ("metrics.window_mask", "sample_ts"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
+    ("metrics.window_mask", "window"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
+    ("metrics.trajectory_metrics", "rmse_reduction"): (_OPTIONS + "test_trajectory_metrics_take_the_definition",),
+    ("metrics.trajectory_metrics", "rmse_window"): (_OPTIONS + "test_trajectory_metrics_take_the_definition",),
     ("Normal", "path"): (DRAWS,),
     ("Normal", "mean"): (DRAWS,),
     ("Normal", "std"): (DRAWS,),
@@ -305,6 +320,7 @@ OPTIONS: dict[tuple[str, str, object], tuple[str, ...]] = {
     ("MonteCarlo", "params", "Uniform"): (DRAWS,),
     ("MonteCarlo", "params", "Normal"): (DRAWS, WORST_CASE),
     ("MonteCarlo", "params", "Percent"): (DRAWS,),
+    ("MonteCarlo", "params", "LogUniform"): (DRAWS, _AXES + "test_a_loguniform_draw_is_uniform_in_the_logarithm"),
     ("config.SimulationSettings", "adaptive", True): (SIM_OPTIONS,),
     ("config.SimulationSettings", "adaptive", False): (SIM_OPTIONS, EULER),
 }  # fmt: skip

@@ -5,7 +5,17 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from robust_adp._axes import Grid, MonteCarlo, Normal, Percent, Uniform, Zip, dimensions, variants
+from robust_adp._axes import (
+    Grid,
+    LogUniform,
+    MonteCarlo,
+    Normal,
+    Percent,
+    Uniform,
+    Zip,
+    dimensions,
+    variants,
+)
 from robust_adp._axis_tables import AxesTables
 
 from .test_leaf_path import Gains
@@ -62,6 +72,22 @@ def test_grid_values_must_be_finite():
         Grid("k", [1.0, float("inf")])
 
 
+def test_a_loguniform_draw_is_uniform_in_the_logarithm():
+    """`loguniform = [1e-4, 1]`: every draw inside, and each of the four decades holds a
+    quarter of 4000 draws (within 5 binomial standard deviations, sqrt(4000 * 3/16) = 27)."""
+    from robust_adp._axis_tables import RandomParamTable
+
+    table = RandomParamTable(path="k.0", loguniform=(1e-4, 1.0))
+    _, _, values = variants(_gains(), [MonteCarlo(4000, (table.axis(),), seed=3)])
+    drawn = values[:, 0]
+    assert drawn.min() >= 1e-4 and drawn.max() <= 1.0
+    counts = [np.sum((drawn >= 10.0**-k) & (drawn < 10.0 ** (1 - k))) for k in (4, 3, 2, 1)]
+    assert all(abs(c - 1000) < 5 * 27 for c in counts), counts
+    for low, high in ((0.0, 1.0), (-1.0, 1.0), (2.0, 1.0)):
+        with pytest.raises(ValueError, match="loguniform needs 0 < low <= high"):
+            RandomParamTable(path="k.0", loguniform=(low, high))
+
+
 def test_the_variants_are_the_product_of_the_axes_the_last_fastest():
     """Against `itertools.product` of each axis's own rows (a grid's values, a zip's tuples,
     the Monte Carlo draws, which `variants` makes alone for that axis with the same seed)."""
@@ -107,8 +133,9 @@ def _draws(params, seed=4, samples=DRAWS):
         (Uniform("k.0", low=-3.0, high=5.0), scipy.stats.uniform(loc=-3.0, scale=8.0)),
         # k.1 is 2.0 in `_gains`: within +/- 30 %.
         (Percent("k.1", percent=30.0), scipy.stats.uniform(loc=1.4, scale=1.2)),
+        (LogUniform("k.0", low=0.02, high=50.0), scipy.stats.loguniform(0.02, 50.0)),
     ],
-    ids=["normal-std-3", "normal-std-quarter", "uniform", "percent"],
+    ids=["normal-std-3", "normal-std-quarter", "uniform", "percent", "loguniform"],
 )
 def test_monte_carlo_draws_follow_their_distribution(param, distribution):
     """Kolmogorov-Smirnov against SciPy's distribution with the stated parameters (a normal
@@ -173,15 +200,20 @@ def test_the_names_of_axes_and_draws_name_the_dimensions_and_coordinates():
         Zip((Grid("m.0.0", [1.0, 2.0, 3.0]), Grid("m.1.1", [4.0, 5.0, 6.0], name="d")), "pair"),
         MonteCarlo(
             4,
-            (Uniform("k.1", 0.0, 1.0, "u"), Normal("k.2", 0.0, 1.0, "n"), Percent("m.0.1", 5.0)),
+            (
+                Uniform("k.1", 0.0, 1.0, "u"),
+                Normal("k.2", 0.0, 1.0, "n"),
+                Percent("m.0.1", 5.0),
+                LogUniform("m.1.0", 0.1, 10.0, "g"),
+            ),
         ),
     ]
     names, _, values = variants(_gains(), axes)
-    assert names == ["first", "m.0.0", "d", "u", "n", "m.0.1"]
-    assert values.shape == (2 * 3 * 4, 6)
+    assert names == ["first", "m.0.0", "d", "u", "n", "m.0.1", "g"]
+    assert values.shape == (2 * 3 * 4, 7)
     found = [(d.name, d.size, d.coordinates, d.kind) for d in dimensions(axes)]
     assert found == [
         ("first", 2, ("first",), "grid"),
         ("pair", 3, ("m_0_0", "d"), "zip"),
-        ("sample", 4, ("u", "n", "m_0_1"), "sample"),
+        ("sample", 4, ("u", "n", "m_0_1", "g"), "sample"),
     ]

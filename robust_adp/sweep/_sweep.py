@@ -32,7 +32,14 @@ from .._provenance import provenance_attrs
 from .._simulate import simulate, time_grid
 from .._variant_checks import invalid_reason
 from ..config import MetricSettings, SimulationSettings
-from ..metrics import energy, energy_of_integral, rmse, rmse_of_integral, trajectory_metrics
+from ..metrics import (
+    energy,
+    energy_of_integral,
+    rmse,
+    rmse_of_integral,
+    trajectory_metrics,
+    window_mask,
+)
 from ._grid import SweepGrid
 from ._metadata import result_attributes
 from ._results import (
@@ -84,6 +91,8 @@ def _measure(traj, settings: MetricSettings, sim: SimulationSettings, keep_state
             components=components,
             ideal=settings.ideal_weights,
             settle_fraction=settings.settle_fraction,
+            rmse_reduction=settings.rmse_reduction,
+            rmse_window=settings.rmse_window,
             sample_dt=sim.sample_dt,
         )
     elif traj.integrals is not None:
@@ -91,13 +100,17 @@ def _measure(traj, settings: MetricSettings, sim: SimulationSettings, keep_state
         squared = traj.integrals.squared_tracking_error
         squared = squared if components is None else squared[..., components]
         out = {
-            "rmse": rmse_of_integral(squared, sim.t1 - sim.t0),
+            "rmse": rmse_of_integral(squared, sim.t1 - sim.t0, reduction=settings.rmse_reduction),
             "energy": energy_of_integral(traj.integrals.absolute_plant_input, sim.sample_dt),
         }
     else:
         # Another loop has the samples every loop declares, but no learner or observer state.
         error = traj.tracking_error if components is None else traj.tracking_error[..., components]
-        out = {"rmse": rmse(error), "energy": energy(traj.plant_input)}
+        mask = window_mask(traj.sample_ts, settings.rmse_window)
+        out = {
+            "rmse": rmse(error, reduction=settings.rmse_reduction, mask=mask),
+            "energy": energy(traj.plant_input),
+        }
     out.update(num_steps=traj.num_steps, num_events=traj.num_events, status=_status_code(traj))
     if keep_states:
         out["trajectory"] = traj.states
