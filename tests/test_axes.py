@@ -185,3 +185,17 @@ def test_the_names_of_axes_and_draws_name_the_dimensions_and_coordinates():
         ("pair", 3, ("m_0_0", "d"), "zip"),
         ("sample", 4, ("u", "n", "m_0_1"), "sample"),
     ]
+
+
+def test_a_normal_axis_of_zero_std_draws_its_mean():
+    # std = 0 is a fixed value (documented as `std >= 0`); a negative std is refused.
+    draws = Normal("k.0", mean=1.5, std=0.0).draw(np.random.default_rng(3), 5, None)
+    np.testing.assert_array_equal(draws, np.full(5, 1.5))
+    with pytest.raises(ValueError, match="std >= 0"):
+        Normal("k.0", mean=1.5, std=-1.0)
+
+
+def test_an_unnamed_axis_is_named_by_the_last_attribute_of_its_path():
+    # The examples of `short_name`'s docstring: the leaf's own name, then its element indices.
+    grid = dimensions([Grid("controller.ks0", (1.0, 2.0)), Grid("plant.zeta.0", (1.0,))])
+    assert [d.name for d in grid] == ["ks0", "zeta_0"]

@@ -749,3 +749,12 @@ def test_simulation_settings_become_simulates_options():
     assert sim.without_reverse_mode() == sim
     unrolled = SimulationSettings(t1=1.0).without_reverse_mode()
     assert unrolled.solver == "tsit5_unrolled" and unrolled.t1 == 1.0
+
+
+def test_an_override_one_past_the_end_of_a_list_is_one_line():
+    from robust_adp.config._load import apply_overrides
+
+    raw = {"learner": {"Q": [1.0, 2.0]}}
+    assert apply_overrides(raw, ["learner.Q.1=5"])["learner"]["Q"] == [1.0, 5.0]
+    with pytest.raises(ConfigError, match="2 is not a valid index"):
+        apply_overrides(raw, ["learner.Q.2=5"])

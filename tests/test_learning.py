@@ -258,3 +258,10 @@ def test_the_initial_state_is_the_initial_weights_and_covariance():
         np.testing.assert_array_equal(state.critic_weights, [0.1, -0.2, 0.3])
         np.testing.assert_array_equal(state.actor_weights, [0.7, 0.8, -0.9])
         np.testing.assert_array_equal(state.covariance, expected)
+
+
+def test_a_polynomial_basis_of_one_degree_is_its_monomials_of_that_degree():
+    # min_degree = degree is allowed ("at most degree"): x0^2, x0 x1, x1^2 only.
+    basis = learning.PolynomialBasis(variables=(0, 1), degree=2, min_degree=2)
+    x = jnp.array([2.0, 3.0])
+    np.testing.assert_array_equal(basis(x), [4.0, 6.0, 9.0])

@@ -1070,3 +1070,20 @@ def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
     assert loss.rollout.scenarios == 2 and loss.rollout.sim.solver == "tsit5_unrolled"
     assert [(p.label, p.initial, p.lower) for p in parameters] == [("scale", 3.0, 1.0)]
     assert float(result.loop.observer.gain.scale) == 4.0
+
+
+def test_a_tuned_parameter_with_equal_bounds_is_refused():
+    from robust_adp.tune._spec import ParamSpec
+
+    ParamSpec(path="controller.ks", lower=1.0, upper=1.5)
+    with pytest.raises(ValueError, match="lower must be below upper"):
+        ParamSpec(path="controller.ks", lower=1.0, upper=1.0)
+
+
+def test_the_spec_sign_width_is_applied_after_its_set(tmp_path):
+    # `read_tune_spec`: sign_width is the override `controller.sign_width=...` after `set`.
+    text = SMOOTH_ARM.replace(
+        'set = ["sim.t1=0.3"]', 'set = ["sim.t1=0.3", "controller.sign_width=0.5"]'
+    )
+    _, study = read_tune_spec(_spec(tmp_path, text))
+    assert float(study.loop.controller.sign_width) == 0.05

@@ -265,3 +265,13 @@ def test_a_draw_of_many_variants_is_announced_before_it_is_made(tmp_path, monkey
     with pytest.raises(pytest.fail.Exception):
         _chunks.run_sweep(spec, tmp_path / "out2", echo=said.append)
     assert said[0] == "expanding"
+
+
+def test_a_file_of_exactly_the_limit_is_read_and_one_byte_more_refused(tmp_path):
+    from robust_adp._read_file import NotARegularFile, read_regular_file
+
+    path = tmp_path / "input.toml"
+    path.write_bytes(b"x" * 64)
+    assert read_regular_file(path, 64) == b"x" * 64
+    with pytest.raises(NotARegularFile, match="larger than 63 bytes"):
+        read_regular_file(path, 63)
