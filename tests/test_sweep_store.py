@@ -112,7 +112,13 @@ def test_kept_states_share_the_dimensions_of_trajectory_nc(everything):
     assert data["trajectory.plant.dq"].dims[-1] == "joint"
     assert data["trajectory.learner.critic_weights"].dims[-1] == "weight"
     assert data["trajectory.learner.covariance"].dims[-2:] == ("weight", "weight_column")
-    assert list(data["weight"].values) == [f"W{k}" for k in range(1, 9)]
+    # The basis terms of (3.38), psi = [x1^2, x1 x2, x2^2, x3^2, x3^2 cos q2, x3 x4,
+    # x3 x4 cos q2, x4^2], in the labels of x = [e1, s] on the joints q1, q2.
+    e1, e2, s1, s2 = "e_q1", "e_q2", "s_q1", "s_q2"
+    assert list(data["weight"].values) == [
+        f"{e1}^2", f"{e1} {e2}", f"{e2}^2", f"{s1}^2", f"{s1}^2 cos q2", f"{s1} {s2}",
+        f"{s1} {s2} cos q2", f"{s2}^2",
+    ]  # fmt: skip
     assert list(data["joint"].values) == ["q1", "q2"]
     difference = data["trajectory.plant.q"] - data["trajectory.plant.dq"]
     assert difference.dims == data["trajectory.plant.q"].dims
