@@ -320,6 +320,7 @@ def integrate(
         keep, next_t0, next_t1, _, controller_state, controller_result = controller.adapt_step_size(
             c.t, c.t_next, c.y, y1, args, y_error, error_order, c.controller_state
         )
+        keep = jnp.asarray(keep)  # a constant step size keeps every step: a Python True
         dt = next_t1 - next_t0
         interpolation = solver.interpolation_cls(t0=c.t, t1=c.t_next, **dense_info)
         t_end, y_new, fired = c.t_next, y1, jnp.array(False)
