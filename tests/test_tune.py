@@ -34,7 +34,7 @@ from robust_adp.tune import (
     read_tune_spec,
     tune,
 )
-from robust_adp.tune._run import _STATUS, _count
+from robust_adp.tune._run import _STATUS, _check_line, _count, _sign_width_note
 from robust_adp.tune._tune import Rollout
 
 from . import _nondegenerate
@@ -1011,6 +1011,30 @@ def test_a_count_of_one_is_singular():
         "1 iteration",
         "2 iterations",
     ]
+
+
+def test_a_spec_sign_width_of_zero_is_the_exact_sgn_in_the_words_and_the_hint():
+    """A spec's `sign_width = 0` is the exact sgn: the header and tuned.toml say so (not
+    "smoothed to width 0"), and a disagreeing gradient check suggests smoothing it, as it
+    does for an exact sgn in the config; a spec's positive width is smoothing, whatever the
+    config's."""
+    assert _sign_width_note(None, "smoothed {:g}", "exact") == ""
+    assert _sign_width_note(0.0, "smoothed {:g}", "exact") == "exact"
+    assert _sign_width_note(0.05, "smoothed {:g}", "exact") == "smoothed 0.05"
+    check = SimpleNamespace(
+        agrees=False,
+        skipped=None,
+        disagreement=0.8,
+        tolerance=0.01,
+        disagreeing=lambda: ["controller.beta"],
+    )
+    exact_config = load_config(CONFIGS / "arm_rise.toml")  # sign_width = 0.0
+    smooth_config = load_config(CONFIGS / "arm_rise.toml", ["controller.sign_width=0.05"])
+    hint = "sign_width = 0.05 in the spec"
+    assert hint in _check_line(check, smooth_config, "reverse", 0.0)
+    assert hint in _check_line(check, exact_config, "reverse", None)
+    assert hint not in _check_line(check, exact_config, "reverse", 0.05)
+    assert hint not in _check_line(check, smooth_config, "reverse", None)
 
 
 def test_cli_tune_bad_spec_exits_2_and_writes_nothing(tmp_path):

@@ -234,6 +234,14 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
+def _sign_width_note(sign_width: float | None, smoothed: str, exact: str) -> str:
+    """What a spec's `sign_width` makes of the controller's sgn: nothing where it sets none,
+    `exact` where it sets 0 (no smoothing), else `smoothed` with the width."""
+    if sign_width is None:
+        return ""
+    return exact if sign_width == 0 else smoothed.format(sign_width)
+
+
 def _check_line(check, study, gradient: str, sign_width: float | None) -> str | None:
     """The line a `GradientCheck` gets: None where the gradient agrees."""
     if check is None or check.agrees:
@@ -242,20 +250,23 @@ def _check_line(check, study, gradient: str, sign_width: float | None) -> str | 
         return f"gradient check skipped: {check.skipped}"
     where = check.disagreeing()
     at = f" (in {', '.join(where)})" if where else ""
-    try:
-        exact = float(leaf_path(study.loop, "controller.sign_width").get(study.loop)) == 0
-    except ValueError:
-        exact = False
+    if sign_width is not None:  # the spec's, in place of the config's
+        exact = sign_width == 0
+    else:
+        try:
+            exact = float(leaf_path(study.loop, "controller.sign_width").get(study.loop)) == 0
+        except ValueError:
+            exact = False
     sim = study.sim
     tries = []
-    if exact and sign_width is None:
+    if exact:
         tries.append("sign_width = 0.05 in the spec (the exact sgn has no derivative)")
     if sim.adaptive:
         if gradient == "forward":
             tries.append('gradient = "reverse"')
         tries.append("fixed steps (set = ['sim.adaptive=false', 'sim.dt=...'])")
         tries.append(f"a tighter sim.rtol (now {sim.rtol:g})")
-    elif sign_width is not None or not exact:
+    elif not exact:
         tries.append("a smaller sim.dt or a larger sign_width")
     return (
         f"gradient check: the {gradient}-mode gradient differs from central differences by "
@@ -275,7 +286,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
     echo(
         f"tune {spec.name}: {len(names)} parameter(s) {names}, {rollout.scenarios} scenario(s), "
         f"{spec.gradient} mode, {spec.optimizer.name} lr={spec.optimizer.learning_rate:g}"
-        + ("" if sign_width is None else f", sgn smoothed to tanh(x / {sign_width:g})")
+        + _sign_width_note(sign_width, ", sgn smoothed to tanh(x / {:g})", ", the exact sgn")
     )
     checkpoints, forward_compile, terms_at = None, None, None
     if spec.gradient == "reverse":
@@ -431,7 +442,9 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         f"# tuned by robust-adp tune ({spec.name}): loss {result.initial_loss:.6g} -> "
         f"{result.best_loss:.6g} at iteration {report['best_iteration']} of "
         f"{_count(iterations, 'iteration')} ({status})\n"
-        + ("" if sign_width is None else f"# with sgn smoothed to width {sign_width:g}\n"),
+        + _sign_width_note(
+            sign_width, "# with sgn smoothed to width {:g}\n", "# with the exact sgn\n"
+        ),
         record,
         out,
     )
