@@ -471,3 +471,19 @@ def test_the_rmse_has_the_units_of_the_error_components_it_sums(tmp_path):
             "rmse": units,
             "energy": "N m, N",
         }
+
+
+def test_a_sweep_figure_counts_invalid_variants_apart_from_failed_ones():
+    """Variants the plant check refused are `invalid`, never simulated: the figures' note
+    names them apart from the solves that failed, and says nothing when all are ok."""
+    from robust_adp.sweep._plot import _failed_note
+
+    def note(*status):
+        return _failed_note(xr.Dataset({"status": ("variant", np.array(status))}))
+
+    assert note("ok", "invalid", "invalid", "step_limit", "ok") == (
+        "2 invalid and 1 failed of 5 variants (left out)"
+    )
+    assert note("ok", "invalid") == "1 invalid of 2 variants (left out)"
+    assert note("non_finite", "ok", "ok") == "1 failed of 3 variants (left out)"
+    assert note("ok", "ok") == ""

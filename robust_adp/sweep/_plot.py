@@ -179,8 +179,13 @@ def _set_scale(ax, which: str, values) -> None:
 
 
 def _failed_note(dataset: xr.Dataset) -> str:
-    failed = int((dataset["status"] != "ok").sum())
-    return f"{failed} of {dataset['status'].size} variants failed (left out)" if failed else ""
+    """How many variants the figures leave out: those the plant check refused (`invalid`,
+    never simulated) apart from those whose solve failed."""
+    status = dataset["status"]
+    invalid = int((status == "invalid").sum())
+    failed = int((status != "ok").sum()) - invalid
+    parts = [f"{n} {word}" for n, word in ((invalid, "invalid"), (failed, "failed")) if n]
+    return f"{' and '.join(parts)} of {status.size} variants (left out)" if parts else ""
 
 
 def _curve(dataset: xr.Dataset, key: str, axis: str, grid: list[str], bases) -> Figure:
@@ -284,7 +289,7 @@ def _heatmap(dataset: xr.Dataset, key: str, grid: list[str], base: str) -> Figur
     titles = [f"{base}" if len(base_labels(dataset)) > 1 else "", _failed_note(dataset)]
     titles = [t for t in titles if t]
     if titles:
-        fig.suptitle("; ".join(titles) + (" (blank: failed)" if _failed_note(dataset) else ""))
+        fig.suptitle("; ".join(titles) + (" (blank: left out)" if _failed_note(dataset) else ""))
     return fig
 
 
