@@ -270,6 +270,9 @@ def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, fig
         from .config import ConfigError, load_config
 
         recorded.enter("loading", str(config), shown=False)
+        spec_given = _not_a_config(config)  # before --out: its line names the right command
+        if spec_given:
+            _fail(spec_given)
         _refuse_replacing(out, replace_problem(out))
         try:
             study = load_config(config, overrides)

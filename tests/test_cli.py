@@ -484,7 +484,7 @@ def test_a_directory_named_as_a_netcdf_file_is_one_line(tmp_path):
 @pytest.mark.parametrize("command", ["run", "compare"])
 @pytest.mark.parametrize("kind", ["sweep", "tuning"])
 def test_a_spec_given_as_a_config_names_the_command_that_runs_it(command, kind, tmp_path):
-    from .test_outputs import SWEEP, TUNE
+    from .test_outputs import SWEEP, TUNE, fake_sweep_dir
 
     spec = tmp_path / "spec.toml"
     spec.write_text(SWEEP if kind == "sweep" else TUNE)
@@ -495,6 +495,15 @@ def test_a_spec_given_as_a_config_names_the_command_that_runs_it(command, kind, 
         f"error: {spec}: is a {kind} spec, not a config; run it with robust-adp {runner} {spec}"
     )
     assert not (tmp_path / "out").exists()
+    if command == "run":
+        # Into the directory the spec's own sweep wrote: still the spec's line, not the
+        # directory's, and the directory as it was.
+        swept = fake_sweep_dir(tmp_path / "swept")
+        before = sorted(p.relative_to(swept) for p in swept.rglob("*"))
+        result = invoke([command, str(spec), "--out", str(swept)])
+        assert result.exit_code == 2, result.output
+        assert _one_line(result, "error: ").startswith(f"error: {spec}: is a {kind} spec")
+        assert sorted(p.relative_to(swept) for p in swept.rglob("*")) == before
 
 
 class _CtrlCOnReading(dict):
