@@ -9,7 +9,7 @@ cheapest pytest selection that should fail because of it. For every mutation thi
 2. copies the repository's tracked and untracked-but-not-ignored files (`git ls-files -co
    --exclude-standard`, taken once at the start, so every mutant sees the same tree) into a
    temporary directory and applies the mutation there; the working tree is only read;
-3. runs `python -m pytest -q -x -p no:cacheprovider <selection>` in that copy with `PYTHONPATH`
+3. runs `python -m pytest -q -x -p no:cacheprovider -n 0 <selection>` in that copy with `PYTHONPATH`
    set to the copy (so the mutated package is imported, not the editable install; a small
    pytest plugin records which `robust_adp` was imported and the run is refused if it is not
    the copy's), `ROBUST_ADP_CACHE=""` and a timeout.
@@ -61,7 +61,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_LIST = ROOT / "tools" / "mutations.toml"
 DEFAULT_SELECTIONS = ROOT / "tools" / "selections.toml"
-PYTEST_ARGS = ["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider"]
+PYTEST_ARGS = ["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-n", "0"]
 GUARD_MODULE = "_mutation_import_guard"
 GUARD_ENV = "MUTATION_IMPORT_RECORD"
 # Written into each temporary copy (never into the repository): records the `robust_adp`
