@@ -70,10 +70,16 @@ GRID_TRACES: list[str] = []
 
 @pytest.fixture(scope="module")
 def grid_sweep(tmp_path_factory):
+    from robust_adp import _export_cache
     from robust_adp.sweep import _sweep
 
     directory = tmp_path_factory.mktemp("grid")
     spec = write_spec(directory, GRID)
+    # What this process traced before (another file's sweep of the same structure) would be
+    # served without a trace: count from nothing.
+    jax.clear_caches()
+    _export_cache._EXPORTED.clear()
+    _export_cache._PREPARED.clear()
     with pytest.MonkeyPatch.context() as patch:
         for name in ("simulate", "simulate_lockstep"):
 
