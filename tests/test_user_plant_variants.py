@@ -479,6 +479,16 @@ def test_a_variant_is_checked_by_the_module_nearest_its_leaves_and_at_its_initia
         "",
     ]
     assert reason(radp.Grid("model.parameters.mp", [0.6])) == [""]  # sin^2(1.4) 0.6 > 0.2
+    # The plant itself (its own model) indefinite at one initial state of the axis: an axis
+    # of the initial state alone is checked against the plant too.
+    indefinite = cart(mc=-0.2)
+    own = dataclasses.replace(python_loop(initial=upright), plant=indefinite, model=indefinite)
+    _, paths, values = variants(own, [radp.Grid("initial.q.1", [0.0, 1.4])])
+    assert [invalid_reason(own, paths, row) for row in values] == [
+        f"plant (EulerLagrangeSystem): M(q0): must be positive definite (smallest eigenvalue "
+        f"{smallest:.3g}) at q0 = [0., 0.]",
+        "",
+    ]
 
 
 def test_the_functions_are_checked_again_for_parameters_of_another_shape():
