@@ -472,7 +472,10 @@ def simulate(
     sample_ts = None if sample_dt is None else jnp.asarray(time_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(time_grid(t0, t1, output_dt))
     controller = _norm_of_state(stepsize_controller)
-    if isinstance(adjoint, dfx.ForwardMode) and not progress:
+    # An implicit solver's root finder takes its tolerances from the step-size controller,
+    # which `diffeqsolve` resolves: such solves stay there.
+    implicit = isinstance(solver, dfx.AbstractImplicitSolver)
+    if isinstance(adjoint, dfx.ForwardMode) and not progress and not implicit:
         problem = _problem(loop, t0, integrals, tuple(sampled), packed=loop.lanes != ())
         return _simulate_lean(
             loop,
