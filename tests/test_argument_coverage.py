@@ -65,6 +65,7 @@ _AXES = "tests/test_axes.py::"
 _TUNE = "tests/test_tune.py::"
 _TARGETS = "tests/test_tune_targets.py::"
 _OPTIONS = "tests/test_metric_options.py::"
+_INTEGRATE = "tests/test_integrate.py::"
 _SWEEP = "tests/test_sweep.py::"
 _SIMULATE = "tests/test_simulate.py::"
 
@@ -259,6 +260,15 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("metrics.rmse", "mask"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
     ("metrics.window_mask", "sample_ts"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
     ("metrics.window_mask", "window"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
+    ("metrics.trajectory_metrics", "sample_dt"): (_OPTIONS + "test_the_integral_forms_take_the_reduction",),
+    ("metrics.rmse_of_integral", "squared_error_integral"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact", _OPTIONS + "test_the_integral_forms_take_the_reduction"),
+    ("metrics.rmse_of_integral", "duration"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact", _OPTIONS + "test_the_integral_forms_take_the_reduction"),
+    ("metrics.rmse_of_integral", "reduction"): (_OPTIONS + "test_the_integral_forms_take_the_reduction",),
+    ("metrics.energy_of_integral", "absolute_input_integral"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact", _OPTIONS + "test_the_integral_forms_take_the_reduction"),
+    ("metrics.energy_of_integral", "sample_dt"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact",),
+    ("config.MetricSettings", "integrals"): (_OPTIONS + "test_a_sweep_with_integrals_asks_for_them_and_samples_only_the_observer",),
+    ("simulate", "integrals"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact",),
+    ("simulate", "sampled"): (_INTEGRATE + "test_the_grid_keeps_only_the_sampled_fields",),
     ("metrics.trajectory_metrics", "rmse_reduction"): (_OPTIONS + "test_trajectory_metrics_take_the_definition",),
     ("metrics.trajectory_metrics", "rmse_window"): (_OPTIONS + "test_trajectory_metrics_take_the_definition",),
     ("Normal", "path"): (DRAWS,),

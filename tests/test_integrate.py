@@ -204,6 +204,19 @@ def test_integrals_of_a_closed_form_loop_are_exact():
     assert float(energy) == pytest.approx(absolute / 1e-3, rel=1e-9)
 
 
+def test_the_grid_keeps_only_the_sampled_fields():
+    """`sampled` names the fields of the samples the grid keeps: with the plant input alone,
+    it is `-r exp(-r t)` on the grid, and the tracking error has no samples."""
+    rate = 2.0
+    traj = simulate(
+        Decay(rate=rate, reset=False), 0.8, **EXACT, sample_dt=0.1, sampled=("plant_input",)
+    )
+    ts = np.linspace(0.0, 0.8, 9)
+    np.testing.assert_allclose(traj.sample_ts, ts, atol=1e-12)
+    np.testing.assert_allclose(traj.plant_input[:, 0], -rate * np.exp(-rate * ts), rtol=1e-8)
+    assert traj.tracking_error.shape[0] == 0
+
+
 def test_integrals_take_the_steps_of_the_state_alone(arm_short):
     loop, forward, _, _ = arm_short
     with_integrals = simulate(

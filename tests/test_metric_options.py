@@ -192,3 +192,24 @@ def test_a_bad_window_on_the_command_line_exits_2_and_writes_nothing(configs_dir
     assert result.output.strip().startswith("error: metrics.rmse_window")
     assert len(result.output.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_a_sweep_with_integrals_asks_for_them_and_samples_only_the_observer(configs_dir):
+    """`integrals = true`: a sweep's solve carries the integrals and samples only what they
+    cannot give (the observer's estimation error, for its convergence time); without an
+    observer, no grid at all; by default, the sampled definitions and every field."""
+    from robust_adp.sweep._sweep import _metric_options
+
+    from . import _nondegenerate
+
+    observed = _nondegenerate.observed_regulator()
+    arm = load_config(configs_dir / "arm_rise.toml").loop
+    assert _metric_options(observed, MetricSettings()) == {}
+    assert _metric_options(observed, MetricSettings(integrals=True)) == {
+        "integrals": True,
+        "sampled": ("estimation_error",),
+    }
+    assert _metric_options(arm, MetricSettings(integrals=True)) == {
+        "integrals": True,
+        "sampled": (),
+    }
