@@ -10,7 +10,6 @@ import numpy as np
 import optax
 import pytest
 
-import robust_adp as radp
 from robust_adp import learning
 from robust_adp.config import MetricSettings, SimulationSettings
 from robust_adp.tune import (
@@ -22,6 +21,7 @@ from robust_adp.tune import (
     tune,
 )
 
+from . import test_tune
 from .conftest import CONFIGS
 
 
@@ -130,22 +130,8 @@ def test_bad_spec_targets_are_one_line_errors(tmp_path, objective, message):
 
 def _regulator():
     """x' = x + u, u = -(2 / R) Wa x with the actor frozen (ka1 = ka2 = 0, Wa = 1): with
-    K = 2 / R, x(t) = exp(-(K - 1) t) from x(0) = 1."""
-    learner = learning.ActorCritic(
-        basis=learning.QuadraticBasis(1),
-        Q=jnp.eye(1),
-        R=jnp.eye(1),
-        kc=1.0,
-        normaliser=1.0,
-        ka1=0.0,
-        ka2=0.0,
-        actor_factor=1.0,
-        cost_weight=0.5,
-        critic_weights0=jnp.ones(1),
-        actor_weights0=jnp.ones(1),
-        covariance0=jnp.eye(1),
-    )
-    return radp.regulator(lambda x: x, lambda x: jnp.ones((1, 1)), learner, x0=[1.0])
+    K = 2 / R, x(t) = exp(-(K - 1) t) from x(0) = 1 (`test_tune`'s regulator)."""
+    return test_tune._regulator(x0=1.0)
 
 
 @pytest.mark.slow
