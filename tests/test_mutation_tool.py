@@ -42,7 +42,7 @@ def test_an_entry_without_a_selection_runs_the_test_files_of_its_module(tmp_path
     )
     by_id = {m.id: m.selection for m in mutate.load_mutations(path)}
     assert by_id == {
-        "exact": ["tests/test_sweep_store.py", "tests/test_sweep.py"],
+        "exact": ["tests/test_sweep_store.py", "tests/test_markers.py", "tests/test_sweep.py"],
         "pattern": ["tests/test_sweep.py", "tests/test_sweep_store.py"],
         "own": ["tests/test_metrics.py", "-k", "energy"],
     }
