@@ -52,7 +52,7 @@ from throughput import (  # noqa: E402  (sets up JAX with one host device per co
 )
 
 from robust_adp import sweep  # noqa: E402
-from robust_adp.config import load_config  # noqa: E402
+from robust_adp.app.config import load_config  # noqa: E402
 
 try:
     import _cyrk_loops as cl

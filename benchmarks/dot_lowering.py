@@ -43,7 +43,7 @@ def measure(max_contraction: int, quick: bool) -> list[dict]:
     from jax.interpreters import mlir
     from step_cost import per_evaluation
 
-    from robust_adp.config import load_config
+    from robust_adp.app.config import load_config
 
     if max_contraction > 0:
         default = mlir._platform_specific_lowerings["cpu"][lax.dot_general_p].rule

@@ -19,7 +19,7 @@ import dataclasses  # noqa: E402
 import diffrax as dfx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from robust_adp.tune import read_tune_spec  # noqa: E402
+from robust_adp.app.tune import read_tune_spec  # noqa: E402
 from robust_adp.tune._tune import Rollout  # noqa: E402
 
 

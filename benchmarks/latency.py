@@ -5,7 +5,7 @@ fresh process with an empty cache (cold) and again with the cache the first left
     python benchmarks/latency.py [--quick] [--jsonl results.jsonl]
 
 Each command runs as a user runs it (the console script's module, `python -P -m
-robust_adp.cli`, with Python's default bytecode caching), with `ROBUST_ADP_TIMINGS` set: the
+robust_adp.app.cli`, with Python's default bytecode caching), with `ROBUST_ADP_TIMINGS` set: the
 command appends its phases (robust_adp/_phases.py) as one JSON line, from which the table
 takes, in seconds since the process started,
 
@@ -161,7 +161,7 @@ def _command(args: list[str], cache, out: Path) -> dict:
     timings = out.with_suffix(".timings.jsonl")
     began = time.perf_counter()
     done = subprocess.run(
-        [sys.executable, "-P", "-m", "robust_adp.cli", *args, "--out", str(out)],
+        [sys.executable, "-P", "-m", "robust_adp.app.cli", *args, "--out", str(out)],
         env=_environment(cache, timings),
         capture_output=True,
         text=True,
@@ -240,8 +240,8 @@ def floor_case(report: Reporter) -> None:
     for label, statement in (
         ("python -c pass", "pass"),
         ("import jax, diffrax, equinox", "import jax, diffrax, equinox"),
-        ("import robust_adp.cli", "import robust_adp.cli"),
-        ("run's imports", "import robust_adp.cli, robust_adp._run, robust_adp.config"),
+        ("import robust_adp.app.cli", "import robust_adp.app.cli"),
+        ("run's imports", "import robust_adp.app.cli, robust_adp.app._run, robust_adp.app.config"),
     ):
         times = []
         for _ in range(3):
@@ -256,7 +256,7 @@ def importtime_case(report: Reporter, top: int = 15) -> None:
     modules with the largest cumulative import time (each including what it imports)."""
     env = dict(os.environ)
     env.pop("PYTHONDONTWRITEBYTECODE", None)
-    statement = "import robust_adp.cli, robust_adp._run, robust_adp.config"
+    statement = "import robust_adp.app.cli, robust_adp.app._run, robust_adp.app.config"
     done = subprocess.run(
         [sys.executable, "-P", "-X", "importtime", "-c", statement],
         env=env,

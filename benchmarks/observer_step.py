@@ -5,7 +5,7 @@ stepped exactly or implicitly, against Tsit5, at equal accuracy of the final wei
 
 The thesis loop (`configs/vessel_ndo.toml`, one variant) over `t1` (5 s; 1 s with
 `--quick`; no covariance reset falls in either), through the forward-mode integration loop
-(`robust_adp/_integrate.py`) on the flattened state, no samples. In the observer's own
+(`robust_adp/engine/_integrate.py`) on the flattened state, no samples. In the observer's own
 variable `y` the fast modes (the poles of `H = 390 diag(5, 3, 2)`) are spread over the
 plant's velocities, its pose error and `y` (the Jacobian's off-diagonal entries reach
 3e5), so no diagonal of the state carries them. In the estimate's coordinates,
@@ -37,9 +37,9 @@ import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
-from robust_adp._integrate import integrate  # noqa: E402
-from robust_adp._tsit5 import UnrolledTsit5  # noqa: E402
-from robust_adp.config import load_config  # noqa: E402
+from robust_adp.app.config import load_config  # noqa: E402
+from robust_adp.engine._integrate import integrate  # noqa: E402
+from robust_adp.engine._tsit5 import UnrolledTsit5  # noqa: E402
 
 
 class _NoDenseOutput(eqx.Module):

@@ -4,7 +4,7 @@ compiled Dormand-Prince 5(4) of `_numba_adaptive.py` on one thread at matched ac
     python benchmarks/single_lane.py [--quick] [--rounds 5] [--jsonl f]
 
 `simulate` of `configs/arm_rise.toml` (one variant, jitted, `dfx.ForwardMode()`), through
-diffrax's loop and through the forward-mode integration loop (`robust_adp/_integrate.py`),
+diffrax's loop and through the forward-mode integration loop (`robust_adp/engine/_integrate.py`),
 with the metrics from the 1 ms samples or from their integrals beside the state, and the
 same loop as a lockstep batch of one. Per case: the wall time, the steps, the time per step,
 and that time split into the vector field's evaluations (six per step, each at the cost of
@@ -30,10 +30,10 @@ import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from robust_adp._lockstep import simulate_lockstep  # noqa: E402
-from robust_adp._simulate import _problem, _simulate_diffrax, simulate, time_grid  # noqa: E402
-from robust_adp._tsit5 import UnrolledTsit5  # noqa: E402
-from robust_adp.config import load_config  # noqa: E402
+from robust_adp.app.config import load_config  # noqa: E402
+from robust_adp.engine._lockstep import simulate_lockstep  # noqa: E402
+from robust_adp.engine._simulate import _problem, _simulate_diffrax, simulate, time_grid  # noqa: E402
+from robust_adp.engine._tsit5 import UnrolledTsit5  # noqa: E402
 
 sys.path.insert(0, str(CONFIGS.parent / "tests"))
 import scipy_reference as ref  # noqa: E402

@@ -24,10 +24,10 @@ import diffrax as dfx  # noqa: E402
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from robust_adp._lockstep import simulate_lockstep  # noqa: E402
-from robust_adp._simulate import simulate  # noqa: E402
-from robust_adp._tsit5 import UnrolledTsit5  # noqa: E402
-from robust_adp.config import load_config  # noqa: E402
+from robust_adp.app.config import load_config  # noqa: E402
+from robust_adp.engine._lockstep import simulate_lockstep  # noqa: E402
+from robust_adp.engine._simulate import simulate  # noqa: E402
+from robust_adp.engine._tsit5 import UnrolledTsit5  # noqa: E402
 
 
 def main():

@@ -18,8 +18,8 @@ from _common import CONFIGS, Reporter, parser, setup_jax
 
 jax = setup_jax()
 
-from robust_adp._run import run_config  # noqa: E402
-from robust_adp.config import load_config  # noqa: E402
+from robust_adp.app._run import run_config  # noqa: E402
+from robust_adp.app.config import load_config  # noqa: E402
 
 
 def final_weights(t1: float, solver: str, tol: float):

@@ -18,7 +18,7 @@ import numpy as np
 from _common import CONFIGS, Reporter, parser, steady
 from throughput import identical_axes, jax, ref, rel, run_batch, weights  # sets up JAX
 
-from robust_adp.config import load_config
+from robust_adp.app.config import load_config
 
 try:
     import _numba_loops as nb

@@ -77,7 +77,7 @@ def main(t1: float = 20.0) -> None:
     import equinox as eqx
 
     import robust_adp as radp
-    from robust_adp.config import load_config
+    from robust_adp.app.config import load_config
 
     jax.config.update("jax_enable_x64", True)
     arm = radp.plants.EulerLagrangeSystem(

@@ -6,7 +6,8 @@ import equinox as eqx
 import jax.numpy as jnp
 
 import robust_adp as radp
-from robust_adp.config import SimulationSettings, load_config
+from robust_adp import SimulationSettings
+from robust_adp.app.config import load_config
 
 from .conftest import CONFIGS
 

@@ -24,7 +24,7 @@ def configs_dir():
 def _engine_cache_directory_restored():
     """The command line sets the process's directory of traced functions (`configure_jax`);
     a test that runs it in process does not leave it set for the tests after it."""
-    from robust_adp import _export_cache
+    from robust_adp.engine import _export_cache
 
     saved = list(_export_cache._DIRECTORY)
     yield

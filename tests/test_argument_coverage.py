@@ -19,8 +19,8 @@ from pathlib import Path
 import pytest
 
 import robust_adp as radp
-from robust_adp.config import REGISTRIES
-from robust_adp.tune._spec import ObjectiveSpec, TuneSpec
+from robust_adp.app.config import REGISTRIES
+from robust_adp.app.tune._spec import ObjectiveSpec, TuneSpec
 
 TESTS = Path(__file__).resolve().parent
 NAMESPACES = ("plants", "references", "disturbances", "error_systems", "controllers",
@@ -34,6 +34,7 @@ CONTAINERS = {
     "Samples": "metric samples the loop returns",
     "Trajectory": "what simulate returns",
     "TuneResult": "what tune returns",
+    "SweepResults": "what sweep returns",
     "Observable": "output labels (checked where outputs carry them: test_outputs, test_cf_metadata)",
     "Dimension": "output labels (checked where outputs carry them: test_outputs, test_cf_metadata)",
     "plants.MechanicalState": "a plant state",
@@ -254,8 +255,8 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("LogUniform", "high"): (DRAWS,),
     ("LogUniform", "name"): (AXIS_NAMES,),
     ("MetricObjective", "targets"): (_TARGETS + "test_the_objective_is_the_weighted_squared_relative_distance",),
-    ("config.MetricSettings", "rmse_reduction"): (_TARGETS + "test_the_rmse_term_follows_the_metric_settings", _OPTIONS + "test_a_run_reports_its_rmse_definition_over_its_saved_samples"),
-    ("config.MetricSettings", "rmse_window"): (_TARGETS + "test_the_rmse_term_follows_the_metric_settings", _OPTIONS + "test_a_run_reports_its_rmse_definition_over_its_saved_samples"),
+    ("MetricSettings", "rmse_reduction"): (_TARGETS + "test_the_rmse_term_follows_the_metric_settings", _OPTIONS + "test_a_run_reports_its_rmse_definition_over_its_saved_samples"),
+    ("MetricSettings", "rmse_window"): (_TARGETS + "test_the_rmse_term_follows_the_metric_settings", _OPTIONS + "test_a_run_reports_its_rmse_definition_over_its_saved_samples"),
     ("metrics.rmse", "reduction"): (_OPTIONS + "test_each_reduction_against_numpy", _OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included"),
     ("metrics.rmse", "mask"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
     ("metrics.window_mask", "sample_ts"): (_OPTIONS + "test_the_window_keeps_the_samples_inside_it_ends_included",),
@@ -266,7 +267,7 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("metrics.rmse_of_integral", "reduction"): (_OPTIONS + "test_the_integral_forms_take_the_reduction",),
     ("metrics.energy_of_integral", "absolute_input_integral"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact", _OPTIONS + "test_the_integral_forms_take_the_reduction"),
     ("metrics.energy_of_integral", "sample_dt"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact",),
-    ("config.MetricSettings", "integrals"): (_OPTIONS + "test_a_sweep_with_integrals_asks_for_them_and_samples_only_the_observer",),
+    ("MetricSettings", "integrals"): (_OPTIONS + "test_a_sweep_with_integrals_asks_for_them_and_samples_only_the_observer",),
     ("simulate", "integrals"): (_INTEGRATE + "test_integrals_of_a_closed_form_loop_are_exact",),
     ("simulate", "sampled"): (_INTEGRATE + "test_the_grid_keeps_only_the_sampled_fields",),
     ("metrics.trajectory_metrics", "rmse_reduction"): (_OPTIONS + "test_trajectory_metrics_take_the_definition",),
@@ -303,19 +304,15 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("metrics.trajectory_metrics", "settle_fraction"): (_METRICS + "test_the_observer_convergence_time_uses_the_fraction_it_is_given",),
     ("use_cache", "directory"): ("tests/test_export_cache.py::test_use_cache_sets_up_both_caches_in_a_private_directory",),
     # the settings a config's [sim] and [metrics] tables give
-    **{("config.SimulationSettings", name): (SIM_OPTIONS,) for name in ("t1", "t0", "solver", "adaptive", "rtol", "atol", "dt", "max_steps", "max_events", "sample_dt", "output_dt")},
-    ("config.MetricSettings", "error_components"): (TERMS,),
-    ("config.MetricSettings", "settle_fraction"): (SETTLE,),
-    ("config.MetricSettings", "ideal_weights"): (TERMS,),
+    **{("SimulationSettings", name): (SIM_OPTIONS,) for name in ("t1", "t0", "solver", "adaptive", "rtol", "atol", "dt", "max_steps", "max_events", "sample_dt", "output_dt")},
+    ("MetricSettings", "error_components"): (TERMS,),
+    ("MetricSettings", "settle_fraction"): (SETTLE,),
+    ("MetricSettings", "ideal_weights"): (TERMS,),
 }  # fmt: skip
 
 # Arguments no fast test can pin, and why.
 EXEMPT = {
     ("simulate", "progress"): "a progress bar on the terminal: nothing in the result depends on it",
-    (
-        "sweep",
-        "client",
-    ): "a Dask cluster starts in seconds, not in a fast test: tests/test_dask.py (-m ci)",
 }
 
 # The values of the options a user picks by name -> the fast tests that pin each value.
@@ -331,8 +328,8 @@ OPTIONS: dict[tuple[str, str, object], tuple[str, ...]] = {
     ("MonteCarlo", "params", "Normal"): (DRAWS, WORST_CASE),
     ("MonteCarlo", "params", "Percent"): (DRAWS,),
     ("MonteCarlo", "params", "LogUniform"): (DRAWS, _AXES + "test_a_loguniform_draw_is_uniform_in_the_logarithm"),
-    ("config.SimulationSettings", "adaptive", True): (SIM_OPTIONS,),
-    ("config.SimulationSettings", "adaptive", False): (SIM_OPTIONS, EULER),
+    ("SimulationSettings", "adaptive", True): (SIM_OPTIONS,),
+    ("SimulationSettings", "adaptive", False): (SIM_OPTIONS, EULER),
 }  # fmt: skip
 
 # Option values whose only tests are slow (over 20 s each), and those tests.
@@ -349,15 +346,15 @@ def _public_callables() -> dict[str, object]:
     the name it is reached under (`"ClosedLoop"`, `"plants.TwoLinkArm"`)."""
     found = {}
     for prefix, module in [("", radp)] + [(f"{n}.", getattr(radp, n)) for n in NAMESPACES]:
-        for name in module.__all__:
+        # A namespace lists its names in `__all__`, or re-exports them `X as X` (the top level).
+        names = getattr(module, "__all__", [n for n in vars(module) if not n.startswith("_")])
+        for name in names:
             obj = getattr(module, name)
             if inspect.ismodule(obj) or not callable(obj) or isinstance(obj, dict):
                 continue
             if inspect.isclass(obj) and inspect.isabstract(obj):
                 continue
             found.setdefault(prefix + name, obj)
-    found["config.SimulationSettings"] = radp.config.SimulationSettings
-    found["config.MetricSettings"] = radp.config.MetricSettings
     return found
 
 
@@ -414,7 +411,7 @@ def _option_values() -> set[tuple[str, str, object]]:
         | {("tune", "gradient", v) for v in gradient}
         | {("MetricObjective", "normalise", v) for v in (True, False)}
         | {("MonteCarlo", "params", v) for v in distributions}
-        | {("config.SimulationSettings", "adaptive", v) for v in (True, False)}
+        | {("SimulationSettings", "adaptive", v) for v in (True, False)}
     )
 
 

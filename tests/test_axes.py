@@ -16,7 +16,7 @@ from robust_adp._axes import (
     dimensions,
     variants,
 )
-from robust_adp._axis_tables import AxesTables
+from robust_adp.app._axis_tables import AxesTables
 
 from .test_leaf_path import Gains
 
@@ -75,7 +75,7 @@ def test_grid_values_must_be_finite():
 def test_a_loguniform_draw_is_uniform_in_the_logarithm():
     """`loguniform = [1e-4, 1]`: every draw inside, and each of the four decades holds a
     quarter of 4000 draws (within 5 binomial standard deviations, sqrt(4000 * 3/16) = 27)."""
-    from robust_adp._axis_tables import RandomParamTable
+    from robust_adp.app._axis_tables import RandomParamTable
 
     table = RandomParamTable(path="k.0", loguniform=(1e-4, 1.0))
     _, _, values = variants(_gains(), [MonteCarlo(4000, (table.axis(),), seed=3)])

@@ -6,7 +6,7 @@ argument at fault (or, where the command line itself is malformed, click's `Usag
 block naming the option); no traceback; and no new file or directory under the case's temporary
 directory, which holds its inputs and its `--out`. A fixture turns building a time grid or
 calling `diffeqsolve` into a failure, so a case whose error would only be found while simulating
-fails at once instead of running. A few cases run as real processes (`python -m robust_adp.cli`)
+fails at once instead of running. A few cases run as real processes (`python -m robust_adp.app.cli`)
 for the interpreter's own exit status and stderr.
 
 Run the corpus, one line per case (`test_<command>[<case>]`), in well under a minute:
@@ -36,7 +36,7 @@ import diffrax as dfx
 import numpy as np
 import pytest
 
-import robust_adp._simulate
+import robust_adp.engine._simulate
 
 from .conftest import CONFIGS, ROOT
 from .test_cli import invoke
@@ -1008,7 +1008,7 @@ def _fake_sweep(path: Path, spec: FakeSweep) -> None:
 def _exported(path: Path) -> Path:
     """`path`, the netCDF file that `robust-adp export` writes from a FakeSweep (whose
     directory is removed afterwards)."""
-    from robust_adp.sweep import export
+    from robust_adp.app.sweep import export
 
     source = path.with_name(path.name + ".sweep")
     _fake_sweep(source, FakeSweep())
@@ -1191,7 +1191,7 @@ def nothing_simulates(monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("reached the simulation: the input must be refused before tracing")
 
-    monkeypatch.setattr(robust_adp._simulate, "time_grid", refuse)
+    monkeypatch.setattr(robust_adp.engine._simulate, "time_grid", refuse)
     monkeypatch.setattr(dfx, "diffeqsolve", refuse)
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
@@ -1283,7 +1283,7 @@ def processes(tmp_path_factory):
         args, names, _ = prepare(item, directory)
         before = snapshot(directory)
         process = subprocess.Popen(
-            [sys.executable, "-m", "robust_adp.cli", *args],
+            [sys.executable, "-m", "robust_adp.app.cli", *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -1300,7 +1300,7 @@ def processes(tmp_path_factory):
 
 @pytest.mark.parametrize("case", params(PROCESS))
 def test_real_process(case, processes):
-    """`python -m robust_adp.cli`: the interpreter's exit status and stderr, nothing written."""
+    """`python -m robust_adp.app.cli`: the interpreter's exit status and stderr, nothing written."""
     process, directory, names, before = processes[case.id]
     stdout, stderr = process.communicate(timeout=120)
     assert "Traceback" not in stdout + stderr, stderr

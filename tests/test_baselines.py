@@ -13,9 +13,10 @@ from click.testing import CliRunner
 
 import robust_adp as radp
 from robust_adp import controllers, plants
-from robust_adp._lqr_record import lqr_record
-from robust_adp.cli import main
-from robust_adp.config import load_config
+from robust_adp.app import sweep_dataset
+from robust_adp.app._lqr_record import lqr_record
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
 
 from . import _arm, _nondegenerate
 from .conftest import CONFIGS
@@ -489,7 +490,7 @@ def test_pd_gains_sweep_with_forward_sensitivities():
     forward-mode `d_rmse` agrees with the finite difference between neighbouring variants."""
     study = load_config(CONFIGS / "arm_pd.toml", ["sim.t1=0.5"])
     values = [500.0, 1495.0, 1500.0, 1505.0, 4500.0]
-    data = radp.sweep(
+    data = sweep_dataset(
         study.loop,
         [radp.Grid("controller.kp", values)],
         sim=study.sim,

@@ -19,8 +19,8 @@ import pytest
 import xarray as xr
 
 from robust_adp._observables import Dimension, Observable
-from robust_adp._run import _Layout, _variable, run_config, trajectory_dataset, write_files
-from robust_adp.config import build_study, load_config
+from robust_adp.app._run import _Layout, _variable, run_config, trajectory_dataset, write_files
+from robust_adp.app.config import build_study, load_config
 
 from .conftest import CONFIGS
 
@@ -175,7 +175,7 @@ def test_the_metric_samples_align_with_the_signals_they_sample(arm):
 def test_dimension_is_public():
     import robust_adp
 
-    assert robust_adp.Dimension is Dimension and "Dimension" in robust_adp.__all__
+    assert robust_adp.Dimension is Dimension
 
 
 def test_the_ideal_weights_are_a_variable_on_the_weight_dimension(arm):

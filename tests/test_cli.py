@@ -17,8 +17,8 @@ import pytest
 import xarray as xr
 from click.testing import CliRunner
 
-from robust_adp.cli import main
-from robust_adp.config import ConfigError, load_config
+from robust_adp.app.cli import main
+from robust_adp.app.config import ConfigError, load_config
 
 from .test_config import BAD_FILES, BAD_OVERRIDE_PARAMS, write_bad_file
 
@@ -265,7 +265,7 @@ def test_cli_bad_file_exits_2(tmp_path, case):
 def test_real_process_bad_config_exits_2(configs_dir, tmp_path):
     """The real interpreter, not CliRunner: exit status 2 and no traceback on stderr."""
     proc = subprocess.run(
-        [sys.executable, "-m", "robust_adp.cli", "run", str(configs_dir / "arm_rise.toml")]
+        [sys.executable, "-m", "robust_adp.app.cli", "run", str(configs_dir / "arm_rise.toml")]
         + ["--set", "learner.kc=-1", "--out", str(tmp_path / "out")],
         capture_output=True,
         text=True,
@@ -365,7 +365,7 @@ def test_cached_run_in_a_new_process_skips_tracing(configs_dir, tmp_path):
         sets = [a for o in ("sim.t1=0.3", *overrides) for a in ("--set", o)]
         args = ["run", str(configs_dir / "arm_rise.toml"), *sets, "--no-figures", "--quiet"]
         proc = subprocess.run(
-            [sys.executable, "-m", "robust_adp.cli", *args, "--out", str(out)],
+            [sys.executable, "-m", "robust_adp.app.cli", *args, "--out", str(out)],
             capture_output=True,
             text=True,
             timeout=300,
@@ -450,9 +450,9 @@ def _one_line(result, start: str) -> str:
 def test_an_out_that_is_a_file_is_one_line(tmp_path, monkeypatch):
     """`compare --out FILE`: one `error:` line, not click's usage block (the other commands
     are in the bad-input corpus, `tests/test_bad_inputs.py`, OUT)."""
-    import robust_adp._run
+    import robust_adp.app._run
 
-    monkeypatch.setattr(robust_adp._run, "run_config", lambda *a, **k: pytest.fail("ran"))
+    monkeypatch.setattr(robust_adp.app._run, "run_config", lambda *a, **k: pytest.fail("ran"))
     arm = str(pathlib.Path(__file__).parent.parent / "configs" / "arm_rise.toml")
     out = tmp_path / "a-file"
     out.write_text("mine")
@@ -521,7 +521,7 @@ def test_ctrl_c_after_a_sweep_has_finished_says_its_results_are_complete(
     while the netCDF file is written): exit status 130 and one line that says so."""
     import importlib
 
-    from robust_adp.sweep import _chunks, _tasks
+    from robust_adp.app.sweep import _chunks, _tasks
 
     from .test_outputs import SWEEP, fake_run_block, without_phases
 
@@ -560,7 +560,7 @@ def test_a_ctrl_c_in_the_teardown_after_a_command_keeps_its_exit_status():
     script = textwrap.dedent(
         """
         import os, signal, sys, time
-        from robust_adp.cli import main
+        from robust_adp.app.cli import main
         # Python's own Ctrl-C, whatever the parent process left (an ignored SIGINT is inherited).
         signal.signal(signal.SIGINT, signal.default_int_handler)
         sys.argv = ["robust-adp", "kinds", "sim"]
@@ -617,7 +617,7 @@ def test_a_run_that_rejects_most_of_its_steps_gets_a_hint(configs_dir, tmp_path)
 
 
 def test_the_rejected_steps_hint_names_sign_width_only_where_it_is_zero(configs_dir):
-    from robust_adp._run_summary import rejected_note
+    from robust_adp.app._run_summary import rejected_note
 
     rise = load_config(configs_dir / "arm_rise.toml").loop
     smooth = load_config(configs_dir / "arm_rise.toml", ["controller.sign_width=0.05"]).loop

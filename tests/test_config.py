@@ -14,7 +14,7 @@ import pytest
 
 from robust_adp import controllers, error_systems, learning, observers
 from robust_adp._closed_loop import ClosedLoop
-from robust_adp.config import (
+from robust_adp.app.config import (
     ConfigError,
     apply_overrides,
     build_study,
@@ -662,7 +662,7 @@ def test_no_learner_no_controller_builds(configs_dir, tmp_path):
 
 
 def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
-    from robust_adp.config import REGISTRIES, kinds
+    from robust_adp.app.config import REGISTRIES, kinds
 
     tables = kinds()
     assert {"controller", "learner.basis", "learner.covariance_policy", "observer.gain"} <= set(
@@ -675,7 +675,7 @@ def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
     assert rise["subtract_initial"] == "true or false (default True)"
     assert tables["learner"]["actor_critic"]["basis"].startswith("a table")
     # The settings tables, under no kind: every field of SimulationSettings and MetricSettings.
-    from robust_adp.config import MetricSettings, SimulationSettings
+    from robust_adp import MetricSettings, SimulationSettings
 
     assert set(tables["sim"][""]) == {f.name for f in dataclasses.fields(SimulationSettings)}
     assert set(tables["metrics"][""]) == {f.name for f in dataclasses.fields(MetricSettings)}
@@ -684,7 +684,7 @@ def test_kinds_lists_every_registry_entry_with_its_constructor_keys():
 def test_every_key_of_every_kind_says_what_it_means():
     """`robust-adp kinds` reads each key's meaning from its Module's docstring: every key
     of every shipped kind has one, so none is left as a bare type."""
-    from robust_adp.config import key_meanings, kinds
+    from robust_adp.app.config import key_meanings, kinds
 
     meanings = key_meanings()
     missing = [
@@ -700,7 +700,7 @@ def test_every_key_of_every_kind_says_what_it_means():
 
 
 def test_argument_texts_read_every_form_of_bullet():
-    from robust_adp.config._docstrings import argument_texts
+    from robust_adp.app.config._docstrings import argument_texts
 
     class Documented:
         """Summary.
@@ -732,7 +732,7 @@ def test_simulation_settings_become_simulates_options():
     default here, so a key read in place of another shows)."""
     import diffrax as dfx
 
-    from robust_adp.config import SimulationSettings
+    from robust_adp import SimulationSettings
 
     sim = SimulationSettings(t1=2.5, t0=0.5, solver="heun", rtol=3e-6, atol=4e-8, dt=1e-3,
                              max_steps=777, max_events=5, sample_dt=0.01,
@@ -752,7 +752,7 @@ def test_simulation_settings_become_simulates_options():
 
 
 def test_an_override_one_past_the_end_of_a_list_is_one_line():
-    from robust_adp.config._load import apply_overrides
+    from robust_adp.app.config._load import apply_overrides
 
     raw = {"learner": {"Q": [1.0, 2.0]}}
     assert apply_overrides(raw, ["learner.Q.1=5"])["learner"]["Q"] == [1.0, 5.0]

@@ -19,10 +19,11 @@ import xarray as xr
 from click.testing import CliRunner
 
 import robust_adp as radp
-from robust_adp.cli import main
-from robust_adp.config import load_config
-from robust_adp.sweep import run_sweep
-from robust_adp.sweep._dask import dask_client
+from robust_adp.app import sweep_dataset
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
+from robust_adp.app.sweep import run_sweep
+from robust_adp.app.sweep._dask import dask_client
 
 from .conftest import CONFIGS
 
@@ -101,8 +102,8 @@ def test_a_python_sweep_on_two_workers_equals_the_in_process_one(client):
     study = load_config(ARM, ["sim.t1=1.0"])
     axes = [radp.Grid("controller.beta", BETAS[:4])]
     options = dict(sim=study.sim, metrics=study.metrics, chunk_size=1)
-    here = radp.sweep(study.loop, axes, devices=jax.local_devices()[:1], **options)
-    assert_same(radp.sweep(study.loop, axes, client=client, **options), here)
+    here = sweep_dataset(study.loop, axes, devices=jax.local_devices()[:1], **options)
+    assert_same(sweep_dataset(study.loop, axes, client=client, **options), here)
 
 
 @pytest.mark.slow

@@ -15,8 +15,8 @@ import pytest
 import tomli_w
 from click.testing import CliRunner
 
-from robust_adp.cli import main
-from robust_adp.config import load_config
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
 
 from .conftest import ROOT
 
@@ -157,7 +157,7 @@ def test_compare_draws_the_runs_overlaid(compared):
     them, one panel per channel, each run's line its own signal."""
     import xarray as xr
 
-    from robust_adp._figures import overlay_figures
+    from robust_adp.app._figures import overlay_figures
 
     _, out = compared
     names = ("tracking_error", "input", "critic_weights", "actor_weights")
@@ -398,7 +398,7 @@ def test_the_notebook_executes(monkeypatch):
 
 
 def test_compare_names_runs_by_their_config_stems():
-    from robust_adp._compare import labels
+    from robust_adp.app._compare import labels
 
     assert labels(["a/x.toml", "b/x.toml", "y.toml", "c/x.toml"]) == ["x", "x_2", "y", "x_3"]
 
@@ -414,7 +414,7 @@ def test_compare_names_runs_by_their_config_stems():
     ],
 )
 def test_compare_refuses_bad_inputs(tmp_path, case):
-    from robust_adp._atomic import OutputLock
+    from robust_adp.app._atomic import OutputLock
 
     configs = [EXAMPLES / "regulator.toml", EXAMPLES / "regulator_lqr.toml"]
     out = tmp_path / "out"

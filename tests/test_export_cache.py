@@ -1,4 +1,4 @@
-"""The on-disk cache of traced functions (`robust_adp._export_cache`): a loaded function
+"""The on-disk cache of traced functions (`robust_adp.engine._export_cache`): a loaded function
 gives the traced one's results bit for bit for any argument values, its key changes with
 everything that changes the trace, and what it cannot describe or export is traced as usual.
 Nothing read back runs code: a planted pickle is never loaded, a damaged entry is reported and
@@ -16,11 +16,11 @@ import pytest
 from click.testing import CliRunner
 
 import robust_adp as radp
-from robust_adp import _export_cache as export_cache
 from robust_adp._axes import Grid
 from robust_adp._custom_types import Array
-from robust_adp.cli import _setup_jax, main
-from robust_adp.config import load_config
+from robust_adp.app.cli import _setup_jax, main
+from robust_adp.app.config import load_config
+from robust_adp.engine import _export_cache as export_cache
 from robust_adp.tune import MetricObjective, TuneParameter, tune
 
 from .conftest import CONFIGS
@@ -227,7 +227,7 @@ def test_tree_classes_come_only_from_the_allowed_modules():
         "builtins:eval",  # not a class
         "builtins:object",  # a builtin that trees do not hold
         "numpy:testing.__builtins__",  # a dunder name on the way
-        "robust_adp._export_cache:os.system",  # a function reached through a module
+        "robust_adp.engine._export_cache:os.system",  # a function reached through a module
     ):
         with pytest.raises(ValueError, match="not a class"):
             export_cache._find_class(name)
@@ -585,7 +585,7 @@ def test_a_plugin_config_hits_the_cache_in_a_new_process_and_misses_once_edited(
     def run(name):
         out = tmp_path / name
         proc = subprocess.run(
-            [sys.executable, "-P", "-m", "robust_adp.cli", "run", str(config), "--no-figures"]
+            [sys.executable, "-P", "-m", "robust_adp.app.cli", "run", str(config), "--no-figures"]
             + ["--quiet", "--out", str(out)],
             capture_output=True,
             text=True,

@@ -18,10 +18,10 @@ from click.testing import CliRunner
 from matplotlib.colors import to_hex
 from matplotlib.ticker import ScalarFormatter
 
-from robust_adp._figures import run_figures, save, subplots
-from robust_adp._run import observables, run_config, trajectory_dataset
-from robust_adp.cli import main
-from robust_adp.config import load_config
+from robust_adp.app._figures import run_figures, save, subplots
+from robust_adp.app._run import observables, run_config, trajectory_dataset
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
 from robust_adp.plants import EulerLagrangeSystem
 
 from ._user_plants import arm_gravity, arm_mass_matrix
@@ -305,7 +305,7 @@ KS, Q0, SAMPLES = np.logspace(2.0, 3.0, 3), [0.1, 0.5], 4
 
 @pytest.fixture(scope="module")
 def sweep_results(tmp_path_factory):
-    from robust_adp.sweep._plot import read_results, sweep_figures
+    from robust_adp.app.sweep._plot import read_results, sweep_figures
 
     from .test_outputs import fake_sweep_dir
 
@@ -349,7 +349,7 @@ def test_sweep_figures_label_their_axes_with_the_datasets_long_names_and_units(s
 
 
 def test_a_logspace_axis_is_drawn_on_a_log_scale(sweep_results):
-    from robust_adp.sweep._plot import log_spaced
+    from robust_adp.app.sweep._plot import log_spaced
 
     _, figures = sweep_results
     assert _axes(figures["curve_rmse_ks"])[0].get_xscale() == "log"
@@ -392,7 +392,7 @@ def test_monte_carlo_samples_are_a_distribution_per_grid_point(sweep_results):
 
 
 def test_labelled_bases_name_their_lines_and_nothing_else(tmp_path):
-    from robust_adp.sweep._plot import read_results, sweep_figures
+    from robust_adp.app.sweep._plot import read_results, sweep_figures
 
     from .test_outputs import fake_sweep_dir
 
@@ -430,8 +430,8 @@ def test_a_sum_over_channels_of_different_units_is_printed_as_mixed(user, arm):
     """The user's arm has a revolute and a prismatic joint: its RMSE sums rad and m, its
     energy N m and N. The result line says so, a note names the components of one unit, and
     the compare table, with the thesis's arm beside it, gives each cell its own unit."""
-    from robust_adp._compare import _row, format_table
-    from robust_adp._run_summary import notes, result_line
+    from robust_adp.app._compare import _row, format_table
+    from robust_adp.app._run_summary import notes, result_line
 
     _, metrics, _ = user
     assert metrics["units"]["rmse"] == "rad, m"
@@ -458,8 +458,8 @@ def test_a_sum_over_channels_of_different_units_is_printed_as_mixed(user, arm):
 def test_the_rmse_has_the_units_of_the_error_components_it_sums(tmp_path):
     from types import SimpleNamespace
 
-    from robust_adp._metric_units import metric_units
-    from robust_adp.config import MetricSettings
+    from robust_adp import MetricSettings
+    from robust_adp.app._metric_units import metric_units
 
     path = tmp_path / "user_arm.toml"
     path.write_text(USER_CONFIG)
@@ -476,7 +476,7 @@ def test_the_rmse_has_the_units_of_the_error_components_it_sums(tmp_path):
 def test_a_sweep_figure_counts_invalid_variants_apart_from_failed_ones():
     """Variants the plant check refused are `invalid`, never simulated: the figures' note
     names them apart from the solves that failed, and says nothing when all are ok."""
-    from robust_adp.sweep._plot import _failed_note
+    from robust_adp.app.sweep._plot import _failed_note
 
     def note(*status):
         return _failed_note(xr.Dataset({"status": ("variant", np.array(status))}))

@@ -158,7 +158,7 @@ BIG = 200_000
 
 
 def _fake_run(monkeypatch):
-    import robust_adp._run
+    import robust_adp.app._run
 
     def run_config(study, **options):
         metrics = {"status": "ok", "rmse": 1.0, "energy": 2.0, "wall_time_s": 0.0}
@@ -167,8 +167,8 @@ def _fake_run(monkeypatch):
     def trajectory(run):
         return xr.Dataset({"x": ("time", np.arange(BIG, dtype=float))})
 
-    monkeypatch.setattr(robust_adp._run, "run_config", run_config)
-    monkeypatch.setattr(robust_adp._run, "trajectory_dataset", trajectory)
+    monkeypatch.setattr(robust_adp.app._run, "run_config", run_config)
+    monkeypatch.setattr(robust_adp.app._run, "trajectory_dataset", trajectory)
 
 
 def test_run_on_a_full_disk_is_one_line_and_leaves_nothing(disk, monkeypatch):
@@ -193,15 +193,15 @@ import resource, sys
 from types import SimpleNamespace
 import numpy as np
 import xarray as xr
-import robust_adp._run
-from robust_adp.cli import main
+import robust_adp.app._run
+from robust_adp.app.cli import main
 
 def run_config(study, **options):
     metrics = {{"status": "ok", "rmse": 1.0, "energy": 2.0, "wall_time_s": 0.0}}
     return SimpleNamespace(config=study, metrics=metrics)
 
-robust_adp._run.run_config = run_config
-robust_adp._run.trajectory_dataset = lambda run: xr.Dataset(
+robust_adp.app._run.run_config = run_config
+robust_adp.app._run.trajectory_dataset = lambda run: xr.Dataset(
     {{"x": ("time", np.arange({BIG}, dtype=float))}}
 )
 limit = int(sys.argv.pop(1))
@@ -258,7 +258,7 @@ def _attributes(out: pathlib.Path) -> dict:
 
 
 def _assert_finished(out: pathlib.Path) -> None:
-    from robust_adp.sweep import _store
+    from robust_adp.app.sweep import _store
 
     results = _store.open_results(out)
     np.testing.assert_array_equal(results["rmse"].values, [1.0, 2.0])
@@ -270,7 +270,7 @@ def _assert_finished(out: pathlib.Path) -> None:
 def test_sweep_on_a_full_disk_is_one_line_keeps_its_chunks_and_resumes(
     when, disk, tmp_path, monkeypatch
 ):
-    from robust_adp.sweep import _tasks
+    from robust_adp.app.sweep import _tasks
 
     spec, out = _spec(tmp_path), disk.path / "out"
 
@@ -312,7 +312,7 @@ def test_sweep_on_a_full_disk_is_one_line_keeps_its_chunks_and_resumes(
 
 def _shards(directory: pathlib.Path) -> list[pathlib.Path]:
     """The two shard directories of the test sweep, each with one of its two chunks."""
-    from robust_adp.sweep import _chunks, _tasks
+    from robust_adp.app.sweep import _chunks, _tasks
 
     spec = _spec(directory)
     shards = []
@@ -394,7 +394,7 @@ def test_plot_on_a_full_tmpfs_is_one_line_and_keeps_the_earlier_figures(tmp_path
 @pytest.mark.slow
 @pytest.mark.ci
 def test_tune_on_a_full_disk_is_one_line_and_what_it_keeps_agrees(disk, tmp_path, monkeypatch):
-    from robust_adp.tune import _run as tune_run
+    from robust_adp.app.tune import _run as tune_run
 
     spec = tmp_path / "tune.toml"
     spec.write_text(TUNE.replace("iterations = 6", "iterations = 3"))
@@ -436,7 +436,7 @@ def test_tune_on_a_full_disk_is_one_line_and_what_it_keeps_agrees(disk, tmp_path
 
 
 def test_a_line_the_disk_cuts_short_is_removed_again(tmp_path, monkeypatch):
-    from robust_adp import _atomic
+    from robust_adp.app import _atomic
 
     log = _atomic.LineLog(tmp_path / "history.csv", "iteration,loss\n")
     log.append("0,1.5\n")
@@ -456,7 +456,7 @@ def test_a_line_the_disk_cuts_short_is_removed_again(tmp_path, monkeypatch):
 
 
 def test_a_file_the_disk_cannot_sync_is_not_published(tmp_path, monkeypatch):
-    from robust_adp import _atomic
+    from robust_adp.app import _atomic
 
     path = tmp_path / "best.toml"
     path.write_text("earlier\n")
@@ -472,7 +472,7 @@ def test_a_file_the_disk_cannot_sync_is_not_published(tmp_path, monkeypatch):
 
 
 def test_a_lock_the_disk_cannot_take_is_not_left_behind(tmp_path, monkeypatch):
-    from robust_adp import _atomic
+    from robust_adp.app import _atomic
 
     def full(fd, data):
         raise OSError(errno.ENOSPC, FULL)
@@ -486,7 +486,7 @@ def test_a_lock_the_disk_cannot_take_is_not_left_behind(tmp_path, monkeypatch):
 def test_a_write_failure_survives_pickling_as_a_dask_workers_error():
     import pickle
 
-    from robust_adp import _atomic
+    from robust_adp.app import _atomic
 
     failure = _atomic.WriteFailed(errno.ENOSPC, FULL, "/x/results.zarr").keeping("1 of 2 kept")
     again = pickle.loads(pickle.dumps(failure))

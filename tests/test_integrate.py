@@ -1,5 +1,5 @@
 """The integration loop of forward mode (`simulate(..., adjoint=dfx.ForwardMode())`,
-`robust_adp/_integrate.py`): against closed forms, the independent SciPy implementation and
+`robust_adp/engine/_integrate.py`): against closed forms, the independent SciPy implementation and
 diffrax's loop; its events inside the step, in one loop and in a lockstep batch; the
 metrics' integrals beside the state."""
 
@@ -12,7 +12,7 @@ import pytest
 
 import robust_adp as radp
 from robust_adp import learning, metrics
-from robust_adp._lockstep import simulate_lockstep
+from robust_adp.engine._lockstep import simulate_lockstep
 
 from . import _arm
 from . import scipy_reference as ref

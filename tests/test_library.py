@@ -11,8 +11,8 @@ CHECK = textwrap.dedent(
     import json, sys
     import equinox._errors, jax
     before = (dict(jax.config.values), equinox._errors.EQX_ON_ERROR)
-    import robust_adp, robust_adp.config, robust_adp.sweep, robust_adp.tune
-    import robust_adp._figures, robust_adp.sweep._plot, robust_adp._reproduce
+    import robust_adp, robust_adp.app.config, robust_adp.sweep, robust_adp.tune
+    import robust_adp.app._figures, robust_adp.app.sweep._plot, robust_adp.app._reproduce
     after = (dict(jax.config.values), equinox._errors.EQX_ON_ERROR)
     print(json.dumps({
         "pyplot": "matplotlib.pyplot" in sys.modules,

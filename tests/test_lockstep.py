@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import robust_adp as radp
-from robust_adp._lockstep import LockstepController, lane_max_rms_norm, simulate_lockstep
+from robust_adp.engine._lockstep import LockstepController, lane_max_rms_norm, simulate_lockstep
 
 from . import _arm
 

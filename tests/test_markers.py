@@ -22,8 +22,8 @@ from .test_outputs import SWEEP, fake_run_block, invoke, snapshot
 @pytest.fixture(scope="module")
 def partial(tmp_path_factory) -> Path:
     """A sweep directory whose first of two blocks is done and marked, its spec beside it."""
-    from robust_adp._atomic import Interrupted
-    from robust_adp.sweep import _chunks, _tasks
+    from robust_adp.app._atomic import Interrupted
+    from robust_adp.app.sweep import _chunks, _tasks
 
     directory = tmp_path_factory.mktemp("partial")
     spec = directory / "sweep.toml"
@@ -166,7 +166,7 @@ def test_merge_refuses_a_source_whose_markers_or_attributes_are_not_its_grids(da
 
 @pytest.mark.parametrize("damaged", MARKER_DAMAGES, indirect=True)
 def test_a_resumed_sweep_reruns_the_blocks_no_marker_marks(damaged, tmp_path, monkeypatch):
-    from robust_adp.sweep import _store, _tasks
+    from robust_adp.app.sweep import _store, _tasks
 
     ran = []
 
@@ -186,7 +186,7 @@ def test_a_resumed_sweep_reruns_the_blocks_no_marker_marks(damaged, tmp_path, mo
 
 @pytest.mark.parametrize("damaged", STORE_DAMAGES, indirect=True)
 def test_a_resumed_sweep_refuses_attributes_that_are_not_its_grids(damaged, tmp_path, monkeypatch):
-    from robust_adp.sweep import _tasks
+    from robust_adp.app.sweep import _tasks
 
     def work(*args, **kwargs):
         raise AssertionError("a block ran in a store whose layout was not checked")
@@ -202,7 +202,7 @@ def test_a_resumed_sweep_refuses_attributes_that_are_not_its_grids(damaged, tmp_
 def test_a_merge_copies_the_region_of_the_blocks_number_not_its_markers(tmp_path):
     """Two shards, the second's marker naming the first block's region: refused, nothing
     copied; the grid gives each block's region."""
-    from robust_adp.sweep import _chunks, _store, _tasks
+    from robust_adp.app.sweep import _chunks, _store, _tasks
 
     spec = tmp_path / "sweep.toml"
     spec.write_text(SWEEP)
@@ -245,7 +245,7 @@ def test_an_unknown_codec_in_a_finished_store_is_one_line(command, tmp_path):
 def test_a_forged_shape_is_refused_before_anything_is_loaded(partial, tmp_path):
     """A status of 10^9 variants in blocks of one, and num_blocks to match: refused from the
     metadata, before any array of that size is allocated."""
-    from robust_adp.sweep import SpecError, _store
+    from robust_adp.app.sweep import SpecError, _store
 
     out = tmp_path / "swept"
     shutil.copytree(partial / "swept", out)

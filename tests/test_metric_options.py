@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from robust_adp import metrics
-from robust_adp.cli import main
-from robust_adp.config import ConfigError, MetricSettings, load_config
+from robust_adp import MetricSettings, metrics
+from robust_adp.app.cli import main
+from robust_adp.app.config import ConfigError, load_config
 
 RNG = np.random.default_rng(32)
 ERROR = RNG.normal(size=(401, 3)) * np.array([0.5, 2.0, 0.1])

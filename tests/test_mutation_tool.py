@@ -35,8 +35,8 @@ def test_every_module_of_the_package_has_test_files_in_the_map():
 def test_an_entry_without_a_selection_runs_the_test_files_of_its_module(tmp_path):
     path = tmp_path / "blind.toml"
     path.write_text(
-        ENTRY.format(id="exact", file="robust_adp/sweep/_store.py")
-        + ENTRY.format(id="pattern", file="robust_adp/sweep/_summary.py")
+        ENTRY.format(id="exact", file="robust_adp/app/sweep/_store.py")
+        + ENTRY.format(id="pattern", file="robust_adp/app/sweep/_summary.py")
         + ENTRY.format(id="own", file="robust_adp/metrics.py")
         + 'selection = ["tests/test_metrics.py", "-k", "energy"]\n'
     )
@@ -52,7 +52,7 @@ def test_a_lists_own_selections_table_replaces_the_map(tmp_path):
     path = tmp_path / "blind.toml"
     path.write_text(
         '[selections]\n"robust_adp/sweep/*.py" = "tests/test_sweep.py -k store"\n'
-        + ENTRY.format(id="store", file="robust_adp/sweep/_store.py")
+        + ENTRY.format(id="store", file="robust_adp/app/sweep/_store.py")
         + ENTRY.format(id="unmapped", file="robust_adp/metrics.py")
     )
     with pytest.raises(ValueError, match="mutation unmapped: no selection, and no"):

@@ -25,7 +25,7 @@ import pytest
 import xarray as xr
 from click.testing import CliRunner
 
-from robust_adp.cli import main
+from robust_adp.app.cli import main
 
 from .conftest import CONFIGS, ROOT
 
@@ -106,7 +106,7 @@ def fake_sweep_dir(
     """A finished sweep directory as `robust-adp sweep` leaves it (its store, the markers of
     its blocks and sweep.json), for the spec `spec` (written beside it, `<name>.toml`) and the
     values of `fake_run_block`; `manifest`: the text to put in its sweep.json instead."""
-    from robust_adp.sweep import _chunks, _tasks
+    from robust_adp.app.sweep import _chunks, _tasks
 
     path = directory.with_name(directory.name + ".toml")
     path.write_text(spec)
@@ -121,7 +121,7 @@ def fake_sweep_dir(
 
 def fake_results(path: pathlib.Path) -> pathlib.Path:
     """`path`: the netCDF export of a finished `fake_sweep_dir`, made beside it (`<name>.sweep`)."""
-    from robust_adp.sweep import export
+    from robust_adp.app.sweep import export
 
     return export(fake_sweep_dir(path.with_suffix(".sweep")), path)
 
@@ -130,16 +130,16 @@ def fake_results(path: pathlib.Path) -> pathlib.Path:
 def no_work(monkeypatch):
     """Make simulating, sweeping (a block task, or a block's simulation) and tracing a tuning
     rollout fail the test."""
-    import robust_adp._reproduce
-    import robust_adp._run
-    from robust_adp.sweep import _chunks, _tasks
+    import robust_adp.app._reproduce
+    import robust_adp.app._run
+    from robust_adp.app.sweep import _chunks, _tasks
     from robust_adp.tune._tune import Rollout
 
     def work(*args, **kwargs):
         raise AssertionError("work started before the refusal")
 
-    monkeypatch.setattr(robust_adp._run, "run_config", work)
-    monkeypatch.setattr(robust_adp._reproduce, "run_config", work)
+    monkeypatch.setattr(robust_adp.app._run, "run_config", work)
+    monkeypatch.setattr(robust_adp.app._reproduce, "run_config", work)
     monkeypatch.setattr(_chunks, "run_task", work)
     monkeypatch.setattr(_tasks, "run_block", work)
     monkeypatch.setattr(Rollout, "map", work)
@@ -148,7 +148,7 @@ def no_work(monkeypatch):
 @pytest.fixture
 def inputs(tmp_path):
     """The arguments of every command that writes an --out, inputs made under `tmp_path`."""
-    from robust_adp.sweep import export
+    from robust_adp.app.sweep import export
 
     inputs = tmp_path / "inputs"
     inputs.mkdir()
@@ -250,7 +250,7 @@ def test_run_does_not_replace_a_directory_holding_other_files(tmp_path, no_work)
 
 
 def _process(*args, env=None):
-    command = [sys.executable, "-m", "robust_adp.cli", *map(str, args)]
+    command = [sys.executable, "-m", "robust_adp.app.cli", *map(str, args)]
     return subprocess.Popen(
         command,
         cwd=ROOT,
@@ -322,8 +322,8 @@ def test_ctrl_c_of_a_real_run_exits_130_and_keeps_the_earlier_run(tmp_path):
 
 LOST_INTERRUPT = """
 import sys, time, weakref
-import robust_adp._run
-from robust_adp.cli import main
+import robust_adp.app._run
+from robust_adp.app.cli import main
 
 class Thing:
     pass
@@ -336,7 +336,7 @@ def run_config(study, **options):
     del thing
     time.sleep(60)
 
-robust_adp._run.run_config = run_config
+robust_adp.app._run.run_config = run_config
 sys.argv = ["robust-adp", *sys.argv[1:]]
 main()
 """
@@ -361,14 +361,14 @@ def test_a_ctrl_c_python_drops_in_a_callback_still_ends_the_command(tmp_path):
 
 def _fake_run(monkeypatch, trajectory):
     """`run` with a stand-in simulation; `trajectory(run)` makes the dataset to write."""
-    import robust_adp._run
+    import robust_adp.app._run
 
     def run_config(study, **options):
         metrics = {"status": "ok", "rmse": 1.0, "energy": 2.0, "wall_time_s": 0.0}
         return SimpleNamespace(config=study, metrics=metrics)
 
-    monkeypatch.setattr(robust_adp._run, "run_config", run_config)
-    monkeypatch.setattr(robust_adp._run, "trajectory_dataset", trajectory)
+    monkeypatch.setattr(robust_adp.app._run, "run_config", run_config)
+    monkeypatch.setattr(robust_adp.app._run, "trajectory_dataset", trajectory)
 
 
 def test_ctrl_c_while_a_run_is_written_keeps_the_earlier_run(tmp_path, monkeypatch):
@@ -397,7 +397,7 @@ def test_a_finished_run_replaces_the_earlier_one_whole(tmp_path, monkeypatch):
 
 
 def test_ctrl_c_of_reproduce_keeps_the_earlier_directory(tmp_path, monkeypatch):
-    import robust_adp._reproduce
+    import robust_adp.app._reproduce
 
     out = tmp_path / "reproduce"
     out.mkdir()
@@ -407,7 +407,7 @@ def test_ctrl_c_of_reproduce_keeps_the_earlier_directory(tmp_path, monkeypatch):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(robust_adp._reproduce, "run_config", interrupted)
+    monkeypatch.setattr(robust_adp.app._reproduce, "run_config", interrupted)
     result = invoke(["reproduce", "--configs", CONFIGS, "--quiet", "--out", out])
     assert result.exit_code == 130, result.output
     assert result.stderr == f"interrupted: {out} unchanged\n"
@@ -420,7 +420,7 @@ def test_ctrl_c_of_reproduce_keeps_the_earlier_directory(tmp_path, monkeypatch):
 def test_a_sweep_with_an_invalid_set_writes_nothing_and_the_corrected_rerun_runs(
     tmp_path, monkeypatch
 ):
-    from robust_adp.sweep import _store, _tasks
+    from robust_adp.app.sweep import _store, _tasks
 
     spec = tmp_path / "sweep.toml"
     spec.write_text(SWEEP)
@@ -455,7 +455,7 @@ def test_a_sweep_whose_every_variant_is_invalid_writes_nothing(tmp_path):
 
 
 def test_ctrl_c_of_a_sweep_keeps_its_finished_chunks_and_the_rerun_resumes(tmp_path, monkeypatch):
-    from robust_adp.sweep import _store, _tasks
+    from robust_adp.app.sweep import _store, _tasks
 
     spec = tmp_path / "sweep.toml"
     spec.write_text(SWEEP)
@@ -610,7 +610,7 @@ def test_tune_spec_errors_come_before_compiling_or_writing(edit, words, tmp_path
 def interrupted_tune(tmp_path_factory):
     """A tune interrupted at the first iteration whose loss beats iteration 0's, after its
     best.toml was written; a hard link keeps the file iteration 0 wrote."""
-    from robust_adp.tune import _run as tune_run
+    from robust_adp.app.tune import _run as tune_run
 
     directory = tmp_path_factory.mktemp("tune")
     spec = directory / "tune.toml"
@@ -666,7 +666,7 @@ def test_ctrl_c_of_a_tune_exits_130_keeping_history_and_best(interrupted_tune):
 
 
 def test_an_interrupted_atomic_write_leaves_the_earlier_file(tmp_path, monkeypatch):
-    from robust_adp import _atomic
+    from robust_adp.app import _atomic
 
     path = tmp_path / "best.toml"
     path.write_text("earlier\n")
@@ -682,7 +682,7 @@ def test_an_interrupted_atomic_write_leaves_the_earlier_file(tmp_path, monkeypat
 
 
 def test_a_killed_writers_temporaries_are_removed_and_a_set_aside_run_put_back(tmp_path):
-    from robust_adp import _atomic
+    from robust_adp.app import _atomic
 
     dead = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"], text=True, capture_output=True
@@ -703,7 +703,7 @@ def test_a_killed_writers_temporaries_are_removed_and_a_set_aside_run_put_back(t
 
 
 def test_the_lock_is_released_and_its_parents_removed_when_nothing_was_written(tmp_path):
-    from robust_adp import _atomic
+    from robust_adp.app import _atomic
 
     out = tmp_path / "runs" / "sweeps" / "x"
     with _atomic.OutputLock(out):

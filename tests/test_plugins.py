@@ -8,9 +8,9 @@ import pytest
 from click.testing import CliRunner
 
 from robust_adp import disturbances
-from robust_adp.cli import main
-from robust_adp.config import ConfigError, load_config
-from robust_adp.config._plugins import PLUGIN_PREFIX
+from robust_adp.app.cli import main
+from robust_adp.app.config import ConfigError, load_config
+from robust_adp.app.config._plugins import PLUGIN_PREFIX
 
 PLUGIN = textwrap.dedent(
     """

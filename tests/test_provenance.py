@@ -10,7 +10,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from robust_adp._provenance import provenance, provenance_attrs
+from robust_adp.app._provenance import provenance, provenance_attrs
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -94,7 +94,7 @@ def _check_record(record: dict) -> None:
 
 
 def test_compare_records_the_provenance_beside_its_table(tmp_path):
-    from robust_adp._compare import compare
+    from robust_adp.app._compare import compare
 
     configs = _short_configs(tmp_path / "configs", ["arm_pd", "arm_computed_torque"], t1=0.05)
     out = tmp_path / "compare"
@@ -113,7 +113,7 @@ def test_reproduce_records_the_provenance_beside_its_table_and_in_its_figure(tmp
     rows need, at a loose tolerance; about a minute)."""
     from PIL import Image
 
-    from robust_adp._reproduce import reproduce
+    from robust_adp.app._reproduce import reproduce
 
     configs = tmp_path / "configs"
     arm = ["arm_rise", "arm_tv_rise", "arm_rise_printed", "arm_tv_rise_printed"]

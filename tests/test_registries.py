@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from robust_adp import ClosedLoop
-from robust_adp.config import REGISTRIES, build_component, load_config
+from robust_adp.app.config import REGISTRIES, build_component, load_config
 from robust_adp.learning import AbstractBasis, AbstractCovariancePolicy
 from robust_adp.observers import AbstractObserverGain
 

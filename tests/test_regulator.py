@@ -78,8 +78,9 @@ def test_the_state_is_regulated_after_exploration_stops(learned):
 def test_a_run_of_a_user_system_writes_a_complete_run_directory(tmp_path):
     """`run_config`/`write_run` take any study, not only a shipped config: the regulator's run
     directory has its metrics, trajectory and the generic figures (errors, input, weights)."""
-    from robust_adp._run import run_config, write_run
-    from robust_adp.config import MetricSettings, SimulationSettings, Study
+    from robust_adp import MetricSettings, SimulationSettings
+    from robust_adp.app._run import run_config, write_run
+    from robust_adp.app.config import Study
 
     loop = radp.regulator(drift, input_matrix, make_learner(), x0=[1.0, 1.0])
     sim = SimulationSettings(t1=0.5, rtol=1e-6, atol=1e-6, output_dt=0.05)

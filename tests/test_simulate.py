@@ -7,7 +7,7 @@ import pytest
 
 import robust_adp as radp
 from robust_adp import learning, metrics
-from robust_adp._simulate import SOLVERS
+from robust_adp.engine._simulate import SOLVERS
 
 from . import _arm, _nondegenerate
 from . import scipy_reference as ref

@@ -21,12 +21,12 @@ import xarray as xr
 from click.testing import CliRunner
 
 import robust_adp as radp
-from robust_adp import metrics
+from robust_adp import SimulationSettings, metrics
 from robust_adp._axes import apply, variants
-from robust_adp.cli import main
-from robust_adp.config import SimulationSettings, load_config
-from robust_adp.sweep import (
-    STATUS,
+from robust_adp.app import sweep_dataset
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
+from robust_adp.app.sweep import (
     SpecError,
     expand,
     paired_comparison,
@@ -34,7 +34,8 @@ from robust_adp.sweep import (
     run_sweep,
     spec_axes,
 )
-from robust_adp.sweep._sweep import _status_code
+from robust_adp.engine import status_code as _status_code
+from robust_adp.sweep import STATUS
 
 from . import _arm, _nondegenerate
 from .conftest import CONFIGS, ROOT
@@ -70,7 +71,7 @@ GRID_TRACES: list[str] = []
 
 @pytest.fixture(scope="module")
 def grid_sweep(tmp_path_factory):
-    from robust_adp import _export_cache
+    from robust_adp.engine import _export_cache
     from robust_adp.sweep import _sweep
 
     directory = tmp_path_factory.mktemp("grid")
@@ -305,7 +306,7 @@ def overflowing():
 
     def run(kc, sim=study.sim, **options):
         axes = [radp.Grid("learner.kc", list(kc))]
-        return radp.sweep(study.loop, axes, sim=sim, metrics=study.metrics, **options)
+        return sweep_dataset(study.loop, axes, sim=sim, metrics=study.metrics, **options)
 
     bad, worse = OVERFLOWING
     healthy_with_bad = (HEALTHY[0], bad, *HEALTHY[1:])  # the first device holds 800 and bad
@@ -393,7 +394,7 @@ def _cli(*args):
     env = dict(
         os.environ, ROBUST_ADP_CACHE="", XLA_FLAGS="--xla_force_host_platform_device_count=1"
     )
-    return [sys.executable, "-m", "robust_adp.cli", *args], env
+    return [sys.executable, "-m", "robust_adp.app.cli", *args], env
 
 
 @pytest.mark.slow
@@ -444,7 +445,7 @@ def test_shards_merge_into_the_whole(tmp_path, grid_sweep):
     for index in (0, 1):
         part = run_sweep(spec, tmp_path / f"s{index}", shard=(index, 2), echo=lambda m: None)
         assert part is None
-    from robust_adp.sweep import merge
+    from robust_adp.app.sweep import merge
 
     merged = merge([tmp_path / "s0", tmp_path / "s1"], tmp_path / "merged", echo=lambda m: None)
     xr.testing.assert_allclose(merged.drop_attrs(), whole.drop_attrs(), rtol=1e-7)
@@ -647,7 +648,7 @@ def test_python_sweep_equals_single_runs_within_the_solver_error(rise_arm, singl
         radp.Grid("controller.ks", [-5.0, 150.0, 260.0]),
         radp.MonteCarlo(2, [radp.Uniform("initial.q.0", 0.2, 0.8)], seed=1),
     ]
-    data = radp.sweep(rise_arm, axes, sim=SIM)
+    data = sweep_dataset(rise_arm, axes, sim=SIM)
     assert dict(data["status"].sizes) == {"ks": 3, "sample": 2}
     assert list(data["status"].values.ravel()) == ["invalid"] * 2 + ["ok"] * 4
     assert data["invalid_reason"].values[0, 0].startswith("controller.ks: must be positive")
@@ -683,7 +684,7 @@ def test_sensitivities_of_nonlinear_leaves_agree_with_central_differences(rise_a
         radp.Grid("controller.sign_width", [0.05]),
         radp.Grid("plant.zeta.0", [5.0]),
     ]
-    data = radp.sweep(rise_arm, axes, sim=TIGHT, sensitivities=True)
+    data = sweep_dataset(rise_arm, axes, sim=TIGHT, sensitivities=True)
     assert list(data["parameter"].values) == ["sign_width", "zeta_0"]
     _, paths, _ = variants(rise_arm, axes)
 
@@ -716,7 +717,7 @@ def test_sweep_results_record_the_software_that_produced_them(grid_sweep):
 OBSERVED_SIM = SimulationSettings(
     t0=0.5, t1=1.5, rtol=1e-9, atol=1e-9, sample_dt=0.01, output_dt=0.5, max_steps=4096
 )
-SETTLE = radp.config.MetricSettings(settle_fraction=0.2)
+SETTLE = radp.MetricSettings(settle_fraction=0.2)
 OBSERVED_HEALTHY = (0.1, 0.4)  # x0 below 1: x decays (f = x^2 - x)
 # f(x0) = x0^2 - x0 is finite, so the variant passes the plant's check at its initial state
 # (from 1e200 it is infinite there: invalid before any step), and x^2 overflows within its
@@ -736,7 +737,7 @@ def observed_sweeps():
 
     def run(values, stepping):
         axes = [radp.Grid("initial", values, name="x0")]
-        return radp.sweep(loop, axes, sim=OBSERVED_SIM, metrics=SETTLE, stepping=stepping,
+        return sweep_dataset(loop, axes, sim=OBSERVED_SIM, metrics=SETTLE, stepping=stepping,
                           devices=one)  # fmt: skip
 
     return SimpleNamespace(
@@ -784,7 +785,7 @@ def test_one_block_of_a_chunked_sweep_keeps_its_variants_states():
     values = (*OBSERVED_HEALTHY, 0.25, 0.3)
     euler = SimulationSettings(t0=0.5, t1=1.5, solver="euler", adaptive=False, dt=0.05,
                                sample_dt=0.05, output_dt=0.5)  # fmt: skip
-    data = radp.sweep(loop, [radp.Grid("initial", values, name="x0")], sim=euler,
+    data = sweep_dataset(loop, [radp.Grid("initial", values, name="x0")], sim=euler,
                       metrics=SETTLE, stepping="independent", chunk_size=2, block=1,
                       trajectories=True, decimate=1, devices=jax.local_devices()[:1])  # fmt: skip
     np.testing.assert_array_equal(data["x0"].values, [0.25, 0.3])
@@ -807,7 +808,8 @@ def test_a_sweep_of_one_chunk_says_as_each_device_finishes(values, tmp_path, mon
     each device's share finishes; with two chunks, the chunks' own progress lines say enough
     and nothing is printed within them. (The engine is replaced by the results' placeholders.)"""
     from robust_adp import _phases
-    from robust_adp.sweep import _sweep, _tasks
+    from robust_adp.app.sweep import _tasks
+    from robust_adp.sweep import _sweep
 
     planned = []
 

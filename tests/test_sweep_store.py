@@ -17,12 +17,13 @@ import xarray as xr
 from click.testing import CliRunner
 
 import robust_adp as radp
-from robust_adp.cli import main
-from robust_adp.config import load_config
-from robust_adp.sweep import SpecError, SweepSpec, _store, export, read_spec, run_sweep
-from robust_adp.sweep._chunks import layout
-from robust_adp.sweep._spec import fingerprint
-from robust_adp.sweep._tasks import prepare
+from robust_adp.app import sweep_dataset
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
+from robust_adp.app.sweep import SpecError, SweepSpec, _store, export, read_spec, run_sweep
+from robust_adp.app.sweep._chunks import layout
+from robust_adp.app.sweep._spec import fingerprint
+from robust_adp.app.sweep._tasks import prepare
 
 from .conftest import CONFIGS
 
@@ -257,7 +258,7 @@ def test_python_sweep_refuses_a_clash_before_tracing(monkeypatch):
     study = load_config(ARM)
     axes = [radp.Grid("controller.beta", [1.0]), radp.Grid("learner.kc", [1.0], name="beta")]
     with pytest.raises(ValueError, match="beta: names two axes"):
-        radp.sweep(study.loop, axes, sim=study.sim)
+        sweep_dataset(study.loop, axes, sim=study.sim)
 
 
 SHARED = f"""
@@ -378,7 +379,7 @@ def test_a_partially_written_store_reads_nan_empty_and_zero_where_unwritten(half
 def test_a_block_task_refuses_a_spec_changed_since_the_layout(half_done, tmp_path):
     """A task of a store laid out from one spec, handed a spec that differs (as a Dask worker
     that reads the spec after it was edited): refused with one line, the store untouched."""
-    from robust_adp.sweep._tasks import BlockTask, run_task
+    from robust_adp.app.sweep._tasks import BlockTask, run_task
 
     spec, out = _copy(half_done, tmp_path)
     edited = tmp_path / "edited.toml"  # a path this process has not read a spec from

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import tomli_w
 
-from robust_adp._run import run_config
-from robust_adp.config import load_config
-from robust_adp.sweep import run_sweep
-from robust_adp.sweep._spec import expand, read_spec
+from robust_adp.app._run import run_config
+from robust_adp.app.config import load_config
+from robust_adp.app.sweep import run_sweep
+from robust_adp.app.sweep._spec import expand, read_spec
 
 from .conftest import ROOT
 

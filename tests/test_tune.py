@@ -18,11 +18,13 @@ import pytest
 from click.testing import CliRunner
 
 import robust_adp as radp
-from robust_adp import learning
+from robust_adp import MetricSettings, SimulationSettings, learning
 from robust_adp._axes import Grid, MonteCarlo, Normal
 from robust_adp._leaf_path import leaf_path
-from robust_adp.cli import main
-from robust_adp.config import MetricSettings, SimulationSettings, load_config
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
+from robust_adp.app.tune import read_tune_spec
+from robust_adp.app.tune._run import _STATUS, _check_line, _count, _sign_width_note
 from robust_adp.tune import (
     TERMS,
     MetricObjective,
@@ -31,10 +33,8 @@ from robust_adp.tune import (
     make_optimizer,
     metric_terms,
     minimise,
-    read_tune_spec,
     tune,
 )
-from robust_adp.tune._run import _STATUS, _check_line, _count, _sign_width_note
 from robust_adp.tune._tune import Rollout
 
 from . import _nondegenerate
@@ -824,7 +824,7 @@ def test_the_gradient_check_is_relative_to_the_derivative_along_its_direction():
 
 
 def test_plugin_files_are_written_relative_to_the_directory_of_the_toml(tmp_path):
-    from robust_adp.tune._run import _relative_plugins
+    from robust_adp.app.tune._run import _relative_plugins
 
     raw = {"plugins": [str(tmp_path / "user" / "p.py"), "mypkg.systems"], "sim": {"t1": 1.0}}
     relative = _relative_plugins(raw, tmp_path / "runs" / "tune")
@@ -1072,7 +1072,7 @@ uniform = [0.3, 0.5]
 def test_a_tuning_run_records_the_provenance_and_its_seeds_in_every_file(tmp_path):
     from PIL import Image
 
-    from robust_adp.tune._run import run_tune
+    from robust_adp.app.tune._run import run_tune
 
     out = tmp_path / "run"
     run_tune(_spec(tmp_path, SEEDED_SPEC, base="arm_pd.toml"), out, echo=lambda message: None)
@@ -1093,7 +1093,7 @@ def test_a_tuning_run_records_the_provenance_and_its_seeds_in_every_file(tmp_pat
 
 
 def test_a_tuning_run_measures_its_gradient_against_a_forward_rollout(tmp_path):
-    from robust_adp.tune._run import run_tune
+    from robust_adp.app.tune._run import run_tune
 
     text = SEEDED_SPEC.replace("iterations = 0", "iterations = 2").replace(
         "measure_cost = false", "measure_cost = true"
@@ -1233,8 +1233,8 @@ def test_best_toml_is_never_behind_the_history_after_a_kill(tmp_path, monkeypatc
     """A kill between writing best.toml and appending the history line of an improving
     iteration (injected as Ctrl-C at the second of the two writes): best.toml holds a loss no
     worse than every line history.csv keeps."""
-    from robust_adp import _atomic
-    from robust_adp.tune import _run
+    from robust_adp.app import _atomic
+    from robust_adp.app.tune import _run
 
     writes = []
     original_write, original_append = _run.write_text, _atomic.LineLog.append
@@ -1269,8 +1269,8 @@ def test_best_toml_is_never_behind_the_history_after_a_kill(tmp_path, monkeypatc
 
 
 def test_the_loss_axis_is_plain_within_a_decade_and_logarithmic_beyond():
-    from robust_adp._figures import subplots
-    from robust_adp.tune._run import _loss_axis
+    from robust_adp.app._figures import subplots
+    from robust_adp.app.tune._run import _loss_axis
 
     fig, ax = subplots(figsize=(4, 3))
     ax.plot([0, 1, 2], [2.0, 1.9975, 1.9950])
@@ -1285,8 +1285,8 @@ def test_the_loss_axis_is_plain_within_a_decade_and_logarithmic_beyond():
 
 
 def test_the_figures_mark_the_best_iteration(tmp_path):
+    from robust_adp.app.tune._run import _plot
     from robust_adp.tune._optimise import Iteration
-    from robust_adp.tune._run import _plot
 
     history = [
         Iteration(k, loss, {"k": 1.0 + k}, {"k": 0.0}, 0.0, 1.0, 0, 0.1)
@@ -1439,7 +1439,7 @@ def test_tune_hands_the_optimiser_settings_to_minimise(monkeypatch):
 
 
 def test_a_tuned_parameter_with_equal_bounds_is_refused():
-    from robust_adp.tune._spec import ParamSpec
+    from robust_adp.app.tune._spec import ParamSpec
 
     ParamSpec(path="controller.ks", lower=1.0, upper=1.5)
     with pytest.raises(ValueError, match="lower must be below upper"):

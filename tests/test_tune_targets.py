@@ -10,16 +10,9 @@ import numpy as np
 import optax
 import pytest
 
-from robust_adp import learning
-from robust_adp.config import MetricSettings, SimulationSettings
-from robust_adp.tune import (
-    MetricObjective,
-    TuneError,
-    TuneParameter,
-    metric_terms,
-    read_tune_spec,
-    tune,
-)
+from robust_adp import MetricSettings, SimulationSettings, learning
+from robust_adp.app.tune import read_tune_spec
+from robust_adp.tune import MetricObjective, TuneError, TuneParameter, metric_terms, tune
 
 from . import test_tune
 from .conftest import CONFIGS

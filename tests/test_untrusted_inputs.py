@@ -15,9 +15,9 @@ import jax.numpy as jnp
 import pytest
 from click.testing import CliRunner
 
-from robust_adp.cli import main
-from robust_adp.config import load_config
-from robust_adp.config._plugins import PLUGIN_PREFIX
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
+from robust_adp.app.config._plugins import PLUGIN_PREFIX
 
 from .conftest import CONFIGS, ROOT
 
@@ -41,7 +41,7 @@ def test_python_m_robust_adp_imports_nothing_from_the_working_directory(tmp_path
     (tmp_path / "robust_adp").mkdir()
     (tmp_path / "robust_adp" / "cli.py").write_text(decoy)
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
-    for module in ("robust_adp", "robust_adp.cli"):
+    for module in ("robust_adp", "robust_adp.app.cli"):
         process = subprocess.run(
             [sys.executable, "-m", module, "--version"],
             cwd=tmp_path,
@@ -67,7 +67,7 @@ def test_only_the_interpreters_module_option_takes_the_working_directory_off():
             sys.orig_argv = saved
 
     assert module("-m", "robust_adp", "run") == "robust_adp"
-    assert module("-Im", "robust_adp.cli") == "robust_adp.cli"
+    assert module("-Im", "robust_adp.app.cli") == "robust_adp.app.cli"
     assert module("-W", "ignore", "-mrobust_adp") == "robust_adp"
     assert module("-X", "dev", "-B", "-m", "robust_adp") == "robust_adp"
     assert module("script.py", "-m", "robust_adp") is None
@@ -118,7 +118,7 @@ def test_a_plugin_file_is_a_private_module_that_stem_references_name(plugins):
     assert module.__file__ == str(plugins / "helpers.py")
     assert module.doubled.__module__ == PLUGIN_PREFIX + "helpers"
     assert module.doubled.__qualname__ == "doubled"
-    from robust_adp.config._plugins import import_function
+    from robust_adp.app.config._plugins import import_function
 
     assert import_function("plant.M", "helpers:doubled") is module.doubled
 
@@ -165,14 +165,14 @@ def test_a_plugin_named_like_a_library_on_the_path_is_refused_but_not_its_own_fo
 
 
 def test_compare_prints_a_descriptions_terminal_escapes_as_text(tmp_path, monkeypatch):
-    import robust_adp._compare
+    import robust_adp.app._compare
 
     def run_config(study, **options):
         metrics = {"status": "ok", "rmse": 1.0, "energy": 2.0, "wall_time_s": 0.0}
         return SimpleNamespace(config=study, metrics=metrics)
 
-    monkeypatch.setattr(robust_adp._compare, "run_config", run_config)
-    monkeypatch.setattr(robust_adp._compare, "write_files", lambda run, out, **kwargs: None)
+    monkeypatch.setattr(robust_adp.app._compare, "run_config", run_config)
+    monkeypatch.setattr(robust_adp.app._compare, "write_files", lambda run, out, **kwargs: None)
     retitle = "\x1b]0;owned\x07"  # OSC 0: set the terminal's title
     configs = []
     for name in ("a", "b"):
@@ -191,7 +191,7 @@ def test_compare_prints_a_descriptions_terminal_escapes_as_text(tmp_path, monkey
 
 
 def test_a_fifo_planted_as_a_cache_entry_is_set_aside_not_read(tmp_path, capfd):
-    from robust_adp import _export_cache
+    from robust_adp.engine import _export_cache
 
     directory = tmp_path / "cache"
     directory.mkdir(mode=0o700)
@@ -238,7 +238,7 @@ def test_a_fifo_planted_in_the_compilation_cache_is_removed_before_jax_reads(tmp
     unrelated = cache / "notes.fifo"
     os.mkfifo(unrelated)
     script = (
-        "import sys; from robust_adp._jax_setup import configure_jax; "
+        "import sys; from robust_adp.engine._jax_setup import configure_jax; "
         "configure_jax(cache=sys.argv[1])"
     )
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
@@ -261,7 +261,7 @@ def test_a_fifo_planted_in_the_compilation_cache_is_removed_before_jax_reads(tmp
 
 
 def test_local_dask_workers_beyond_the_cores_need_forcing():
-    from robust_adp.sweep._dask import parse_address
+    from robust_adp.app.sweep._dask import parse_address
 
     cores = os.cpu_count() or 1
     assert parse_address(f"local:{cores}") == ("local", cores)
@@ -274,7 +274,7 @@ def test_local_dask_workers_beyond_the_cores_need_forcing():
 
 
 def test_a_draw_of_many_variants_is_announced_before_it_is_made(tmp_path, monkeypatch):
-    from robust_adp.sweep import _chunks, _tasks
+    from robust_adp.app.sweep import _chunks, _tasks
 
     spec = tmp_path / "spec.toml"
     spec.write_text(

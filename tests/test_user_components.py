@@ -10,7 +10,7 @@ import pytest
 
 import robust_adp as radp
 from robust_adp import learning, references
-from robust_adp.config import ConfigError
+from robust_adp.app.config import ConfigError
 
 from . import _arm, _nondegenerate, _user_plants
 
@@ -89,7 +89,7 @@ def test_bad_polynomial_bases_are_refused(fields, message):
 
 
 def test_a_user_basis_from_a_config(configs_dir):
-    from robust_adp.config import load_config
+    from robust_adp.app.config import load_config
 
     basis = (
         "learner.basis={kind='function', function='tests._user_plants:cubic_terms', num_terms=3}"
@@ -245,7 +245,7 @@ def test_every_shipped_basis_labels_its_terms(basis, size):
 
 
 def test_a_function_basis_takes_names_for_its_terms(configs_dir):
-    from robust_adp.config import load_config
+    from robust_adp.app.config import load_config
 
     names = ("x1^2", "x1 x2^2", "x2^3")
     basis = learning.FunctionBasis(_user_plants.cubic_terms, 3, names=list(names))

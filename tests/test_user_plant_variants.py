@@ -17,11 +17,20 @@ import xarray as xr
 from click.testing import CliRunner
 
 import robust_adp as radp
-from robust_adp import controllers, error_systems, learning, metrics, plants, references
-from robust_adp._figures import run_figures
-from robust_adp._run import run_config, trajectory_dataset
-from robust_adp.cli import main
-from robust_adp.config import SimulationSettings, load_config
+from robust_adp import (
+    SimulationSettings,
+    controllers,
+    error_systems,
+    learning,
+    metrics,
+    plants,
+    references,
+)
+from robust_adp.app import sweep_dataset
+from robust_adp.app._figures import run_figures
+from robust_adp.app._run import run_config, trajectory_dataset
+from robust_adp.app.cli import main
+from robust_adp.app.config import load_config
 from robust_adp.tune import TuneError
 
 from . import _arm, _user_plants
@@ -276,7 +285,7 @@ def python_sweep():
         radp.Grid("plant.parameters.mp", [-0.1, 0.25, 0.4]),
         radp.MonteCarlo(2, [radp.Uniform("plant.parameters.b.1", 0.0, 0.5)], seed=1),
     ]
-    return radp.sweep(python_loop(learner=False), axes, sim=SIM)
+    return sweep_dataset(python_loop(learner=False), axes, sim=SIM)
 
 
 @pytest.mark.slow
@@ -306,7 +315,7 @@ def test_sensitivities_to_a_user_plants_parameter_agree_with_central_differences
     central differences of single runs of plants built with the shifted values."""
     loop = python_loop(learner=False)
     axes = [radp.Grid("plant.parameters.mp", [0.3]), radp.Grid("plant.parameters.b.0", [0.1])]
-    data = radp.sweep(loop, axes, sim=TIGHT, sensitivities=True)
+    data = sweep_dataset(loop, axes, sim=TIGHT, sensitivities=True)
     assert list(data["parameter"].values) == ["mp", "b_0"]
 
     def run(mp, b0):

@@ -9,7 +9,7 @@ import pytest
 import robust_adp as radp
 from robust_adp import plants
 from robust_adp._leaf_path import leaf_path
-from robust_adp.config import ConfigError
+from robust_adp.app.config import ConfigError
 
 from . import _arm, _nondegenerate, _user_plants
 from . import scipy_reference as ref
@@ -119,7 +119,7 @@ def test_a_config_names_the_functions_by_import_path(configs_dir):
         "plant={kind='euler_lagrange', dimension=2, M='tests._user_plants:arm_mass_matrix', "
         "G='tests._user_plants:arm_gravity', parameters={zeta=[5.0, 1.0, 1.0, 1.2, 9.81]}}"
     )
-    from robust_adp.config import load_config
+    from robust_adp.app.config import load_config
 
     loop = load_config(configs_dir / "arm_rise.toml", [plant, "model=" + plant[6:]]).loop
     assert isinstance(loop.plant, plants.EulerLagrangeSystem)

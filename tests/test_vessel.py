@@ -25,7 +25,7 @@ from scipy.linalg import expm
 
 import robust_adp as radp
 from robust_adp import metrics, observers, plants
-from robust_adp.config import load_config
+from robust_adp.app.config import load_config
 
 from . import _arm
 from . import scipy_reference as ref

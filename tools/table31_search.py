@@ -34,9 +34,10 @@ if os.environ.get("ROBUST_ADP_CACHE"):
 else:
     jax.config.update("jax_enable_x64", True)
 
-from robust_adp._atomic import write_text  # noqa: E402
-from robust_adp._provenance import provenance  # noqa: E402
-from robust_adp.tune import make_optimizer, minimise, read_tune_spec  # noqa: E402
+from robust_adp.app._atomic import write_text  # noqa: E402
+from robust_adp.app._provenance import provenance  # noqa: E402
+from robust_adp.app.tune import read_tune_spec  # noqa: E402
+from robust_adp.tune import make_optimizer, minimise  # noqa: E402
 from robust_adp.tune._tune import ForwardTerms, Rollout, RolloutLoss  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,7 +8,6 @@ that enter the loop nonlinearly too.
 """
 
 import dataclasses
-import json
 import math
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -17,21 +16,25 @@ from typing import Literal
 import diffrax as dfx
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .. import _phases as phases
 from .._abstract_closed_loop import AbstractClosedLoop
 from .._axes import Axis, MonteCarlo, apply, dimensions, stacked, variants
 from .._closed_loop import ClosedLoopState
-from .._export_cache import configured_directory, prepare
 from .._leaf_path import LeafPath
-from .._lockstep import simulate_lockstep
-from .._observables import CONVENTIONS
-from .._provenance import provenance_attrs
-from .._simulate import simulate, time_grid
 from .._variant_checks import invalid_reason
-from ..config import MetricSettings, SimulationSettings
+from ..engine import STATUS as STATUS
+from ..engine import (
+    MetricSettings,
+    SimulationSettings,
+    configured_directory,
+    prepare,
+    simulate,
+    simulate_lockstep,
+    status_code,
+    time_grid,
+)
 from ..metrics import (
     energy,
     energy_of_integral,
@@ -41,15 +44,15 @@ from ..metrics import (
     window_mask,
 )
 from ._grid import SweepGrid
-from ._metadata import result_attributes
-from ._results import (
-    SCALAR_METRICS,
-    STATUS,
-    WEIGHTS,
-    ResultsLayout,
-    channel_layout,
-    results_dataset,
+
+SCALAR_METRICS = (
+    "rmse",
+    "energy",
+    "critic_weight_error",
+    "actor_weight_error",
+    "observer_convergence_time",
 )
+WEIGHTS = ("final_critic_weights", "final_actor_weights")
 
 # Names the results use for their own variables and dimensions, which an axis may not take.
 RESERVED = (
@@ -70,15 +73,6 @@ RESERVED = (
 )
 # The convergence time is piecewise constant in the parameters: no useful derivative.
 _DIFFERENTIABLE = ("rmse", "energy", "critic_weight_error", "actor_weight_error")
-
-
-def _status_code(traj) -> jax.Array:
-    finite = traj.final_finite
-    ok = traj.result == dfx.RESULTS.successful
-    step_limit = traj.result == dfx.RESULTS.max_steps_reached
-    # A solve ended by `DivergenceStop` (no finite trial even at the smallest step) diverged.
-    diverged = ~finite | (traj.result == dfx.RESULTS.dt_min_reached)
-    return jnp.where(ok & finite, 0, jnp.where(ok | diverged, 1, jnp.where(step_limit, 2, 3)))
 
 
 def _measure(traj, settings: MetricSettings, sim: SimulationSettings, keep_states: bool) -> dict:
@@ -111,7 +105,7 @@ def _measure(traj, settings: MetricSettings, sim: SimulationSettings, keep_state
             "rmse": rmse(error, reduction=settings.rmse_reduction, mask=mask),
             "energy": energy(traj.plant_input),
         }
-    out.update(num_steps=traj.num_steps, num_events=traj.num_events, status=_status_code(traj))
+    out.update(num_steps=traj.num_steps, num_events=traj.num_events, status=status_code(traj))
     if keep_states:
         out["trajectory"] = traj.states
     return out
@@ -181,7 +175,7 @@ def _run_piece(loop, paths, values, options) -> dict:
     unaffected by its batch-mates (bit for bit on a CPU, for a given number of rows per
     device), so after the rerun every row's status and values are its own.
     """
-    sim, settings, decimate, stepping, sensitivities = options
+    sim, settings, decimate = options.sim, options.metrics, options.decimate
     directory = configured_directory()
 
     def run(function, *args):
@@ -192,9 +186,9 @@ def _run_piece(loop, paths, values, options) -> dict:
         return jax.tree.map(np.asarray, out(loop, paths, values, *args))
 
     def independent():
-        return run(_independent, sim, settings, decimate, sensitivities)
+        return run(_independent, sim, settings, decimate, options.sensitivities)
 
-    if len(values) == 1 or stepping == "independent" or sensitivities:
+    if len(values) == 1 or options.stepping == "independent" or options.sensitivities:
         return independent()
     out = run(_lockstep, sim, settings, decimate)
     if np.all(out["status"] == STATUS.index("ok")):
@@ -238,16 +232,31 @@ def _run_chunk(loop, paths, values, devices, options) -> dict:
 
 
 @dataclasses.dataclass(frozen=True)
+class SweepOptions:
+    """How every block of a sweep is simulated and measured: the time window and solver, the
+    metric settings, the kept states' step in output steps (None: none kept), the stepping
+    and whether sensitivities are taken."""
+
+    sim: SimulationSettings
+    metrics: MetricSettings
+    decimate: int | None
+    stepping: Literal["lockstep", "independent"]
+    sensitivities: bool
+
+
+@dataclasses.dataclass(frozen=True)
 class SweepPlan:
     """Everything a block of a sweep needs, resolved and checked before anything is traced:
-    the loop, the leaves its parameters set, the grid of values, what each block's dataset
-    holds (`layout`) and the engine's options."""
+    the loop, the leaves its parameters set, the grid of values, the engine's options, the
+    times of kept states (None: none kept), the names of the swept values (the columns of
+    sensitivities), the ideal weights and the Monte Carlo seed."""
 
     loop: AbstractClosedLoop
     paths: tuple[LeafPath, ...]
     grid: SweepGrid
-    layout: ResultsLayout
-    options: tuple
+    options: SweepOptions
+    times: np.ndarray | None
+    parameters: tuple[str, ...]
     ideal_weights: np.ndarray | None
     seed: int | None
 
@@ -255,6 +264,26 @@ class SweepPlan:
     def block_size(self) -> int:
         """The rows of one compiled call: a whole block, smaller edge blocks padded to it."""
         return math.prod(self.grid.block)
+
+
+class SweepResults(eqx.Module):
+    """The outputs of a sweep, one row per variant of `block` (None: of the whole grid) in C
+    order over its region: `outputs` holds the metrics, `num_steps`, `num_events`, `status`
+    (an index into `STATUS`), the final weights and, where asked for, the kept states
+    (`trajectory`) and the sensitivities; `invalid_reason` says why a variant's values are
+    refused ("" where they are not; such a variant's outputs are those of another variant).
+    `plan` gives the grid, the swept values (`plan.grid.values`) and their names."""
+
+    plan: SweepPlan = eqx.field(static=True)
+    block: int | None = eqx.field(static=True)
+    outputs: dict
+    invalid_reason: np.ndarray
+
+    @property
+    def status(self) -> np.ndarray:
+        """The status of each variant by name (`STATUS`), "invalid" where it is refused."""
+        names = np.asarray(STATUS, dtype=object)[np.asarray(self.outputs["status"])]
+        return np.where(self.invalid_reason != "", "invalid", names).astype(str)
 
 
 def plan_sweep(
@@ -286,18 +315,18 @@ def plan_sweep(
     if trajectories:
         times = np.asarray(time_grid(sim.t0, sim.t1, _output_dt(sim, decimate)))
     parameters = tuple(name for d in dims for name in d.coordinates)
-    channels, labels = channel_layout(loop)
-    attributes = result_attributes(loop, metrics, dims)
-    layout = ResultsLayout(grid, times, parameters, attributes, channels, labels)
-    options = (sim, metrics, decimate if trajectories else None, stepping, sensitivities)
+    options = SweepOptions(
+        sim, metrics, decimate if trajectories else None, stepping, sensitivities
+    )
     ideal = metrics.ideal_weights
     seeds = [a.seed for a in axes if isinstance(a, MonteCarlo)]
     return SweepPlan(
         loop,
         tuple(paths),
         grid,
-        layout,
         options,
+        times,
+        parameters,
         None if ideal is None else np.asarray(ideal, dtype=float),
         seeds[0] if seeds else None,
     )
@@ -328,44 +357,6 @@ def run_block(plan: SweepPlan, block: int, devices=None) -> tuple[dict, np.ndarr
     return jax.tree.map(lambda x: x[: len(rows)], out), reasons
 
 
-def block_dataset(plan: SweepPlan, block: int | None, results: dict, reasons):
-    """The dataset of block `block` (None: of the whole grid) from its `run_block` outputs,
-    with the ideal weights and the sweep's attributes."""
-    grid = plan.grid
-    region = (
-        {name: slice(0, n) for name, n in zip(grid.names, grid.shape, strict=True)}
-        if block is None
-        else grid.region(block)
-    )
-    dataset = results_dataset(plan.layout, region, results, reasons)
-    if plan.ideal_weights is not None and "weight" in dataset.dims:
-        dataset["ideal_weights"] = (
-            "weight",
-            plan.ideal_weights,
-            plan.layout.attributes["ideal_weights"],
-        )
-    dataset.attrs.update(sweep_attributes(plan))
-    return dataset
-
-
-def sweep_attributes(plan: SweepPlan, seed_key: str = "MonteCarlo.seed") -> dict[str, str | int]:
-    """The global attributes of a sweep's results: conventions, what the axes are, the Monte
-    Carlo seed (also among the provenance, under `seed_key`) and the provenance
-    (`_provenance.provenance_attrs`)."""
-    grid = [d.name for d in plan.grid.dimensions if d.kind != "sample"]
-    random = [n for d in plan.grid.dimensions if d.kind == "sample" for n in d.coordinates]
-    attrs = {
-        "Conventions": CONVENTIONS,
-        "source": "robust-adp sweep",
-        "grid_axes": json.dumps(grid),
-        "random_axes": json.dumps(random),
-    }
-    if plan.seed is not None:
-        attrs["monte_carlo_seed"] = int(plan.seed)
-    seeds = None if plan.seed is None else {seed_key: int(plan.seed)}
-    return attrs | provenance_attrs(seeds)
-
-
 def sweep(
     loop: AbstractClosedLoop,
     axes: Sequence[Axis],
@@ -379,8 +370,7 @@ def sweep(
     decimate: int = 10,
     devices: Sequence[jax.Device] | None = None,
     block: int | None = None,
-    client=None,
-):
+) -> SweepResults:
     """Simulate every variant of `loop` that `axes` describe, and measure each.
 
     The axes give a grid of values: one dimension per factor in the order given (a grid axis,
@@ -417,15 +407,13 @@ def sweep(
     - `trajectories`: also keep the states every `decimate` output steps (`sim.output_dt`).
     - `devices`: default all local devices. `block`: run only this block (numbered in C
       order over the grid of blocks), for chunked or distributed runs.
-    - `client`: a `dask.distributed.Client`; each block then runs as a task on a worker
-      (on its local devices), and the arrays come back to this process.
 
     **Returns:**
 
-    An `xarray.Dataset` on the grid's dimensions (of the block's region with `block`): the
-    swept values as coordinates, the metrics (NaN where the status is not `ok`), step and
-    event counts, `status` and `invalid_reason`, the final weights on `weight`, each with
-    `units` and `long_name`.
+    A `SweepResults`: the engine's outputs per variant (metrics, step and event counts,
+    status, final weights), with the plan that gives the grid and the swept values.
+    `robust_adp.app.labelled` makes it an `xarray.Dataset` on the grid's dimensions, with
+    units and long names; `robust_adp.app.sweep` runs on a Dask cluster as well.
     """
     plan = plan_sweep(
         loop,
@@ -441,14 +429,15 @@ def sweep(
     if block is not None:
         plan.grid.region(block)  # checks the number
     blocks = list(range(plan.grid.num_blocks)) if block is None else [block]
-    if client is None:
-        pieces = {k: run_block(plan, k, devices) for k in blocks}
-    else:
-        from ._dask import run_blocks_on
+    return collect(plan, block, {k: run_block(plan, k, devices) for k in blocks})
 
-        pieces = run_blocks_on(client, plan, blocks)
+
+def collect(plan: SweepPlan, block: int | None, pieces: dict) -> SweepResults:
+    """The `SweepResults` of `block` (None: of the whole grid) from `run_block`'s outputs of
+    each block, by block number."""
     if block is not None:
-        return block_dataset(plan, block, *pieces[block])
+        out, why = pieces[block]
+        return SweepResults(plan, block, out, np.asarray(why, dtype=str))
     total = len(plan.grid.values)
     results, reasons = None, np.empty(total, dtype=object)
     for k, (out, why) in pieces.items():
@@ -458,13 +447,13 @@ def sweep(
         for full, part in zip(jax.tree.leaves(results), jax.tree.leaves(out), strict=True):
             full[rows] = part
         reasons[rows] = why
-    return block_dataset(plan, None, results, reasons.astype(str))
+    return SweepResults(plan, None, results, reasons.astype(str))
 
 
 def placeholder_results(plan: SweepPlan, rows: int) -> dict:
     """Results of `rows` variants of the shapes and types `run_block` gives for `plan`,
     without running anything (from the loop's initial state): for laying out a store."""
-    sim, settings, decimate, _, sensitivities = plan.options
+    settings, decimate = plan.options.metrics, plan.options.decimate
     state = eqx.filter_eval_shape(plan.loop.init)
     out = {key: np.zeros(rows) for key in ("rmse", "energy")}
     if isinstance(state, ClosedLoopState):
@@ -483,11 +472,11 @@ def placeholder_results(plan: SweepPlan, rows: int) -> dict:
         status=np.zeros(rows, np.int64),
     )
     if decimate is not None:
-        times = len(plan.layout.times)
+        times = len(plan.times)
         out["trajectory"] = jax.tree.map(
             lambda leaf: np.zeros((rows, times, *leaf.shape), leaf.dtype), state
         )
-    if sensitivities:
-        count = len(plan.layout.parameters)
+    if plan.options.sensitivities:
+        count = len(plan.parameters)
         out["sensitivity"] = {k: np.zeros((rows, count)) for k in _DIFFERENTIABLE if k in out}
     return out

@@ -1,24 +1,13 @@
 """Tuning numeric leaves of a closed loop by gradient descent through its rollouts (optax)."""
 
-from ._objective import TERMS, TERMS_DOC, MetricObjective, metric_terms
-from ._optimise import Iteration, TuneError, TuneParameter, TuneResult, make_optimizer, minimise
-from ._run import run_tune
-from ._spec import TuneSpec, read_tune_spec
-from ._tune import tune
-
-__all__ = [
-    "TERMS",
-    "TERMS_DOC",
-    "Iteration",
-    "MetricObjective",
-    "TuneError",
-    "TuneParameter",
-    "TuneResult",
-    "TuneSpec",
-    "make_optimizer",
-    "metric_terms",
-    "minimise",
-    "read_tune_spec",
-    "run_tune",
-    "tune",
-]
+from ._objective import TERMS as TERMS
+from ._objective import TERMS_DOC as TERMS_DOC
+from ._objective import MetricObjective as MetricObjective
+from ._objective import metric_terms as metric_terms
+from ._optimise import Iteration as Iteration
+from ._optimise import TuneError as TuneError
+from ._optimise import TuneParameter as TuneParameter
+from ._optimise import TuneResult as TuneResult
+from ._optimise import make_optimizer as make_optimizer
+from ._optimise import minimise as minimise
+from ._tune import tune as tune

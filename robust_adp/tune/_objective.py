@@ -7,8 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import metrics as _metrics
-from .._simulate import Trajectory
-from ..config import MetricSettings
+from ..engine import MetricSettings, Trajectory
 from ._optimise import TuneError
 
 

@@ -14,7 +14,7 @@ import numpy as np
 import optax
 
 from .. import _phases as phases
-from .._export_cache import configured_directory, prepare
+from ..engine import configured_directory, prepare
 
 
 class TuneError(ValueError):

@@ -12,11 +12,16 @@ import optax
 
 from .._abstract_closed_loop import AbstractClosedLoop
 from .._axes import Axis, apply, variants
-from .._export_cache import configured_directory, prepare
 from .._leaf_path import LeafPath, leaf_path
-from .._simulate import Trajectory, simulate
 from .._variant_checks import invalid_reason
-from ..config import MetricSettings, SimulationSettings
+from ..engine import (
+    MetricSettings,
+    SimulationSettings,
+    Trajectory,
+    configured_directory,
+    prepare,
+    simulate,
+)
 from ._objective import MetricObjective, masked
 from ._optimise import Iteration, TuneError, TuneParameter, TuneResult, minimise
 

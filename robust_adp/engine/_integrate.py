@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import Array, PyTree
+from .._custom_types import Array, PyTree
 
 
 class SaveGrid(eqx.Module):

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..._axes import MAX_VARIANTS
+from ..._read_file import NotARegularFile, read_regular_file
 from .._atomic import (
     fsync,
     fsync_tree,
@@ -35,8 +37,6 @@ from .._atomic import (
     temporary_path,
     write_text,
 )
-from .._axes import MAX_VARIANTS
-from .._read_file import NotARegularFile, read_regular_file
 from ._spec import SpecError
 
 STORE = "results.zarr"

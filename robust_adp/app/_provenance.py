@@ -11,7 +11,7 @@ from pathlib import Path
 import jax
 
 _PACKAGES = ("robust-adp", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy")
-_SOURCE = Path(__file__).resolve().parent.parent
+_SOURCE = Path(__file__).resolve().parents[2]
 
 PROVENANCE_PREFIX = "provenance_"
 

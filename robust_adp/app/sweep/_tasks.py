@@ -12,13 +12,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import _phases as phases
-from .._axes import MAX_VARIANTS, variant_count, variants
-from .._variant_checks import invalid_reason
+from ... import _phases as phases
+from ..._axes import MAX_VARIANTS, variant_count, variants
+from ..._variant_checks import invalid_reason
+from ...sweep import plan_sweep, run_block
+from ._labelled import block_dataset
 from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
 from ._store import read_attributes, write_block
 from ._summary import STATUS
-from ._sweep import block_dataset, plan_sweep, run_block
 
 
 @dataclasses.dataclass(frozen=True)

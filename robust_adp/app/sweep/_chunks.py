@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import _phases as phases
+from ... import _phases as phases
+from ...sweep import placeholder_results
 from .._atomic import (
     Interrupted,
     atomic_file,
@@ -27,11 +28,11 @@ from .._atomic import (
     write_text,
 )
 from . import _store
+from ._labelled import block_dataset, results_layout, sweep_attributes
 from ._metadata import apply_attributes
 from ._results import grid_coordinates
 from ._spec import SpecError
 from ._summary import paired_comparison, summarise
-from ._sweep import block_dataset, placeholder_results, sweep_attributes
 from ._tasks import BlockTask, Prepared, prepare, remember, run_task
 
 __all__ = ["export", "merge", "paired_comparison", "read_manifest", "run_sweep", "summarise"]
@@ -114,13 +115,13 @@ def layout(prepared: Prepared, spec_text: str, overrides) -> object:
     dataset = _store.template(proto, sizes, chunks, coords, attrs)
     ideal = [p.ideal_weights for p in prepared.plans.values()]
     if ideal[0] is not None and "weight" in dataset.dims:
-        attributes = first.layout.attributes["ideal_weights"]
+        attributes = results_layout(first).attributes["ideal_weights"]
         if prepared.labelled and not all(np.array_equal(ideal[0], w) for w in ideal):
             dataset["ideal_weights"] = (("base", "weight"), np.stack(ideal), attributes)
         else:
             dataset["ideal_weights"] = ("weight", ideal[0], attributes)
     coordinates = dataset.drop_vars(list(dataset.data_vars))
-    apply_attributes(coordinates, first.layout.attributes)
+    apply_attributes(coordinates, results_layout(first).attributes)
     for name, variable in coordinates.variables.items():
         dataset[name].attrs.update(variable.attrs)
     return dataset

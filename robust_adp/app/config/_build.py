@@ -21,7 +21,7 @@ import jax
 import jaxtyping
 import numpy as np
 
-from .. import (
+from ... import (
     controllers,
     disturbances,
     error_systems,
@@ -31,12 +31,12 @@ from .. import (
     probing,
     references,
 )
-from .._closed_loop import ClosedLoop
-from .._simulate import time_grid
-from ..metrics import window_mask
+from ..._closed_loop import ClosedLoop
+from ...engine._settings import MetricSettings, SimulationSettings
+from ...engine._simulate import time_grid
+from ...metrics import window_mask
 from ._load import ConfigError
 from ._plugins import import_function, import_kind, is_import_path, load_plugins
-from ._settings import MetricSettings, SimulationSettings
 
 REGISTRIES: dict[type, dict[str, type]] = {
     plants.AbstractPlant: plants.PLANTS,

@@ -1,9 +1,9 @@
 """Configs: TOML tables built into Modules through the component registries."""
 
+from ...engine import MetricSettings, SimulationSettings
 from ._build import REGISTRIES, Study, build_component, build_module, build_study, kinds
 from ._docstrings import key_meanings
 from ._load import ConfigError, apply_overrides, load_config, read_raw
-from ._settings import MetricSettings, SimulationSettings
 
 __all__ = [
     "REGISTRIES",

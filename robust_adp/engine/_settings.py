@@ -9,8 +9,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._simulate import SOLVERS
 from ..metrics import RMSE_REDUCTIONS
+from ._simulate import SOLVERS
 
 # Grid indices are 32-bit in parts of XLA; a grid this long is far beyond any memory anyway.
 _MAX_GRID_POINTS = 2**31 - 1

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from ._jax_setup import cache_problem, configure_jax, default_cache, with_cpu_devices
+from ..engine._jax_setup import cache_problem, configure_jax, default_cache, with_cpu_devices
 
 
 def _setup_jax() -> Path | None:
@@ -172,7 +172,7 @@ def _default_configs() -> Path:
     here = Path.cwd() / "configs"
     if here.is_dir():
         return here
-    return Path(__file__).resolve().parent.parent / "configs"
+    return Path(__file__).resolve().parents[2] / "configs"
 
 
 def _redeliver_interrupt(unraisable) -> None:
@@ -262,7 +262,7 @@ def _phase_echo(quiet: bool):
 
 
 def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format):
-    from . import _phases as phases
+    from .. import _phases as phases
 
     with phases.recording(_phase_echo(quiet)) as recorded:
         export_cache = _setup_jax()  # float64 before the config's arrays are built
@@ -506,7 +506,7 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_work
         # -P: the restarted interpreter does not put the working directory first on the
         # import path, so a file there named like a module (xarray.py, robust_adp/) is not
         # imported in place of the installed one.
-        argv = [sys.executable, "-P", "-m", "robust_adp.cli", *sys.argv[1:]]
+        argv = [sys.executable, "-P", "-m", "robust_adp.app.cli", *sys.argv[1:]]
         os.execv(sys.executable, argv)
     index, shards = shard_
     # Shards of one sweep may write into one directory: each holds a lock of its own.
@@ -532,7 +532,7 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_work
             return f"{said}, as does {netcdf}"
         return f"{said}; {netcdf} not written (robust-adp export writes it)"
 
-    from . import _phases as phases
+    from .. import _phases as phases
 
     with _writing(lock, kept), phases.recording(_phase_echo(quiet)) as recorded:
         # float64 before the base configs are built (their arrays are made as they load).
@@ -605,12 +605,13 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache, for
 @click.option("--quiet", is_flag=True, help="No phase lines (loading, tracing, ...) on stderr.")
 def tune(spec, out_dir, overrides, iterations, quiet):
     """Tune loop leaves by gradient descent through the rollout, as the tuning SPEC says."""
-    from . import _phases as phases
+    from .. import _phases as phases
 
     out = Path(out_dir) if out_dir else Path("runs") / "tune" / Path(spec).stem
     with _writing(out, f"{out} unchanged"), phases.recording(_phase_echo(quiet)) as recorded:
         _setup_jax()  # float64 before the base config's arrays are built
-        from .tune import TuneError, run_tune
+        from ..tune import TuneError
+        from .tune import run_tune
 
         recorded.enter("loading", str(spec), shown=False)
         try:

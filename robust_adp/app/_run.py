@@ -16,16 +16,15 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from . import _phases as phases
-from . import metrics
+from .. import _phases as phases
+from .. import metrics
+from .._closed_loop import ClosedLoop, Signals
+from .._observables import CONVENTIONS, WEIGHT, Dimension, Observable, Observables, concatenated
+from ..engine import STATUS, Trajectory, prepare, simulate, status_code
 from ._atomic import atomic_directory, foreign_entry, write_netcdf
-from ._closed_loop import ClosedLoop, Signals
-from ._export_cache import prepare
 from ._lqr_record import lqr_record
 from ._metric_units import metric_units
-from ._observables import CONVENTIONS, WEIGHT, Dimension, Observable, Observables, concatenated
 from ._provenance import provenance, provenance_attrs
-from ._simulate import Trajectory, simulate
 from .config import MetricSettings, SimulationSettings, Study
 from .config._build import _STUDY_KEYS, REGISTRIES, _parameters, _registry
 from .config._plugins import import_kind, is_import_path
@@ -43,18 +42,6 @@ class RunResult(eqx.Module):
     trajectory: Trajectory
     signals: Signals
     metrics: dict = eqx.field(static=True)
-
-
-def status_of(trajectory: Trajectory, finite: bool) -> str:
-    """`ok`, `non_finite` or `step_limit` (or diffrax's message for other failures), given
-    whether the final state is `finite`."""
-    if trajectory.result == dfx.RESULTS.successful:
-        return "ok" if finite else "non_finite"
-    if trajectory.result == dfx.RESULTS.max_steps_reached:
-        return "step_limit"
-    if not finite or trajectory.result == dfx.RESULTS.dt_min_reached:
-        return "non_finite"
-    return "failed"
 
 
 def _simulate_and_measure(loop, sim, progress, metric_args):
@@ -75,7 +62,7 @@ def _simulate_and_measure(loop, sim, progress, metric_args):
         rmse_reduction=reduction,
         rmse_window=window,
     )
-    return trajectory, signals, scalars, trajectory.final_finite
+    return trajectory, signals, scalars, status_code(trajectory)
 
 
 def _metric_args(config: Study):
@@ -100,9 +87,9 @@ def weight_labels(loop, size: int) -> list[str]:
     return list(observable.dimension.coordinate_labels(size))
 
 
-def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> dict:
-    """The metrics of `metrics.json` (plain Python values), from the trajectory and its
-    `metrics.trajectory_metrics` and final-state finiteness, with the `units` of each scalar
+def compute_metrics(config: Study, trajectory: Trajectory, scalars, status) -> dict:
+    """The metrics of `metrics.json` (plain Python values), from the trajectory, its
+    `metrics.trajectory_metrics` and its `status_code`, with the `units` of each scalar
     metric (`_metric_units.metric_units`)."""
     scalars = jax.tree.map(np.asarray, scalars)
     ideal = config.metrics.ideal_weights
@@ -119,7 +106,7 @@ def compute_metrics(config: Study, trajectory: Trajectory, scalars, finite) -> d
         "num_steps": int(trajectory.num_steps),
         "num_rejected_steps": int(trajectory.num_rejected_steps),
         "num_events": int(trajectory.num_events),
-        "status": status_of(trajectory, bool(finite)),
+        "status": STATUS[int(status)],
         "sample_dt": config.sim.sample_dt,
         "num_samples": int(trajectory.sample_ts.shape[0]),
     }
@@ -157,9 +144,9 @@ def run_config(
     prepared = time.perf_counter()
     started_at = time.time()
     phases.enter("simulating", f"{config.sim.t1 - config.sim.t0:g} s")
-    trajectory, signals, scalars, finite = jax.block_until_ready(solve(*args))
+    trajectory, signals, scalars, status = jax.block_until_ready(solve(*args))
     wall = time.perf_counter() - start
-    result = compute_metrics(config, trajectory, scalars, finite)
+    result = compute_metrics(config, trajectory, scalars, status)
     lqr = lqr_record(loop, directory=export_cache)  # an LQR baseline's K, eigenvalues, (A, B)
     if lqr is not None:
         result["lqr"] = lqr

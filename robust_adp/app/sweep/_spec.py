@@ -9,9 +9,9 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, Strict, ValidationError, model_validator
 
-from .._axes import Axis, Zip, variants
+from ..._axes import Axis, Zip, variants
+from ..._leaf_path import leaf_path
 from .._axis_tables import AxesTables, StrictTable, one_line
-from .._leaf_path import leaf_path
 from ..config import ConfigError, Study, apply_overrides, build_study, read_raw
 from ..config._load import load_toml
 

@@ -14,7 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from .. import _phases as phases
+from ... import _phases as phases
+from ..._leaf_path import leaf_path
+from ...tune._objective import TERMS_DOC
+from ...tune._optimise import Iteration, TuneError, make_optimizer
+from ...tune._tune import ForwardTerms, Rollout, tune
 from .._atomic import (
     Interrupted,
     LineLog,
@@ -23,13 +27,9 @@ from .._atomic import (
     remove_temporaries,
     write_text,
 )
-from .._leaf_path import leaf_path
 from .._provenance import provenance
 from ..config import ConfigError, apply_overrides
-from ._objective import TERMS_DOC
-from ._optimise import Iteration, TuneError, make_optimizer
 from ._spec import read_tune_spec
-from ._tune import ForwardTerms, Rollout, tune
 
 
 def _raw_at(raw: dict, rollout: Rollout, values: dict) -> dict:

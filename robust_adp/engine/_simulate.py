@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._abstract_closed_loop import AbstractClosedLoop, MetricIntegrands, Samples
-from ._closed_loop import ClosedLoopState
-from ._custom_types import Array, PyTree
+from .._abstract_closed_loop import AbstractClosedLoop, MetricIntegrands, Samples
+from .._closed_loop import ClosedLoopState
+from .._custom_types import Array, PyTree
 from ._integrate import LaneEvents, SaveGrid, integrate
 from ._rk4 import RK4
 from ._tsit5 import UnrolledTsit5
@@ -73,6 +73,22 @@ class Trajectory(eqx.Module):
         """Whether every entry of the final state is finite."""
         leaves = jax.tree.leaves(self.final_state)
         return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+
+
+# The outcome of a run, by `status_code`'s number; "invalid" is a sweep's variant not run.
+STATUS = ("ok", "non_finite", "step_limit", "failed", "invalid")
+
+
+def status_code(trajectory: Trajectory) -> Array:
+    """The outcome of `trajectory` as an index into `STATUS` (traceable, so it vmaps): `ok`
+    for a successful solve with a finite final state; `non_finite` where the final state is
+    not finite or the solve was stopped for divergence (no finite trial step even at the
+    smallest step size); `step_limit` where it reached `max_steps`; `failed` otherwise."""
+    finite = trajectory.final_finite
+    ok = trajectory.result == dfx.RESULTS.successful
+    step_limit = trajectory.result == dfx.RESULTS.max_steps_reached
+    diverged = ~finite | (trajectory.result == dfx.RESULTS.dt_min_reached)
+    return jnp.where(ok & finite, 0, jnp.where(ok | diverged, 1, jnp.where(step_limit, 2, 3)))
 
 
 def time_grid(t0: float, t1: float, dt: float) -> np.ndarray:

@@ -66,8 +66,8 @@ import jax
 import jax.tree_util as jtu
 import numpy as np
 
-from . import _phases as phases
-from ._read_file import NotARegularFile, read_regular_file
+from .. import _phases as phases
+from .._read_file import NotARegularFile, read_regular_file
 
 _FORMAT = "robust-adp-export-2"
 # Packages whose code may run while tracing: a change in any of them changes the key.
@@ -83,7 +83,7 @@ _VERSIONED = (
     "numpy",
     "ml_dtypes",
 )
-_PACKAGE = Path(__file__).resolve().parent
+_PACKAGE = Path(__file__).resolve().parent.parent
 _TRUSTED_MODULES = ("robust_adp", "builtins", *_VERSIONED)
 
 

@@ -19,7 +19,8 @@ import os
 import numpy as np
 from distributed import WorkerPlugin
 
-from .._jax_setup import configure_jax, with_cpu_devices
+from ...engine import configure_jax
+from ...engine._jax_setup import with_cpu_devices
 
 RETRIES = 2
 
@@ -134,7 +135,7 @@ def _portable(plan):
 
 
 def _run_block_here(plan, block):
-    from ._sweep import run_block
+    from ...sweep import run_block
 
     return block, run_block(plan, block)
 

@@ -7,12 +7,12 @@ from typing import Annotated, Literal
 import pydantic
 from pydantic import ConfigDict, Field, model_validator
 
-from .. import _axes
+from ... import _axes
+from ...tune._objective import TERMS, MetricObjective
+from ...tune._optimise import TuneError, TuneParameter
 from .._axis_tables import AxesTables, StrictTable, one_line
 from ..config import ConfigError, Study, apply_overrides, build_study, read_raw
 from ..config._load import load_toml
-from ._objective import TERMS, MetricObjective
-from ._optimise import TuneError, TuneParameter
 
 # Numbers as TOML writes them: a quoted "40" or a boolean is refused, not converted.
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)

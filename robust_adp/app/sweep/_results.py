@@ -10,18 +10,8 @@ import dataclasses
 import jax
 import numpy as np
 
-from ._grid import SweepGrid
+from ...sweep import SCALAR_METRICS, STATUS, WEIGHTS, SweepGrid
 from ._metadata import apply_attributes
-
-STATUS = ("ok", "non_finite", "step_limit", "failed", "invalid")
-SCALAR_METRICS = (
-    "rmse",
-    "energy",
-    "critic_weight_error",
-    "actor_weight_error",
-    "observer_convergence_time",
-)
-WEIGHTS = ("final_critic_weights", "final_actor_weights")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +36,7 @@ def channel_layout(loop) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple]]:
     of one meaning; `<variable>_dimK` for a state whose component declares none)."""
     import equinox as eqx
 
-    from .._observables import Observables
+    from ..._observables import Observables
     from .._run import _Layout, _named_leaves, observables
 
     declared = Observables(observables(loop))

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import tree_leaves
 
-from ._abstract_closed_loop import AbstractClosedLoop, Samples
-from ._closed_loop import ClosedLoop, ClosedLoopState
-from ._custom_types import Array, ScalarLike
+from .._abstract_closed_loop import AbstractClosedLoop, Samples
+from .._closed_loop import ClosedLoop, ClosedLoopState
+from .._custom_types import Array, ScalarLike
 from ._simulate import AbstractWrappedController, Trajectory, _NormOfState, simulate
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ._axes import (
+from .._axes import (
     MAX_VARIANTS,
     Axis,
     Grid,

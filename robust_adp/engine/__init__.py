@@ -1,0 +1,20 @@
+"""The engine: integrating a closed loop with diffrax (`simulate`), many variants in lockstep
+(`simulate_lockstep`), the solvers, the settings of a run, and compiled calls kept across
+processes (`prepare`, `use_cache`)."""
+
+from ._export_cache import PreparedCall as PreparedCall
+from ._export_cache import configured_directory as configured_directory
+from ._export_cache import prepare as prepare
+from ._jax_setup import configure_jax as configure_jax
+from ._jax_setup import use_cache as use_cache
+from ._lockstep import simulate_lockstep as simulate_lockstep
+from ._rk4 import RK4 as RK4
+from ._settings import MetricSettings as MetricSettings
+from ._settings import SimulationSettings as SimulationSettings
+from ._simulate import SOLVERS as SOLVERS
+from ._simulate import STATUS as STATUS
+from ._simulate import Trajectory as Trajectory
+from ._simulate import simulate as simulate
+from ._simulate import status_code as status_code
+from ._simulate import time_grid as time_grid
+from ._tsit5 import UnrolledTsit5 as UnrolledTsit5
