@@ -51,7 +51,7 @@ from throughput import (  # noqa: E402  (sets up JAX with one host device per co
     weights,
 )
 
-from robust_adp import sweep  # noqa: E402
+from robust_adp.app import sweep_dataset as sweep  # noqa: E402
 from robust_adp.app.config import load_config  # noqa: E402
 
 try:

@@ -32,7 +32,13 @@ import numpy as np  # noqa: E402
 
 from robust_adp.app.config import load_config  # noqa: E402
 from robust_adp.engine._lockstep import simulate_lockstep  # noqa: E402
-from robust_adp.engine._simulate import _problem, _simulate_diffrax, simulate, time_grid  # noqa: E402
+from robust_adp.engine._simulate import (  # noqa: E402
+    _problem,
+    _simulate_diffrax,
+    _Window,
+    simulate,
+    time_grid,
+)
 from robust_adp.engine._tsit5 import UnrolledTsit5  # noqa: E402
 
 sys.path.insert(0, str(CONFIGS.parent / "tests"))
@@ -60,10 +66,11 @@ def main():
         sample_ts = jnp.asarray(time_grid(0.0, t1, study.sim.sample_dt))
         output_ts = jnp.asarray(time_grid(0.0, t1, t1))
         o = options
-        return lambda l: _simulate_diffrax(
-            l, problem, 0.0, t1, solver, o["stepsize_controller"], o["dt0"], o["max_steps"],
-            o["max_events"], sample_ts, output_ts, False, forward,
+        window = _Window(
+            0.0, t1, solver, o["stepsize_controller"], o["dt0"], o["max_steps"],
+            o["max_events"], sample_ts, output_ts,
         )  # fmt: skip
+        return lambda l: _simulate_diffrax(l, problem, window, False, forward)
 
     def ours(solver, **extra):
         o = options | {"solver": solver, "adjoint": forward} | extra

@@ -24,7 +24,8 @@ jax = setup_jax()
 
 import numpy as np  # noqa: E402
 
-from robust_adp import Grid, Zip, sweep  # noqa: E402
+from robust_adp import Grid, Zip  # noqa: E402
+from robust_adp.app import sweep_dataset as sweep  # noqa: E402
 from robust_adp.app.config import load_config  # noqa: E402
 
 sys.path.insert(0, str(CONFIGS.parent / "tests"))

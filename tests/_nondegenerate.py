@@ -239,6 +239,8 @@ class DisturbanceInputPlant(plants.AbstractPlant):
 class DisturbanceInputRegulation(error_systems.AbstractErrorSystem):
     """Regulation of `DisturbanceInputPlant`: `X = x`, `F = A x`, `G_u = B`, `G_d = E`."""
 
+    tracks = None
+
     def __call__(self, model, plant_state, reference, reference_state):
         m = model.b.shape[1]
         return ErrorSignals(

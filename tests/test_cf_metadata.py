@@ -19,7 +19,13 @@ import pytest
 import xarray as xr
 
 from robust_adp._observables import Dimension, Observable
-from robust_adp.app._run import _Layout, _variable, run_config, trajectory_dataset, write_files
+from robust_adp.app._run import (
+    ChannelLayout,
+    _variable,
+    run_config,
+    trajectory_dataset,
+    write_files,
+)
 from robust_adp.app.config import build_study, load_config
 
 from .conftest import CONFIGS
@@ -71,7 +77,7 @@ JOINT = Dimension("joint", "joint", ("q1", "q2"))
 
 def _layout(*variables):
     """The dims of each `(name, observable, shape)` laid out in turn on `time`."""
-    layout = _Layout()
+    layout = ChannelLayout()
     dims = [
         _variable(name, ["time"], np.zeros((4, *shape)), observable, layout)[0]
         for name, observable, shape in variables
@@ -115,7 +121,7 @@ def test_a_matrix_on_a_dimension_gets_its_column_dimension():
 
 
 def test_a_signal_declaring_no_units_still_gets_units_and_a_long_name():
-    layout = _Layout()
+    layout = ChannelLayout()
     _, _, attrs = _variable("x", ["time"], np.zeros((4, 2)), Observable("x"), layout)
     assert attrs["units"] == "unknown" and attrs["long_name"] == "x"
     _, _, attrs = _variable(

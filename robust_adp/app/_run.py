@@ -26,7 +26,7 @@ from ._lqr_record import lqr_record
 from ._metric_units import metric_units
 from ._provenance import provenance, provenance_attrs
 from .config import MetricSettings, SimulationSettings, Study
-from .config._build import _STUDY_KEYS, REGISTRIES, _parameters, _registry
+from .config._build import REGISTRIES, STUDY_KEYS, constructor_parameters, registry_of
 from .config._plugins import import_kind, is_import_path
 
 if TYPE_CHECKING:
@@ -165,7 +165,7 @@ def run_config(
     )
 
 
-def _named_leaves(tree, prefix: str):
+def named_leaves(tree, prefix: str):
     for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
         name = jax.tree_util.keystr(path, simple=True, separator=".")
         yield f"{prefix}.{name}", leaf
@@ -218,7 +218,7 @@ def observables(loop) -> dict[str, Observable]:
         "observer": Observables(loop.observer.observables(plant)),
     }
     out = {}
-    for name, _ in _named_leaves(eqx.filter_eval_shape(loop.init), "state"):
+    for name, _ in named_leaves(eqx.filter_eval_shape(loop.init), "state"):
         component, _, field = name.removeprefix("state.").partition(".")
         out[name] = declared[component]["state" + (f".{field}" if field else "")]
     for name, (component, key) in _SIGNAL_OWNERS.items():
@@ -242,7 +242,9 @@ def _plain_default(value):
         cls = type(value)
         kinds = {c: kind for registry in REGISTRIES.values() for kind, c in registry.items()}
         kind = kinds.get(cls, f"{cls.__module__}:{cls.__qualname__}")
-        fields = {name: _plain_default(getattr(value, name)) for name in _parameters(cls)}
+        fields = {
+            name: _plain_default(getattr(value, name)) for name in constructor_parameters(cls)
+        }
         return {"kind": kind, **fields}
     if eqx.is_array(value) or isinstance(value, np.ndarray | np.generic):
         return np.asarray(value).tolist()
@@ -263,8 +265,8 @@ def _resolved_table(cls: type, table: dict) -> dict:
         if f.default_factory is not dataclasses.MISSING
     }
     out = {}
-    for name, parameter in _parameters(cls).items():
-        registry = _registry(parameter.annotation)
+    for name, parameter in constructor_parameters(cls).items():
+        registry = registry_of(parameter.annotation)
         if name in table:
             value = table[name]
             out[name] = value if registry is None else _resolved_component(registry, value)
@@ -295,7 +297,7 @@ def resolved_config(config: Study) -> dict:
     choice to the component. Keys as in a config file. A study built in Python (no tables)
     gets its objects' values instead."""
     raw = config.raw
-    tables = {k: v for k, v in raw.items() if k not in _STUDY_KEYS}
+    tables = {k: v for k, v in raw.items() if k not in STUDY_KEYS}
     if tables:
         loop = _resolved_table(ClosedLoop, tables)
     else:
@@ -314,7 +316,9 @@ def resolved_config(config: Study) -> dict:
 
 def _values(module) -> dict:
     """A built Module's constructor arguments as JSON values (`_plain_default`)."""
-    return {name: _plain_default(getattr(module, name)) for name in _parameters(type(module))}
+    return {
+        name: _plain_default(getattr(module, name)) for name in constructor_parameters(type(module))
+    }
 
 
 # The `units` of a variable whose component declares none (and of each such channel).
@@ -329,7 +333,7 @@ def _axis_names(dimension: str, count: int) -> list[str]:
     return [dimension] + [f"{dimension}_{k}" for k in range(2, count + 1)]
 
 
-class _Layout:
+class ChannelLayout:
     """The dimensions of the trajectory's variables and their label coordinates: a signal
     whose component declares a `Dimension` goes on it, shared with the other signals on it,
     unless its size or labels disagree with those the dimension already has, where it gets
@@ -362,9 +366,9 @@ class _Layout:
             self.coords[dim] = (dim, list(labels), {"long_name": long_name, "units": "1"})
 
 
-def _variable(name, leading, value, observable: Observable, layout: _Layout):
+def _variable(name, leading, value, observable: Observable, layout: ChannelLayout):
     """`(dims, value, attrs)` of variable `name` on the dimensions `leading` (`time`) and its
-    channel dimensions (`_Layout`), with the CF attributes `long_name` and `units` (one unit;
+    channel dimensions (`ChannelLayout`), with the CF attributes `long_name` and `units` (one unit;
     the channels' units joined by commas where they differ, which then are also the
     coordinate `<name>_units`; `unknown` where not declared), its channel labels
     (`channel_labels`), and `sign_convention` and `estimate_of` where declared."""
@@ -418,7 +422,7 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     settings' ideal weights and a learner with critic weights, `ideal_weights`. Each variable
     has the `long_name`, `units` and channel labels its component declares (`observables`),
     and lies on the `Dimension` it declares, shared with the signals of the same meaning
-    (`joint`, `axis`, `weight`, ...; see `_Layout`), every dimension with its labels as a
+    (`joint`, `axis`, `weight`, ...; see `ChannelLayout`), every dimension with its labels as a
     coordinate; an estimate names what it estimates in `estimate_of`, an error its sign in
     `sign_convention`. The attributes hold the config as given (`config`, as in
     `config.toml`), the config with every default filled in (`resolved_config`), the metrics
@@ -429,12 +433,12 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
     traj, loop = run.trajectory, run.loop
     known = observables(loop)
     generic = Observables()
-    leaves = [*_named_leaves(traj.states, "state"), *_named_leaves(run.signals, "signals")]
+    leaves = [*named_leaves(traj.states, "state"), *named_leaves(run.signals, "signals")]
     tracks = loop.error_system.tracks if isinstance(loop, ClosedLoop) else None
     if tracks is not None:
         position = jax.vmap(lambda z: loop.reference.signals(z).position)(traj.states.reference)
         leaves.append(("signals.reference_position", position))
-    data, layout = {}, _Layout()
+    data, layout = {}, ChannelLayout()
     for name, leaf in leaves:
         value = np.asarray(leaf)
         if value.ndim == 0 or value.shape[0] != traj.ts.shape[0]:
@@ -453,7 +457,7 @@ def trajectory_dataset(run: RunResult) -> xr.Dataset:
         observable = known.get(name) or generic[name]
         signal = data.get(name.replace("sample.", "signals.", 1))
         if signal is not None and signal[1].shape[1:] == value.shape[1:]:
-            dims, _, attrs = _variable(name, ["sample_time"], value, observable, _Layout())
+            dims, _, attrs = _variable(name, ["sample_time"], value, observable, ChannelLayout())
             data[name] = (["sample_time", *signal[0][1:]], value, attrs)
         else:
             data[name] = _variable(name, ["sample_time"], value, observable, layout)

@@ -151,7 +151,7 @@ _SPEC_TABLES = {"sweep": ("axis", "monte_carlo"), "tune": ("param", "objective")
 def _not_a_config(path) -> str | None:
     """The one line for a sweep or tuning spec given where a config is expected (its
     top-level `base` and its axes or parameters say which); None for any other file."""
-    from .config._load import load_toml
+    from .config import load_toml
 
     try:
         table = load_toml(Path(path), ValueError, "config")

@@ -1,3 +1,4 @@
+import dataclasses
 import functools
 from collections.abc import Callable
 
@@ -377,6 +378,7 @@ _STAT_KEYS = ("num_steps", "num_accepted_steps", "num_rejected_steps")
 
 
 def _trajectory(
+    *,
     output_ts,
     sample_ts,
     samples: Samples,
@@ -404,6 +406,23 @@ def _trajectory(
         result=result,
         integrals=integrals,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Window:
+    """What both integration loops take besides the loop and its problem: the time window,
+    the solver and its step-size controller, the first or fixed step, the step and event
+    limits, and the grids of samples (None: none) and of kept states."""
+
+    t0: float
+    t1: float
+    solver: dfx.AbstractSolver
+    controller: dfx.AbstractStepSizeController
+    dt0: float | None
+    max_steps: int
+    max_events: int
+    sample_ts: Array | None
+    output_ts: Array
 
 
 class _SegmentCarry(eqx.Module):
@@ -487,46 +506,30 @@ def simulate(
         sample_dt = None
     sample_ts = None if sample_dt is None else jnp.asarray(time_grid(t0, t1, sample_dt))
     output_ts = jnp.asarray(time_grid(t0, t1, output_dt))
-    controller = _norm_of_state(stepsize_controller)
+    window = _Window(
+        t0,
+        t1,
+        solver,
+        _norm_of_state(stepsize_controller),
+        dt0,
+        max_steps,
+        max_events,
+        sample_ts,
+        output_ts,
+    )
     # An implicit solver's root finder takes its tolerances from the step-size controller,
     # which `diffeqsolve` resolves: such solves stay there.
     implicit = isinstance(solver, dfx.AbstractImplicitSolver)
     if isinstance(adjoint, dfx.ForwardMode) and not progress and not implicit:
         problem = _problem(loop, t0, integrals, tuple(sampled), packed=loop.lanes != ())
-        return _simulate_lean(
-            loop,
-            problem,
-            t0,
-            t1,
-            solver,
-            controller,
-            dt0,
-            max_steps,
-            max_events,
-            sample_ts,
-            output_ts,
-        )
+        return _simulate_lean(loop, problem, window)
     if loop.lanes != () and loop.has_events:
         raise ValueError(
             "adjoint: a batch with events integrated together needs dfx.ForwardMode() "
             "(and no progress bar)"
         )
     problem = _problem(loop, t0, integrals, tuple(sampled))
-    traj = _simulate_diffrax(
-        loop,
-        problem,
-        t0,
-        t1,
-        solver,
-        controller,
-        dt0,
-        max_steps,
-        max_events,
-        sample_ts,
-        output_ts,
-        progress,
-        adjoint,
-    )
+    traj = _simulate_diffrax(loop, problem, window, progress, adjoint)
     if loop.lanes == ():
         return traj
     return eqx.tree_at(
@@ -540,11 +543,9 @@ def simulate(
     )
 
 
-def _simulate_lean(
-    loop, problem, t0, t1, solver, controller, dt0, max_steps, max_events, sample_ts, output_ts
-) -> Trajectory:
-    """`simulate` through the integration loop of `robust_adp/_integrate.py`."""
-    controller = _stopped_on_divergence(controller, t1 - t0)
+def _simulate_lean(loop, problem, window: _Window) -> Trajectory:
+    """`simulate` through the integration loop of `robust_adp/engine/_integrate.py`."""
+    t0, t1, sample_ts, output_ts = window.t0, window.t1, window.sample_ts, window.output_ts
     grids = []
     if sample_ts is not None:
         grids.append(SaveGrid(sample_ts, lambda t, y: problem.samples(t, y, loop), 8))
@@ -557,7 +558,7 @@ def _simulate_lean(
         events = LaneEvents(
             condition=lambda y: loop.event_condition(problem.state(y)),
             apply=lambda y, mask: problem.with_state(y, loop.apply_events(problem.state(y), mask)),
-            max_events=max_events,
+            max_events=window.max_events,
         )
     out = integrate(
         problem.field,
@@ -565,10 +566,10 @@ def _simulate_lean(
         t0,
         t1,
         args=loop,
-        solver=solver,
-        controller=controller,
-        dt0=dt0,
-        max_steps=max_steps,
+        solver=window.solver,
+        controller=_stopped_on_divergence(window.controller, t1 - t0),
+        dt0=window.dt0,
+        max_steps=window.max_steps,
         grids=tuple(grids),
         jump_ts=loop.jump_times(),
         events=events,
@@ -593,35 +594,24 @@ def _simulate_lean(
     )
     stats = (out.num_steps, out.num_accepted_steps, out.num_rejected_steps)
     return _trajectory(
-        output_ts,
-        sample_ts,
-        samples,
-        states,
-        final_state,
-        out.event_times,
-        out.num_events,
-        stats,
-        result,
-        out.final_state.integrals,
+        output_ts=output_ts,
+        sample_ts=sample_ts,
+        samples=samples,
+        states=states,
+        final_state=final_state,
+        event_times=out.event_times,
+        num_events=out.num_events,
+        stats=stats,
+        result=result,
+        integrals=out.final_state.integrals,
     )
 
 
-def _simulate_diffrax(
-    loop,
-    problem,
-    t0,
-    t1,
-    solver,
-    stepsize_controller,
-    dt0,
-    max_steps,
-    max_events,
-    sample_ts,
-    output_ts,
-    progress,
-    adjoint,
-) -> Trajectory:
+def _simulate_diffrax(loop, problem, window: _Window, progress, adjoint) -> Trajectory:
     """`simulate` through `diffrax.diffeqsolve`, restarted after each event."""
+    t0, t1, solver, dt0 = window.t0, window.t1, window.solver, window.dt0
+    max_steps, max_events = window.max_steps, window.max_events
+    sample_ts, output_ts = window.sample_ts, window.output_ts
     # Reverse mode (the checkpointed adjoint) gets NaN-safe pullbacks of rejected trial steps.
     # An implicit solver differentiates the vector field forwards (its Newton Jacobian), which
     # a custom VJP does not allow, so it gets the plain vector field.
@@ -640,7 +630,7 @@ def _simulate_diffrax(
 
     sample = zero_cotangent_safe(sample_fn) if reverse_safe else sample_fn
     term = dfx.ODETerm(zero_cotangent_safe(field) if reverse_safe else field)
-    controller = _clipped_at_jumps(loop, stepsize_controller, t1 - t0)
+    controller = _clipped_at_jumps(loop, window.controller, t1 - t0)
     y0 = problem.y0
     meter = dfx.TqdmProgressMeter() if progress else dfx.NoProgressMeter()
 
@@ -682,16 +672,16 @@ def _simulate_diffrax(
         no_events = jnp.full((max_events,), jnp.inf)
         final = jax.tree.map(lambda x: x[-1], final)
         return _trajectory(
-            output_ts,
-            jnp.zeros((0,)) if sample_ts is None else sample_ts,
-            _with_samples(loop, t0, y0_state, samples),
-            states,
-            problem.state(final),
-            no_events,
-            0,
-            stats,
-            sol.result,
-            final.integrals,
+            output_ts=output_ts,
+            sample_ts=jnp.zeros((0,)) if sample_ts is None else sample_ts,
+            samples=_with_samples(loop, t0, y0_state, samples),
+            states=states,
+            final_state=problem.state(final),
+            event_times=no_events,
+            num_events=0,
+            stats=stats,
+            result=sol.result,
+            integrals=final.integrals,
         )
 
     # Bisection within the step that crossed, not Newton: it needs no derivative of the
@@ -774,14 +764,14 @@ def _simulate_diffrax(
     # Stopping on the event limit short of t1 is a failure, reported like a step limit.
     result = dfx.RESULTS.where(out.t_start < t1, dfx.RESULTS.max_steps_reached, out.result)
     return _trajectory(
-        output_ts,
-        jnp.zeros((0,)) if sample_ts is None else sample_ts,
-        _with_samples(loop, t0, y0_state, out.samples),
-        out.states,
-        problem.state(out.state),
-        out.event_times,
-        out.num_events,
-        out.stats,
-        result,
-        out.state.integrals,
+        output_ts=output_ts,
+        sample_ts=jnp.zeros((0,)) if sample_ts is None else sample_ts,
+        samples=_with_samples(loop, t0, y0_state, out.samples),
+        states=out.states,
+        final_state=problem.state(out.state),
+        event_times=out.event_times,
+        num_events=out.num_events,
+        stats=out.stats,
+        result=result,
+        integrals=out.state.integrals,
     )

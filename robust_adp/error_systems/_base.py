@@ -1,6 +1,5 @@
 import abc
 from collections.abc import Mapping
-from typing import ClassVar
 
 import equinox as eqx
 
@@ -36,7 +35,7 @@ class AbstractErrorSystem(eqx.Module):
     `tracks` names the field of the plant state that the reference position is compared
     with (`"q"`); None where the reference is no plant coordinate (regulation)."""
 
-    tracks: ClassVar[str | None] = None
+    tracks: eqx.AbstractClassVar[str | None]
 
     @abc.abstractmethod
     def __call__(

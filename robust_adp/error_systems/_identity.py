@@ -1,3 +1,5 @@
+from typing import ClassVar
+
 import jax.numpy as jnp
 
 from .._observables import Observable
@@ -11,6 +13,8 @@ class RegulationErrorSystem(AbstractErrorSystem):
 
     Thesis: eq. (2.18)-(2.20), the infinite-horizon regulation problem.
     """
+
+    tracks: ClassVar[None] = None
 
     def observables(self, plant, reference):
         x = plant["state"]

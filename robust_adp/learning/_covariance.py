@@ -19,7 +19,7 @@ class AbstractCovariancePolicy(eqx.Module):
     Thesis: eq. (3.25) (`phi1 I <= lam <= phi0 I`).
     """
 
-    has_events: ClassVar[bool]
+    has_events: eqx.AbstractClassVar[bool]
 
     @abc.abstractmethod
     def condition(self, covariance: Array) -> Array:

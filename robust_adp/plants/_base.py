@@ -18,7 +18,7 @@ class AbstractPlant(eqx.Module):
     table); None where the state is a plain array.
     """
 
-    state_type: ClassVar[type | None]
+    state_type: eqx.AbstractClassVar[type | None]
 
     @abc.abstractmethod
     def vector_field(self, state: PyTree, control_input: Array, disturbance: Array) -> PyTree:

@@ -1,9 +1,17 @@
 """Configs: TOML tables built into Modules through the component registries."""
 
 from ...engine import MetricSettings, SimulationSettings
-from ._build import REGISTRIES, Study, build_component, build_module, build_study, kinds
+from ._build import (
+    REGISTRIES,
+    Study,
+    build_component,
+    build_module,
+    build_study,
+    kinds,
+    load_config,
+)
 from ._docstrings import key_meanings
-from ._load import ConfigError, apply_overrides, load_config, read_raw
+from ._load import ConfigError, apply_overrides, load_toml, read_raw
 
 __all__ = [
     "REGISTRIES",
@@ -18,5 +26,6 @@ __all__ = [
     "key_meanings",
     "kinds",
     "load_config",
+    "load_toml",
     "read_raw",
 ]

@@ -14,6 +14,7 @@ import inspect
 import os
 import types
 import typing
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -35,7 +36,7 @@ from ..._closed_loop import ClosedLoop
 from ...engine._settings import MetricSettings, SimulationSettings
 from ...engine._simulate import time_grid
 from ...metrics import window_mask
-from ._load import ConfigError
+from ._load import ConfigError, apply_overrides, read_raw
 from ._plugins import import_function, import_kind, is_import_path, load_plugins
 
 REGISTRIES: dict[type, dict[str, type]] = {
@@ -76,7 +77,7 @@ def _family(annotation) -> type | None:
     return None
 
 
-def _registry(annotation) -> dict[str, type] | None:
+def registry_of(annotation) -> dict[str, type] | None:
     base = _family(annotation)
     return None if base is None else REGISTRIES[base]
 
@@ -136,7 +137,7 @@ def _describe(annotation) -> str:
     )
 
 
-def _parameters(cls: type) -> dict[str, inspect.Parameter]:
+def constructor_parameters(cls: type) -> dict[str, inspect.Parameter]:
     """The constructor's keyword parameters, annotated with the field's declared type (a
     field with a converter is `Any` in the generated `__init__`)."""
     fields = {f.name: f.type for f in dataclasses.fields(cls)}
@@ -149,7 +150,7 @@ def _parameters(cls: type) -> dict[str, inspect.Parameter]:
 
 def build_module(cls: type, table: dict, path: str = ""):
     """`cls(**keys)` from a TOML table (without `kind`), every value checked and converted."""
-    parameters = _parameters(cls)
+    parameters = constructor_parameters(cls)
     for key in table:
         if key not in parameters:
             raise ConfigError(
@@ -177,7 +178,7 @@ def build_module(cls: type, table: dict, path: str = ""):
 
 
 def _value(path: str, annotation, value, built: dict):
-    registry = _registry(annotation)
+    registry = registry_of(annotation)
     if registry is not None:
         return build_component(registry, value, path)
     if annotation is jaxtyping.PyTree:
@@ -234,7 +235,7 @@ def _finite(path: str, array: np.ndarray) -> np.ndarray:
 
 def describe_key(annotation) -> str:
     """What a config key of this constructor annotation takes, in words."""
-    if _registry(annotation) is not None:
+    if registry_of(annotation) is not None:
         return "a table (kind = ...)"
     if annotation is jaxtyping.PyTree:
         return "a table of the plant's state"
@@ -254,7 +255,7 @@ def _keys(cls: type) -> dict[str, str]:
         for f in dataclasses.fields(cls)
         if f.default_factory is not dataclasses.MISSING
     }
-    for name, parameter in _parameters(cls).items():
+    for name, parameter in constructor_parameters(cls).items():
         text = describe_key(parameter.annotation)
         if parameter.default is not inspect.Parameter.empty:
             default = factories[name]() if name in factories else parameter.default
@@ -275,13 +276,13 @@ def kind_classes() -> dict[str, dict[str, type]]:
             return
         out[path] = dict(registry)
         for cls in registry.values():
-            for name, parameter in _parameters(cls).items():
-                inner = _registry(parameter.annotation)
+            for name, parameter in constructor_parameters(cls).items():
+                inner = registry_of(parameter.annotation)
                 if inner is not None:
                     visit(f"{path}.{name}", inner)
 
-    for name, parameter in _parameters(ClosedLoop).items():
-        registry = _registry(parameter.annotation)
+    for name, parameter in constructor_parameters(ClosedLoop).items():
+        registry = registry_of(parameter.annotation)
         if registry is not None:
             visit(name, registry)
     # The settings tables have no kind: their keys under the empty kind.
@@ -335,7 +336,7 @@ class Study:
     raw: dict[str, Any]
 
 
-_STUDY_KEYS = ("description", "plugins", "sim", "metrics")
+STUDY_KEYS = ("description", "plugins", "sim", "metrics")
 
 
 def build_study(raw: dict) -> Study:
@@ -347,7 +348,7 @@ def build_study(raw: dict) -> Study:
         if not isinstance(raw.get(key, {}), dict):
             raise ConfigError(f"{key}: must be a table")
     load_plugins(raw.get("plugins", []))
-    loop_table = {k: v for k, v in raw.items() if k not in _STUDY_KEYS}
+    loop_table = {k: v for k, v in raw.items() if k not in STUDY_KEYS}
     loop = build_module(ClosedLoop, loop_table)
     if "sim" not in raw:
         raise ConfigError("sim: missing required table")
@@ -423,3 +424,11 @@ def _check_metrics(metrics: MetricSettings, loop: ClosedLoop, sim: SimulationSet
                 f"metrics.ideal_weights: must have shape {weights.shape} like the critic's "
                 f"weights, got {np.shape(metrics.ideal_weights)}"
             )
+
+
+def load_config(path: str | Path, overrides: list[str] = ()) -> Study:
+    """Read `path` (with `extends`), apply `--set` overrides and build it into a `Study`.
+
+    Raises `ConfigError` with one line naming the key and what is wrong.
+    """
+    return build_study(apply_overrides(read_raw(path), list(overrides)))

@@ -57,12 +57,14 @@ def argument_texts(cls: type) -> dict[str, str]:
 def key_meanings() -> dict[str, dict[str, dict[str, str]]]:
     """What each key of each kind means, in the layout of `kinds` (table -> kind -> key ->
     text), for the keys the Modules' docstrings describe (`argument_texts`)."""
-    from ._build import _parameters, kind_classes
+    from ._build import constructor_parameters, kind_classes
 
     out = {}
     for table, entries in kind_classes().items():
         out[table] = {}
         for kind, cls in entries.items():
             texts = argument_texts(cls)
-            out[table][kind] = {key: texts[key] for key in _parameters(cls) if key in texts}
+            out[table][kind] = {
+                key: texts[key] for key in constructor_parameters(cls) if key in texts
+            }
     return out

@@ -181,13 +181,3 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
         else:
             node[last] = value
     return raw
-
-
-def load_config(path: str | Path, overrides: list[str] = ()):
-    """Read `path` (with `extends`), apply `--set` overrides and build it into a `Study`.
-
-    Raises `ConfigError` with one line naming the key and what is wrong.
-    """
-    from ._build import build_study
-
-    return build_study(apply_overrides(read_raw(path), list(overrides)))

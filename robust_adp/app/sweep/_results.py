@@ -37,12 +37,12 @@ def channel_layout(loop) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple]]:
     import equinox as eqx
 
     from ..._observables import Observables
-    from .._run import _Layout, _named_leaves, observables
+    from .._run import ChannelLayout, named_leaves, observables
 
     declared = Observables(observables(loop))
-    layout = _Layout()
+    layout = ChannelLayout()
     channels = {}
-    for name, leaf in _named_leaves(eqx.filter_eval_shape(loop.init), "state"):
+    for name, leaf in named_leaves(eqx.filter_eval_shape(loop.init), "state"):
         variable = "trajectory." + name.removeprefix("state.")
         channels[variable] = tuple(layout.channel_dims(variable, leaf.shape, declared[name]))
     return channels, layout.coords

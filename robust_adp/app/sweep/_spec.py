@@ -12,8 +12,7 @@ from pydantic import Field, Strict, ValidationError, model_validator
 from ..._axes import Axis, Zip, variants
 from ..._leaf_path import leaf_path
 from .._axis_tables import AxesTables, StrictTable, one_line
-from ..config import ConfigError, Study, apply_overrides, build_study, read_raw
-from ..config._load import load_toml
+from ..config import ConfigError, Study, apply_overrides, build_study, load_toml, read_raw
 
 
 class SpecError(ValueError):

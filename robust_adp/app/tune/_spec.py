@@ -11,8 +11,7 @@ from ... import _axes
 from ...tune._objective import TERMS, MetricObjective
 from ...tune._optimise import TuneError, TuneParameter
 from .._axis_tables import AxesTables, StrictTable, one_line
-from ..config import ConfigError, Study, apply_overrides, build_study, read_raw
-from ..config._load import load_toml
+from ..config import ConfigError, Study, apply_overrides, build_study, load_toml, read_raw
 
 # Numbers as TOML writes them: a quoted "40" or a boolean is refused, not converted.
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
