@@ -525,7 +525,7 @@ def test_ctrl_c_after_a_sweep_has_finished_says_its_results_are_complete(
 
     from .test_outputs import SWEEP, fake_run_block, without_phases
 
-    sweeps = importlib.import_module("robust_adp.sweep")  # `robust_adp.sweep` is the function
+    sweeps = importlib.import_module("robust_adp.app.sweep")  # where the command finds it
 
     monkeypatch.setattr(_tasks, "run_block", fake_run_block)
     monkeypatch.setattr(_chunks, "run_task", _tasks.run_task)

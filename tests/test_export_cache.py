@@ -18,6 +18,7 @@ from click.testing import CliRunner
 import robust_adp as radp
 from robust_adp._axes import Grid
 from robust_adp._custom_types import Array
+from robust_adp.app import labelled
 from robust_adp.app.cli import _setup_jax, main
 from robust_adp.app.config import load_config
 from robust_adp.engine import _export_cache as export_cache
@@ -343,7 +344,7 @@ def test_a_sweep_is_traced_once_for_both_devices_and_loaded_bit_for_bit(monkeypa
     axes = [Grid("controller.kd", [50.0, 60.0, 70.0, 80.0])]
 
     def run():
-        return radp.sweep(study.loop, axes, sim=study.sim, metrics=study.metrics)
+        return labelled(radp.sweep(study.loop, axes, sim=study.sim, metrics=study.metrics))
 
     fresh_process(monkeypatch)
     plain = run()  # no directory: eqx.filter_jit, as before the cache

@@ -51,7 +51,7 @@ def test_an_entry_without_a_selection_runs_the_test_files_of_its_module(tmp_path
 def test_a_lists_own_selections_table_replaces_the_map(tmp_path):
     path = tmp_path / "blind.toml"
     path.write_text(
-        '[selections]\n"robust_adp/sweep/*.py" = "tests/test_sweep.py -k store"\n'
+        '[selections]\n"robust_adp/app/sweep/*.py" = "tests/test_sweep.py -k store"\n'
         + ENTRY.format(id="store", file="robust_adp/app/sweep/_store.py")
         + ENTRY.format(id="unmapped", file="robust_adp/metrics.py")
     )

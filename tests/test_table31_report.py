@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from robust_adp._thesis import TABLE_3_1
+from robust_adp.app._thesis import TABLE_3_1
 
 from .conftest import ROOT
 

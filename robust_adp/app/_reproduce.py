@@ -5,7 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import _thesis, metrics
+from .. import metrics
+from . import _thesis
 from ._atomic import atomic_directory, foreign_entry
 from ._provenance import provenance
 from ._run import RUN_FILES, run_config, write_files
