@@ -187,7 +187,9 @@ class DivergenceStop(AbstractWrappedController):
             t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
         )
         trial_finite = _all_finite(y1_candidate) & _all_finite(y_error)
-        dead = ~trial_finite & (t1 - t0 <= self.dead_dt)
+        # A step of no size (NaN: the first step guessed from a vector field that overflows
+        # at the initial state) is as dead as one below `dead_dt`.
+        dead = ~trial_finite & ~(t1 - t0 > self.dead_dt)
         result = dfx.RESULTS.where(dead, dfx.RESULTS.dt_min_reached, result)
         return keep, next_t0, next_t1, made_jump, state, result
 

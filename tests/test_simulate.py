@@ -151,13 +151,16 @@ def test_a_diverging_variant_is_reported_not_raised():
     )
 
 
-def test_a_loop_that_overflows_stops_at_the_smallest_step_not_the_step_limit():
+@pytest.mark.parametrize("adjoint", [dfx.RecursiveCheckpointAdjoint(), dfx.ForwardMode()])
+def test_a_loop_that_overflows_stops_at_the_smallest_step_not_the_step_limit(adjoint):
     """kc = 1e300 overflows the critic's update on the first trial step: every trial is
     rejected and shrunk, and once one is not finite even at 1e-12 of the run the solve ends as
-    `dt_min_reached` (reported non_finite), after a few dozen steps instead of all 20000."""
+    `dt_min_reached` (reported non_finite), after a few dozen steps instead of all 20000. In
+    both integration loops: the forward-mode one guesses a first step of NaN from the
+    overflowing vector field, which is as dead as the smallest step."""
     loop = _arm.loop("arm_rise", "learner.kc=1e300")
     settings = _arm.solver(rtol=1e-7, atol=1e-7, max_steps=20_000)
-    out = _arm.simulate(loop, 0.5, sample_dt=0.01, output_dt=0.1, **settings)
+    out = _arm.simulate(loop, 0.5, sample_dt=0.01, output_dt=0.1, adjoint=adjoint, **settings)
     assert out.result == dfx.RESULTS.dt_min_reached
     assert int(out.num_steps) < 100
 
