@@ -134,6 +134,25 @@ def _regulator():
     return test_tune._regulator(x0=1.0)
 
 
+def test_the_loss_tune_minimises_is_the_distance_to_the_targets():
+    """At R = 1 (K = 2), x(t_i) = exp(-t_i) and u(t_i) = -2 x(t_i): the initial loss is the sum
+    of the squared relative distances of that RMSE and E_T to the targets, in closed form."""
+    sim = SimulationSettings(t1=1.0, rtol=1e-10, atol=1e-10, output_dt=1.0)
+    ts = np.linspace(0.0, 1.0, 1001)
+    targets = {"rmse": 0.4, "energy": 1300.0}
+    result = tune(
+        _regulator(),
+        [TuneParameter("learner.R.0.0", lower=0.1, upper=2.0, log=True, name="R")],
+        MetricObjective({"rmse": 1.0, "energy": 2.0}, targets=targets),
+        optax.sgd(0.1),
+        sim=sim,
+        iterations=0,
+    )
+    rmse, energy = math.sqrt(np.mean(np.exp(-2 * ts))), 2 * np.exp(-ts).sum()
+    expected = ((rmse - 0.4) / 0.4) ** 2 + 2 * ((energy - 1300.0) / 1300.0) ** 2
+    assert result.initial_loss == pytest.approx(expected, rel=1e-6)
+
+
 @pytest.mark.slow
 @pytest.mark.ci
 @pytest.mark.parametrize("gradient", ["forward", "reverse"])

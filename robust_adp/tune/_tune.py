@@ -164,7 +164,8 @@ class RolloutLoss(eqx.Module):
 
     For a `MetricObjective` the loss is `sum_k weights[k] term_k / scale[k]` with `scale` an
     array field (one per term, in the objective's order; ones until `rescaled`), so that the
-    normalised loss is the same compiled function as the unnormalised one; the loss also
+    normalised loss is the same compiled function as the unnormalised one, or with `targets`
+    the weighted squared relative distance to them (`MetricObjective.of_terms`); the loss also
     returns each scenario's terms and solver steps (`aux`)."""
 
     rollout: Rollout
@@ -187,6 +188,9 @@ class RolloutLoss(eqx.Module):
         objective = self.objective
         if isinstance(objective, MetricObjective):
             terms = objective.terms(traj, self.metrics)
+            if objective.targets is not None:
+                # Relative to the targets already: never scaled (`MetricObjective`).
+                return objective.of_terms(terms), {**terms, "num_steps": traj.num_steps}
             names = list(objective.weights)  # the order of `scale` (a dict's leaves are sorted)
             weights = jnp.asarray([objective.weights[k] for k in names])
             value = jnp.sum(weights * jnp.stack([terms[k] for k in names]) / self.scale)
