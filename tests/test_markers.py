@@ -295,3 +295,52 @@ def test_a_finished_store_whose_num_blocks_is_not_its_grids_is_refused(command, 
     assert result.exit_code == 2, result.output
     line = _one_line(result)
     assert "num_blocks must be the 2 blocks of its grid, got 3" in line, line
+
+
+def test_a_num_blocks_equal_to_the_count_but_not_an_integer_is_refused(tmp_path):
+    """2.0 is not the integer the store's writer records (nor would `true` be for one block):
+    an attribute of the wrong type was not written by a sweep."""
+    from .test_outputs import fake_sweep_dir
+
+    swept = fake_sweep_dir(tmp_path / "swept")
+    _set_attribute(swept, "num_blocks", 2.0)
+    result = invoke(["export", swept, tmp_path / "export.nc"])
+    assert result.exit_code == 2, result.output
+    line = _one_line(result)
+    assert "num_blocks must be the 2 blocks of its grid, got 2.0" in line, line
+    assert not (tmp_path / "export.nc").exists()
+
+
+def test_a_resume_reruns_the_chunk_whose_marker_is_missing_not_one_of_the_same_block(tmp_path):
+    """Two labelled bases of two chunks each: chunks 0 and 1 are base `a`'s blocks 0 and 1,
+    chunks 2 and 3 base `b`'s. With chunk 2's marker gone, the resume runs that chunk (base
+    `b`, block 0) alone, although base `a`'s block 0 is marked."""
+    from robust_adp.sweep import _chunks, _tasks
+
+    from .test_outputs import ARM
+
+    spec = tmp_path / "bases.toml"
+    spec.write_text(
+        SWEEP.replace(f'base = "{ARM.as_posix()}"\n', "").replace(
+            "[output]", f'[base]\na = "{ARM.as_posix()}"\nb = "{ARM.as_posix()}"\n[output]'
+        )
+    )
+    out = tmp_path / "swept"
+    ran = []
+
+    def recorded(plan, block, devices=None):
+        ran.append(block)
+        return fake_run_block(plan, block, devices)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(_tasks, "run_block", recorded)
+        patch.setattr(_chunks, "run_task", _tasks.run_task)
+        _chunks.run_sweep(spec, out, echo=lambda message: None)
+        assert ran == [0, 1, 0, 1]
+        assert json.loads(_marker(out, 2).read_text())["base"] == "b"
+        _marker(out, 2).unlink()
+        ran.clear()
+        results = _chunks.run_sweep(spec, out, echo=lambda message: None)
+    assert ran == [0]
+    assert json.loads(_marker(out, 2).read_text())["base"] == "b"
+    assert set(results["status"].values.ravel().astype(str)) == {"ok"}
