@@ -410,7 +410,8 @@ def test_tune_on_a_full_disk_is_one_line_and_what_it_keeps_agrees(disk, tmp_path
         return real_tune(*args, callback=each, **kwargs)
 
     monkeypatch.setattr(tune_run, "tune", tune)
-    result = invoke(["tune", spec, "--out", out])
+    # --quiet: no phase lines, so the error is all of stderr.
+    result = invoke(["tune", spec, "--out", out, "--quiet"])
     assert result.exit_code == 2, result.output
     line = result.stderr.splitlines()[-1]
     assert len(result.stderr.splitlines()) == 1 and "Traceback" not in result.output, line

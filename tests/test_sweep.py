@@ -538,21 +538,7 @@ def test_spec_errors_are_one_line_with_exit_2(tmp_path, body, words):
 
 @pytest.mark.slow
 @pytest.mark.ci
-@pytest.mark.parametrize(
-    "stepping",
-    [
-        "independent",
-        pytest.param(
-            "lockstep",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="a variant of this lockstep sweep (two devices, padded) differs from its "
-                "single run by 1.7e-6 relative in RMSE; simulate_lockstep on the same three "
-                "variants is within 1.3e-7 to 2.1e-7 of the rtol 1e-11 run",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("stepping", ["independent", "lockstep"])
 def test_loops_with_resets_sweep_like_single_runs(tmp_path, stepping):
     """Covariance-reset loops, each variant on its own steps (vmapped) or in lockstep (each
     variant's resets its own): the results equal single runs to the solver's error. (About
@@ -578,8 +564,10 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path, stepping):
     for i, kc in enumerate((0.5, 1.0, 2.0)):
         study = load_config(vessel, ["sim.t1=6.0", f"learner.kc={kc}"])
         sim = study.sim.without_reverse_mode()
+        # Forward mode: the integration loop a sweep's variants run on.
+        forward = {"output_dt": 6.0, "adjoint": dfx.ForwardMode()}
         traj, tight = (
-            simulate(study.loop, 6.0, **(s.simulate_options() | {"output_dt": 6.0}))
+            simulate(study.loop, 6.0, **(s.simulate_options() | forward))
             for s in (sim, dataclasses.replace(sim, rtol=1e-11, atol=1e-11))
         )
         assert int(data["num_events"][i]) == int(traj.num_events)
@@ -588,13 +576,11 @@ def test_loops_with_resets_sweep_like_single_runs(tmp_path, stepping):
         gap = np.max(np.abs(data["final_critic_weights"][i] - weights))
         rmse = metrics.rmse(traj.tracking_error)
         if stepping == "independent":
-            # The vmapped code rounds differently from the single run's, which flips
-            # borderline step acceptances (349 against 342 steps for kc = 0.5): equal at the
-            # level of the solver's own global error, measured here against rtol 1e-11 (2e-7
-            # to 3e-7 in the weights at the config's rtol of 1e-8), not to the last bits
-            # (measured: 1.3e-8 in RMSE, 3e-9 to 4e-8 in the weights).
-            np.testing.assert_allclose(data["rmse"][i], rmse, rtol=1e-7)
-            assert gap <= own_error
+            # The single run's steps, vmapped: equal but for the rounding of the vmapped
+            # code, far inside the solver's own global error (measured against rtol 1e-11).
+            assert int(data["num_steps"][i]) == int(traj.num_steps)
+            np.testing.assert_allclose(data["rmse"][i], rmse, rtol=1e-10)
+            assert gap <= 1e-3 * own_error
         else:
             # Common steps, the smallest any variant needs: a variant's local error is within
             # tolerance at every step, its global error of the same order as alone.

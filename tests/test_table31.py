@@ -59,16 +59,7 @@ def test_every_map_names_both_columns_of_the_table_and_the_thesis_values():
         assert tables["rise"].shape == tables["tv_rise"].shape, path.name
 
 
-# At the map's last corner (ka1 = 2, ka2 = 20) a single run on its own steps ends at the step
-# limit within 0.1 s (the exact sgn chatters), while the same variant of the sweep ends ok.
-_STEP_LIMIT_ALONE = pytest.mark.xfail(
-    strict=True,
-    reason="at ka1 = 2, ka2 = 20 the single run reaches the step limit, the sweep's variant not",
-)
-_MAPS = [
-    pytest.param(p, id=p.stem, marks=_STEP_LIMIT_ALONE if p.stem == "table31_actor_gains" else ())
-    for p in SPECS
-]
+_MAPS = [pytest.param(p, id=p.stem) for p in SPECS]
 
 
 @pytest.mark.slow

@@ -1156,11 +1156,13 @@ def pendulum_dir(tmp_path):
     module is forgotten afterwards, as a new process would."""
     import sys
 
+    from robust_adp.config._plugins import PLUGIN_PREFIX
+
     from . import _pendulum
 
     _pendulum.write(tmp_path / "user")
     yield tmp_path
-    sys.modules.pop("pendulum", None)
+    sys.modules.pop(PLUGIN_PREFIX + "pendulum", None)
 
 
 def _pendulum_tune(directory, out, *, iterations=1, sets=()):
@@ -1207,6 +1209,9 @@ def test_the_gradient_check_names_a_disagreement_and_is_silent_on_agreement(pend
 @pytest.mark.ci
 def test_a_tuned_config_names_its_plugin_relative_to_itself_and_runs_where_moved(pendulum_dir):
     import shutil
+    import sys
+
+    from robust_adp.config._plugins import PLUGIN_PREFIX
 
     out = pendulum_dir / "runs" / "tuned"
     result = _pendulum_tune(pendulum_dir, out, iterations=1)
@@ -1219,6 +1224,8 @@ def test_a_tuned_config_names_its_plugin_relative_to_itself_and_runs_where_moved
     shutil.copytree(pendulum_dir / "user", moved / "user")
     shutil.copytree(out, moved / "runs" / "tuned")
     shutil.rmtree(pendulum_dir / "user")
+    # As a new process would: the plugin imported from its old place is forgotten.
+    sys.modules.pop(PLUGIN_PREFIX + "pendulum", None)
     tuned = moved / "runs" / "tuned" / "tuned.toml"
     args = ["run", str(tuned), "--set", "sim.t1=0.05", "--no-figures", "--quiet"]
     result = CliRunner().invoke(
