@@ -416,7 +416,7 @@ def test_a_run_shows_its_phases_as_they_happen_and_sums_them_up(tmp_path):
     try:
         result = invoke(["run", str(config), "--no-figures", "--out", str(out)])
     finally:
-        from robust_adp.config._plugins import PLUGIN_PREFIX
+        from robust_adp.app.config._plugins import PLUGIN_PREFIX
 
         sys.modules.pop(PLUGIN_PREFIX + "pendulum", None)
     assert result.exit_code == 0, result.output

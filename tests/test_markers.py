@@ -315,7 +315,7 @@ def test_a_resume_reruns_the_chunk_whose_marker_is_missing_not_one_of_the_same_b
     """Two labelled bases of two chunks each: chunks 0 and 1 are base `a`'s blocks 0 and 1,
     chunks 2 and 3 base `b`'s. With chunk 2's marker gone, the resume runs that chunk (base
     `b`, block 0) alone, although base `a`'s block 0 is marked."""
-    from robust_adp.sweep import _chunks, _tasks
+    from robust_adp.app.sweep import _chunks, _tasks
 
     from .test_outputs import ARM
 

@@ -1156,7 +1156,7 @@ def pendulum_dir(tmp_path):
     module is forgotten afterwards, as a new process would."""
     import sys
 
-    from robust_adp.config._plugins import PLUGIN_PREFIX
+    from robust_adp.app.config._plugins import PLUGIN_PREFIX
 
     from . import _pendulum
 
@@ -1211,7 +1211,7 @@ def test_a_tuned_config_names_its_plugin_relative_to_itself_and_runs_where_moved
     import shutil
     import sys
 
-    from robust_adp.config._plugins import PLUGIN_PREFIX
+    from robust_adp.app.config._plugins import PLUGIN_PREFIX
 
     out = pendulum_dir / "runs" / "tuned"
     result = _pendulum_tune(pendulum_dir, out, iterations=1)
