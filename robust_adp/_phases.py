@@ -179,3 +179,9 @@ def note(message: str) -> None:
 def active() -> Phases | None:
     """The phases being recorded, None outside a command."""
     return _ACTIVE[0]
+
+
+def count(n: int, noun: str) -> str:
+    """`n` with `noun` in the singular for one, else the plural (`noun` + "s"), as the phase
+    lines and summaries print counts."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")

@@ -756,5 +756,8 @@ def test_an_override_one_past_the_end_of_a_list_is_one_line():
 
     raw = {"learner": {"Q": [1.0, 2.0]}}
     assert apply_overrides(raw, ["learner.Q.1=5"])["learner"]["Q"] == [1.0, 5.0]
-    with pytest.raises(ConfigError, match="2 is not a valid index"):
+    with pytest.raises(ConfigError, match=r"2 is not a valid index \(the list has 2 entries\)"):
         apply_overrides(raw, ["learner.Q.2=5"])
+    nested = {"learner": {"Q": [[1.0], [2.0], [3.0]]}}
+    with pytest.raises(ConfigError, match=r"learner.Q.3 is not a valid index \(the list has 3"):
+        apply_overrides(nested, ["learner.Q.3.0=5"])

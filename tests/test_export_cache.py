@@ -222,7 +222,9 @@ def test_planted_pickle_is_not_run(trusted, monkeypatch, tmp_path, capsys):
 
 def test_tree_classes_come_only_from_the_allowed_modules():
     assert export_cache._find_class("builtins:NoneType") is type(None)
-    assert export_cache._find_class("equinox._module._module:Module") is eqx.Module
+    # A class is written by the module that defines it (where equinox keeps Module).
+    module = eqx.Module.__module__
+    assert export_cache._find_class(f"{module}:{eqx.Module.__qualname__}") is eqx.Module
     for name in (
         "subprocess:Popen",  # outside the allowed packages
         "builtins:eval",  # not a class

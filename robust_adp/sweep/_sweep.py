@@ -195,14 +195,10 @@ def _run_piece(loop, paths, values, options) -> dict:
         return out
     failed = int(np.sum(out["status"] != STATUS.index("ok")))
     phases.note(
-        f"{_plural(failed, 'variant')} of a lockstep batch not ok: rerunning its "
+        f"{phases.count(failed, 'variant')} of a lockstep batch not ok: rerunning its "
         f"{len(values)} each on its own steps"
     )
     return independent()
-
-
-def _plural(n: int, noun: str) -> str:
-    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def _run_chunk(loop, paths, values, devices, options) -> dict:
@@ -226,7 +222,9 @@ def _run_chunk(loop, paths, values, devices, options) -> dict:
         for finished, future in enumerate(as_completed(futures), start=1):
             if len(work) > 1 and future.exception() is None:
                 rows = len(work[futures[future]][0])
-                phases.note(f"{finished} of {len(work)} devices done ({_plural(rows, 'variant')})")
+                phases.note(
+                    f"{finished} of {len(work)} devices done ({phases.count(rows, 'variant')})"
+                )
         pieces = [future.result() for future in futures]
     return jax.tree.map(lambda *xs: np.concatenate(xs), *pieces)
 

@@ -408,7 +408,10 @@ def minimise(
 
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
     state = optimizer.init(z)
-    phases.enter("tuning", f"{len(names)} parameter(s), {iterations} iteration(s) at most")
+    phases.enter(
+        "tuning",
+        f"{phases.count(len(names), 'parameter')}, {phases.count(iterations, 'iteration')} at most",
+    )
     began = time.perf_counter()
     value, grad, aux = evaluate(loss, z)
     if rescale is not None:

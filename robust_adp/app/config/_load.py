@@ -159,7 +159,10 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             here = ".".join(parts[: depth + 1])
             if isinstance(node, list):
                 if not part.isdigit() or int(part) >= len(node):
-                    raise ConfigError(f"--set {key}: {here} is not a valid index")
+                    raise ConfigError(
+                        f"--set {key}: {here} is not a valid index (the list has "
+                        f"{len(node)} entries)"
+                    )
                 node = node[int(part)]
             elif isinstance(node, dict):
                 if part not in node:
@@ -172,7 +175,9 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
             raise ConfigError(f"--set {key}: {'.'.join(parts[:-1])} is a value, not a table")
         if isinstance(node, list):
             if not last.isdigit() or int(last) >= len(node):
-                raise ConfigError(f"--set {key}: {last} is not a valid index")
+                raise ConfigError(
+                    f"--set {key}: {last} is not a valid index (the list has {len(node)} entries)"
+                )
             node[int(last)] = value
         elif last == "kind" and node.get("kind", value) != value:
             # A new kind replaces the table: the old kind's keys do not carry over.

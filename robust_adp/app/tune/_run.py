@@ -230,10 +230,6 @@ _STATUS = {
 }
 
 
-def _count(n: int, noun: str) -> str:
-    return f"{n} {noun}" + ("" if n == 1 else "s")
-
-
 def _sign_width_note(sign_width: float | None, smoothed: str, exact: str) -> str:
     """What a spec's `sign_width` makes of the controller's sgn: nothing where it sets none,
     `exact` where it sets 0 (no smoothing), else `smoothed` with the width."""
@@ -284,7 +280,8 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
     if spec.sign_width is not None:
         sign_width = float(leaf_path(rollout.loop, "controller.sign_width").get(rollout.loop))
     echo(
-        f"tune {spec.name}: {len(names)} parameter(s) {names}, {rollout.scenarios} scenario(s), "
+        f"tune {spec.name}: {phases.count(len(names), 'parameter')} {names}, "
+        f"{phases.count(rollout.scenarios, 'scenario')}, "
         f"{spec.gradient} mode, {spec.optimizer.name} lr={spec.optimizer.learning_rate:g}"
         + _sign_width_note(sign_width, ", sgn smoothed to tanh(x / {:g})", ", the exact sgn")
     )
@@ -441,7 +438,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         _raw_at(study.raw, rollout, result.best),
         f"# tuned by robust-adp tune ({spec.name}): loss {result.initial_loss:.6g} -> "
         f"{result.best_loss:.6g} at iteration {report['best_iteration']} of "
-        f"{_count(iterations, 'iteration')} ({status})\n"
+        f"{phases.count(iterations, 'iteration')} ({status})\n"
         + _sign_width_note(
             sign_width, "# with sgn smoothed to width {:g}\n", "# with the exact sgn\n"
         ),
@@ -454,7 +451,7 @@ def _run(spec, study, rollout, optimizer, scenarios, progress, echo) -> dict:
         stage(out / "tuned.toml").write_text(tuned)
     echo(
         f"{status}: loss {result.initial_loss:.6g} -> {result.best_loss:.6g} "
-        f"(x{result.reduction:.3g} lower) in {_count(iterations, 'iteration')}, "
+        f"(x{result.reduction:.3g} lower) in {phases.count(iterations, 'iteration')}, "
         f"best at iteration {report['best_iteration']}; tuned config {out / 'tuned.toml'}"
     )
     for k in objective.weights:
