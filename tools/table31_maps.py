@@ -18,8 +18,8 @@ import xarray as xr
 from matplotlib.ticker import NullFormatter
 
 from robust_adp import metrics
-from robust_adp.app._thesis import TABLE_3_1
 from robust_adp.app._figures import save, subplots
+from robust_adp.app._thesis import TABLE_3_1
 from robust_adp.app.sweep._plot import read_results
 
 # The three quantities of each column of Table 3.1 (the actor's CE is reported beside them).
