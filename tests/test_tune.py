@@ -21,10 +21,11 @@ import robust_adp as radp
 from robust_adp import MetricSettings, SimulationSettings, learning
 from robust_adp._axes import Grid, MonteCarlo, Normal
 from robust_adp._leaf_path import leaf_path
+from robust_adp._phases import count
 from robust_adp.app.cli import main
 from robust_adp.app.config import load_config
 from robust_adp.app.tune import read_tune_spec
-from robust_adp.app.tune._run import _STATUS, _check_line, _count, _sign_width_note
+from robust_adp.app.tune._run import _STATUS, _check_line, _sign_width_note
 from robust_adp.tune import (
     TERMS,
     MetricObjective,
@@ -1006,7 +1007,7 @@ def test_cli_tune_writes_the_run_directory(tmp_path):
 
 
 def test_a_count_of_one_is_singular():
-    assert [_count(n, "iteration") for n in (0, 1, 2)] == [
+    assert [count(n, "iteration") for n in (0, 1, 2)] == [
         "0 iterations",
         "1 iteration",
         "2 iterations",
