@@ -73,6 +73,26 @@ def optimal_control(x):
     return -(input_matrix(x).T @ (jnp.asarray(P) @ x))
 
 
+def learner(kc: float = 10.0):
+    """The actor-critic of regulator.toml on the basis [x1^2, x1 x2, x2^2], critic gain `kc`."""
+    from robust_adp import learning
+
+    return learning.ActorCritic(
+        basis=learning.QuadraticBasis(2),
+        Q=jnp.eye(2),
+        R=jnp.eye(1),
+        kc=kc,
+        normaliser=1.0,
+        ka1=1.0,
+        ka2=2.0,
+        actor_factor=0.5,
+        cost_weight=1.0,
+        critic_weights0=jnp.ones(3),
+        actor_weights0=jnp.ones(3),
+        covariance0=100 * jnp.eye(3),
+    )
+
+
 def main(t1: float = 30.0) -> None:
     """Learn the regulator and run its LQR baseline from Python (the loops of
     regulator.toml and regulator_lqr.toml), and print both."""
@@ -85,24 +105,10 @@ def main(t1: float = 30.0) -> None:
 
     jax.config.update("jax_enable_x64", True)
     x0 = [1.0, 1.0]
-    learner = learning.ActorCritic(
-        basis=learning.QuadraticBasis(2),
-        Q=jnp.eye(2),
-        R=jnp.eye(1),
-        kc=10.0,
-        normaliser=1.0,
-        ka1=1.0,
-        ka2=2.0,
-        actor_factor=0.5,
-        cost_weight=1.0,
-        critic_weights0=jnp.ones(3),
-        actor_weights0=jnp.ones(3),
-        covariance0=100 * jnp.eye(3),
-    )
     exploration = probing.SumOfSinusoidsProbing(
         amplitude=[[2.0, 2.0, 2.0, 2.0]], frequency=[[0.5, 1.3, 2.7, 4.1]], t_off=2 / 3 * t1
     )
-    learned = radp.regulator(drift, input_matrix, learner, x0, probing=exploration)
+    learned = radp.regulator(drift, input_matrix, learner(), x0, probing=exploration)
     lqr = radp.regulator(
         drift,
         input_matrix,

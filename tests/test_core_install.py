@@ -148,33 +148,24 @@ def test_the_core_tests_import_nothing_of_the_application():
     assert not problems, problems
 
 
-def _regulator(kc: float):
-    """The learned regulator of x1' = x2, x2' = -x2 + x1^2 (x1 + x2) / 2 + sqrt(1 + x1^2) u."""
-    import jax.numpy as jnp
+def _example():
+    """examples/regulator.py, the control-affine regulator built in Python."""
+    import importlib.util
 
-    from robust_adp import learning
-
-    def drift(x):
-        return jnp.array([x[1], -x[1] + 0.5 * x[0] ** 2 * (x[0] + x[1])])
-
-    def input_matrix(x):
-        return jnp.array([[0.0], [jnp.sqrt(1.0 + x[0] ** 2)]])
-
-    learner = learning.ActorCritic(
-        basis=learning.QuadraticBasis(2),
-        Q=jnp.eye(2),
-        R=jnp.eye(1),
-        kc=kc,
-        normaliser=1.0,
-        ka1=1.0,
-        ka2=2.0,
-        actor_factor=0.5,
-        cost_weight=1.0,
-        critic_weights0=jnp.ones(3),
-        actor_weights0=jnp.ones(3),
-        covariance0=100 * jnp.eye(3),
+    spec = importlib.util.spec_from_file_location(
+        "_regulator_example", ROOT / "examples" / "regulator.py"
     )
-    return radp.regulator(drift, input_matrix, learner, [1.0, 1.0])
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+EXAMPLE = _example()
+
+
+def _regulator(kc: float):
+    """The example's learned regulator (without its probing), critic gain `kc`."""
+    return radp.regulator(EXAMPLE.drift, EXAMPLE.input_matrix, EXAMPLE.learner(kc), [1.0, 1.0])
 
 
 SIM = dict(t1=0.5, rtol=1e-9, atol=1e-9, sample_dt=0.01, output_dt=0.05)
