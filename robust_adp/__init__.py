@@ -34,8 +34,6 @@ from ._axes import Zip as Zip
 from ._closed_loop import ClosedLoop as ClosedLoop
 from ._closed_loop import ClosedLoopState as ClosedLoopState
 from ._closed_loop import Signals as Signals
-from ._observables import Dimension as Dimension
-from ._observables import Observable as Observable
 from ._regulator import regulator as regulator
 from .engine import MetricSettings as MetricSettings
 from .engine import SimulationSettings as SimulationSettings

@@ -228,13 +228,6 @@ class DisturbanceInputPlant(plants.AbstractPlant):
         if jnp.shape(state) != (self.a.shape[0],):
             raise ValueError(f"initial: must have shape ({self.a.shape[0]},)")
 
-    def observables(self):
-        return {
-            "state": radp.Observable("state", None, "x"),
-            "input": radp.Observable("input", None, "u"),
-            "disturbance": radp.Observable("disturbance", None, "d"),
-        }
-
 
 class DisturbanceInputRegulation(error_systems.AbstractErrorSystem):
     """Regulation of `DisturbanceInputPlant`: `X = x`, `F = A x`, `G_u = B`, `G_d = E`."""
@@ -256,10 +249,3 @@ class DisturbanceInputRegulation(error_systems.AbstractErrorSystem):
 
     def lumped_uncertainty(self, plant, plant_state, reference, reference_state, disturbance):
         return disturbance
-
-    def observables(self, plant, reference):
-        return {
-            "tracking_error": plant["state"],
-            "feedback": radp.Observable("feedback (unused)", None, "s"),
-            "lumped_uncertainty": plant["disturbance"],
-        }

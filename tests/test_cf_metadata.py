@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from robust_adp._observables import Dimension, Observable
 from robust_adp.app._run import (
     ChannelLayout,
     _variable,
@@ -27,6 +26,7 @@ from robust_adp.app._run import (
     write_files,
 )
 from robust_adp.app.config import build_study, load_config
+from robust_adp.app.observables import Dimension, Observable
 
 from .conftest import CONFIGS
 
@@ -178,10 +178,10 @@ def test_the_metric_samples_align_with_the_signals_they_sample(arm):
         np.testing.assert_allclose(difference, 0.0, atol=1e-9)
 
 
-def test_dimension_is_public():
-    import robust_adp
+def test_the_declaration_types_are_public_in_the_application():
+    import robust_adp.app
 
-    assert robust_adp.Dimension is Dimension
+    assert (robust_adp.app.Dimension, robust_adp.app.Observable) == (Dimension, Observable)
 
 
 def test_the_ideal_weights_are_a_variable_on_the_weight_dimension(arm):

@@ -22,6 +22,7 @@ from robust_adp.app._figures import run_figures, save, subplots
 from robust_adp.app._run import observables, run_config, trajectory_dataset
 from robust_adp.app.cli import main
 from robust_adp.app.config import load_config
+from robust_adp.app.observables import Observable, mechanical_observables, plant_observables
 from robust_adp.plants import EulerLagrangeSystem
 
 from ._user_plants import arm_gravity, arm_mass_matrix
@@ -130,6 +131,33 @@ def test_a_user_plant_that_declares_nothing_gets_generic_labels():
     assert declared["state.learner.critic_weights"].channel_labels(8)[:5] == (
         "e_q1^2", "e_q1 e_q2", "e_q2^2", "s_q1^2", "s_q1^2 cos q2"
     )  # fmt: skip
+
+
+class _LabelledArm(EulerLagrangeSystem):
+    """A user plant class that declares its own signals (`plant_observables.register`)."""
+
+
+@plant_observables.register
+def _(plant: _LabelledArm):
+    return mechanical_observables(Observable("link angle", ("rad", "m"), ("base", "arm")))
+
+
+def test_a_user_class_registered_for_its_observables_labels_the_trajectory():
+    loop = load_config(CONFIGS / "arm_rise.toml").loop
+    plant = _LabelledArm(
+        2, arm_mass_matrix, parameters={"zeta": [5.0, 1.0, 1.0, 1.2, 9.81]}, G=arm_gravity
+    )
+    declared = observables(dataclasses.replace(loop, plant=plant, model=plant))
+    q = declared["state.plant.q"]
+    assert (q.long_name, q.channel_labels(2), q.channel_units(2)) == (
+        "link angle", ("base", "arm"), ("rad", "m")
+    )  # fmt: skip
+    assert declared["signals.plant_input"].channel_units(2) == ("N m", "N")
+    # The error system derives its signals from the plant's: e1 = q_ref - q on the same labels.
+    assert declared["signals.tracking_error"].channel_labels(2) == ("e_base", "e_arm")
+    # An unregistered sibling class still gets the generic coordinates.
+    generic = EulerLagrangeSystem(2, arm_mass_matrix, parameters={"zeta": np.ones(5)})
+    assert plant_observables(generic)["state.q"].channel_labels(2) == ("q1", "q2")
 
 
 def test_user_labels_of_the_wrong_length_are_refused():

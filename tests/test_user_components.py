@@ -11,6 +11,7 @@ import pytest
 import robust_adp as radp
 from robust_adp import learning, references
 from robust_adp.app.config import ConfigError
+from robust_adp.app.observables import learner_observables
 
 from . import _arm, _nondegenerate, _user_plants
 
@@ -269,10 +270,10 @@ def test_a_function_basis_takes_names_for_its_terms(configs_dir):
         "metrics.ideal_weights=[0.0, 0.0, 0.0]",
     ]
     learner = load_config(configs_dir / "arm_rise.toml", [basis, *sizes]).loop.learner
-    declared = learner.observables(("e_q1", "e_q2", "s_q1", "s_q2", "q1_ref", "q2_ref"))
+    declared = learner_observables(learner, ("e_q1", "e_q2", "s_q1", "s_q2", "q1_ref", "q2_ref"))
     assert declared["state.critic_weights"].dimension.labels == names
     unnamed = eqx.tree_at(
         lambda l: l.basis, learner, learning.FunctionBasis(_user_plants.cubic_terms, 3)
     )
-    weights = unnamed.observables(("e",))["state.actor_weights"]
+    weights = learner_observables(unnamed, ("e",))["state.actor_weights"]
     assert weights.dimension.coordinate_labels(3) == ("W1", "W2", "W3")

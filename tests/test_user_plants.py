@@ -10,6 +10,7 @@ import robust_adp as radp
 from robust_adp import plants
 from robust_adp._leaf_path import leaf_path
 from robust_adp.app.config import ConfigError
+from robust_adp.app.observables import plant_observables
 
 from . import _arm, _nondegenerate, _user_plants
 from . import scipy_reference as ref
@@ -186,7 +187,7 @@ def test_labels_and_units_name_the_coordinates_and_their_forces():
         labels=["shoulder", "slider"],
         units=["rad", "m"],
     )
-    observables = user.observables()
+    observables = plant_observables(user)
     assert observables["state.q"].channel_labels(2) == ("shoulder", "slider")
     assert observables["state.q"].channel_units(2) == ("rad", "m")
     assert observables["input"].channel_units(2) == ("N m", "N")

@@ -10,5 +10,7 @@ cluster too.
 from . import config as config
 from . import sweep as sweep
 from . import tune as tune
+from .observables import Dimension as Dimension
+from .observables import Observable as Observable
 from .sweep import labelled as labelled
 from .sweep import sweep_dataset as sweep_dataset

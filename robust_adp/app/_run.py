@@ -19,7 +19,6 @@ import tomli_w
 from .. import _phases as phases
 from .. import metrics
 from .._closed_loop import ClosedLoop, Signals
-from .._observables import CONVENTIONS, WEIGHT, Dimension, Observable, Observables, concatenated
 from ..engine import STATUS, Trajectory, prepare, simulate, status_code
 from ._atomic import atomic_directory, foreign_entry, write_netcdf
 from ._lqr_record import lqr_record
@@ -28,6 +27,20 @@ from ._provenance import provenance, provenance_attrs
 from .config import MetricSettings, SimulationSettings, Study
 from .config._build import REGISTRIES, STUDY_KEYS, constructor_parameters, registry_of
 from .config._plugins import import_kind, is_import_path
+from .observables import (
+    CONVENTIONS,
+    WEIGHT,
+    Dimension,
+    Observable,
+    Observables,
+    concatenated,
+    controller_observables,
+    error_system_observables,
+    learner_observables,
+    observer_observables,
+    plant_observables,
+    reference_observables,
+)
 
 if TYPE_CHECKING:
     import xarray as xr
@@ -191,12 +204,12 @@ def observables(loop) -> dict[str, Observable]:
     learner and the observer."""
     if not isinstance(loop, ClosedLoop):
         return {}
-    plant = Observables(loop.plant.observables())
+    plant = Observables(plant_observables(loop.plant))
     tracks = loop.error_system.tracks
     reference = Observables(
-        loop.reference.observables(None if tracks is None else plant[f"state.{tracks}"])
+        reference_observables(loop.reference, None if tracks is None else plant[f"state.{tracks}"])
     )
-    errors = Observables(loop.error_system.observables(plant, reference))
+    errors = Observables(error_system_observables(loop.error_system, plant, reference))
     signals = eqx.filter_eval_shape(
         lambda: loop.error_system(loop.model, loop.initial, loop.reference, loop.reference.init())
     )
@@ -211,11 +224,11 @@ def observables(loop) -> dict[str, Observable]:
         "plant": plant,
         "reference": reference,
         "error_system": errors,
-        "controller": Observables(loop.controller.observables(plant, errors)),
+        "controller": Observables(controller_observables(loop.controller, plant, errors)),
         "learner": Observables(
-            loop.learner.observables(state.channel_labels(signals.state.shape[0]))
+            learner_observables(loop.learner, state.channel_labels(signals.state.shape[0]))
         ),
-        "observer": Observables(loop.observer.observables(plant)),
+        "observer": Observables(observer_observables(loop.observer, plant)),
     }
     out = {}
     for name, _ in named_leaves(eqx.filter_eval_shape(loop.init), "state"):

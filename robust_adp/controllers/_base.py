@@ -1,11 +1,9 @@
 import abc
-from collections.abc import Mapping
 
 import equinox as eqx
 import jax.numpy as jnp
 
 from .._custom_types import Array, PyTree, ScalarLike
-from .._observables import Observable
 from ..plants import AbstractPlant
 from ..references import ReferenceSignals
 
@@ -51,16 +49,6 @@ class AbstractRobustController(eqx.Module):
     ) -> tuple[Array, PyTree]:
         """`(term, d state/dt)`."""
 
-    def observables(
-        self, plant: Mapping[str, Observable], errors: Mapping[str, Observable]
-    ) -> dict[str, Observable]:
-        """What the term (`"term"`) and each field of the controller state
-        (`"state.<field>"`) are, from the plant's and the error system's observables. A term
-        that estimates the error system's lumped uncertainty (RISE) says so
-        (`estimates="lumped_uncertainty"`), and the figures draw it against that."""
-        inputs = plant["input"]
-        return {"term": Observable("robust term", inputs.units, "eps", dimension=inputs.dimension)}
-
 
 class AbstractFeedbackController(AbstractRobustController):
     """A controller that acts on the error system's feedback error alone.
@@ -87,11 +75,6 @@ class AbstractFeedbackController(AbstractRobustController):
 
 class NoRobustControl(AbstractFeedbackController):
     """Contributes nothing (the null object for loops without a robust term)."""
-
-    def observables(self, plant, errors):
-        inputs = plant["input"]
-        term = Observable("no robust term (zero)", inputs.units, "eps", dimension=inputs.dimension)
-        return {"term": term}
 
     def init(self, feedback0):
         return None

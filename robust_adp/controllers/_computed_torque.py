@@ -1,7 +1,6 @@
 import equinox as eqx
 from jaxtyping import Array, Float
 
-from .._observables import Observable
 from ..plants import AbstractEulerLagrangePlant
 from ._base import AbstractRobustController, real_array
 from ._joint_errors import check_gain, joint_errors
@@ -34,11 +33,6 @@ class ComputedTorque(AbstractRobustController):
     def __check_init__(self):
         check_gain("kp", self.kp)
         check_gain("kd", self.kd)
-
-    def observables(self, plant, errors):
-        inputs = plant["input"]
-        torque = Observable("computed torque", inputs.units, "tau_CT", dimension=inputs.dimension)
-        return {"term": torque}
 
     def initial_state(self, inputs0):
         return None

@@ -6,7 +6,6 @@ from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._observables import Observable
 from ..plants import AbstractPlant
 from ._base import AbstractRobustController, real_array
 from ._riccati import solve_continuous_are
@@ -91,13 +90,6 @@ class LQR(AbstractRobustController):
         a, b = self.linearisation(model, plant_state)
         p = solve_continuous_are(a, b, self.Q, self.R)
         return jnp.linalg.solve(self.R, b.T @ p)
-
-    def observables(self, plant, errors):
-        inputs = plant["input"]
-        law = Observable(
-            "LQR law u_eq - K (x - x_eq)", inputs.units, "u_LQR", dimension=inputs.dimension
-        )
-        return {"term": law}
 
     def initial_state(self, inputs0):
         return None

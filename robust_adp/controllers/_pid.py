@@ -2,7 +2,6 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._observables import Observable, times_second
 from ._base import AbstractRobustController, real_array
 from ._joint_errors import check_gain, joint_errors
 
@@ -30,11 +29,6 @@ class PD(AbstractRobustController):
     def __check_init__(self):
         check_gain("kp", self.kp)
         check_gain("kd", self.kd)
-
-    def observables(self, plant, errors):
-        inputs = plant["input"]
-        law = Observable("PD law kp e + kd e'", inputs.units, "tau_PD", dimension=inputs.dimension)
-        return {"term": law}
 
     def initial_state(self, inputs0):
         return None
@@ -79,20 +73,6 @@ class PID(AbstractRobustController):
 
     def _errors(self, inputs):
         return joint_errors("PID", inputs, {"kp": self.kp, "ki": self.ki, "kd": self.kd})
-
-    def observables(self, plant, errors):
-        error = errors["tracking_error"]
-        return {
-            "term": Observable(
-                "PID law kp e + ki int e + kd e'",
-                plant["input"].units,
-                "tau_PID",
-                dimension=plant["input"].dimension,
-            ),
-            "state.error_integral": error.derived(
-                "integral of the joint error", "int_{}", times_second(error.units)
-            ),
-        }
 
     def initial_state(self, inputs0):
         e, _ = self._errors(inputs0)

@@ -3,7 +3,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._observables import Observable
 from ._base import AbstractFeedbackController, sign
 
 
@@ -43,20 +42,6 @@ class RISE(AbstractFeedbackController):
         _checks.boolean("subtract_initial", self.subtract_initial)
         _checks.shape("sign_width", self.sign_width, ())
         _checks.non_negative("sign_width", self.sign_width)
-
-    def observables(self, plant, errors):
-        units, dimension = plant["input"].units, plant["input"].dimension
-        return {
-            "term": Observable(
-                "RISE estimate of f + d",
-                units,
-                "eps",
-                estimates="lumped_uncertainty",
-                dimension=dimension,
-            ),
-            "state.rho": Observable("RISE integral term rho", units, "rho", dimension=dimension),
-            "state.feedback0": errors["feedback"].derived("initial feedback error", "{}(0)"),
-        }
 
     def init(self, feedback0):
         return RISEState(rho=jnp.zeros_like(feedback0), feedback0=feedback0)

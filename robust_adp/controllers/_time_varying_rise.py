@@ -3,7 +3,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._observables import Observable, times_second
 from ._base import AbstractFeedbackController, sign
 
 
@@ -74,24 +73,6 @@ class TimeVaryingRISE(AbstractFeedbackController):
     def integral_gain(self, argument: Array) -> Array:
         """`alpha(.)`, (2.31)."""
         return saturated_power_gain(argument, self.alpha0, self.gamma2, self.delta2)
-
-    def observables(self, plant, errors):
-        units, dimension = plant["input"].units, plant["input"].dimension
-        feedback = errors["feedback"]
-        return {
-            "term": Observable(
-                "time-varying RISE estimate of f + d",
-                units,
-                "eps",
-                estimates="lumped_uncertainty",
-                dimension=dimension,
-            ),
-            "state.rho": Observable("RISE integral term rho", units, "rho", dimension=dimension),
-            "state.feedback_integral": feedback.derived(
-                "integral of the feedback error", "int_{}", times_second(feedback.units)
-            ),
-            "state.feedback0": feedback.derived("initial feedback error", "{}(0)"),
-        }
 
     def init(self, feedback0):
         zeros = jnp.zeros_like(feedback0)

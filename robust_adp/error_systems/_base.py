@@ -1,10 +1,8 @@
 import abc
-from collections.abc import Mapping
 
 import equinox as eqx
 
 from .._custom_types import Array, PyTree
-from .._observables import Observable
 from ..plants import AbstractPlant
 from ..references import AbstractReference
 
@@ -57,15 +55,3 @@ class AbstractErrorSystem(eqx.Module):
         disturbance: Array,
     ) -> Array:
         """The true term a robust controller or observer estimates (for diagnostics)."""
-
-    def observables(
-        self, plant: Mapping[str, Observable], reference: Mapping[str, Observable]
-    ) -> dict[str, Observable]:
-        """What the error signals are: `"tracking_error"`, `"feedback"`,
-        `"lumped_uncertainty"` and `"state.<block>"` for each block of `X` named in
-        `ErrorSignals.state_blocks`, from the plant's and the reference's observables."""
-        return {
-            "tracking_error": Observable("tracking error", None, "e"),
-            "feedback": Observable("feedback error", None, "s"),
-            "lumped_uncertainty": Observable("lumped uncertainty", None, "f"),
-        }

@@ -2,7 +2,6 @@ from typing import ClassVar
 
 import jax.numpy as jnp
 
-from .._observables import Observable
 from ._base import AbstractErrorSystem, ErrorSignals
 
 
@@ -15,19 +14,6 @@ class RegulationErrorSystem(AbstractErrorSystem):
     """
 
     tracks: ClassVar[None] = None
-
-    def observables(self, plant, reference):
-        x = plant["state"]
-        return {
-            "tracking_error": x.derived(
-                f"{x.long_name} (regulated to zero)", sign_convention="e = x (the plant state)"
-            ),
-            "feedback": Observable(
-                "feedback (unused)", plant["input"].units, "s", dimension=plant["input"].dimension
-            ),
-            "lumped_uncertainty": plant["disturbance"],
-            "state.x": x,
-        }
 
     def __call__(self, model, plant_state, reference, reference_state):
         g = model.input_matrix(plant_state)

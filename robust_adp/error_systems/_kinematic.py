@@ -36,26 +36,6 @@ class KinematicErrorSystem(AbstractErrorSystem):
     def __check_init__(self):
         _checks.positive("b_eta", self.b_eta)
 
-    def observables(self, plant, reference):
-        e_eta = plant["state.eta"].derived(
-            "tracking error e_eta = eta - eta_d",
-            "e_{}",
-            sign_convention="e_eta = eta - eta_d (the pose minus the reference pose)",
-        )
-        e_nu = plant["state.nu"].derived(
-            "velocity error e_nu = nu - nu_d",
-            "e_{}",
-            sign_convention="e_nu = nu - nu_d (the velocity minus the kinematic law's nu_d)",
-        )
-        return {
-            "tracking_error": e_eta,
-            "feedback": e_nu,
-            "lumped_uncertainty": plant["disturbance"],
-            "state.e_nu": e_nu,
-            "state.e_eta": e_eta,
-            "state.eta_d": reference["state"],
-        }
-
     def desired_velocity(self, reference, eta: Array, reference_state: Array) -> Array:
         """`nu_d = R(psi)^T (h(eta_d) - b_eta (eta - eta_d))` (4.8)."""
         e_eta = eta - reference_state

@@ -7,7 +7,6 @@ from jaxtyping import Array, Float
 
 from .. import _checks
 from .._linalg import inv_small
-from .._observables import Observable
 from ._base import AbstractErrorSystem, ErrorSignals
 
 
@@ -39,31 +38,6 @@ class SlidingVariableErrorSystem(AbstractErrorSystem):
         a1 = _checks.concrete(self.a1)
         if a1 is not None and np.linalg.eigvals(a1).real.min() <= 0:
             raise ValueError("a1: must have eigenvalues with positive real part")
-
-    def observables(self, plant, reference):
-        q = plant["state.q"]
-        e1 = q.derived(
-            "tracking error e1 = q_ref - q",
-            "e_{}",
-            sign_convention=f"e1 = q_ref - q (the reference minus the {q.long_name})",
-        )
-        s = q.derived(
-            "sliding variable s = e1' + a1 e1",
-            "s_{}",
-            plant["state.dq"].units,
-            sign_convention="s = e1' + a1 e1, e1 = q_ref - q",
-        )
-        uncertainty = Observable(
-            "uncertainty f + d", plant["input"].units, "f+d", dimension=plant["input"].dimension
-        )
-        return {
-            "tracking_error": e1,
-            "feedback": s,
-            "lumped_uncertainty": uncertainty,
-            "state.e1": e1,
-            "state.s": s,
-            "state.q_ref": reference["state"],
-        }
 
     def __call__(self, model, plant_state, reference, reference_state):
         ref = reference.signals(reference_state)

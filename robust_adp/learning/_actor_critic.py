@@ -7,7 +7,6 @@ from jaxtyping import Array, Float
 from .. import _checks
 from .._custom_types import PyTree
 from .._linalg import inv_small
-from .._observables import WEIGHT, Observable
 from ..error_systems import ErrorSignals
 from ._basis import AbstractBasis
 from ._covariance import AbstractCovariancePolicy, NoCovarianceReset
@@ -49,13 +48,6 @@ class AbstractLearner(eqx.Module):
     def apply_event(self, state: PyTree) -> PyTree:
         """Learning state after an event."""
 
-    def observables(self, state_labels: tuple[str, ...]) -> dict[str, Observable]:
-        """What each field of the learning state (`"state.<field>"`) and the Bellman error
-        (`"bellman_error"`) are, given one label per component of the error system's state
-        `X` (`state_labels`). The figures draw one figure per vector field of the learning
-        state, named after the field."""
-        return {"bellman_error": Observable("Bellman error", "1", "delta")}
-
 
 class NoLearner(AbstractLearner):
     """`u = 0`: the baseline controllers alone."""
@@ -72,9 +64,6 @@ class NoLearner(AbstractLearner):
 
     def init(self):
         return None
-
-    def observables(self, state_labels):
-        return {"bellman_error": Observable("Bellman error (no learner)", "1", "delta")}
 
     def __call__(self, signals, state):
         m = signals.input_matrix.shape[1]
@@ -184,19 +173,6 @@ class ActorCritic(AbstractLearner):
     @property
     def has_events(self) -> bool:
         return self.covariance_policy.has_events
-
-    def observables(self, state_labels):
-        # Each weight labelled by the basis term it multiplies, where the basis names them.
-        terms = self.basis.term_labels(state_labels)
-        labels = "W" if terms is None else tuple(terms)
-        weight = WEIGHT._replace(labels=labels)
-        # Weights of a value function taken dimensionless, as the cost's weights Q and R are.
-        return {
-            "state.critic_weights": Observable("critic weights Wc", "1", labels, dimension=weight),
-            "state.actor_weights": Observable("actor weights Wa", "1", labels, dimension=weight),
-            "state.covariance": Observable("critic covariance lam", "1", labels, dimension=weight),
-            "bellman_error": Observable("Bellman error delta", "1", "delta"),
-        }
 
     def init(self):
         return ActorCriticState(

@@ -1,11 +1,9 @@
 import abc
-from collections.abc import Mapping
 
 import equinox as eqx
 import jax.numpy as jnp
 
 from .._custom_types import Array, PyTree
-from .._observables import Observable
 from ..error_systems import ErrorSignals
 
 
@@ -33,22 +31,12 @@ class AbstractObserver(eqx.Module):
     def vector_field(self, signals: ErrorSignals, control: Array, state: PyTree) -> PyTree:
         """Observer state derivative given the total learner-frame control `u`."""
 
-    def observables(self, plant: Mapping[str, Observable]) -> dict[str, Observable]:
-        """What the estimate (`"estimate"`) and each field of the observer state
-        (`"state.<field>"`) are, from the plant's observables. An estimate of the plant's
-        disturbance says so (`estimates="disturbance"`), and the figures draw it against
-        that."""
-        return {"estimate": plant["disturbance"].derived("disturbance estimate", "{}_hat")}
-
 
 class NoObserver(AbstractObserver):
     """No observer: `Delta_hat = 0`, no compensation."""
 
     def init(self, signals):
         return None
-
-    def observables(self, plant):
-        return {"estimate": plant["disturbance"].derived("no estimate (zero)", "{}_hat")}
 
     def estimate(self, signals, state):
         return jnp.zeros(signals.disturbance_matrix.shape[1])

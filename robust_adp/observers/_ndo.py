@@ -91,14 +91,6 @@ class NonlinearDisturbanceObserver(AbstractObserver):
     gain: AbstractObserverGain
     initial_estimate: Float[Array, " l"] = eqx.field(converter=jnp.asarray)
 
-    def observables(self, plant):
-        delta = plant["disturbance"]
-        estimate = delta.derived("NDO estimate Delta_hat", "{}_hat")
-        return {
-            "estimate": estimate._replace(estimates="lumped_uncertainty"),
-            "state.y": delta.derived("observer variable y = Delta_hat - P(X)", "y_{}"),
-        }
-
     def init(self, signals):
         return NDOState(y=self.initial_estimate - self.gain(signals.state))
 

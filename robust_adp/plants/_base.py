@@ -7,7 +7,6 @@ import jax.numpy as jnp
 from .. import _checks
 from .._custom_types import Array, PyTree
 from .._linalg import solve_small
-from .._observables import Observable, joint, per_second
 
 
 class AbstractPlant(eqx.Module):
@@ -30,46 +29,6 @@ class AbstractPlant(eqx.Module):
         or if the plant cannot start from it (what it can check of itself there, such as an
         Euler-Lagrange plant's inertia `M(q0)`). The loop calls it with its initial state
         when it is built, and a sweep with each variant's."""
-
-    def observables(self) -> dict[str, Observable]:
-        """What the plant's signals are: `"state"` (a plain array state) or `"state.<field>"`
-        (each field of a state Module), `"input"` and `"disturbance"`. A signal left out
-        gets generic labels."""
-        return {
-            "input": Observable("plant input", None, "tau"),
-            "disturbance": Observable("disturbance", None, "d"),
-        }
-
-
-# The generalised force that does work on a coordinate of each unit.
-_FORCE_UNITS = {"rad": "N m", "m": "N"}
-
-
-def mechanical_observables(coordinates: Observable, names=None) -> dict[str, Observable]:
-    """The observables of a mechanical plant from those of its coordinates `q`: the
-    velocities `dq` (`d` before each label, units per second), the generalised forces `tau`
-    and the disturbance `d` (N m on an angle in rad, N on a length in m), all on the
-    coordinates' dimension (`joint`, labelled as `q`, where they declare none). `names`: the
-    long names of `dq`, `tau` and `d`."""
-    if coordinates.dimension is None:
-        coordinates = coordinates._replace(dimension=joint(coordinates))
-    velocity, force, disturbance = names or (
-        "generalised velocity",
-        "generalised force",
-        "disturbance force",
-    )
-    units = coordinates.units
-    forces = (
-        tuple(_FORCE_UNITS.get(u) for u in units)
-        if isinstance(units, tuple)
-        else _FORCE_UNITS.get(units)
-    )
-    return {
-        "state.q": coordinates,
-        "state.dq": coordinates.derived(velocity, "d{}", per_second(units)),
-        "input": Observable(force, forces, "tau", dimension=coordinates.dimension),
-        "disturbance": Observable(disturbance, forces, "d", dimension=coordinates.dimension),
-    }
 
 
 class MechanicalState(eqx.Module):
@@ -109,9 +68,6 @@ class AbstractEulerLagrangePlant(AbstractPlant):
     @abc.abstractmethod
     def dof(self) -> int:
         """Number of generalised coordinates."""
-
-    def observables(self) -> dict[str, Observable]:
-        return mechanical_observables(Observable("generalised coordinate", None, "q"))
 
     def vector_field(
         self, state: MechanicalState, control_input: Array, disturbance: Array

@@ -8,7 +8,6 @@ import numpy as np
 
 from .. import _checks
 from .._custom_types import Array
-from .._observables import Dimension, Observable
 from .._user_functions import output_shape
 from ._base import AbstractPlant
 
@@ -52,15 +51,6 @@ class ControlAffineSystem(AbstractPlant):
         shape = output_shape("input_matrix", self.input_matrix, x, what)
         if len(shape) != 2 or shape[0] != n or shape[1] < 1:
             raise ValueError(f"input_matrix: must return shape ({n}, m) with m >= 1, got {shape}")
-
-    def observables(self):
-        state = Dimension("state_component", "component of the state x", "x")
-        inputs = Dimension("input_channel", "channel of the input u", "u")
-        return {
-            "state": Observable("state", None, "x", dimension=state),
-            "input": Observable("input", None, "u", dimension=inputs),
-            "disturbance": Observable("input disturbance", None, "d", dimension=inputs),
-        }
 
     def vector_field(self, state: Array, control_input: Array, disturbance: Array) -> Array:
         return self.drift(state) + self.input_matrix(state) @ (control_input + disturbance)

@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 
 from .._custom_types import Array
-from .._observables import Observable
 from .._user_functions import (
     ReadParameters,
     as_arrays,
@@ -13,7 +12,7 @@ from .._user_functions import (
     output_shape,
     parameter_shapes,
 )
-from ._base import AbstractEulerLagrangePlant, mechanical_observables
+from ._base import AbstractEulerLagrangePlant
 
 
 def _as_names(value):
@@ -98,10 +97,6 @@ class EulerLagrangeSystem(AbstractEulerLagrangePlant):
             if got != shape:
                 raise ValueError(f"{name}: must return shape {shape}, got {got}")
         read.refuse_unread(", ".join(name for name in expected if getattr(self, name)))
-
-    def observables(self):
-        labels = "q" if self.labels is None else self.labels
-        return mechanical_observables(Observable("generalised coordinate", self.units, labels))
 
     @property
     def dof(self) -> int:

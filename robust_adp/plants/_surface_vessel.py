@@ -6,7 +6,6 @@ from jaxtyping import Array, Float
 
 from .. import _checks
 from .._linalg import solve_small
-from .._observables import VESSEL_AXIS, Observable
 from ._base import AbstractPlant
 
 
@@ -58,22 +57,6 @@ class SurfaceVessel(AbstractPlant):
         _checks.symmetric_positive_definite("inertia", self.inertia)
         _checks.shape("damping", self.damping, (5, 3), " (rows d11, d22, d23, d32, d33)")
         _checks.finite("damping", self.damping)
-
-    def observables(self):
-        forces = ("N", "N", "N m")  # surge force, sway force, yaw moment
-        axis = VESSEL_AXIS
-        return {
-            "state.eta": Observable(
-                "earth-frame pose", ("m", "m", "rad"), ("x", "y", "psi"), dimension=axis
-            ),
-            "state.nu": Observable(
-                "body-frame velocity", ("m/s", "m/s", "rad/s"), ("u", "v", "r"), dimension=axis
-            ),
-            "input": Observable("thrust", forces, ("tau_u", "tau_v", "tau_r"), dimension=axis),
-            "disturbance": Observable(
-                "disturbance Delta", forces, ("Delta_u", "Delta_v", "Delta_r"), dimension=axis
-            ),
-        }
 
     def mass_matrix(self) -> Array:
         return self.inertia

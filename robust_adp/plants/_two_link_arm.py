@@ -3,8 +3,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._observables import Observable
-from ._base import AbstractEulerLagrangePlant, mechanical_observables
+from ._base import AbstractEulerLagrangePlant
 
 
 class TwoLinkArm(AbstractEulerLagrangePlant):
@@ -45,12 +44,6 @@ class TwoLinkArm(AbstractEulerLagrangePlant):
     @property
     def dof(self) -> int:
         return 2
-
-    def observables(self):
-        return mechanical_observables(
-            Observable("joint angle", "rad", ("q1", "q2")),
-            ("joint rate", "joint torque", "disturbance torque"),
-        )
 
     def mass_matrix(self, q):
         z1, z2, z3 = self.zeta[0], self.zeta[1], self.zeta[2]

@@ -3,7 +3,6 @@ import abc
 import equinox as eqx
 
 from .._custom_types import Array
-from .._observables import Observable
 
 
 class ReferenceSignals(eqx.Module):
@@ -33,19 +32,3 @@ class AbstractReference(eqx.Module):
     @abc.abstractmethod
     def signals(self, state: Array) -> ReferenceSignals:
         """Position, velocity and acceleration of the reference at generator state `z`."""
-
-    def observables(self, tracked: Observable | None) -> dict[str, Observable]:
-        """What the generator state (`"state"`) and the reference position (`"position"`)
-        are, given the plant coordinate the position is compared with (`tracked`; None
-        where there is none)."""
-        return {
-            "state": Observable("reference generator state", None, "z"),
-            "position": reference_position(tracked),
-        }
-
-
-def reference_position(tracked: Observable | None) -> Observable:
-    """The reference for the plant coordinate `tracked`: `q1` is followed by `q1_ref`."""
-    if tracked is None:
-        return Observable("reference position", None, "r")
-    return tracked.derived(f"reference {tracked.long_name}", "{}_ref")

@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 
 from .._custom_types import Array
-from .._observables import Observable
 from .._user_functions import (
     SCALAR_TIME,
     ReadParameters,
@@ -14,7 +13,7 @@ from .._user_functions import (
     output_shape,
     parameter_shapes,
 )
-from ._base import AbstractReference, ReferenceSignals, reference_position
+from ._base import AbstractReference, ReferenceSignals
 
 
 class FunctionReference(AbstractReference):
@@ -72,9 +71,3 @@ class FunctionReference(AbstractReference):
 
         (position, speed), (_, acceleration) = jax.jvp(velocity, (t,), (jnp.ones_like(t),))
         return ReferenceSignals(position=position, velocity=speed, acceleration=acceleration)
-
-    def observables(self, tracked):
-        return {
-            "state": Observable("reference clock", "s", ("t",)),
-            "position": reference_position(tracked),
-        }

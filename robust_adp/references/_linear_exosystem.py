@@ -3,8 +3,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .. import _checks
-from .._observables import Observable
-from ._base import AbstractReference, ReferenceSignals, reference_position
+from ._base import AbstractReference, ReferenceSignals
 
 
 class LinearExosystem(AbstractReference):
@@ -46,9 +45,3 @@ class LinearExosystem(AbstractReference):
         return ReferenceSignals(
             position=state, velocity=velocity, acceleration=self.generator @ velocity
         )
-
-    def observables(self, tracked):
-        position = reference_position(tracked)
-        if tracked is None:
-            return {"state": Observable("exosystem state", None, "z"), "position": position}
-        return {"state": position, "position": position}  # the state is the position

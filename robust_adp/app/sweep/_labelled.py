@@ -7,9 +7,9 @@ from collections.abc import Sequence
 
 import jax
 
-from ..._observables import CONVENTIONS
 from ...sweep import SweepPlan, SweepResults, collect, plan_sweep
 from .._provenance import provenance_attrs
+from ..observables import CONVENTIONS
 from ._metadata import result_attributes
 from ._results import ResultsLayout, channel_layout, results_dataset
 

@@ -36,8 +36,8 @@ def channel_layout(loop) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple]]:
     of one meaning; `<variable>_dimK` for a state whose component declares none)."""
     import equinox as eqx
 
-    from ..._observables import Observables
     from .._run import ChannelLayout, named_leaves, observables
+    from ..observables import Observables
 
     declared = Observables(observables(loop))
     layout = ChannelLayout()
