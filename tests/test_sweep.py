@@ -825,3 +825,32 @@ def test_a_sweep_of_one_chunk_says_as_each_device_finishes(values, tmp_path, mon
         ]
     else:
         assert within == []
+
+
+def test_a_spec_draws_each_bases_variants_once(tmp_path, monkeypatch):
+    """Reading and checking a spec draws each base's table of variants once (the plan's),
+    and the invalid-variant check reads that same table."""
+    import robust_adp._axes
+    from robust_adp.app.sweep import _spec, _tasks
+    from robust_adp.sweep import _sweep
+
+    drawn = []
+    real = robust_adp._axes.variants
+
+    def counted(loop, axes):
+        drawn.append(len(axes))
+        return real(loop, axes)
+
+    for module in (_sweep, _spec, _tasks):
+        if hasattr(module, "variants"):
+            monkeypatch.setattr(module, "variants", counted)
+    spec = tmp_path / "bases.toml"
+    spec.write_text(
+        f'name = "bases"\n[base]\na = "{ARM.as_posix()}"\nb = "{ARM.as_posix()}"\n'
+        "[monte_carlo]\nsamples = 3\nseed = 1\n"
+        '[[monte_carlo.param]]\npath = "controller.ks"\nuniform = [10.0, 20.0]\n'
+    )
+    prepared = _tasks.prepare(spec)
+    assert drawn == [1, 1]
+    for plan in prepared.plans.values():
+        assert plan.grid.values.shape == (3, 1)

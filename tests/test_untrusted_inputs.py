@@ -282,23 +282,23 @@ def test_a_draw_of_many_variants_is_announced_before_it_is_made(tmp_path, monkey
         '[[monte_carlo.param]]\npath = "initial.q.0"\nuniform = [0.0, 1.0]\n'
     )
     said = []
-    real_expand = _tasks.expand
+    real_plan = _tasks.plan_sweep
 
-    def expand(*args):
-        said.append("expanding")
-        return real_expand(*args)
+    def plan_sweep(*args, **kwargs):
+        said.append("drawing")
+        return real_plan(*args, **kwargs)
 
     monkeypatch.setattr(_tasks, "ANNOUNCED_VARIANTS", 10)
-    monkeypatch.setattr(_tasks, "expand", expand)
+    monkeypatch.setattr(_tasks, "plan_sweep", plan_sweep)
     monkeypatch.setattr(_chunks, "run_task", lambda *args: pytest.fail("a block ran"))
     with pytest.raises(pytest.fail.Exception):
         _chunks.run_sweep(spec, tmp_path / "out", echo=said.append)
-    assert said[:2] == ["sweep many: drawing and checking 12 variants per base ...", "expanding"]
+    assert said[:2] == ["sweep many: drawing and checking 12 variants per base ...", "drawing"]
     said.clear()
     monkeypatch.setattr(_tasks, "ANNOUNCED_VARIANTS", 12)  # not more than it: not announced
     with pytest.raises(pytest.fail.Exception):
         _chunks.run_sweep(spec, tmp_path / "out2", echo=said.append)
-    assert said[0] == "expanding"
+    assert said[0] == "drawing"
 
 
 def test_a_file_of_exactly_the_limit_is_read_and_one_byte_more_refused(tmp_path):

@@ -76,13 +76,11 @@ def spec_axes(spec: SweepSpec) -> list[Axis]:
     return [dataclasses.replace(a, name=next(groups)) if isinstance(a, Zip) else a for a in axes]
 
 
-def expand(spec: SweepSpec, studies: dict[str, Study]) -> dict[str, np.ndarray]:
-    """Every base's table of variants (`_axes.variants`), each axis checked against its loop."""
+def check_axes(spec: SweepSpec, studies: dict[str, Study]) -> None:
+    """Each axis's path checked against every base's loop (`SpecError`, one line)."""
     pairs = spec.paths()
-    axes = spec_axes(spec)
-    tables = {}
     for label, study in studies.items():
-        where = f" (base {label!r})" if len(studies) > 1 else ""
+        where = base_suffix(label, studies)
         for name, path in pairs:
             head = path.split(".")[0]
             if head in ("sim", "metrics", "description"):
@@ -95,11 +93,24 @@ def expand(spec: SweepSpec, studies: dict[str, Study]) -> dict[str, np.ndarray]:
             except ValueError as error:
                 message = f"{error}" if name == path else f"{name}: {error}"
                 raise SpecError(f"axis {message}{where}") from None
+
+
+def expand(spec: SweepSpec, studies: dict[str, Study]) -> dict[str, np.ndarray]:
+    """Every base's table of variants (`_axes.variants`), each axis checked against its loop."""
+    check_axes(spec, studies)
+    axes = spec_axes(spec)
+    tables = {}
+    for label, study in studies.items():
         try:
             tables[label] = variants(study.loop, axes)[2]
         except ValueError as error:
-            raise SpecError(f"axis {error}{where}") from None
+            raise SpecError(f"axis {error}{base_suffix(label, studies)}") from None
     return tables
+
+
+def base_suffix(label: str, studies: dict[str, Study]) -> str:
+    """` (base 'label')` where the spec has several bases, else nothing."""
+    return f" (base {label!r})" if len(studies) > 1 else ""
 
 
 def fingerprint(spec: SweepSpec, studies: dict[str, Study]) -> str:

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from ... import _phases as phases
-from ..._axes import MAX_VARIANTS, variant_count, variants
+from ..._axes import MAX_VARIANTS, variant_count
 from ..._variant_checks import invalid_reason
 from ...sweep import plan_sweep, run_block
 from ._labelled import block_dataset
-from ._spec import SpecError, expand, fingerprint, read_spec, spec_axes
+from ._spec import SpecError, base_suffix, check_axes, fingerprint, read_spec, spec_axes
 from ._store import read_attributes, write_block
 from ._summary import STATUS
 
@@ -52,11 +52,8 @@ class Prepared:
         return isinstance(self.spec.base, dict)
 
 
-def _check_variants(spec, studies, tables, axes) -> None:
-    """What `sweep` would refuse in a block, checked for every base before anything is
-    written: `decimate` must divide the output steps, and some variant must pass the checks
-    of the Modules its values set (`_variant_checks.invalid_reason`; the invalid ones are flagged,
-    not run)."""
+def _check_decimate(spec, studies) -> None:
+    """`decimate` must divide every base's output steps (checked before any variant is drawn)."""
     for label, study in studies.items():
         sim = study.sim
         steps = round((sim.t1 - sim.t0) / sim.output_dt)
@@ -66,10 +63,16 @@ def _check_variants(spec, studies, tables, axes) -> None:
                 f"base {label!r}: output.decimate: must divide the {steps} output steps "
                 f"(sim.output_dt = {sim.output_dt:g}), got {decimate}"
             )
-        _, paths, _ = variants(study.loop, axes)
+
+
+def _check_some_variant_valid(plans) -> None:
+    """Some variant of each base must pass the checks of the Modules its values set
+    (`_variant_checks.invalid_reason`; the invalid ones are flagged, not run), checked on the
+    plan's own table before anything is written."""
+    for label, plan in plans.items():
         first = ""
-        for row in tables[label]:
-            reason = invalid_reason(study.loop, paths, row)
+        for row in plan.grid.values:
+            reason = invalid_reason(plan.loop, plan.paths, row)
             if not reason:
                 break
             first = first or reason
@@ -90,9 +93,9 @@ def prepare(spec_path, overrides=(), echo=None) -> Prepared:
     count = variant_count(spec_axes(spec))
     if echo is not None and ANNOUNCED_VARIANTS < count <= MAX_VARIANTS:
         echo(f"sweep {spec.name}: drawing and checking {count:.3g} variants per base ...")
-    tables = expand(spec, studies)
+    check_axes(spec, studies)
+    _check_decimate(spec, studies)
     axes = spec_axes(spec)
-    _check_variants(spec, studies, tables, axes)
     plans = {}
     for label, study in studies.items():
         try:
@@ -108,8 +111,9 @@ def prepare(spec_path, overrides=(), echo=None) -> Prepared:
                 decimate=spec.output.decimate,
             )
         except ValueError as error:
-            where = f"base {label!r}: " if len(studies) > 1 else ""
-            raise SpecError(f"{where}axis {str(error).splitlines()[0]}") from None
+            message = str(error).splitlines()[0]
+            raise SpecError(f"axis {message}{base_suffix(label, studies)}") from None
+    _check_some_variant_valid(plans)
     return Prepared(spec, studies, plans, fingerprint(spec, studies))
 
 
