@@ -48,3 +48,5 @@ from .tune import TuneResult as TuneResult
 from .tune import tune as tune
 
 __version__ = "0.1.0"
+from ._leaf_path import LeafPath as LeafPath
+from ._leaf_path import leaf_path as leaf_path

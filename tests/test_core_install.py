@@ -113,6 +113,35 @@ def test_no_library_module_imports_the_application_or_its_packages():
     assert not problems, problems
 
 
+def _private(dotted: str) -> bool:
+    return any(part.startswith("_") for part in dotted.split("."))
+
+
+def test_the_application_uses_only_public_names_of_the_library():
+    """No module of `robust_adp.app` imports a private module or name of the library
+    (`robust_adp._axes`, `robust_adp.engine._simulate`, `from robust_adp import _x`); it uses
+    what the library's packages export, as a user's application would."""
+    problems = []
+    for path in sorted((PACKAGE / "app").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                module = (
+                    _resolved(path, node.level, node.module or "")
+                    if node.level
+                    else node.module or ""
+                )
+                targets = [module] + [f"{module}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            else:
+                continue
+            for target in targets:
+                if target.startswith("robust_adp.") and not target.startswith("robust_adp.app"):
+                    if _private(target.removeprefix("robust_adp.")):
+                        problems.append(f"{path.relative_to(ROOT)}: {target}")
+    assert not problems, problems
+
+
 def test_the_core_dependencies_are_dependencies_and_what_the_library_imports():
     dependencies = {_name(r): r for r in PYPROJECT["project"]["dependencies"]}
     for requirement in CORE_DEPENDENCIES:

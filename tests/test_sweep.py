@@ -793,7 +793,7 @@ def test_a_sweep_of_one_chunk_says_as_each_device_finishes(values, tmp_path, mon
     """In chunks of 2 on the two host devices: a sweep of one chunk prints a line within it as
     each device's share finishes; with two chunks, the chunks' own progress lines say enough
     and nothing is printed within them. (The engine is replaced by the results' placeholders.)"""
-    from robust_adp import _phases
+    from robust_adp import phases as _phases
     from robust_adp.app.sweep import _tasks
     from robust_adp.sweep import _sweep
 

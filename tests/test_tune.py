@@ -21,11 +21,11 @@ import robust_adp as radp
 from robust_adp import MetricSettings, SimulationSettings, learning
 from robust_adp._axes import Grid, MonteCarlo, Normal
 from robust_adp._leaf_path import leaf_path
-from robust_adp._phases import count
 from robust_adp.app.cli import main
 from robust_adp.app.config import load_config
 from robust_adp.app.tune import read_tune_spec
 from robust_adp.app.tune._run import _STATUS, _check_line, _sign_width_note
+from robust_adp.phases import count
 from robust_adp.tune import (
     TERMS,
     MetricObjective,

@@ -1,5 +1,5 @@
 """The TOML tables that describe axes of variants (`[[axis]]`, `[monte_carlo]`), shared by
-sweep specs and the scenarios of tuning specs, and read into `_axes` objects."""
+sweep specs and the scenarios of tuning specs, and read into the axes of `robust_adp.sweep`."""
 
 from typing import Annotated
 
@@ -7,7 +7,7 @@ import numpy as np
 import pydantic
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .._axes import (
+from ..sweep import (
     MAX_VARIANTS,
     Axis,
     Grid,

@@ -5,9 +5,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .._closed_loop import ClosedLoop
+from .. import ClosedLoop
 from ..controllers import LQR
-from ..engine._export_cache import prepare
+from ..engine import prepare
 
 
 def _design(controller: LQR, model, initial):

@@ -16,9 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from .. import _phases as phases
-from .. import metrics
-from .._closed_loop import ClosedLoop, Signals
+from .. import ClosedLoop, Signals, metrics, phases
 from ..engine import STATUS, Trajectory, prepare, simulate, status_code
 from ._atomic import atomic_directory, foreign_entry, write_netcdf
 from ._lqr_record import lqr_record

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from .._closed_loop import ClosedLoop
+from .. import ClosedLoop
 from ._metric_units import mixed_notes, with_unit
 
 # A run whose solver rejects more than this share of its steps chatters on a discontinuity.

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from ..engine._jax_setup import cache_problem, configure_jax, default_cache, with_cpu_devices
+from ..engine import cache_problem, configure_jax, default_cache, with_cpu_devices
 
 
 def _setup_jax() -> Path | None:
@@ -257,12 +257,12 @@ def _phase_line(message: str) -> None:
 
 
 def _phase_echo(quiet: bool):
-    """Where the phase lines go (`_phases`): stderr, or nowhere with `--quiet`."""
+    """Where the phase lines go (`robust_adp.phases`): stderr, or nowhere with `--quiet`."""
     return None if quiet else _phase_line
 
 
 def _simulate_and_write(config, overrides, out, no_figures, quiet, progress, figure_format):
-    from .. import _phases as phases
+    from .. import phases
 
     with phases.recording(_phase_echo(quiet)) as recorded:
         export_cache = _setup_jax()  # float64 before the config's arrays are built
@@ -532,7 +532,7 @@ def sweep(spec, out_dir, overrides, shard, cpu_devices, dask_address, force_work
             return f"{said}, as does {netcdf}"
         return f"{said}; {netcdf} not written (robust-adp export writes it)"
 
-    from .. import _phases as phases
+    from .. import phases
 
     with _writing(lock, kept), phases.recording(_phase_echo(quiet)) as recorded:
         # float64 before the base configs are built (their arrays are made as they load).
@@ -605,7 +605,7 @@ def _sweep_on_dask(spec, out, overrides, shard, address, cpu_devices, cache, for
 @click.option("--quiet", is_flag=True, help="No phase lines (loading, tracing, ...) on stderr.")
 def tune(spec, out_dir, overrides, iterations, quiet):
     """Tune loop leaves by gradient descent through the rollout, as the tuning SPEC says."""
-    from .. import _phases as phases
+    from .. import phases
 
     out = Path(out_dir) if out_dir else Path("runs") / "tune" / Path(spec).stem
     with _writing(out, f"{out} unchanged"), phases.recording(_phase_echo(quiet)) as recorded:

@@ -66,7 +66,7 @@ import jax
 import jax.tree_util as jtu
 import numpy as np
 
-from .. import _phases as phases
+from .. import phases
 from .._read_file import NotARegularFile, read_regular_file
 
 _FORMAT = "robust-adp-export-2"
@@ -682,7 +682,7 @@ def prepare(
 
     Thread-safe: threads preparing the same call at once trace it once, then each compiles it
     for the devices its arguments are on (committed arrays), so one stored entry serves
-    every device. Reading, tracing and compiling are announced as phases (`_phases`) of
+    every device. Reading, tracing and compiling are announced as phases (`robust_adp.phases`) of
     `what` (`the solve`, say)."""
 
     def traced(status: str) -> PreparedCall:

@@ -5,6 +5,9 @@
 stores and distributes blocks over Dask.
 """
 
+from .._axes import MAX_VARIANTS as MAX_VARIANTS
+from .._axes import Axis as Axis
+from .._axes import Dimension as Dimension
 from .._axes import Grid as Grid
 from .._axes import LogUniform as LogUniform
 from .._axes import MonteCarlo as MonteCarlo
@@ -12,6 +15,9 @@ from .._axes import Normal as Normal
 from .._axes import Percent as Percent
 from .._axes import Uniform as Uniform
 from .._axes import Zip as Zip
+from .._axes import variant_count as variant_count
+from .._axes import variants as variants
+from .._variant_checks import invalid_reason as invalid_reason
 from ._grid import SweepGrid as SweepGrid
 from ._sweep import SCALAR_METRICS as SCALAR_METRICS
 from ._sweep import STATUS as STATUS

@@ -18,7 +18,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from .. import _phases as phases
+from .. import phases
 from .._abstract_closed_loop import AbstractClosedLoop
 from .._axes import Axis, MonteCarlo, apply, dimensions, stacked, variants
 from .._closed_loop import ClosedLoopState

@@ -10,4 +10,6 @@ from ._optimise import TuneParameter as TuneParameter
 from ._optimise import TuneResult as TuneResult
 from ._optimise import make_optimizer as make_optimizer
 from ._optimise import minimise as minimise
+from ._tune import ForwardTerms as ForwardTerms
+from ._tune import Rollout as Rollout
 from ._tune import tune as tune

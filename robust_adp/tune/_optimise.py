@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .. import _phases as phases
+from .. import phases
 from ..engine import configured_directory, prepare
 
 

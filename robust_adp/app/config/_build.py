@@ -23,6 +23,7 @@ import jaxtyping
 import numpy as np
 
 from ... import (
+    ClosedLoop,
     controllers,
     disturbances,
     error_systems,
@@ -32,9 +33,7 @@ from ... import (
     probing,
     references,
 )
-from ..._closed_loop import ClosedLoop
-from ...engine._settings import MetricSettings, SimulationSettings
-from ...engine._simulate import time_grid
+from ...engine import MetricSettings, SimulationSettings, time_grid
 from ...metrics import window_mask
 from ._load import ConfigError, apply_overrides, read_raw
 from ._plugins import import_function, import_kind, is_import_path, load_plugins

@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from ..._read_file import NotARegularFile, read_regular_file
+from ...engine import NotARegularFile, read_regular_file
 
 MAX_FILE_BYTES = 64 * 2**20
 MAX_DEPTH = 64

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ... import _phases as phases
+from ... import phases
 from ...sweep import placeholder_results
 from .._atomic import (
     Interrupted,

@@ -19,8 +19,7 @@ import os
 import numpy as np
 from distributed import WorkerPlugin
 
-from ...engine import configure_jax
-from ...engine._jax_setup import with_cpu_devices
+from ...engine import configure_jax, with_cpu_devices
 
 RETRIES = 2
 

@@ -10,7 +10,7 @@ variables). A swept leaf whose component declares no units (a gain, a plant para
 
 import numpy as np
 
-from ..._axes import Dimension
+from ...sweep import Dimension
 
 _LONG_NAMES = {
     "rmse": "RMS tracking error (3.44)",

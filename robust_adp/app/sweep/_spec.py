@@ -9,8 +9,8 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, Strict, ValidationError, model_validator
 
-from ..._axes import Axis, Zip, variants
-from ..._leaf_path import leaf_path
+from ... import leaf_path
+from ...sweep import Axis, Zip, variants
 from .._axis_tables import AxesTables, StrictTable, one_line
 from ..config import ConfigError, Study, apply_overrides, build_study, load_toml, read_raw
 

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..._axes import MAX_VARIANTS
-from ..._read_file import NotARegularFile, read_regular_file
+from ...engine import NotARegularFile, read_regular_file
+from ...sweep import MAX_VARIANTS
 from .._atomic import (
     fsync,
     fsync_tree,

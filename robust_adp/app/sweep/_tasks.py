@@ -12,10 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ... import _phases as phases
-from ..._axes import MAX_VARIANTS, variant_count
-from ..._variant_checks import invalid_reason
-from ...sweep import plan_sweep, run_block
+from ... import phases
+from ...sweep import MAX_VARIANTS, invalid_reason, plan_sweep, run_block, variant_count
 from ._labelled import block_dataset
 from ._spec import SpecError, base_suffix, check_axes, fingerprint, read_spec, spec_axes
 from ._store import read_attributes, write_block

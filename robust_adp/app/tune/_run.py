@@ -14,11 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import tomli_w
 
-from ... import _phases as phases
-from ..._leaf_path import leaf_path
-from ...tune._objective import TERMS_DOC
-from ...tune._optimise import Iteration, TuneError, make_optimizer
-from ...tune._tune import ForwardTerms, Rollout, tune
+from ... import leaf_path, phases
+from ...tune import TERMS_DOC, ForwardTerms, Iteration, Rollout, TuneError, make_optimizer, tune
 from .._atomic import (
     Interrupted,
     LineLog,

@@ -7,9 +7,8 @@ from typing import Annotated, Literal
 import pydantic
 from pydantic import ConfigDict, Field, model_validator
 
-from ... import _axes
-from ...tune._objective import TERMS, MetricObjective
-from ...tune._optimise import TuneError, TuneParameter
+from ...sweep import Axis
+from ...tune import TERMS, MetricObjective, TuneError, TuneParameter
 from .._axis_tables import AxesTables, StrictTable, one_line
 from ..config import ConfigError, Study, apply_overrides, build_study, load_toml, read_raw
 
@@ -161,7 +160,7 @@ class TuneSpec(StrictTable):
                 seeds[f"optimizer.{key}"] = value
         return seeds
 
-    def scenario_axes(self) -> list[_axes.Axis] | None:
+    def scenario_axes(self) -> list[Axis] | None:
         try:
             return None if self.scenarios is None else self.scenarios.axes()
         except ValueError as error:
