@@ -39,7 +39,6 @@ from .engine import MetricSettings as MetricSettings
 from .engine import SimulationSettings as SimulationSettings
 from .engine import Trajectory as Trajectory
 from .engine import simulate as simulate
-from .engine import use_cache as use_cache
 from .sweep import SweepResults as SweepResults
 from .sweep import sweep as sweep
 from .tune import MetricObjective as MetricObjective

@@ -1,4 +1,5 @@
 import os
+import sys
 
 # Two host devices for the sharding tests; must be set before JAX initialises.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -22,10 +23,17 @@ def configs_dir():
 
 @pytest.fixture(autouse=True)
 def _engine_cache_directory_restored():
-    """The command line sets the process's directory of traced functions (`configure_jax`);
-    a test that runs it in process does not leave it set for the tests after it."""
-    from robust_adp.engine import _export_cache
+    """The command line sets the process's directory of traced functions and routes the
+    engine's compiled calls through it (`robust_adp.app.configure`); a test that runs it in
+    process does not leave either set for the tests after it. (The core tests run without the
+    application's packages: it is restored only where it was imported.)"""
+    from robust_adp.engine import _compiled
 
-    saved = list(_export_cache._DIRECTORY)
+    saved = list(_compiled._COMPILER)
+    cache = sys.modules.get("robust_adp.app._export_cache")
+    directory = None if cache is None else list(cache._DIRECTORY)
     yield
-    _export_cache._DIRECTORY[:] = saved
+    _compiled._COMPILER[:] = saved
+    cache = sys.modules.get("robust_adp.app._export_cache")
+    if cache is not None:
+        cache._DIRECTORY[:] = [None] if directory is None else directory

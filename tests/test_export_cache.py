@@ -1,4 +1,4 @@
-"""The on-disk cache of traced functions (`robust_adp.engine._export_cache`): a loaded function
+"""The on-disk cache of traced functions (`robust_adp.app._export_cache`): a loaded function
 gives the traced one's results bit for bit for any argument values, its key changes with
 everything that changes the trace, and what it cannot describe or export is traced as usual.
 Nothing read back runs code: a planted pickle is never loaded, a damaged entry is reported and
@@ -16,12 +16,13 @@ import pytest
 from click.testing import CliRunner
 
 import robust_adp as radp
+import robust_adp.app
 from robust_adp._axes import Grid
 from robust_adp._custom_types import Array
+from robust_adp.app import _export_cache as export_cache
 from robust_adp.app import labelled
 from robust_adp.app.cli import _setup_jax, main
 from robust_adp.app.config import load_config
-from robust_adp.engine import _export_cache as export_cache
 from robust_adp.tune import MetricObjective, TuneParameter, tune
 
 from .conftest import CONFIGS
@@ -230,7 +231,7 @@ def test_tree_classes_come_only_from_the_allowed_modules():
         "builtins:eval",  # not a class
         "builtins:object",  # a builtin that trees do not hold
         "numpy:testing.__builtins__",  # a dunder name on the way
-        "robust_adp.engine._export_cache:os.system",  # a function reached through a module
+        "robust_adp.app._export_cache:os.system",  # a function reached through a module
     ):
         with pytest.raises(ValueError, match="not a class"):
             export_cache._find_class(name)
@@ -350,16 +351,16 @@ def test_a_sweep_is_traced_once_for_both_devices_and_loaded_bit_for_bit(monkeypa
 
     fresh_process(monkeypatch)
     plain = run()  # no directory: eqx.filter_jit, as before the cache
-    monkeypatch.setattr(export_cache, "_DIRECTORY", [engine_cache])
+    export_cache.set_directory(engine_cache)
     fresh_process(monkeypatch)
-    original = export_cache._traced
+    original = export_cache.jit_call
     statuses = []
 
     def traced(function, status, args=None, what=""):
         statuses.append(status)
         return original(function, status, args, what)
 
-    monkeypatch.setattr(export_cache, "_traced", traced)
+    monkeypatch.setattr(export_cache, "jit_call", traced)
     stored = run()
     assert not statuses
     # The lockstep batch of each of the two devices: one entry, traced once.
@@ -388,7 +389,7 @@ def test_a_tuning_is_loaded_bit_for_bit(monkeypatch, engine_cache):
 
     fresh_process(monkeypatch)
     plain = run()
-    monkeypatch.setattr(export_cache, "_DIRECTORY", [engine_cache])
+    export_cache.set_directory(engine_cache)
     fresh_process(monkeypatch)
     stored = run()
     # One function: the loss with its gradient, which also gives the terms that normalise
@@ -409,7 +410,7 @@ def test_use_cache_sets_up_both_caches_in_a_private_directory(tmp_path, monkeypa
     monkeypatch.setattr(jax.config, "update", lambda name, value: settings.update({name: value}))
     monkeypatch.setenv("EQX_ON_ERROR", "raise")
     cache = tmp_path / "new" / "cache"
-    assert radp.use_cache(cache) == cache
+    assert robust_adp.app.use_cache(cache) == cache
     assert (cache.stat().st_mode & 0o777) == 0o700
     assert settings["jax_compilation_cache_dir"] == str(cache)
     assert settings["jax_enable_x64"] is True
@@ -420,7 +421,7 @@ def test_use_cache_sets_up_both_caches_in_a_private_directory(tmp_path, monkeypa
     shared.chmod(0o777)
     settings.clear()
     with pytest.raises(ValueError, match=r"^cache directory .*shared: writable by others"):
-        radp.use_cache(shared)
+        robust_adp.app.use_cache(shared)
     assert settings == {}
     assert export_cache.configured_directory() == cache / "exported"
 

@@ -71,7 +71,7 @@ GRID_TRACES: list[str] = []
 
 @pytest.fixture(scope="module")
 def grid_sweep(tmp_path_factory):
-    from robust_adp.engine import _export_cache
+    from robust_adp.app import _export_cache
     from robust_adp.sweep import _sweep
 
     directory = tmp_path_factory.mktemp("grid")

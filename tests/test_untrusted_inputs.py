@@ -191,7 +191,7 @@ def test_compare_prints_a_descriptions_terminal_escapes_as_text(tmp_path, monkey
 
 
 def test_a_fifo_planted_as_a_cache_entry_is_set_aside_not_read(tmp_path, capfd):
-    from robust_adp.engine import _export_cache
+    from robust_adp.app import _export_cache
 
     directory = tmp_path / "cache"
     directory.mkdir(mode=0o700)
@@ -238,8 +238,7 @@ def test_a_fifo_planted_in_the_compilation_cache_is_removed_before_jax_reads(tmp
     unrelated = cache / "notes.fifo"
     os.mkfifo(unrelated)
     script = (
-        "import sys; from robust_adp.engine._jax_setup import configure_jax; "
-        "configure_jax(cache=sys.argv[1])"
+        "import sys; from robust_adp.engine import configure_jax; configure_jax(cache=sys.argv[1])"
     )
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     done = subprocess.run(

@@ -12,7 +12,7 @@ checked against central differences of the loss.
 Writes `OUT/search.json` (each start's history, its end and the six numbers there, the
 gradient check, `--check` naming the parameters it covers) after every iteration, so that an
 interrupted search keeps what it found. With `ROBUST_ADP_CACHE` set, the compiled gradient is
-kept there (`robust_adp.use_cache`).
+kept there (`robust_adp.app.use_cache`).
 """
 
 import argparse
@@ -30,7 +30,7 @@ import numpy as np
 import robust_adp
 
 if os.environ.get("ROBUST_ADP_CACHE"):
-    robust_adp.use_cache()  # the gradient compiles once for every start (and later processes)
+    robust_adp.app.use_cache()  # the gradient compiles once for every start (and later processes)
 else:
     jax.config.update("jax_enable_x64", True)
 

@@ -10,6 +10,7 @@ cluster too.
 from . import config as config
 from . import sweep as sweep
 from . import tune as tune
+from ._cache import use_cache as use_cache
 from .observables import Dimension as Dimension
 from .observables import Observable as Observable
 from .sweep import labelled as labelled

@@ -7,7 +7,7 @@ import numpy as np
 
 from .. import ClosedLoop
 from ..controllers import LQR
-from ..engine import prepare
+from ._export_cache import prepare
 
 
 def _design(controller: LQR, model, initial):

@@ -17,8 +17,9 @@ import numpy as np
 import tomli_w
 
 from .. import ClosedLoop, Signals, metrics, phases
-from ..engine import STATUS, Trajectory, prepare, simulate, status_code
+from ..engine import STATUS, Trajectory, simulate, status_code
 from ._atomic import atomic_directory, foreign_entry, write_netcdf
+from ._export_cache import prepare
 from ._lqr_record import lqr_record
 from ._metric_units import metric_units
 from ._provenance import provenance, provenance_attrs

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import click
 
-from ..engine import cache_problem, configure_jax, default_cache, with_cpu_devices
+from ..engine import configure_jax, with_cpu_devices
+from ._cache import cache_problem, configure, default_cache
 
 
 def _setup_jax() -> Path | None:
@@ -31,7 +32,7 @@ def _setup_jax() -> Path | None:
     # Equinox's runtime checks compile to host callbacks by default, and JAX's persistent
     # cache refuses executables with host callbacks; as NaNs instead, a failed check shows
     # up as a non-finite result (reported in `status`) and the executable can be cached.
-    configure_jax(equinox_errors="nan", cache=cache)
+    configure(equinox_errors="nan", cache=cache)
     return Path(cache) / "exported"
 
 

@@ -1,16 +1,15 @@
 """The engine: integrating a closed loop with diffrax (`simulate`), many variants in lockstep
-(`simulate_lockstep`), the solvers, the settings of a run, and compiled calls kept across
-processes (`prepare`, `use_cache`)."""
+(`simulate_lockstep`), the solvers, the settings of a run, and the compiled calls of batches
+and tunings (`compile_call`, which an application may route through a cache of its own with
+`set_compiler`)."""
 
 from .._read_file import NotARegularFile as NotARegularFile
 from .._read_file import read_regular_file as read_regular_file
-from ._export_cache import PreparedCall as PreparedCall
-from ._export_cache import configured_directory as configured_directory
-from ._export_cache import prepare as prepare
-from ._jax_setup import cache_problem as cache_problem
+from ._compiled import PreparedCall as PreparedCall
+from ._compiled import compile_call as compile_call
+from ._compiled import jit_call as jit_call
+from ._compiled import set_compiler as set_compiler
 from ._jax_setup import configure_jax as configure_jax
-from ._jax_setup import default_cache as default_cache
-from ._jax_setup import use_cache as use_cache
 from ._jax_setup import with_cpu_devices as with_cpu_devices
 from ._lockstep import simulate_lockstep as simulate_lockstep
 from ._rk4 import RK4 as RK4

@@ -28,8 +28,7 @@ from ..engine import STATUS as STATUS
 from ..engine import (
     MetricSettings,
     SimulationSettings,
-    configured_directory,
-    prepare,
+    compile_call,
     simulate,
     simulate_lockstep,
     status_code,
@@ -176,12 +175,11 @@ def _run_piece(loop, paths, values, options) -> dict:
     device), so after the rerun every row's status and values are its own.
     """
     sim, settings, decimate = options.sim, options.metrics, options.decimate
-    directory = configured_directory()
 
     def run(function, *args):
-        # Kept across processes where `configure_jax` set a cache (the command line does).
+        # Kept across processes where the application installed its cache (the command line).
         what = "the batch" if function is _lockstep else "the variants"
-        out = prepare(function, loop, paths, values, *args, directory=directory, what=what)
+        out = compile_call(function, loop, paths, values, *args, what=what)
         phases.enter("simulating")
         return jax.tree.map(np.asarray, out(loop, paths, values, *args))
 

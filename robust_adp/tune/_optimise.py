@@ -14,7 +14,7 @@ import numpy as np
 import optax
 
 from .. import phases
-from ..engine import configured_directory, prepare
+from ..engine import compile_call
 
 
 class TuneError(ValueError):
@@ -225,7 +225,7 @@ def _value_and_gradient(loss, z, bounds, names, adjoint, gradient):
 
 class _Evaluation:
     """The loss and its gradient at the optimiser's coordinates, compiled once for the loss's
-    structure (`_export_cache.prepare`: kept across processes where a cache is configured and
+    structure (`compile_call`: kept across processes where the application installed a cache and
     the loss can be described): a loss of the same structure with other array values (a
     rescaled objective) runs the same executable."""
 
@@ -242,14 +242,13 @@ class _Evaluation:
         self.bounds = (jnp.asarray(logs), jnp.asarray(lower), jnp.asarray(upper))
         self.fixed = (self.bounds, self.names, ADJOINTS[gradient](checkpoints), gradient)
         began = time.perf_counter()
-        # Kept across processes where `configure_jax` set a cache and `loss` can be described
+        # Kept across processes where the application installed a cache and `loss` can be described
         # (a `tune` loss can; a closure cannot, and is traced in this process).
-        self.compiled = prepare(
+        self.compiled = compile_call(
             _value_and_gradient,
             loss,
             self.z0,
             *self.fixed,
-            directory=configured_directory(),
             eager=True,
             what=f"the {gradient}-mode gradient",
         )
@@ -377,7 +376,7 @@ def minimise(
 
     Every iterate satisfies the bounds: each optax update is followed by a projection onto
     the box (`optax.projections.projection_box`). The loss and its gradient are compiled once
-    (and kept across processes where `configure_jax` set a cache): every evaluation, the
+    (and kept across processes where the application installed a cache): every evaluation, the
     rescaled loss's and the check's included, runs that executable.
     """
     if not parameters:

@@ -18,8 +18,7 @@ from ..engine import (
     MetricSettings,
     SimulationSettings,
     Trajectory,
-    configured_directory,
-    prepare,
+    compile_call,
     simulate,
 )
 from ._objective import MetricObjective, masked
@@ -139,18 +138,17 @@ def objective_terms(rollout: Rollout, objective: MetricObjective, metrics, value
 
 
 class ForwardTerms:
-    """`objective_terms` of one rollout and objective, compiled once as `_export_cache.prepare`
-    does (kept across processes where a cache is configured): call it with values by label
+    """`objective_terms` of one rollout and objective, compiled once by `compile_call`
+    (kept across processes where the application installed its cache): call it with values by label
     for the terms as NumPy arrays. `prepared` is the compiled call, `args(values)` its
     arguments."""
 
     def __init__(self, rollout: Rollout, objective: MetricObjective, metrics: MetricSettings):
         self._fixed = (rollout, objective, metrics)
         start = self.args(rollout.initial)
-        self.prepared = prepare(
+        self.prepared = compile_call(
             objective_terms,
             *start,
-            directory=configured_directory(),
             eager=True,
             what="the forward rollout",
         )

@@ -19,7 +19,8 @@ import os
 import numpy as np
 from distributed import WorkerPlugin
 
-from ...engine import configure_jax, with_cpu_devices
+from ...engine import with_cpu_devices
+from .._cache import configure
 
 RETRIES = 2
 
@@ -45,7 +46,7 @@ def parse_address(text: str, *, force: bool = False) -> tuple[str, object]:
 
 
 class JaxWorkerSetup(WorkerPlugin):
-    """Runs `configure_jax(**options)` on every worker, as it joins."""
+    """Runs `configure(**options)` on every worker, as it joins."""
 
     name = "robust-adp-jax"
 
@@ -53,7 +54,7 @@ class JaxWorkerSetup(WorkerPlugin):
         self.options = options
 
     def setup(self, worker):
-        configure_jax(**self.options)
+        configure(**self.options)
 
 
 @contextlib.contextmanager
@@ -63,7 +64,7 @@ def dask_client(
     """A `distributed.Client` for `address` (`local:N`: a new `LocalCluster` of N worker
     processes with one thread each, each splitting its share of the cores into CPU devices
     unless `cpu_devices` says how many; at most one per core unless `force_workers`), its
-    workers prepared by `configure_jax`; closed (with the local cluster) at the end of the
+    workers prepared by `configure`; closed (with the local cluster) at the end of the
     block. `OSError` where no scheduler answers."""
     from distributed import Client, LocalCluster
 

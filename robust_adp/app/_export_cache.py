@@ -67,7 +67,7 @@ import jax.tree_util as jtu
 import numpy as np
 
 from .. import phases
-from .._read_file import NotARegularFile, read_regular_file
+from ..engine import NotARegularFile, PreparedCall, jit_call, read_regular_file, set_compiler
 
 _FORMAT = "robust-adp-export-2"
 # Packages whose code may run while tracing: a change in any of them changes the key.
@@ -524,51 +524,6 @@ def _write_entry(path: Path, data: bytes) -> None:
         raise
 
 
-class PreparedCall:
-    """A function compiled for its arguments' structure, ready to run: call it with
-    arguments of that structure. `status` says how it was prepared: `hit` (loaded, not
-    traced), `stored` (traced, exported and written), `uncached: <reason>` (traced as by
-    `eqx.filter_jit`) or `off` (no directory given)."""
-
-    def __init__(self, run: Callable, status: str, compiled=None):
-        self._run = run
-        self.status = status
-        # The `jax.stages.Compiled` once compiled (its memory analysis), else None.
-        self.compiled = compiled
-
-    def __call__(self, *args):
-        return self._run(*args)
-
-
-@functools.cache
-def _filter_jit(function: Callable) -> Callable:
-    return eqx.filter_jit(function)
-
-
-def _traced(
-    function: Callable, status: str, args: tuple | None = None, what: str = ""
-) -> PreparedCall:
-    """As by `eqx.filter_jit`: compiled on the first call and kept in memory, or at once
-    for `args` where given (its phases announced, `_phases`)."""
-    if args is None:
-        return PreparedCall(_filter_jit(function), status)
-    # A jit of its own, so the executable lives as long as the returned call: equinox's
-    # wrappers share one jit per function name, whose caches keep every executable (each
-    # holds its own mapped code, and a long process of tunings ran out of mappings).
-    dynamic, static = eqx.partition(args, eqx.is_array)
-    phases.enter("tracing", what)
-    traced = jax.jit(lambda dynamic: function(*eqx.combine(dynamic, static))).trace(dynamic)
-    phases.enter("lowering", what, shown=False)
-    lowered = traced.lower()
-    phases.enter("compiling", what)
-    compiled = lowered.compile()
-
-    def run(*args):
-        return compiled(eqx.filter(args, eqx.is_array))
-
-    return PreparedCall(run, status, compiled)
-
-
 def _compiled_export(exported, out_tree, leaves, status: str, what: str) -> PreparedCall:
     phases.enter("compiling", what)
     compiled = jax.jit(exported.call).lower(*leaves).compile()
@@ -657,9 +612,15 @@ _DIRECTORY: list[Path | None] = [None]
 
 
 def set_directory(directory: Path | None) -> None:
-    """The directory the sweep and tuning engines keep their traced functions in, for this
-    process (None: not kept). `configure_jax(cache=...)` sets it to `cache/exported`."""
+    """The directory this process keeps its traced functions in (None: not kept), and the
+    engine's compiled calls routed through it (`robust_adp.engine.set_compiler`).
+    `configure(cache=...)` sets it to `cache/exported`."""
     _DIRECTORY[0] = None if directory is None else Path(directory)
+    set_compiler(None if directory is None else _cached)
+
+
+def _cached(function: Callable, *args, eager: bool = False, what: str = "") -> PreparedCall:
+    return prepare(function, *args, directory=_DIRECTORY[0], eager=eager, what=what)
 
 
 def configured_directory() -> Path | None:
@@ -686,7 +647,7 @@ def prepare(
     `what` (`the solve`, say)."""
 
     def traced(status: str) -> PreparedCall:
-        return _traced(function, status, args if eager else None, what)
+        return jit_call(function, status, args if eager else None, what)
 
     if directory is None:
         return traced("off")
