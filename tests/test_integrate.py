@@ -294,3 +294,35 @@ def test_a_lockstep_batch_of_resetting_arms_matches_each_alone():
             alone.final_state.learner.critic_weights,
             rtol=1e-5,
         )
+
+
+@pytest.mark.parametrize("limit, ok", [(1, False), (2, True)])
+def test_a_lane_applies_exactly_max_events_and_fails_on_one_more(limit, ok):
+    """Rate 2 crosses twice in 1 s: `max_events = 2` holds both, `max_events = 1` fails at
+    the second crossing (alone and in a batch), not after one event too many."""
+    alone = simulate(Decay(rate=2.0, reset=True), 1.0, **EXACT, max_events=limit)
+    batch = lockstep(_stack([Decay(rate=2.0, reset=True)] * 2), 1.0, **EXACT, max_events=limit)
+    assert bool(alone.ok) is ok
+    assert [bool(b) for b in batch.ok] == [ok, ok]
+    if ok:
+        np.testing.assert_allclose(alone.event_times, _decay_events(2.0), rtol=1e-10)
+    else:
+        assert int(alone.num_events) == 1
+        assert float(alone.event_times[0]) == pytest.approx(np.log(2.0) / 2.0, rel=1e-10)
+
+
+@pytest.mark.parametrize("max_steps, ok", [(9, False), (10, True)])
+def test_a_fixed_step_solve_of_n_steps_needs_max_steps_n(max_steps, ok):
+    """Ten steps of 0.1 s cover 1 s: `max_steps = 10` is enough, 9 reaches the step limit.
+    (No sample grid, and states every 0.5 s: the steps are the solver's alone.)"""
+    options = dict(
+        stepsize_controller=dfx.ConstantStepSize(), dt0=0.1, adjoint=FORWARD, sample_dt=None,
+        output_dt=0.5,
+    )  # fmt: skip
+    traj = simulate(Decay(rate=1.0, reset=False), 1.0, **options, max_steps=max_steps)
+    assert bool(traj.ok) is ok
+    assert int(traj.num_steps) == max_steps
+    if ok:
+        assert float(traj.final_state[0]) == pytest.approx(np.exp(-1.0), rel=1e-6)
+    else:
+        assert bool(traj.result == dfx.RESULTS.max_steps_reached)

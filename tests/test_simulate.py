@@ -333,3 +333,43 @@ def test_a_fixed_step_euler_run_from_t0_is_the_euler_recursion():
     for e in expected[:-1]:
         x.append(x[-1] + 0.05 * (-x[-1] + _nondegenerate.REGULATOR_G * e))
     np.testing.assert_allclose(traj.states.plant[:, 0], x[::5], rtol=1e-12)
+
+
+def test_a_grid_whose_step_divides_the_window_in_floating_point_error_is_whole():
+    """0.3 / 0.1 is 2.9999999999999996 in floating point: the grid still has its 4 points."""
+    from robust_adp.engine import time_grid
+
+    np.testing.assert_allclose(time_grid(0.0, 0.3, 0.1), [0.0, 0.1, 0.2, 0.3], rtol=0, atol=1e-15)
+    assert time_grid(0.0, 0.3, 0.1)[-1] == 0.3
+    assert len(time_grid(1.0, 1.7, 0.1)) == 8
+    with pytest.raises(ValueError, match="not a whole number of steps"):
+        time_grid(0.0, 0.35, 0.1)
+
+
+def test_a_solve_stopped_at_the_smallest_step_is_non_finite_even_with_a_finite_state():
+    """A solve that `DivergenceStop` ended (no finite trial step even at the smallest step
+    size, `dt_min_reached`) counts as diverged, whatever its last accepted state was."""
+    from types import SimpleNamespace
+
+    from robust_adp.engine import STATUS, status_code
+
+    def code(result, finite):
+        return STATUS[int(status_code(SimpleNamespace(result=result, final_finite=finite)))]
+
+    assert code(dfx.RESULTS.dt_min_reached, jnp.asarray(True)) == "non_finite"
+    assert code(dfx.RESULTS.successful, jnp.asarray(True)) == "ok"
+    assert code(dfx.RESULTS.successful, jnp.asarray(False)) == "non_finite"
+    assert code(dfx.RESULTS.max_steps_reached, jnp.asarray(True)) == "step_limit"
+    assert code(dfx.RESULTS.max_steps_reached, jnp.asarray(False)) == "non_finite"
+
+
+@pytest.mark.parametrize("solver", ["tsit5_unrolled", "rk4"])
+def test_the_packages_solvers_evaluate_each_stage_at_its_own_time(solver):
+    """`y' = t^3` has `y(1) = 1/4`; fourth- and fifth-order methods integrate a cubic exactly,
+    which they do only if each stage is evaluated at `t0 + c dt`."""
+    term = dfx.ODETerm(lambda t, y, args: t**3 * jnp.ones_like(y))
+    solution = dfx.diffeqsolve(
+        term, SOLVERS[solver](), 0.0, 1.0, 0.25, jnp.zeros(1),
+        stepsize_controller=dfx.ConstantStepSize(),
+    )  # fmt: skip
+    assert float(solution.ys[-1, 0]) == pytest.approx(0.25, rel=1e-13)
