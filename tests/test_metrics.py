@@ -138,3 +138,62 @@ def test_the_observer_convergence_time_uses_the_fraction_it_is_given():
         expected = 1.0 + np.ceil(np.log(1 / fraction) / 8 / 1e-3) * 1e-3
         assert float(out["observer_convergence_time"]) == pytest.approx(expected, abs=1e-12)
     assert "critic_weight_error" not in metrics.trajectory_metrics(samples)
+
+
+# --- Windows and integral forms ------------------------------------------------------------
+
+
+def test_a_windowed_rmse_averages_over_the_samples_inside_the_window_its_ends_included():
+    """Samples every 0.1 s on [0, 1]; the window [0.3, 0.6] keeps the 4 samples 0.3 ... 0.6
+    (both ends on the grid, whatever their rounding), and the RMSE is theirs alone."""
+    ts = np.arange(11) * 0.1
+    error = np.stack([ts, 2.0 - ts], axis=1) + RNG.normal(size=(11, 2))
+    mask = metrics.window_mask(jnp.asarray(ts), (0.3, 0.6))
+    np.testing.assert_array_equal(np.flatnonzero(mask), [3, 4, 5, 6])
+    inside = error[3:7]
+    expected = np.sqrt(np.mean(np.sum(inside**2, axis=1)))
+    got = metrics.rmse(jnp.asarray(error), mask=mask)
+    assert float(got) == pytest.approx(expected, rel=1e-13)
+    # Every reduction divides by the samples kept.
+    per_component = np.mean(inside**2, axis=0)
+    assert float(metrics.rmse(jnp.asarray(error), reduction="sum", mask=mask)) == pytest.approx(
+        np.sum(np.sqrt(per_component)), rel=1e-13
+    )
+
+
+def test_the_integral_forms_of_rmse_and_energy_are_their_closed_forms():
+    """`e(t) = (t, 1)` on [t0, t1] = [2, 5] with samples every 0.01 s: the integral of
+    |e|^2 is (t1^3 - t0^3) / 3 + (t1 - t0) = 42, over T = 3 s; `|tau| = (1, 2)` integrates to
+    (3, 6), which is sum |tau| / dt = 900 in the sampled energy's units."""
+    t0, t1, dt = 2.0, 5.0, 0.01
+    squared = jnp.asarray([(t1**3 - t0**3) / 3.0, t1 - t0])
+    assert float(metrics.rmse_of_integral(squared, t1 - t0)) == pytest.approx(
+        np.sqrt(42.0 / 3.0), rel=1e-13
+    )
+    assert float(metrics.energy_of_integral(jnp.asarray([3.0, 6.0]), dt)) == pytest.approx(
+        900.0, rel=1e-13
+    )
+
+
+def test_trajectory_metrics_from_integrals_take_the_runs_own_length():
+    """A run from t0 = 2 to t1 = 5 with its integrals: the RMSE divides by 3 s, not by 5."""
+
+    @dataclasses.dataclass
+    class _Integrals:
+        squared_tracking_error: jnp.ndarray
+        absolute_plant_input: jnp.ndarray
+
+    @dataclasses.dataclass
+    class _Run:
+        ts: jnp.ndarray
+        integrals: _Integrals
+        final_state: object
+
+    run = _Run(
+        ts=jnp.linspace(2.0, 5.0, 31),
+        integrals=_Integrals(jnp.asarray([39.0, 3.0]), jnp.asarray([3.0, 6.0])),
+        final_state=_Final(learner=None, observer=None),
+    )
+    out = metrics.trajectory_metrics(run, sample_dt=0.01)
+    assert float(out["rmse"]) == pytest.approx(np.sqrt(42.0 / 3.0), rel=1e-13)
+    assert float(out["energy"]) == pytest.approx(900.0, rel=1e-13)

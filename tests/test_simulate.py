@@ -373,3 +373,23 @@ def test_the_packages_solvers_evaluate_each_stage_at_its_own_time(solver):
         stepsize_controller=dfx.ConstantStepSize(),
     )  # fmt: skip
     assert float(solution.ys[-1, 0]) == pytest.approx(0.25, rel=1e-13)
+
+
+@pytest.mark.parametrize("adjoint", [dfx.ForwardMode(), dfx.RecursiveCheckpointAdjoint()])
+def test_the_unrolled_tsit5_evaluates_the_field_afresh_after_a_jump(adjoint):
+    """`x' = -2 x`, tripling its rate at the declared jump t = 0.3: x(1) = exp(-0.6 - 4.2).
+    The step after the jump starts from the new field, not the old one's last stage (which
+    the step-size control would only make up for by rejecting steps until they are tiny)."""
+    from robust_adp.engine import UnrolledTsit5
+
+    from .test_integrate import Decay, DecayWithSwitch
+
+    options = dict(
+        solver=UnrolledTsit5(), stepsize_controller=dfx.PIDController(rtol=1e-10, atol=1e-12),
+        adjoint=adjoint, output_dt=0.5,
+    )  # fmt: skip
+    traj = radp.simulate(DecayWithSwitch(rate=2.0, reset=False), 1.0, **options)
+    smooth = radp.simulate(Decay(rate=2.0, reset=False), 1.0, **options)
+    assert bool(traj.ok)
+    assert float(traj.final_state[0]) == pytest.approx(np.exp(-0.6 - 4.2), rel=1e-8)
+    assert int(traj.num_rejected_steps) <= int(smooth.num_rejected_steps) + 2
