@@ -630,3 +630,55 @@ def test_the_rejected_steps_hint_names_sign_width_only_where_it_is_zero(configs_
         note = rejected_note({"num_steps": 100, "num_rejected_steps": 70}, loop)
         assert note.startswith("70 % of the solver's 100 steps were rejected")
         assert "a discontinuity in the loop" in note and "sign_width" not in note
+
+
+# --- The reproduce table's verdicts and compare's own directories --------------------------
+
+
+def test_the_reproduce_verdict_is_relative_to_the_thesis_value():
+    """Within 5 % of the thesis's value reproduces: against 1.0, 1.049 and 0.951 do, 0.94 does
+    not."""
+    from robust_adp.app._reproduce import arm_rows
+
+    thesis = {"rmse": 1.0, "energy": 1.0, "ce": 1.0}
+
+    def verdicts(rmse):
+        metrics = {
+            "rmse": rmse,
+            "energy": 1.0,
+            "critic_weight_error": 1.0,
+            "actor_weight_error": 1.0,
+        }
+        return arm_rows("rise", metrics, thesis)[0]["reproduces"]
+
+    assert [verdicts(x) for x in (1.049, 0.951, 0.94)] == ["yes", "yes", "NO"]
+    # Relative to the thesis's 1.0, not to ours: 0.952 is 4.8 % below (yes), while against
+    # our own value |1 - 0.952| / 0.952 = 5.04 % would say NO.
+    assert verdicts(0.952) == "yes"
+
+
+def test_the_vessels_rmse_reduction_is_one_minus_the_ndos_rmse_over_the_baselines():
+    from robust_adp.app._reproduce import vessel_rows
+
+    rows = vessel_rows({"rmse": 2.4}, {"rmse": 0.8, "observer_convergence_time": 0.5}, "(thesis)")
+    (reduction,) = [row for row in rows if row["quantity"] == "RMSE reduction"]
+    assert reduction["ours"] == pytest.approx(1 - 0.8 / 2.4, rel=1e-15)
+    assert reduction["reproduces"] == "yes"  # 0.667 against the thesis's 0.66
+
+
+def test_compare_may_replace_its_own_earlier_directory_whatever_its_labels(tmp_path):
+    """An earlier compare of other configs left run directories named after them (listed in
+    its table.json): a new compare into the same --out may replace them; a directory of
+    anything else is refused."""
+    import json
+
+    from robust_adp.app._compare import replace_problem
+
+    out = tmp_path / "cmp"
+    (out / "old_pd").mkdir(parents=True)
+    (out / "old_pd" / "metrics.json").write_text("{}")
+    (out / "table.json").write_text(json.dumps([{"run": "old_pd"}]))
+    assert replace_problem(out, ["arm_rise"]) is None
+    (out / "notes").mkdir()
+    (out / "notes" / "mine.txt").write_text("keep")
+    assert "notes" in replace_problem(out, ["arm_rise"])

@@ -80,11 +80,8 @@ class TimeVaryingRISE(AbstractFeedbackController):
 
     def __call__(self, t, feedback, state):
         s, s0 = feedback, state.feedback0
-        estimate = (
-            (self.proportional_gain(s) + 1) * s
-            - (self.proportional_gain(s0) + 1) * s0 * self.subtract_initial
-            + state.rho
-        )
+        initial = (self.proportional_gain(s0) + 1) * s0 if self.subtract_initial else 0.0 * s0
+        estimate = (self.proportional_gain(s) + 1) * s - initial + state.rho
         argument = state.feedback_integral if self.alpha_argument == "integral" else s
         drho = (self.ks0 + 1) * self.integral_gain(argument) * s + self.beta * sign(
             s, self.sign_width
