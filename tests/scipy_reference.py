@@ -1,4 +1,4 @@
-"""Independent plain NumPy/SciPy reference implementation of the thesis's two closed loops.
+"""Independent plain NumPy/SciPy reference implementation of the thesis's closed loops.
 
 This module is a cross-check for the JAX implementation in ``robust_adp``; it deliberately
 imports nothing from it and writes every formula out by hand (no autodiff).
@@ -6,7 +6,15 @@ imports nothing from it and writes every formula out by hand (no autodiff).
 Sources: the thesis, chapters 2.2, 3 and 4, with its typos resolved as docs/equations.md's
 interpretation choices list them.  Equation numbers below are the thesis's.
 
-* :func:`arm_closed_loop` -- 2-DOF robot arm, RISE / time-varying RISE + actor-critic (Ch. 3).
+* :class:`EulerLagrangeLoop` and :func:`simulate` -- the Chapter 3 loop around any
+  Euler-Lagrange plant `M(q) q'' + C(q, q') q' + G(q) + F(q') + d = tau` (3.1) given as plain
+  NumPy functions (:class:`Plant`): the sliding variable (3.3), RISE (2.26) or time-varying
+  RISE (2.29)-(2.31), (3.27)-(3.28), and the actor-critic (3.21)-(3.26) on a basis with a
+  hand-written Jacobian. Where the plant gives no `C`, it comes from the Christoffel symbols
+  of `M` by complex step.
+* The 2-DOF robot arm of Chapter 3 is one instance of it (:func:`arm_loop`,
+  :func:`arm_closed_loop`): its `M`, `C`, `G` (3.30), the basis (3.38), the probing (3.43)
+  and the disturbance as plain functions. A pendulum and a planar three-link arm are others.
 * :func:`vessel_closed_loop` -- 3-DOF surface vessel, kinematic + feed-forward + actor-critic,
   optionally with the nonlinear disturbance observer (Ch. 4).
 
@@ -16,7 +24,10 @@ the controller states; the error systems (3.11) and (4.15) are only evaluated fr
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import time
+from collections.abc import Callable
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -96,7 +107,510 @@ def _integrate(
 
 
 # ---------------------------------------------------------------------------------------------
-# Chapter 3: 2-DOF robot arm
+# Chapter 3 around any Euler-Lagrange plant: plant and reference
+# ---------------------------------------------------------------------------------------------
+
+
+def christoffel_coriolis(mass_matrix: Callable, q, dq, h: float = 1e-30) -> np.ndarray:
+    """`C(q, q')` from the Christoffel symbols of the first kind of `M`,
+    `C_kj = sum_i 1/2 (dM_kj/dq_i + dM_ki/dq_j - dM_ij/dq_k) q'_i`, with the derivatives of
+    `M` by complex step, `dM/dq_i = Im M(q + i h e_i) / h` (no subtraction, so exact to
+    rounding); `M` must therefore accept a complex `q` (NumPy's `sin`, `cos`, `cumsum` do)."""
+    n = len(q)
+    dm = np.empty((n, n, n))  # dm[k, j, i] = dM_kj / dq_i
+    for i in range(n):
+        step = np.zeros(n, dtype=complex)
+        step[i] = 1j * h
+        dm[:, :, i] = np.imag(np.asarray(mass_matrix(q + step), dtype=complex)) / h
+    coriolis = np.zeros((n, n))
+    for k in range(n):
+        for j in range(n):
+            coriolis[k, j] = sum(
+                0.5 * (dm[k, j, i] + dm[k, i, j] - dm[i, j, k]) * dq[i] for i in range(n)
+            )
+    return coriolis
+
+
+def complex_step_gradient(function: Callable, q, h: float = 1e-30) -> np.ndarray:
+    """`d function / dq` of a real-analytic scalar function by complex step."""
+    gradient = np.empty(len(q))
+    for i in range(len(q)):
+        step = np.zeros(len(q), dtype=complex)
+        step[i] = 1j * h
+        gradient[i] = np.imag(function(q + step)) / h
+    return gradient
+
+
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """`M(q) q'' + C(q, q') q' + G(q) + F(q') + d = tau` (3.1) from plain NumPy functions of
+    `q` (and `q'` for `F`). `coriolis` None derives `C` from `M` (`christoffel_coriolis`)."""
+
+    dimension: int
+    mass_matrix: Callable
+    gravity: Callable
+    friction: Callable
+    coriolis: Callable | None = None
+
+    def coriolis_matrix(self, q, dq):
+        if self.coriolis is not None:
+            return np.asarray(self.coriolis(q, dq), dtype=float)
+        return christoffel_coriolis(self.mass_matrix, q, dq)
+
+    def mass(self, q):
+        return np.asarray(self.mass_matrix(q), dtype=float)
+
+
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """An autonomous generator `z' = h(z)` with `q_ref` and its first two time derivatives as
+    functions of `z`."""
+
+    initial: np.ndarray
+    field: Callable
+    position: Callable
+    velocity: Callable
+    acceleration: Callable
+
+
+def exosystem(generator, offset, initial) -> Reference:
+    """`z' = S z + c`, `q_ref = z`: velocity `S z + c`, acceleration `S (S z + c)`."""
+    S, c = np.asarray(generator, float), np.asarray(offset, float)
+    return Reference(
+        initial=np.asarray(initial, float),
+        field=lambda z: S @ z + c,
+        position=lambda z: z,
+        velocity=lambda z: S @ z + c,
+        acceleration=lambda z: S @ (S @ z + c),
+    )
+
+
+def clock(position, velocity, acceleration, t0: float = 0.0) -> Reference:
+    """A reference given as a function of time with hand-written derivatives; the generator
+    state is the clock, `z = [t]`, `z' = 1`."""
+    return Reference(
+        initial=np.array([t0]),
+        field=lambda z: np.ones(1),
+        position=lambda z: np.asarray(position(z[0]), float),
+        velocity=lambda z: np.asarray(velocity(z[0]), float),
+        acceleration=lambda z: np.asarray(acceleration(z[0]), float),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Controllers, learner, disturbance, probing
+# ---------------------------------------------------------------------------------------------
+
+
+def _sign(x, width):
+    """`sgn(x)`, or `tanh(x / width)` for a positive width."""
+    return np.tanh(x / width) if width > 0 else np.sign(x)
+
+
+@dataclasses.dataclass(frozen=True)
+class RISE:
+    """(2.26): `eps = (ks + 1)(s - c s(0)) + rho`, `rho' = (ks + 1) alpha s + beta sgn(s)`,
+    `c = 1` where the initial sliding variable is subtracted, else 0."""
+
+    ks: np.ndarray
+    alpha: np.ndarray
+    beta: np.ndarray
+    subtract_initial: bool = True
+    sign_width: float = 0.0
+
+    def __call__(self, s, s0, rho, sint):
+        """The estimate `eps` of `f + d` and `rho'` (`sint`, the integral of `s`, unused)."""
+        c = 1.0 if self.subtract_initial else 0.0
+        ks, alpha, beta = (np.asarray(x, float) for x in (self.ks, self.alpha, self.beta))
+        eps = (ks + 1) * (s - c * s0) + rho
+        drho = (ks + 1) * alpha * s + beta * _sign(s, self.sign_width)
+        return eps, drho
+
+
+@dataclasses.dataclass(frozen=True)
+class TimeVaryingRISE:
+    """(2.29)-(2.31), (3.27)-(3.28), elementwise:
+    `eps = (Ks(s) + 1) s - c (Ks(s0) + 1) s0 + rho`,
+    `rho' = (ks0 + 1) alpha(a) s + beta sgn(s)`, `a` the integral of `s` (`"integral"`) or
+    `s` itself (`"s"`), with
+    `Ks(x) = ks0 |x|^(gamma1 - 1)` for `|x| > delta1`, else `ks0 delta1^(gamma1 - 1)`, and
+    `alpha(x) = alpha0 |x|^(gamma2 - 1)` for `|x| > delta2`, else `alpha0 delta2^(gamma2 - 1)`.
+    """
+
+    ks0: np.ndarray
+    gamma1: float
+    delta1: float
+    alpha0: np.ndarray
+    gamma2: float
+    delta2: float
+    beta: np.ndarray
+    alpha_argument: str = "integral"
+    subtract_initial: bool = True
+    sign_width: float = 0.0
+
+    def __post_init__(self):
+        if self.alpha_argument not in ("integral", "s"):
+            raise ValueError(
+                f"alpha_argument must be 'integral' or 's', not {self.alpha_argument!r}"
+            )
+
+    def _ks(self, x):
+        x = np.abs(x)
+        low = np.asarray(self.ks0, float) * self.delta1 ** (self.gamma1 - 1)
+        with np.errstate(divide="ignore"):
+            high = np.asarray(self.ks0, float) * x ** (self.gamma1 - 1)
+        return np.where(x > self.delta1, high, low)
+
+    def _alpha(self, x):
+        x = np.abs(x)
+        low = np.asarray(self.alpha0, float) * self.delta2 ** (self.gamma2 - 1)
+        high = np.asarray(self.alpha0, float) * x ** (self.gamma2 - 1)
+        return np.where(x > self.delta2, high, low)
+
+    def __call__(self, s, s0, rho, sint):
+        """The estimate `eps` of `f + d` and `rho'`, from `s`, `s(0)`, `rho` and the integral
+        `sint` of `s`."""
+        c = 1.0 if self.subtract_initial else 0.0
+        eps = (self._ks(s) + 1) * s - c * (self._ks(s0) + 1) * s0 + rho
+        argument = sint if self.alpha_argument == "integral" else s
+        drho = (np.asarray(self.ks0, float) + 1) * self._alpha(argument) * s + np.asarray(
+            self.beta, float
+        ) * _sign(s, self.sign_width)
+        return eps, drho
+
+
+@dataclasses.dataclass(frozen=True)
+class Basis:
+    """A critic and actor basis `psi(X)` of `size` functions with its hand-written Jacobian
+    `dpsi/dX` (`size x len(X)`)."""
+
+    size: int
+    values: Callable
+    jacobian: Callable
+
+
+def quadratic_monomials(X, m: int) -> np.ndarray:
+    """`[x_1^2, x_1 x_2, ..., x_1 x_m, x_2^2, ..., x_m^2]` of `x = X[:m]`: every `x_i x_j`,
+    `i <= j`, row by row."""
+    return np.array([X[i] * X[j] for i in range(m) for j in range(i, m)])
+
+
+def quadratic_monomials_jacobian(X, m: int) -> np.ndarray:
+    """Jacobian of `quadratic_monomials(X, m)` with respect to all of `X`:
+    `d(x_i x_j)/dx_l = [l = i] x_j + [l = j] x_i`."""
+    jac = np.zeros((m * (m + 1) // 2, len(X)))
+    row = 0
+    for i in range(m):
+        for j in range(i, m):
+            jac[row, i] += X[j]
+            jac[row, j] += X[i]
+            row += 1
+    return jac
+
+
+def quadratic_basis(m: int) -> Basis:
+    """Every degree-2 monomial of the first `m` entries of `X` (`quadratic_monomials`)."""
+    return Basis(
+        size=m * (m + 1) // 2,
+        values=functools.partial(quadratic_monomials, m=m),
+        jacobian=functools.partial(quadratic_monomials_jacobian, m=m),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class ActorCritic:
+    """(3.21)-(3.24), (3.26) on `basis`, with the cost `c (x' Q x + u' R u)` on the first
+    `len(Q)` entries `x` of `X`:
+
+    `u = -k R^-1 B' dpsi' Wa` (3.21, `k` the actor factor), `sigma = dpsi (A + B u)`,
+    `delta = Wc' sigma + c (x' Q x + u' R u)` (3.22),
+    `Wc' = -kc lam sigma delta / (1 + v sigma' lam sigma)` (3.23),
+    `lam' = -kc lam sigma sigma' lam / (1 + v sigma' lam sigma)` (3.24, typo fixed),
+    `Wa' = -ka1 / sqrt(1 + sigma' sigma) dpsi B R^-1 B' dpsi' (Wa - Wc) delta - ka2 (Wa - Wc)`
+    (3.26). `covariance0` is `lam(0)`, or its diagonal.
+    """
+
+    basis: Basis
+    Q: np.ndarray
+    R: np.ndarray
+    kc: float
+    normaliser: float
+    ka1: float
+    ka2: float
+    actor_factor: float
+    cost_weight: float
+    critic_weights0: np.ndarray
+    actor_weights0: np.ndarray
+    covariance0: np.ndarray
+
+    def initial_covariance(self) -> np.ndarray:
+        covariance = np.asarray(self.covariance0, dtype=float)
+        return np.diag(covariance) if covariance.ndim == 1 else covariance
+
+    def __call__(self, X, A, B, wc, wa, lam):
+        """`u`, `Wc'`, `Wa'`, `lam'` and the Bellman error `delta` for the model
+        `X' = A + B u` at `X` (`lam` symmetric)."""
+        Q, R = np.asarray(self.Q, float), np.asarray(self.R, float)
+        r_inv = np.linalg.inv(R)
+        jac = self.basis.jacobian(X)
+        u = -self.actor_factor * r_inv @ B.T @ jac.T @ wa
+        sigma = jac @ (A + B @ u)
+        x = X[: len(Q)]
+        delta = wc @ sigma + self.cost_weight * (x @ Q @ x + u @ R @ u)
+        lam_sigma = lam @ sigma
+        gain = self.kc / (1.0 + self.normaliser * sigma @ lam_sigma)
+        d_wc = -gain * lam_sigma * delta
+        d_lam = -gain * np.outer(lam_sigma, lam_sigma)
+        jac_b = jac @ B
+        d_wa = -self.ka1 / np.sqrt(1.0 + sigma @ sigma) * (
+            jac_b @ r_inv @ jac_b.T @ (wa - wc)
+        ) * delta - self.ka2 * (wa - wc)
+        return u, d_wc, d_wa, d_lam, delta
+
+
+@dataclasses.dataclass(frozen=True)
+class Sinusoids:
+    """`d_i(t) = amplitude_i sin(frequency_i t + phase_i)`."""
+
+    amplitude: np.ndarray
+    frequency: np.ndarray
+    phase: np.ndarray
+
+    def __call__(self, t):
+        return np.asarray(self.amplitude) * np.sin(np.asarray(self.frequency) * t + self.phase)
+
+
+@dataclasses.dataclass(frozen=True)
+class Probing:
+    """`n_i(t) = sum_k amplitude_ik sin(frequency_ik t)` for `t < t_off`, zero afterwards."""
+
+    amplitude: np.ndarray
+    frequency: np.ndarray
+    t_off: float
+
+    def __call__(self, t):
+        if t >= self.t_off:
+            return np.zeros(np.shape(self.amplitude)[0])
+        return np.sum(np.asarray(self.amplitude) * np.sin(np.asarray(self.frequency) * t), axis=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The closed loop
+# ---------------------------------------------------------------------------------------------
+
+SIGNALS = ("tau", "e1", "s", "u", "eps", "n", "delta")  # what `simulate` returns beside the states
+
+
+@dataclasses.dataclass(frozen=True)
+class EulerLagrangeLoop:
+    """The Chapter 3 loop around `plant`: `tau = eps - u + n` (3.29).
+
+    `disturbance` is a function of time, `d(t)`; `probing` one with a switch-off time `t_off`
+    (the integration is split there)."""
+
+    plant: Plant
+    reference: Reference
+    a1: np.ndarray
+    controller: RISE | TimeVaryingRISE
+    learner: ActorCritic
+    disturbance: Callable
+    probing: Callable
+    q0: np.ndarray
+    dq0: np.ndarray
+
+    def slices(self) -> dict[str, slice]:
+        """The layout of the integrated state: `q`, `q'`, the reference generator's state `z`,
+        the RISE integral `rho`, the integral `sint` of `s`, `Wc`, `Wa` and `lam` (row by
+        row)."""
+        n, nz = self.plant.dimension, len(self.reference.initial)
+        size = self.learner.basis.size
+        sizes = dict(q=n, dq=n, z=nz, rho=n, sint=n, Wc=size, Wa=size, lam=size * size)
+        out, start = {}, 0
+        for name, count in sizes.items():
+            out[name] = slice(start, start + count)
+            start += count
+        return out
+
+    def initial_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The integrated state at t = 0 and the initial sliding variable `s(0)`."""
+        sl = self.slices()
+        y0 = np.zeros(sl["lam"].stop)
+        y0[sl["q"]], y0[sl["dq"]], y0[sl["z"]] = self.q0, self.dq0, self.reference.initial
+        y0[sl["Wc"]] = self.learner.critic_weights0
+        y0[sl["Wa"]] = self.learner.actor_weights0
+        y0[sl["lam"]] = self.learner.initial_covariance().ravel()
+        return y0, self.signals(0.0, y0, np.zeros(self.plant.dimension))["s"]
+
+    def _error_dynamics(self, q, dq, e1, s, z):
+        """(3.12)-(3.13): `A = [-a1 e1 + s; -M^-1 C s; h(z)]`, `B = [0; M^-1; 0]`, with
+        `M(q)` and `C(q, q')`."""
+        n, a1 = self.plant.dimension, np.asarray(self.a1, float)
+        mass = self.plant.mass(q)
+        mass_inv = np.linalg.inv(mass)
+        coriolis = self.plant.coriolis_matrix(q, dq)
+        A = np.concatenate([-a1 @ e1 + s, -mass_inv @ (coriolis @ s), self.reference.field(z)])
+        B = np.zeros((len(A), n))
+        B[n : 2 * n] = mass_inv
+        return A, B, mass, coriolis
+
+    def learning_laws(self, X, wc, wa, lam):
+        """The learner at the augmented state `X = [e1, s, z]` alone (3.11), with
+        `q = q_ref - e1` and `q' = q_ref' + a1 e1 - s`: `u`, `Wc'`, `Wa'`, `lam'`, `delta`."""
+        n, a1 = self.plant.dimension, np.asarray(self.a1, float)
+        X = np.asarray(X, dtype=float)
+        e1, s, z = X[:n], X[n : 2 * n], X[2 * n :]
+        q = self.reference.position(z) - e1
+        dq = self.reference.velocity(z) + a1 @ e1 - s
+        A, B, _, _ = self._error_dynamics(q, dq, e1, s, z)
+        return self.learner(X, A, B, wc, wa, lam)
+
+    def signals(self, t, y, s0) -> dict[str, np.ndarray]:
+        """Every signal of the loop at `(t, y)`, and the state's derivatives, for the initial
+        sliding variable `s0` that the RISE estimate subtracts."""
+        sl = self.slices()
+        q, dq, z = y[sl["q"]], y[sl["dq"]], y[sl["z"]]
+        size = self.learner.basis.size
+        wc, wa, lam = y[sl["Wc"]], y[sl["Wa"]], y[sl["lam"]].reshape(size, size)
+        ref, a1 = self.reference, np.asarray(self.a1, float)
+        e1 = ref.position(z) - q  # (3.3)
+        s = (ref.velocity(z) - dq) + a1 @ e1  # (3.3)
+        X = np.concatenate([e1, s, z])
+        A, B, mass, coriolis = self._error_dynamics(q, dq, e1, s, z)
+        u, d_wc, d_wa, d_lam, delta = self.learner(X, A, B, wc, wa, lam)
+        eps, drho = self.controller(s, s0, y[sl["rho"]], y[sl["sint"]])
+        n = np.asarray(self.probing(t), dtype=float)
+        tau = eps - u + n  # (3.29)
+        # Plant (3.1): M q'' = tau - C q' - G - F - d
+        forces = (
+            tau
+            - coriolis @ dq
+            - np.asarray(self.plant.gravity(q), float)
+            - np.asarray(self.plant.friction(dq), float)
+            - np.asarray(self.disturbance(t), float)
+        )
+        return dict(
+            e1=e1,
+            s=s,
+            X=X,
+            u=u,
+            eps=eps,
+            n=n,
+            tau=tau,
+            delta=delta,
+            ddq=np.linalg.solve(mass, forces),
+            dz=ref.field(z),
+            drho=drho,
+            dWc=d_wc,
+            dWa=d_wa,
+            dlam=d_lam,
+        )
+
+    def vector_field(self, t, y, s0) -> np.ndarray:
+        sl, sig = self.slices(), self.signals(t, y, s0)
+        dy = np.empty_like(y)
+        dy[sl["q"]] = y[sl["dq"]]
+        dy[sl["dq"]] = sig["ddq"]
+        dy[sl["z"]] = sig["dz"]
+        dy[sl["rho"]] = sig["drho"]
+        dy[sl["sint"]] = sig["s"]
+        dy[sl["Wc"]] = sig["dWc"]
+        dy[sl["Wa"]] = sig["dWa"]
+        dy[sl["lam"]] = sig["dlam"].ravel()
+        return dy
+
+
+def simulate(
+    loop: EulerLagrangeLoop,
+    t_eval,
+    rtol: float = 1e-11,
+    atol: float = 1e-11,
+    method: str = "DOP853",
+    solver_options=None,
+) -> dict:
+    """Integrate `loop` with `solve_ivp`, split at the probing switch-off, and return the
+    states at `t_eval` by name (`lam` as `(N, size, size)`), the signals `SIGNALS` there
+    (`delta` the Bellman error, `n` the probing), `t`, `s0`, `nfev` and `wall_s` (the
+    integration's)."""
+    y0, s0 = loop.initial_state()
+    t_eval = np.asarray(t_eval, dtype=float)
+    start = time.perf_counter()
+    Y, _, nfev = _integrate(
+        lambda t, y: loop.vector_field(t, y, s0),
+        y0,
+        t_eval,
+        breaks=[loop.probing.t_off],
+        method=method,
+        rtol=rtol,
+        atol=atol,
+        solver_options=solver_options,
+    )
+    wall = time.perf_counter() - start
+    out = {name: Y[:, sl] for name, sl in loop.slices().items()}
+    size = loop.learner.basis.size
+    out["lam"] = out["lam"].reshape(-1, size, size)
+    sigs = [loop.signals(t, y, s0) for t, y in zip(t_eval, Y, strict=True)]
+    for key in SIGNALS:
+        out[key] = np.array([sg[key] for sg in sigs])
+    out.update(t=t_eval.copy(), s0=s0, nfev=nfev, wall_s=wall)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Instances: a pendulum and a planar three-link arm
+# ---------------------------------------------------------------------------------------------
+
+
+def pendulum(m: float, length: float, g: float, b: float) -> Plant:
+    """A point mass `m` on a massless rod of length `l`, viscous friction `b`: `M = m l^2`,
+    `G = m g l sin q`, `F = b q'` (`C = 0`: `M` is constant)."""
+    return Plant(
+        dimension=1,
+        mass_matrix=lambda q: np.full((1, 1), m * length**2),
+        gravity=lambda q: m * g * length * np.sin(q),
+        friction=lambda dq: b * dq,
+    )
+
+
+def three_link_arm(m, length, g: float, b, link_inertia: float = 1e-2) -> Plant:
+    """A planar arm of point masses `m_k` at the ends of links of lengths `l_k`, each joint
+    with inertia `link_inertia` and viscous friction `b`, under gravity `g` along `-y`.
+
+    With `a_i = q_1 + ... + q_i` the absolute link angles, mass `k` sits at
+    `sum_{i <= k} l_i (cos a_i, sin a_i)`; its kinetic energy gives
+    `M_ij = link_inertia [i = j] + sum_{k >= max(i, j)} m_k sum_{r = i..k} sum_{c = j..k}
+    l_r l_c cos(a_r - a_c)` (from `J_k' J_k`, `J_k` the Jacobian of mass `k`'s position). `G`
+    is the gradient of the potential `V = g sum_k m_k y_k`, by complex step; `C` comes from
+    the Christoffel symbols of `M`.
+    """
+    m, length, b = (np.asarray(x, dtype=float) for x in (m, length, b))
+
+    def mass_matrix(q):
+        angles = np.cumsum(q)
+        mass = link_inertia * np.eye(3, dtype=angles.dtype)
+        for i in range(3):
+            for j in range(3):
+                for k in range(max(i, j), 3):
+                    mass[i, j] += m[k] * sum(
+                        length[r] * length[c] * np.cos(angles[r] - angles[c])
+                        for r in range(i, k + 1)
+                        for c in range(j, k + 1)
+                    )
+        return mass
+
+    def potential(q):
+        heights = np.cumsum(length * np.sin(np.cumsum(q)))
+        return g * np.sum(m * heights)
+
+    return Plant(
+        dimension=3,
+        mass_matrix=mass_matrix,
+        gravity=lambda q: complex_step_gradient(potential, q),
+        friction=lambda dq: b * dq,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Chapter 3: the 2-DOF robot arm, an instance of the loop
 # ---------------------------------------------------------------------------------------------
 
 S_REF = np.array([[0.0, 1.0], [-1.0, 0.0]])  # q_ref' = S q_ref for q_ref = [3 sin t, 3 cos t]
@@ -141,19 +655,6 @@ ARM_DEFAULTS = dict(
     solver_options=None,
 )
 
-# State layout of the arm ODE (90 entries).
-ARM_SLICES = dict(
-    q=slice(0, 2),
-    dq=slice(2, 4),
-    q_ref=slice(4, 6),
-    rho=slice(6, 8),
-    sint=slice(8, 10),
-    Wc=slice(10, 18),
-    Wa=slice(18, 26),
-    lam=slice(26, 90),
-)
-ARM_NSTATE = 90
-
 
 def arm_M(q, zeta):
     """Inertia matrix M(q) of (3.30)."""
@@ -175,6 +676,16 @@ def arm_G(q, zeta):
     return np.array([z4 * np.cos(q[0]) + z5 * np.cos(q[0] + q[1]), z5 * np.cos(q[0] + q[1])])
 
 
+def arm_no_friction(dq):
+    """F(q') = 0: the thesis gives the arm no friction model."""
+    return np.zeros(2)
+
+
+def arm_disturbance(t, amplitude=50.0):
+    """The disturbance d(t) = amplitude [sin t, cos t] of the arm's runs."""
+    return amplitude * np.array([np.sin(t), np.cos(t)])
+
+
 def arm_probing(t, amp=75.0):
     """Exploratory signal n(t) of (3.43) (without the switch-off)."""
     n1 = amp * (
@@ -190,21 +701,15 @@ def arm_probing(t, amp=75.0):
     return np.array([n1, n2])
 
 
-def arm_AB(X, a1, zeta):
-    """Drift A(X) (3.12) and input matrix B(X) (3.13) of the augmented system (3.11).
+@dataclasses.dataclass(frozen=True)
+class ThesisArmProbing:
+    """(3.43) for `t < t_off`, zero afterwards (`t_off = 0`: no probing)."""
 
-    X = [e1 (2), s (2), q_ref (2)], with q = q_ref - e1 and q' = S q_ref + a1 e1 - s.
-    The q_ref' / q_ref'' blocks of (3.12) are functions of q_ref (q_ref' = S q_ref), so the
-    reference block of X is just q_ref with dynamics S q_ref.
-    """
-    e1, s, qr = X[0:2], X[2:4], X[4:6]
-    q = qr - e1
-    dq = S_REF @ qr + a1 @ e1 - s
-    Minv = np.linalg.inv(arm_M(q, zeta))
-    A = np.concatenate([-a1 @ e1 + s, -Minv @ (arm_C(q, dq, zeta) @ s), S_REF @ qr])
-    B = np.zeros((6, 2))
-    B[2:4, :] = Minv
-    return A, B
+    amplitude: float
+    t_off: float
+
+    def __call__(self, t):
+        return arm_probing(t, self.amplitude) if t < self.t_off else np.zeros(2)
 
 
 def arm_psi(X):
@@ -243,43 +748,119 @@ def arm_dpsi(X):
     return J
 
 
+ARM_BASIS = Basis(size=8, values=arm_psi, jacobian=arm_dpsi)
+
+
 def _arm_a1(p):
     if p["a1"] is not None:
         return np.asarray(p["a1"], dtype=float)
     return np.array([[15.6, 10.6], [10.6, float(p["a1_22"])]])
 
 
-def _arm_QT(p):
-    QT = np.zeros((6, 6))
-    QT[:4, :4] = np.asarray(p["Q"], dtype=float)
-    return QT
+def _arm_parameters(overrides):
+    unknown = set(overrides) - set(ARM_DEFAULTS)
+    if unknown:
+        raise TypeError(f"unknown arm options: {sorted(unknown)}")
+    p = dict(ARM_DEFAULTS, **overrides)
+    p["zeta"] = tuple(float(z) for z in p["zeta"])
+    return p
 
 
-def _arm_actor_critic(X, Wc, Wa, lam, a1, p):
-    """Actor output u (3.21) and the critic/actor/covariance derivatives (3.22)-(3.26).
+def _arm_controller(p) -> RISE | TimeVaryingRISE:
+    if p["controller"] == "rise":
+        return RISE(
+            ks=p["ks"], alpha=p["alpha"], beta=p["beta"], subtract_initial=p["subtract_initial"]
+        )
+    if p["controller"] == "tv_rise":
+        return TimeVaryingRISE(
+            ks0=p["ks0"],
+            gamma1=p["g1"],
+            delta1=p["d1"],
+            alpha0=p["a0"],
+            gamma2=p["g2"],
+            delta2=p["d2"],
+            beta=p["beta"],
+            alpha_argument=p["alpha_argument"],
+            subtract_initial=p["subtract_initial"],
+        )
+    raise ValueError(f"controller must be 'rise' or 'tv_rise', not {p['controller']!r}")
 
-    u = -actor_factor R^-1 B' dpsi' Wa; sigma = dpsi (A + B u);
-    delta = Wc'sigma + 1/2 X'Q_T X + 1/2 u'R u                                  (3.22)
-    Wc' = -kc lam sigma delta / (1 + v sigma'lam sigma)                          (3.23)
-    lam' = -kc lam sigma sigma' lam / (1 + v sigma'lam sigma)   (3.24, typo fixed)
-    Wa' = -ka1/sqrt(1+sigma'sigma) dpsi B R^-1 B' dpsi' (Wa - Wc) delta - ka2 (Wa - Wc)  (3.26)
-    """
+
+def arm_loop(**overrides) -> EulerLagrangeLoop:
+    """The Chapter 3 arm loop (3.1), (3.3), (3.21)-(3.29) as an `EulerLagrangeLoop`: the plant
+    `arm_M`, `arm_C`, `arm_G` at `zeta` (and `friction`), the reference `q_ref' = S q_ref`,
+    the basis (3.38) with the cost `1/2 (x' Q x + u' R u)` on `x = [e1, s]`, the disturbance
+    `d_amp [sin t, cos t]` and the probing (3.43). Keyword overrides: see ``ARM_DEFAULTS``."""
+    p = _arm_parameters(overrides)
     zeta = p["zeta"]
-    R = np.asarray(p["R"], dtype=float)
-    Rinv = np.linalg.inv(R)
-    QT = _arm_QT(p)
-    A, B = arm_AB(X, a1, zeta)
-    J = arm_dpsi(X)
-    u = -p["actor_factor"] * Rinv @ B.T @ J.T @ Wa
-    sigma = J @ (A + B @ u)
-    delta = Wc @ sigma + 0.5 * X @ QT @ X + 0.5 * u @ R @ u
-    lam_sigma = lam @ sigma
-    denom = 1.0 + p["v"] * sigma @ lam_sigma
-    dWc = -p["kc"] * lam_sigma * delta / denom
-    dlam = -p["kc"] * np.outer(lam_sigma, lam_sigma) / denom  # lam symmetric
-    Gbar = J @ B @ Rinv @ B.T @ J.T
-    dWa = -p["ka1"] / np.sqrt(1.0 + sigma @ sigma) * Gbar @ (Wa - Wc) * delta - p["ka2"] * (Wa - Wc)
-    return u, dWc, dWa, dlam, delta
+    plant = Plant(
+        dimension=2,
+        mass_matrix=functools.partial(arm_M, zeta=zeta),
+        gravity=functools.partial(arm_G, zeta=zeta),
+        friction=arm_no_friction if p["friction"] is None else p["friction"],
+        coriolis=functools.partial(arm_C, zeta=zeta),
+    )
+    learner = ActorCritic(
+        basis=ARM_BASIS,
+        Q=p["Q"],
+        R=p["R"],
+        kc=p["kc"],
+        normaliser=p["v"],
+        ka1=p["ka1"],
+        ka2=p["ka2"],
+        actor_factor=p["actor_factor"],
+        cost_weight=0.5,  # 1/2 X' Q_T X + 1/2 u' R u (3.22), Q_T = diag(Q, 0)
+        critic_weights0=p["Wc0"],
+        actor_weights0=p["Wa0"],
+        covariance0=p["lam0"],
+    )
+    return EulerLagrangeLoop(
+        plant=plant,
+        reference=exosystem(S_REF, np.zeros(2), p["q_ref0"]),
+        a1=_arm_a1(p),
+        controller=_arm_controller(p),
+        learner=learner,
+        disturbance=functools.partial(arm_disturbance, amplitude=p["d_amp"]),
+        probing=ThesisArmProbing(p["probe_amp"], p["t_probe_off"] if p["probing"] else 0.0),
+        q0=np.asarray(p["q0"], dtype=float),
+        dq0=np.asarray(p["dq0"], dtype=float),
+    )
+
+
+# State layout of the arm ODE (90 entries); `z` is q_ref.
+ARM_SLICES = arm_loop().slices()
+ARM_NSTATE = ARM_SLICES["lam"].stop
+
+
+def arm_initial_state(p=None):
+    """Initial ODE state (90,) and s(0) of the arm loop with parameters ``p`` (None: defaults)."""
+    return arm_loop(**(p or {})).initial_state()
+
+
+def arm_vector_field(t, y, s0, **overrides):
+    """The arm loop's right-hand side at any ``(t, y)`` (90 entries, ``ARM_SLICES``), for the
+    initial sliding variable ``s0`` that the RISE estimate subtracts. Overrides: ``ARM_DEFAULTS``.
+    """
+    loop = arm_loop(**overrides)
+    return loop.vector_field(float(t), np.asarray(y, dtype=float), np.asarray(s0, float))
+
+
+def arm_closed_loop(t_eval, **overrides):
+    """Simulate the Chapter 3 arm loop (3.1), (3.3), (3.21)-(3.29) and return signals at t_eval.
+
+    Keyword overrides: see ``ARM_DEFAULTS``.  Returns `simulate`'s dict: t, q, dq, z (q_ref),
+    rho, sint (integral of s), Wc, Wa, lam (N,8,8), tau, e1, s, u, eps, n, delta (Bellman
+    error), s0, plus ``nfev`` and ``wall_s``.
+    """
+    p = _arm_parameters(overrides)
+    return simulate(
+        arm_loop(**overrides),
+        t_eval,
+        rtol=p["rtol"],
+        atol=p["atol"],
+        method=p["method"],
+        solver_options=p["solver_options"],
+    )
 
 
 def arm_hjb_residual(
@@ -296,187 +877,17 @@ def arm_hjb_residual(
     ``a1`` may be a 2x2 matrix, a scalar (the a1_22 entry), or None (a1_22 = 10.4).
     With W = (3.39), a1_22 = 10.4 and actor_factor = 1 this vanishes identically.
     """
-    if a1 is None:
-        a1 = ARM_DEFAULTS["a1_22"]
-    a1 = np.asarray(a1, dtype=float)
-    if a1.ndim == 0:
-        a1 = np.array([[15.6, 10.6], [10.6, float(a1)]])
-    p = dict(ARM_DEFAULTS, zeta=zeta, Q=Q, R=R, actor_factor=actor_factor)
+    a1 = np.asarray(ARM_DEFAULTS["a1_22"] if a1 is None else a1, dtype=float)
+    gain = dict(a1_22=float(a1)) if a1.ndim == 0 else dict(a1=a1)
+    loop = arm_loop(actor_factor=actor_factor, zeta=zeta, Q=Q, R=R, **gain)
     W = np.asarray(W, dtype=float)
-    _, _, _, _, delta = _arm_actor_critic(np.asarray(X, float), W, W, np.eye(8), a1, p)
-    return delta
-
-
-def _arm_rise(s, s0, rho, sint, p):
-    """RISE estimate eps of f + d and rho'.
-
-    rise    (2.26): eps = (ks+1)(s - s0) + rho,  rho' = (ks+1) alpha s + beta sgn(s).
-    tv_rise (3.27)-(3.28), (2.30)-(2.31), elementwise:
-        eps = (Ks(s)+1) s - (Ks(s0)+1) s0 + rho,  rho' = (ks0+1) alpha(arg) s + beta sgn(s),
-        Ks(x) = ks0 |x|^(g1-1) (|x| > d1) else ks0 d1^(g1-1),
-        alpha(x) = a0 |x|^(g2-1) (|x| > d2) else a0 d2^(g2-1),
-        arg = integral of s ("integral") or s ("s").
-    """
-    k0 = 1.0 if p["subtract_initial"] else 0.0
-    beta = p["beta"]
-    if p["controller"] == "rise":
-        ks = np.asarray(p["ks"], dtype=float)
-        alpha = np.asarray(p["alpha"], dtype=float)
-        eps = (ks + 1) * (s - k0 * s0) + rho
-        drho = (ks + 1) * alpha * s + beta * np.sign(s)
-    elif p["controller"] == "tv_rise":
-        ks0 = np.asarray(p["ks0"], dtype=float)
-        a0 = np.asarray(p["a0"], dtype=float)
-        g1, d1, g2, d2 = p["g1"], p["d1"], p["g2"], p["d2"]
-
-        # (2.30)/(2.31): the gain saturates at the value reached at |x| = delta, so each
-        # case split equals  gain0 * max(|x|, delta)^(gamma - 1).
-        def Ks(x):
-            return ks0 * np.maximum(np.abs(x), d1) ** (g1 - 1)
-
-        def alpha_fn(x):
-            return a0 * np.maximum(np.abs(x), d2) ** (g2 - 1)
-
-        if p["alpha_argument"] == "integral":
-            arg = sint
-        elif p["alpha_argument"] == "s":
-            arg = s
-        else:
-            raise ValueError(
-                f"alpha_argument must be 'integral' or 's', not {p['alpha_argument']!r}"
-            )
-        eps = (Ks(s) + 1) * s - k0 * (Ks(s0) + 1) * s0 + rho
-        drho = (ks0 + 1) * alpha_fn(arg) * s + beta * np.sign(s)
-    else:
-        raise ValueError(f"controller must be 'rise' or 'tv_rise', not {p['controller']!r}")
-    return eps, drho
+    return loop.learning_laws(X, W, W, np.eye(8))[4]
 
 
 def _arm_signals(t, y, s0, a1, p):
-    """Everything the arm loop computes at (t, y): returns a dict of signals and derivatives."""
-    zeta = p["zeta"]
-    q, dq, qr = y[ARM_SLICES["q"]], y[ARM_SLICES["dq"]], y[ARM_SLICES["q_ref"]]
-    rho, sint = y[ARM_SLICES["rho"]], y[ARM_SLICES["sint"]]
-    Wc, Wa = y[ARM_SLICES["Wc"]], y[ARM_SLICES["Wa"]]
-    lam = y[ARM_SLICES["lam"]].reshape(8, 8)
-    dqr = S_REF @ qr
-    e1 = qr - q  # (3.3)
-    s = (dqr - dq) + a1 @ e1  # (3.3)
-    X = np.concatenate([e1, s, qr])
-    u, dWc, dWa, dlam, delta = _arm_actor_critic(X, Wc, Wa, lam, a1, p)
-    eps, drho = _arm_rise(s, s0, rho, sint, p)
-    n = arm_probing(t, p["probe_amp"]) if (p["probing"] and t < p["t_probe_off"]) else np.zeros(2)
-    tau = eps - u + n  # (3.29)
-    d = p["d_amp"] * np.array([np.sin(t), np.cos(t)])
-    F = np.zeros(2) if p["friction"] is None else np.asarray(p["friction"](dq), dtype=float)
-    # Plant (3.1): M q'' = tau - C q' - G - F - d
-    ddq = np.linalg.solve(arm_M(q, zeta), tau - arm_C(q, dq, zeta) @ dq - arm_G(q, zeta) - F - d)
-    return dict(
-        e1=e1,
-        s=s,
-        X=X,
-        u=u,
-        tau=tau,
-        eps=eps,
-        n=n,
-        delta=delta,
-        ddq=ddq,
-        dqr=dqr,
-        drho=drho,
-        dWc=dWc,
-        dWa=dWa,
-        dlam=dlam,
-    )
-
-
-def arm_initial_state(p=None):
-    """Initial ODE state (90,) and s(0) of the arm loop with parameters ``p`` (None: defaults)."""
-    p = dict(ARM_DEFAULTS, **(p or {}))
-    a1 = _arm_a1(p)
-    y0 = np.zeros(ARM_NSTATE)
-    y0[ARM_SLICES["q"]] = p["q0"]
-    y0[ARM_SLICES["dq"]] = p["dq0"]
-    y0[ARM_SLICES["q_ref"]] = p["q_ref0"]
-    y0[ARM_SLICES["Wc"]] = p["Wc0"]
-    y0[ARM_SLICES["Wa"]] = p["Wa0"]
-    lam0 = np.asarray(p["lam0"], dtype=float)
-    y0[ARM_SLICES["lam"]] = (np.diag(lam0) if lam0.ndim == 1 else lam0).ravel()
-    qr0, q0, dq0 = y0[ARM_SLICES["q_ref"]], y0[ARM_SLICES["q"]], y0[ARM_SLICES["dq"]]
-    s0 = (S_REF @ qr0 - dq0) + a1 @ (qr0 - q0)
-    return y0, s0
-
-
-def _arm_parameters(overrides):
-    unknown = set(overrides) - set(ARM_DEFAULTS)
-    if unknown:
-        raise TypeError(f"unknown arm options: {sorted(unknown)}")
-    p = dict(ARM_DEFAULTS, **overrides)
-    p["zeta"] = tuple(float(z) for z in p["zeta"])
-    return p
-
-
-def _arm_rhs(t, y, s0, a1, p):
-    sig = _arm_signals(t, y, s0, a1, p)
-    dy = np.empty_like(y)
-    dy[ARM_SLICES["q"]] = y[ARM_SLICES["dq"]]
-    dy[ARM_SLICES["dq"]] = sig["ddq"]
-    dy[ARM_SLICES["q_ref"]] = sig["dqr"]
-    dy[ARM_SLICES["rho"]] = sig["drho"]
-    dy[ARM_SLICES["sint"]] = sig["s"]
-    dy[ARM_SLICES["Wc"]] = sig["dWc"]
-    dy[ARM_SLICES["Wa"]] = sig["dWa"]
-    dy[ARM_SLICES["lam"]] = sig["dlam"].ravel()
-    return dy
-
-
-def arm_vector_field(t, y, s0, **overrides):
-    """The arm loop's right-hand side at any ``(t, y)`` (90 entries, ``ARM_SLICES``), for the
-    initial sliding variable ``s0`` that the RISE estimate subtracts. Overrides: ``ARM_DEFAULTS``.
-    """
-    p = _arm_parameters(overrides)
-    return _arm_rhs(float(t), np.asarray(y, dtype=float), np.asarray(s0, float), _arm_a1(p), p)
-
-
-def arm_closed_loop(t_eval, **overrides):
-    """Simulate the Chapter 3 arm loop (3.1), (3.3), (3.21)-(3.29) and return signals at t_eval.
-
-    Keyword overrides: see ``ARM_DEFAULTS``.  Returns a dict of arrays: t, q, dq, q_ref, rho,
-    sint (integral of s), Wc, Wa, lam (N,8,8), tau, e1, s, u, eps, n, delta (Bellman error),
-    plus ``nfev`` and ``wall_s``.
-    """
-    p = _arm_parameters(overrides)
-    a1 = _arm_a1(p)
-    y0, s0 = arm_initial_state(p)
-
-    def rhs(t, y):
-        return _arm_rhs(t, y, s0, a1, p)
-
-    t_eval = np.asarray(t_eval, dtype=float)
-    breaks = [p["t_probe_off"]] if p["probing"] else []
-    t_start = time.perf_counter()
-    Y, _, nfev = _integrate(
-        rhs,
-        y0,
-        t_eval,
-        breaks=breaks,
-        method=p["method"],
-        rtol=p["rtol"],
-        atol=p["atol"],
-        solver_options=p["solver_options"],
-    )
-    wall = time.perf_counter() - t_start
-
-    out = {k: Y[:, sl] for k, sl in ARM_SLICES.items() if k != "lam"}
-    out["lam"] = Y[:, ARM_SLICES["lam"]].reshape(-1, 8, 8)
-    sigs = [_arm_signals(t, y, s0, a1, p) for t, y in zip(t_eval, Y, strict=True)]
-    for k in ("tau", "e1", "s", "u", "eps", "n"):
-        out[k] = np.array([sg[k] for sg in sigs])
-    out["delta"] = np.array([sg["delta"] for sg in sigs])
-    out["t"] = t_eval.copy()
-    out["s0"] = s0
-    out["nfev"] = nfev
-    out["wall_s"] = wall
-    return out
+    """The arm loop's signals by the names the benchmark scripts read (`dqr` is `dz`)."""
+    sig = arm_loop(**dict(p, a1=a1)).signals(t, y, s0)
+    return dict(sig, dqr=sig["dz"])
 
 
 # ---------------------------------------------------------------------------------------------

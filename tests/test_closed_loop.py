@@ -52,7 +52,7 @@ def _arm_states(seed):
     y = np.zeros((COUNT, ref.ARM_NSTATE))
     y[:, s["q"]] = rng.uniform(-np.pi, np.pi, (COUNT, 2))
     y[:, s["dq"]] = rng.normal(scale=2.0, size=(COUNT, 2))
-    y[:, s["q_ref"]] = rng.uniform(-3.0, 3.0, (COUNT, 2))
+    y[:, s["z"]] = rng.uniform(-3.0, 3.0, (COUNT, 2))
     y[:, s["rho"]] = rng.normal(scale=30.0, size=(COUNT, 2))
     # Both sides of alpha's threshold delta2 = 2.81.
     y[:, s["sint"]] = rng.normal(scale=3.0, size=(COUNT, 2))
@@ -77,7 +77,7 @@ def _our_arm_states(loop, y, s0):
     )
     return type(template)(
         plant=plants.MechanicalState(q=y[:, s["q"]], dq=y[:, s["dq"]]),
-        reference=y[:, s["q_ref"]],
+        reference=y[:, s["z"]],
         controller=controller,
         learner=learner,
         observer=None,
@@ -123,7 +123,7 @@ def test_arm_vector_field_matches_the_reference_at_random_states(name, overrides
     pairs = {
         "q": ours.plant.q,
         "dq": ours.plant.dq,
-        "q_ref": ours.reference,
+        "z": ours.reference,
         "rho": ours.controller.rho,
         "Wc": ours.learner.critic_weights,
         "Wa": ours.learner.actor_weights,
@@ -239,7 +239,7 @@ def test_the_learner_and_error_system_see_the_model_and_the_plant_moves_as_itsel
     )
     pairs = {
         "q": ours.plant.q,
-        "q_ref": ours.reference,
+        "z": ours.reference,
         "rho": ours.controller.rho,
         "Wc": ours.learner.critic_weights,
         "Wa": ours.learner.actor_weights,
@@ -248,14 +248,14 @@ def test_the_learner_and_error_system_see_the_model_and_the_plant_moves_as_itsel
     _assert_matches(pairs, theirs, ref.ARM_SLICES)
     signals = jax.vmap(loop.signals)(jnp.asarray(TIMES), states)
     a1 = np.asarray(loop.error_system.a1)
-    p = ref._arm_parameters({"controller": "rise", "zeta": MODEL_ZETA})
+    reference = ref.arm_loop(controller="rise", zeta=MODEL_ZETA)
     for i, (t, yi, si) in enumerate(zip(TIMES, y, s0, strict=True)):
-        tau = ref._arm_signals(t, yi, si, ref._arm_a1(p), p)["tau"]
+        tau = reference.signals(t, yi, si)["tau"]
         np.testing.assert_allclose(signals.plant_input[i], tau, rtol=1e-10, atol=1e-9)
         q, dq, q_ref = (
             yi[ref.ARM_SLICES["q"]],
             yi[ref.ARM_SLICES["dq"]],
-            yi[ref.ARM_SLICES["q_ref"]],
+            yi[ref.ARM_SLICES["z"]],
         )
         d = 50.0 * np.array([np.sin(t), np.cos(t)])
         ddq = np.linalg.solve(

@@ -97,12 +97,12 @@ INTEGRAL = RANDOM.normal(scale=3.0, size=(16, 2))
 @pytest.mark.parametrize("subtract_initial", [True, False])
 def test_rise_estimate_and_rho_rate_away_from_the_initial_error(subtract_initial):
     rise = controllers.RISE(**{**RISE.__dict__, "subtract_initial": subtract_initial})
-    options = dict(
-        ref.ARM_DEFAULTS, controller="rise", ks=(210.0, 240.0), subtract_initial=subtract_initial
-    )
+    reference = ref.arm_loop(
+        controller="rise", ks=(210.0, 240.0), subtract_initial=subtract_initial
+    ).controller
     for s, s0, rho in zip(S, S0, RHO, strict=True):
         estimate, derivative = rise(0.0, s, controllers.RISEState(rho=rho, feedback0=s0))
-        eps, drho = ref._arm_rise(s, s0, rho, None, options)
+        eps, drho = reference(s, s0, rho, None)
         np.testing.assert_allclose(estimate, eps, rtol=1e-13, atol=1e-12)
         np.testing.assert_allclose(derivative.rho, drho, rtol=1e-13, atol=1e-12)
 
@@ -119,16 +119,13 @@ def test_time_varying_rise_estimate_away_from_the_initial_error(alpha_argument, 
             "subtract_initial": subtract_initial,
         }
     )
-    options = dict(
-        ref.ARM_DEFAULTS,
-        controller="tv_rise",
-        alpha_argument=alpha_argument,
-        subtract_initial=subtract_initial,
-    )
+    reference = ref.arm_loop(
+        controller="tv_rise", alpha_argument=alpha_argument, subtract_initial=subtract_initial
+    ).controller
     for s, s0, rho, integral in zip(S, S0, RHO, INTEGRAL, strict=True):
         state = controllers.TimeVaryingRISEState(rho=rho, feedback_integral=integral, feedback0=s0)
         estimate, derivative = tv(0.0, s, state)
-        eps, drho = ref._arm_rise(s, s0, rho, integral, options)
+        eps, drho = reference(s, s0, rho, integral)
         np.testing.assert_allclose(estimate, eps, rtol=1e-13, atol=1e-12)
         np.testing.assert_allclose(derivative.rho, drho, rtol=1e-13, atol=1e-12)
         np.testing.assert_array_equal(derivative.feedback_integral, s)
@@ -142,10 +139,10 @@ def test_a_smooth_sign_of_the_given_width_replaces_sgn_in_the_rho_rate(controlle
     if controller == "rise":
         smooth = controllers.RISE(ks=[210.0, 240.0], alpha=[9.3, 149.0], beta=beta,
                                   sign_width=width)  # fmt: skip
-        options = dict(ref.ARM_DEFAULTS, controller="rise", ks=(210.0, 240.0), beta=beta)
+        reference = ref.arm_loop(controller="rise", ks=(210.0, 240.0), beta=beta).controller
     else:
         smooth = controllers.TimeVaryingRISE(**{**TV.__dict__, "beta": beta, "sign_width": width})
-        options = dict(ref.ARM_DEFAULTS, controller="tv_rise", beta=beta)
+        reference = ref.arm_loop(controller="tv_rise", beta=beta).controller
     for s, s0, rho, integral in zip(S, S0, RHO, INTEGRAL, strict=True):
         if controller == "rise":
             state = controllers.RISEState(rho=rho, feedback0=s0)
@@ -154,6 +151,6 @@ def test_a_smooth_sign_of_the_given_width_replaces_sgn_in_the_rho_rate(controlle
                 rho=rho, feedback_integral=integral, feedback0=s0
             )
         _, derivative = smooth(0.0, s, state)
-        _, exact = ref._arm_rise(s, s0, rho, integral, options)
+        _, exact = reference(s, s0, rho, integral)
         expected = exact + beta * (np.tanh(s / width) - np.sign(s))
         np.testing.assert_allclose(derivative.rho, expected, rtol=1e-12, atol=1e-11)

@@ -141,8 +141,7 @@ def test_learning_laws_match_the_independent_implementation(name, overrides, opt
     keys = jr.split(jr.key(12), 2)
     wc, wa = jr.normal(keys[0], (count, 8)), jr.normal(keys[1], (count, 8))
     lam = _full_covariances(count, 8, seed=13)
-    p = dict(ref.ARM_DEFAULTS, **options)
-    a1 = ref._arm_a1(p)
+    reference = ref.arm_loop(**options)
     for i in range(count):
         signals = _arm.signals_at(loop, e1[i], s[i], q_ref[i])
         state = learning.ActorCriticState(
@@ -150,8 +149,8 @@ def test_learning_laws_match_the_independent_implementation(name, overrides, opt
         )
         out = loop.learner(signals, state)
         x = np.concatenate([e1[i], s[i], q_ref[i]])
-        u, d_wc, d_wa, d_lam, delta = ref._arm_actor_critic(
-            x, np.asarray(wc[i]), np.asarray(wa[i]), np.asarray(lam[i]), a1, p
+        u, d_wc, d_wa, d_lam, delta = reference.learning_laws(
+            x, np.asarray(wc[i]), np.asarray(wa[i]), np.asarray(lam[i])
         )
         np.testing.assert_allclose(out.control, u, rtol=1e-11, atol=1e-11)
         np.testing.assert_allclose(out.bellman_error, delta, rtol=1e-11, atol=1e-11)

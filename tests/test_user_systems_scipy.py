@@ -5,7 +5,7 @@ A pendulum (`n = 1`) and a planar three-link arm (`n = 3`) are built with
 `plants.EulerLagrangeSystem` from plain JAX functions (`C` from `M` by autodiff) and closed
 with the sliding variable, RISE or time-varying RISE (the exact `sgn`, as in the thesis), the
 online actor-critic on a degree-2 `PolynomialBasis` of `[e1, s]`, a reference, a sinusoidal
-disturbance and probing that switches off inside the run. `scipy_reference_el` writes the
+disturbance and probing that switches off inside the run. `scipy_reference` writes the
 same loop out in NumPy with no autodiff and nothing from `robust_adp` (`C` from the
 Christoffel symbols by complex step, the three-link `M` from its kinetic energy and `G` from
 its potential), and integrates it with `solve_ivp(DOP853)`.
@@ -30,7 +30,7 @@ from robust_adp import (
 )
 
 from . import _arm, _user_plants
-from . import scipy_reference_el as ref
+from . import scipy_reference as ref
 
 T1 = 1.0
 OUTPUT_DT = 0.1
@@ -88,9 +88,9 @@ def pendulum_loop() -> radp.ClosedLoop:
     )
 
 
-def pendulum_reference() -> ref.Loop:
+def pendulum_reference() -> ref.EulerLagrangeLoop:
     a, w = SINE["a"], SINE["w"]
-    return ref.Loop(
+    return ref.EulerLagrangeLoop(
         plant=ref.pendulum(PENDULUM["m"], PENDULUM["l"], PENDULUM["g"], PENDULUM["b"]),
         reference=ref.clock(
             lambda t: [a * np.sin(w * t)],
@@ -99,7 +99,7 @@ def pendulum_reference() -> ref.Loop:
         ),
         a1=np.array(PENDULUM_A1),
         controller=ref.RISE(**PENDULUM_RISE),
-        learner=ref.ActorCritic(**PENDULUM_LEARNER),
+        learner=ref.ActorCritic(basis=ref.quadratic_basis(2), **PENDULUM_LEARNER),
         disturbance=ref.Sinusoids(**PENDULUM_DISTURBANCE),
         probing=ref.Probing(**PENDULUM_PROBING, t_off=T_OFF),
         q0=np.array(PENDULUM_Q0),
@@ -176,14 +176,14 @@ def three_link_loop(controller: str) -> radp.ClosedLoop:
     )
 
 
-def three_link_reference(controller: str) -> ref.Loop:
+def three_link_reference(controller: str) -> ref.EulerLagrangeLoop:
     kind = ref.RISE if controller == "rise" else ref.TimeVaryingRISE
-    return ref.Loop(
+    return ref.EulerLagrangeLoop(
         plant=ref.three_link_arm(ARM3["m"], ARM3["l"], ARM3["g"], ARM3["b"]),
         reference=ref.exosystem(**ARM3_REFERENCE),
         a1=np.array(ARM3_A1),
         controller=kind(**ARM3_CONTROLLERS[controller]),
-        learner=ref.ActorCritic(**ARM3_LEARNER),
+        learner=ref.ActorCritic(basis=ref.quadratic_basis(6), **ARM3_LEARNER),
         disturbance=ref.Sinusoids(**ARM3_DISTURBANCE),
         probing=ref.Probing(**ARM3_PROBING, t_off=T_OFF),
         q0=np.array(ARM3_Q0),
@@ -216,7 +216,7 @@ LOOPS = {
 }
 
 
-def _our_state(loop: radp.ClosedLoop, theirs: ref.Loop, y, s0) -> radp.ClosedLoopState:
+def _our_state(loop: radp.ClosedLoop, theirs: ref.EulerLagrangeLoop, y, s0) -> radp.ClosedLoopState:
     """The reference's state vectors `y` (rows) as the package's batched state."""
     sl = theirs.slices()
     size = sl["Wc"].stop - sl["Wc"].start
@@ -238,7 +238,7 @@ def _our_state(loop: radp.ClosedLoop, theirs: ref.Loop, y, s0) -> radp.ClosedLoo
     )
 
 
-def _random_states(theirs: ref.Loop, count: int, seed: int):
+def _random_states(theirs: ref.EulerLagrangeLoop, count: int, seed: int):
     """States where no term vanishes: `Wc != Wa`, a full covariance, `rho`, `s(0)` and the
     integral of `s` non-zero (on both sides of time-varying RISE's `delta2`)."""
     rng = np.random.default_rng(seed)
