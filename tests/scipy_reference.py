@@ -15,8 +15,8 @@ interpretation choices list them.  Equation numbers below are the thesis's.
 * The 2-DOF robot arm of Chapter 3 is one instance of it (:func:`arm_loop`,
   :func:`arm_closed_loop`): its `M`, `C`, `G` (3.30), the basis (3.38), the probing (3.43)
   and the disturbance as plain functions. A pendulum and a planar three-link arm are others.
-* :func:`vessel_closed_loop` -- 3-DOF surface vessel, kinematic + feed-forward + actor-critic,
-  optionally with the nonlinear disturbance observer (Ch. 4).
+* :func:`vessel_closed_loop` -- 3-DOF surface vessel, kinematic + feed-forward + actor-critic
+  (the same learning laws), optionally with the nonlinear disturbance observer (Ch. 4).
 
 Both integrate the *physical* plant (joint angles / vessel pose and velocities) together with
 the controller states; the error systems (3.11) and (4.15) are only evaluated from those states.
@@ -1080,6 +1080,28 @@ def vessel_P(e_nu, p_gain=390.0):
     return p_gain * V_L @ e_nu
 
 
+VESSEL_BASIS = Basis(size=12, values=vessel_psi, jacobian=vessel_dpsi)
+
+
+def _vessel_learner(p) -> ActorCritic:
+    """(4.20)-(4.22): `u_r = -1/2 R^-1 G_u' dpsi' Wa` (4.21), `delta = Wc' sigma + X' Q_T X +
+    u_r' R u_r` (4.22), and the laws (3.23), (3.24), (3.26)."""
+    return ActorCritic(
+        basis=VESSEL_BASIS,
+        Q=_vessel_QT(p),
+        R=p["R"],
+        kc=p["kc"],
+        normaliser=p["v"],
+        ka1=p["ka1"],
+        ka2=p["ka2"],
+        actor_factor=0.5,
+        cost_weight=1.0,
+        critic_weights0=p["Wc0"],
+        actor_weights0=p["Wa0"],
+        covariance0=p["phi0"] * np.ones(12),
+    )
+
+
 def _vessel_signals(t, y, p):
     """Everything the vessel loop computes at (t, y): returns a dict of signals and derivatives."""
     b = p["b_eta"]
@@ -1098,23 +1120,9 @@ def _vessel_signals(t, y, p):
     X = np.concatenate([e_nu, e_eta, eta_d])
 
     # Actor-critic (4.20)-(4.22) with the laws (3.23), (3.24), (3.26).
-    Rc = np.asarray(p["R"], dtype=float)
-    Rinv = np.linalg.inv(Rc)
-    QT = _vessel_QT(p)
     Fx = vessel_F(X, b)
     Gu = vessel_Gu()
-    J = vessel_dpsi(X)
-    u_r = -0.5 * Rinv @ Gu.T @ J.T @ Wa  # (4.21)
-    sigma = J @ (Fx + Gu @ u_r)
-    delta_td = Wc @ sigma + X @ QT @ X + u_r @ Rc @ u_r  # (4.22)
-    lam_sigma = lam @ sigma
-    denom = 1.0 + p["v"] * sigma @ lam_sigma
-    dWc = -p["kc"] * lam_sigma * delta_td / denom
-    dlam = -p["kc"] * np.outer(lam_sigma, lam_sigma) / denom
-    Gbar = J @ Gu @ Rinv @ Gu.T @ J.T
-    dWa = -p["ka1"] / np.sqrt(1.0 + sigma @ sigma) * Gbar @ (Wa - Wc) * delta_td - p["ka2"] * (
-        Wa - Wc
-    )
+    u_r, dWc, dWa, dlam, delta_td = _vessel_learner(p)(X, Fx, Gu, Wc, Wa, lam)
 
     # NDO (2.35)/(4.23) with Delta_hat = y + P(X); compensation u = -Delta_hat + u_r (Thm 4.1).
     if p["ndo"]:
