@@ -331,15 +331,22 @@ CASES = {
 @pytest.mark.parametrize("name", list(CASES))
 def test_the_named_blocks_cover_the_state_and_have_observables(name):
     """`state_blocks` split `X` into consecutive blocks, each named by a `state.<block>`
-    observable, beside the tracking error, feedback and lumped uncertainty."""
+    observable the application declares, beside the tracking error, feedback and lumped
+    uncertainty."""
     system, model, state, reference, z = CASES[name]
     signals = system(model, state, reference, z)
     blocks = signals.state_blocks
     assert blocks[0][1] == 0 and blocks[-1][2] == signals.state.shape[0]
     assert all(a[2] == b[1] for a, b in zip(blocks, blocks[1:], strict=False))
-    plant = model.observables()
+    from robust_adp.app.observables import (
+        error_system_observables,
+        plant_observables,
+        reference_observables,
+    )
+
+    plant = plant_observables(model)
     tracked = None if system.tracks is None else plant[f"state.{system.tracks}"]
-    observables = system.observables(plant, reference.observables(tracked))
+    observables = error_system_observables(system, plant, reference_observables(reference, tracked))
     assert {k.removeprefix("state.") for k in observables if k.startswith("state.")} == {
         block for block, _, _ in blocks
     }
