@@ -682,3 +682,12 @@ def test_compare_may_replace_its_own_earlier_directory_whatever_its_labels(tmp_p
     (out / "notes").mkdir()
     (out / "notes" / "mine.txt").write_text("keep")
     assert "notes" in replace_problem(out, ["arm_rise"])
+
+
+def test_every_control_character_but_tab_and_newline_is_printed_as_an_escape():
+    """A description with a carriage return, vertical tab or form feed would overwrite or
+    break the terminal's line: printed as `\\x0d`, `\\x0b`, `\\x0c`; tab and newline stay."""
+    from robust_adp.app.cli import _printable
+
+    assert _printable("a\rb\x0bc\x0cd\x1be\x7ff\x9bg") == r"a\x0db\x0bc\x0cd\x1be\x7ff\x9bg"
+    assert _printable("tab\there\nnext") == "tab\there\nnext"

@@ -393,3 +393,28 @@ def test_the_unrolled_tsit5_evaluates_the_field_afresh_after_a_jump(adjoint):
     assert bool(traj.ok)
     assert float(traj.final_state[0]) == pytest.approx(np.exp(-0.6 - 4.2), rel=1e-8)
     assert int(traj.num_rejected_steps) <= int(smooth.num_rejected_steps) + 2
+
+
+def test_one_rk4_step_of_exponential_growth_is_its_fourth_order_taylor_polynomial():
+    """`y' = y`, one classical RK4 step of h: `1 + h + h^2/2 + h^3/6 + h^4/24` exactly, which
+    each stage built from the previous one gives (and no other combination of them)."""
+    h = 0.5
+    solution = dfx.diffeqsolve(
+        dfx.ODETerm(lambda t, y, args: y), SOLVERS["rk4"](), 0.0, h, h, jnp.ones(1),
+        stepsize_controller=dfx.ConstantStepSize(),
+    )  # fmt: skip
+    taylor = 1 + h + h**2 / 2 + h**3 / 6 + h**4 / 24
+    assert float(solution.ys[-1, 0]) == pytest.approx(taylor, rel=1e-15)
+
+
+def test_the_unrolled_tsit5_takes_the_same_step_as_diffraxs_tsit5():
+    """On a nonlinear, non-autonomous field, one fixed step of each: equal to rounding."""
+    term = dfx.ODETerm(lambda t, y, args: jnp.sin(3.0 * t) * y - y**3 + jnp.array([0.2, -0.1]))
+    y0 = jnp.array([0.7, -1.3])
+    steps = [
+        dfx.diffeqsolve(
+            term, solver, 0.1, 0.5, 0.4, y0, stepsize_controller=dfx.ConstantStepSize()
+        ).ys[-1]
+        for solver in (SOLVERS["tsit5_unrolled"](), dfx.Tsit5())
+    ]
+    np.testing.assert_allclose(steps[0], steps[1], rtol=1e-14, atol=1e-15)

@@ -478,3 +478,32 @@ def test_a_crash_before_the_marker_leaves_a_block_that_the_resume_rewrites(
     assert "(1 of this shard's 2 already done)" in lines[0]
     xr.testing.assert_identical(resumed.drop_attrs(), expected.drop_attrs())
     assert not [p for p in (out / "done").iterdir() if p.name.startswith(".")]
+
+
+def test_a_shard_runs_the_chunks_numbered_i_modulo_n_across_every_base(tmp_path):
+    """Two labelled bases of three chunks each: chunks 0-2 are base `a`'s blocks, 3-5 base
+    `b`'s. Shard 0/2 runs chunks 0, 2, 4 (a's blocks 0 and 2, b's block 1) and shard 1/2 the
+    others, so each chunk runs once and the shards split the work evenly."""
+    from robust_adp.app.sweep import _chunks, _tasks
+
+    from .test_outputs import ARM, SWEEP, fake_run_block
+
+    spec = tmp_path / "bases.toml"
+    spec.write_text(
+        SWEEP.replace(f'base = "{ARM.as_posix()}"\n', "")
+        .replace("values = [150.0, 210.0]", "values = [150.0, 180.0, 210.0]")
+        .replace("[output]", f'[base]\na = "{ARM.as_posix()}"\nb = "{ARM.as_posix()}"\n[output]')
+    )
+    ran = {0: [], 1: []}
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(_tasks, "run_block", fake_run_block)
+        for index in (0, 1):
+
+            def recorded(task, devices=None, _index=index):
+                ran[_index].append((task.base, task.block))
+                return _tasks.run_task(task, devices)
+
+            patch.setattr(_chunks, "run_task", recorded)
+            run_sweep(spec, tmp_path / "swept", shard=(index, 2), echo=lambda message: None)
+    assert ran[0] == [("a", 0), ("a", 2), ("b", 1)]
+    assert ran[1] == [("a", 1), ("b", 0), ("b", 2)]
