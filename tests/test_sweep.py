@@ -854,3 +854,15 @@ def test_a_spec_draws_each_bases_variants_once(tmp_path, monkeypatch):
     assert drawn == [1, 1]
     for plan in prepared.plans.values():
         assert plan.grid.values.shape == (3, 1)
+
+
+def test_the_command_lines_set_is_applied_after_the_specs(tmp_path):
+    """A spec sets `sim.t1 = 0.3`; `--set sim.t1=0.2` (the overrides) is applied after it and
+    wins, as on every other command."""
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        f'name = "s"\nbase = "{ARM.as_posix()}"\nset = ["sim.t1=0.3"]\n'
+        '[[axis]]\npath = "controller.ks"\nvalues = [150.0]\n'
+    )
+    assert read_spec(spec)[1]["base"].sim.t1 == 0.3
+    assert read_spec(spec, ["sim.t1=0.2"])[1]["base"].sim.t1 == 0.2

@@ -1461,3 +1461,15 @@ def test_the_spec_sign_width_is_applied_after_its_set(tmp_path):
     )
     _, study = read_tune_spec(_spec(tmp_path, text))
     assert float(study.loop.controller.sign_width) == 0.05
+
+
+def test_a_log_parameter_may_have_lower_zero_but_not_below():
+    """`log = true` tunes log(value): a lower bound of 0 is no bound there (log 0 = -inf)
+    and is accepted; a negative one is refused, as is a non-positive upper bound."""
+    from robust_adp.app.tune._spec import ParamSpec
+
+    assert ParamSpec(path="controller.ks", log=True, lower=0.0, upper=10.0).lower == 0.0
+    with pytest.raises(ValueError, match="a log parameter needs lower >= 0"):
+        ParamSpec(path="controller.ks", log=True, lower=-1.0)
+    with pytest.raises(ValueError, match="a log parameter needs a positive upper bound"):
+        ParamSpec(path="controller.ks", log=True, upper=0.0)
