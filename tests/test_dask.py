@@ -130,3 +130,13 @@ def test_a_worker_killed_mid_sweep_has_its_chunk_rerun(client, spec, in_process)
     assert 1 <= done_at_kill < len(BETAS), "the kill must land mid-sweep"
     assert victim not in set(client.run(os.getpid).values())
     assert_same(outcome["data"], in_process)
+
+
+def test_local_workers_up_to_the_cores_are_accepted_and_one_more_needs_force(monkeypatch):
+    from robust_adp.app.sweep._dask import parse_address
+
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    assert parse_address("local:4") == ("local", 4)
+    with pytest.raises(ValueError, match="more workers than the 4 cores"):
+        parse_address("local:5")
+    assert parse_address("local:5", force=True) == ("local", 5)
