@@ -1473,3 +1473,11 @@ def test_a_log_parameter_may_have_lower_zero_but_not_below():
         ParamSpec(path="controller.ks", log=True, lower=-1.0)
     with pytest.raises(ValueError, match="a log parameter needs a positive upper bound"):
         ParamSpec(path="controller.ks", log=True, upper=0.0)
+
+
+def test_a_targeted_term_without_a_weight_is_weighted_one():
+    from robust_adp.app.tune._spec import ObjectiveSpec
+
+    objective = ObjectiveSpec(targets={"rmse": 0.5, "energy": 2.0}, energy=3.0).objective()
+    assert dict(objective.weights) == {"rmse": 1.0, "energy": 3.0}
+    assert dict(objective.targets) == {"rmse": 0.5, "energy": 2.0}
