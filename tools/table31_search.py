@@ -27,7 +27,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-import robust_adp
+import robust_adp.app
 
 if os.environ.get("ROBUST_ADP_CACHE"):
     robust_adp.app.use_cache()  # the gradient compiles once for every start (and later processes)
