@@ -6,7 +6,7 @@ fresh process with an empty cache (cold) and again with the cache the first left
 
 Each command runs as a user runs it (the console script's module, `python -P -m
 robust_adp.app.cli`, with Python's default bytecode caching), with `ROBUST_ADP_TIMINGS` set: the
-command appends its phases (robust_adp/_phases.py) as one JSON line, from which the table
+command appends its phases (robust_adp/phases.py) as one JSON line, from which the table
 takes, in seconds since the process started,
 
 - `start-up`: the interpreter and the imports of the command (JAX, diffrax, equinox, ...);
