@@ -35,8 +35,6 @@ CONTAINERS = {
     "Trajectory": "what simulate returns",
     "TuneResult": "what tune returns",
     "SweepResults": "what sweep returns",
-    "Observable": "output labels (checked where outputs carry them: test_outputs, test_cf_metadata)",
-    "Dimension": "output labels (checked where outputs carry them: test_outputs, test_cf_metadata)",
     "plants.MechanicalState": "a plant state",
     "plants.VesselState": "a plant state",
     "references.ReferenceSignals": "signals a reference returns",
@@ -302,7 +300,8 @@ PINNED: dict[tuple[str, str], tuple[str, ...]] = {
     ("metrics.trajectory_metrics", "components"): (_METRICS + "test_trajectory_metrics_select_the_error_components",),
     ("metrics.trajectory_metrics", "ideal"): (_METRICS + "test_trajectory_metrics_select_the_error_components",),
     ("metrics.trajectory_metrics", "settle_fraction"): (_METRICS + "test_the_observer_convergence_time_uses_the_fraction_it_is_given",),
-    ("use_cache", "directory"): ("tests/test_export_cache.py::test_use_cache_sets_up_both_caches_in_a_private_directory",),
+    **{("leaf_path", name): ("tests/test_leaf_path.py::test_resolve_fields", "tests/test_leaf_path.py::test_get") for name in ("tree", "path")},
+    **{("LeafPath", name): ("tests/test_leaf_path.py::test_resolve_fields",) for name in ("path", "attributes", "index")},
     # the settings a config's [sim] and [metrics] tables give
     **{("SimulationSettings", name): (SIM_OPTIONS,) for name in ("t1", "t0", "solver", "adaptive", "rtol", "atol", "dt", "max_steps", "max_events", "sample_dt", "output_dt")},
     ("MetricSettings", "error_components"): (TERMS,),
